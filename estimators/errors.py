@@ -1,0 +1,5 @@
+"""The estimators package's exception base."""
+
+
+class EstimatorError(Exception):
+    """Base class of known errors raised by ``estimators`` (bad configuration, wrong input form)."""

@@ -1,0 +1,48 @@
+"""The ``inhand`` command line. Known errors become one line on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from dgml.errors import DGMLError
+from estimators.errors import EstimatorError
+from eval.commands import data
+from eval.errors import EvalError
+from fusion.errors import FusionError
+
+KNOWN_ERRORS = (EvalError, DGMLError, EstimatorError, FusionError)
+
+app = typer.Typer(
+    name="inhand",
+    help="In-hand object pose estimation: simulate, train DGML, estimate, track, evaluate.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+
+@app.callback()
+def _root() -> None:
+    """In-hand object pose estimation: simulate, train DGML, estimate, track, evaluate."""
+
+
+app.command("validate")(data.validate)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``inhand`` console script; returns the exit code."""
+    try:
+        app(args=argv, prog_name="inhand")
+    except KNOWN_ERRORS as exc:
+        typer.echo(f"inhand: error: {exc}", err=True)
+        return 2
+    except SystemExit as exc:  # click's own exits: 0 for help, 2 for usage errors
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

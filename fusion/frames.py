@@ -1,0 +1,44 @@
+"""Ground truth from the paper's formula (Anzai & Takahashi 2020, Sec. IV-B, Eq. 6).
+
+``H_O1_Ot = inv(H_R_O1) . H_R_Ot``; with the object fixed to the table and the gripper moving,
+``H_R_Ot = inv(H_R_Gt)`` from forward kinematics. The same function serves the simulator and
+every importer, so simulated and recorded ground truth are computed by one code path.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+from fusion import se2
+
+
+def pose_changes(
+    poses: np.ndarray, *, moving: Literal["gripper", "object"] = "gripper"
+) -> np.ndarray:
+    """Pose changes relative to step 1.
+
+    ``poses``: (T, 3) float64, mm/mm/rad. With ``moving="gripper"`` they are gripper poses
+    ``H_R_Gt`` (object fixed, as in the paper); with ``moving="object"`` they are object poses
+    ``H_R_Ot`` directly. Returns (T, 3) float64 ``H_O1_Ot``; row 0 is zero.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] < 1:
+        raise ValueError(f"poses: expected shape (T, 3) with T >= 1, got {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise ValueError("poses: values must be finite")
+    if moving == "gripper":
+        object_poses = se2.inverse(poses)
+    elif moving == "object":
+        object_poses = poses
+    else:
+        raise ValueError(f"moving: expected 'gripper' or 'object', got {moving!r}")
+    changes = se2.between(object_poses[:1], object_poses)
+    changes[0] = 0.0
+    return changes
+
+
+def absolute_poses(pregrasp: np.ndarray, changes: np.ndarray) -> np.ndarray:
+    """``H_R_Ot = H_R_O1 . H_O1_Ot``: chain (T, 3) pose changes onto the (3,) pre-grasp pose."""
+    return se2.compose(np.asarray(pregrasp, dtype=np.float64)[None, :], changes)
