@@ -15,25 +15,36 @@ from fusion import se2
 
 
 def pose_changes(
-    poses: np.ndarray, *, moving: Literal["gripper", "object"] = "gripper"
+    poses: np.ndarray,
+    *,
+    moving: Literal["gripper", "object"] = "gripper",
+    hand_frame: bool = True,
 ) -> np.ndarray:
-    """Pose changes relative to step 1.
+    """Pose changes ``H_O1_Ot = inv(H_R_O1) . H_R_Ot`` relative to step 1 (paper Eq. 6).
 
-    ``poses``: (T, 3) float64, mm/mm/rad. With ``moving="gripper"`` they are gripper poses
-    ``H_R_Gt`` (object fixed, as in the paper); with ``moving="object"`` they are object poses
-    ``H_R_Ot`` directly. Returns (T, 3) float64 ``H_O1_Ot``; row 0 is zero.
+    ``poses``: (T, 3) float64, mm/mm/rad. ``moving="gripper"``: gripper poses ``H_R_Gt`` with
+    the object fixed (the paper's set-up), ``H_R_Ot = inv(H_R_Gt)``. ``moving="object"``:
+    object poses ``H_R_Ot`` directly.
+
+    ``hand_frame=True`` first re-expresses gripper poses relative to the grasp pose
+    (``H_R_G1 = I``), i.e. the robot frame R is put at the grasp point as the paper's formula
+    assumes, so the result is expressed in the hand's coordinate system at contact whatever
+    frame the recorded poses use. ``hand_frame=False`` applies the formula to the poses as given.
+    Returns (T, 3) float64; row 0 is zero.
     """
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] < 1:
         raise ValueError(f"poses: expected shape (T, 3) with T >= 1, got {poses.shape}")
     if not np.all(np.isfinite(poses)):
         raise ValueError("poses: values must be finite")
-    if moving == "gripper":
-        object_poses = se2.inverse(poses)
-    elif moving == "object":
-        object_poses = poses
-    else:
+    if moving not in ("gripper", "object"):
         raise ValueError(f"moving: expected 'gripper' or 'object', got {moving!r}")
+    if moving == "gripper":
+        if hand_frame:
+            poses = se2.between(poses[:1], poses)
+        object_poses = se2.inverse(poses)
+    else:
+        object_poses = poses
     changes = se2.between(object_poses[:1], object_poses)
     changes[0] = 0.0
     return changes
