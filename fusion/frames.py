@@ -51,5 +51,34 @@ def pose_changes(
 
 
 def absolute_poses(pregrasp: np.ndarray, changes: np.ndarray) -> np.ndarray:
-    """``H_R_Ot = H_R_O1 . H_O1_Ot``: chain (T, 3) pose changes onto the (3,) pre-grasp pose."""
+    """``H_R_Ot = H_R_O1 . H_O1_Ot``: chain (T, 3) changes onto the (3,) pre-grasp pose (paper).
+
+    Exact when the object's frame at contact is the hand frame (``pregrasp`` equals the gripper
+    pose at contact) and the gripper holds still; :func:`world_poses` is the general form.
+    """
     return se2.compose(np.asarray(pregrasp, dtype=np.float64)[None, :], changes)
+
+
+def in_hand_poses(changes: np.ndarray, *, gripper0: np.ndarray, pregrasp: np.ndarray) -> np.ndarray:
+    """Object poses in the gripper frame (T, 3): ``q_t = dp_t . inv(G_0) . P``.
+
+    ``changes`` (T, 3) are hand-frame pose changes from :func:`pose_changes` (``hand_frame=True``),
+    which act on the left of the in-hand pose; ``gripper0`` (3,) is ``H_R_G`` at contact and
+    ``pregrasp`` (3,) the object's pre-grasp pose ``H_R_O`` in the robot frame.
+    """
+    q0 = se2.between(np.asarray(gripper0, np.float64), np.asarray(pregrasp, np.float64))
+    return se2.compose(np.asarray(changes, np.float64), q0[None, :])
+
+
+def world_poses(changes: np.ndarray, *, gripper0: np.ndarray, pregrasp: np.ndarray,
+                grippers: np.ndarray | None = None) -> np.ndarray:
+    """Object poses in the robot frame (T, 3): ``H_R_Ot = H_R_Gt . q_t``.
+
+    ``grippers`` (T, 3) are the gripper poses at each step; None means the gripper holds still at
+    ``gripper0`` (the object only slides in the hand), which reduces to :func:`absolute_poses`
+    when ``pregrasp == gripper0``. With the paper's set-up (object fixed, gripper moving) the
+    result is the constant ``pregrasp``.
+    """
+    q = in_hand_poses(changes, gripper0=gripper0, pregrasp=pregrasp)
+    g = np.broadcast_to(np.asarray(gripper0, np.float64), q.shape) if grippers is None else grippers
+    return se2.compose(g, q)
