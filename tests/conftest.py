@@ -1,0 +1,51 @@
+"""Shared fixtures: seeded synthetic sequences and the real-data folder."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eval.sequence import Sequence
+from fusion.frames import pose_changes
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def real_data_dir() -> Path | None:
+    """``$INHAND_REAL_DATA`` or ``../shared/data/real`` from the repo root, if it exists."""
+    env = os.environ.get("INHAND_REAL_DATA")
+    path = Path(env) if env else REPO.parent / "shared" / "data" / "real"
+    return path if path.is_dir() else None
+
+
+@pytest.fixture
+def real_data() -> Path:
+    path = real_data_dir()
+    if path is None:
+        pytest.skip("real data folder absent (set INHAND_REAL_DATA or provide ../shared/data/real)")
+    return path
+
+
+def make_sequence(name: str = "seq", length: int = 24, seed: int = 0) -> Sequence:
+    """A small seeded synthetic sequence with every field filled."""
+    rng = np.random.default_rng(seed)
+    grippers = np.cumsum(rng.normal(scale=[0.3, 0.3, 0.01], size=(length, 3)), axis=0)
+    return Sequence(
+        name=name,
+        stamps=np.arange(length) / 15.0,
+        camera=rng.integers(0, 256, (length, 20, 30), dtype=np.uint8),
+        tactile=rng.integers(0, 256, (length, 40, 30), dtype=np.uint8),
+        gripper_poses=grippers,
+        ground_truth=pose_changes(grippers),
+        pregrasp_pose=np.array([100.0, 20.0, 0.1]),
+        pregrasp_cov=np.diag([4.0, 4.0, 0.01]),
+        meta={"object": "synthetic", "known": True, "motion": "combined", "source": "test"},
+    )
+
+
+@pytest.fixture
+def sequence() -> Sequence:
+    return make_sequence()
