@@ -9,6 +9,7 @@ import typer
 from dgml.errors import DGMLError
 from estimators.errors import EstimatorError
 from eval.commands import data
+from eval.commands import sim as sim_commands
 from eval.errors import EvalError
 from fusion.errors import FusionError
 
@@ -30,6 +31,8 @@ def _root() -> None:
 
 
 app.command("validate")(data.validate)
+app.command("simulate")(sim_commands.simulate)
+app.command("sim-preview")(sim_commands.sim_preview)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,76 @@
+"""Simulator commands: ``simulate`` (and ``sim-preview``, phase 2)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+
+
+def simulate(
+    preset: str = typer.Option("small", help="paper (15 objects, paper's split), small, or long"),
+    seed: int = typer.Option(0, help="seed; the same seed gives byte-identical arrays"),
+    out: Path = typer.Option(..., help="output dataset directory (must not hold a dataset)"),
+    tactile_renderer: str = typer.Option("shader", help="shader or taxim"),
+    workers: int = typer.Option(1, min=1, help="worker processes"),
+    objects_file: list[Path] = typer.Option([], "--objects", help="extra object spec YAML files"),
+    tactile_channels: int = typer.Option(1, help="1 or 3 tactile channels"),
+    markers: bool = typer.Option(False, help="print markers on the gel"),
+) -> None:
+    """Simulate a visuo-tactile grasp dataset (camera + GelSight, ground truth, splits)."""
+    from tqdm import tqdm
+
+    from eval.sim.catalog import SimError, load_catalog
+    from eval.sim.config import preset as make_preset
+    from eval.sim.generate import generate, plan
+
+    if tactile_renderer not in ("shader", "taxim"):
+        raise SimError(f"--tactile-renderer {tactile_renderer!r}: expected shader or taxim")
+    if tactile_channels not in (1, 3):
+        raise SimError(f"--tactile-channels {tactile_channels}: expected 1 or 3")
+    cfg = make_preset(preset, renderer=tactile_renderer, channels=tactile_channels, markers=markers)
+    cfg = cfg.model_copy(update={"extra_objects": [str(p) for p in objects_file]})
+    total = len(plan(cfg, load_catalog(cfg.extra_objects)))
+    t0 = time.perf_counter()
+    with tqdm(total=total, desc=f"simulate {preset}", unit="seq") as bar:
+        ds = generate(cfg, out, seed=seed, workers=workers, progress=bar.update)
+    steps = sum(ds.length(n) for n in ds.names)
+    sizes = {k: len(v) for k, v in ds.manifest["splits"].items()}
+    typer.echo(f"{out}: {len(ds)} sequences, {steps} steps, splits {sizes}, "
+               f"{time.perf_counter() - t0:.1f} s")
+
+
+def sim_preview(
+    out: Path = typer.Option(Path("sim_preview.png"), help="PNG to write"),
+    dataset: Path = typer.Option(None, help="read a sequence from this dataset instead of simulating"),
+    sequence: str = typer.Option(None, help="sequence name in --dataset (default: the first)"),
+    object_name: str = typer.Option("tape_a", "--object", help="catalog object to simulate"),
+    motion: str = typer.Option("combined", help="translation, rotation, combined or long"),
+    seed: int = typer.Option(0, help="seed of the simulated sequence"),
+    frames: int = typer.Option(6, min=1, max=20, help="frames in the strip"),
+) -> None:
+    """Write a PNG strip of camera and tactile frames with their ground truth."""
+    import numpy as np
+
+    from eval.sim.catalog import SimError, load_catalog
+    from eval.sim.config import preset
+    from eval.sim.preview import preview_png
+
+    if dataset is not None:
+        from eval.store import Dataset
+
+        ds = Dataset.open(dataset)
+        seq = ds.load(sequence or ds.names[0])
+    else:
+        from eval.sim.scene import simulate_sequence
+
+        catalog = load_catalog()
+        if object_name not in catalog:
+            raise SimError(f"--object {object_name!r}: not in the catalog (has {sorted(catalog)})")
+        if motion not in ("translation", "rotation", "combined", "long"):
+            raise SimError(f"--motion {motion!r}: expected translation, rotation, combined or long")
+        cfg = preset("long" if motion == "long" else "paper")
+        seq = simulate_sequence(spec=catalog[object_name], kind=motion, index=0,
+                                seed=np.random.SeedSequence(seed), cfg=cfg)
+    typer.echo(f"{preview_png(seq, out, frames=frames)}: {seq.name}")

@@ -1,0 +1,1 @@
+"""Built-in object specs (one YAML file per object), read by :mod:`eval.sim.catalog`."""
