@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -223,8 +226,56 @@ def test_three_channels_and_markers_move_with_shear():
     a = r.render(q=np.zeros(3), shear_mm=np.zeros(2))
     b = r.render(q=np.zeros(3), shear_mm=np.array([0.4, 0.0]))
     assert a.shape == (160, 120, 3) and not np.array_equal(a, b)
-    with pytest.raises(SimError, match="taxim"):
-        make_tactile_renderer("taxim", geometry=geo, texture=hgt, rng=np.random.default_rng(0))
+
+
+@pytest.fixture
+def no_taxim(monkeypatch):
+    """The optional extra absent (even where it is installed), with no cached simulator."""
+    import importlib.util
+
+    from eval.sim import taxim_backend
+
+    find = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name in ("taxim", "jax") else find(name, *a))
+    monkeypatch.setattr(taxim_backend, "_simulator", taxim_backend._simulator.__wrapped__)
+
+
+def test_taxim_absent_gives_one_line_error(no_taxim, tmp_path, capsys):
+    _, hgt, _ = _textures(CATALOG["box_a"], CFG.camera.texture_res_mm, TAC_G.mm_per_px)
+    with pytest.raises(SimError, match=r"inhand\[taxim\].*missing taxim, jax"):
+        make_tactile_renderer("taxim", geometry=TAC_G, texture=hgt, rng=np.random.default_rng(0))
+    out = tmp_path / "y"
+    assert main(["simulate", "--tactile-renderer", "taxim", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "inhand[taxim]" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()  # checked before anything is written
+
+
+def test_shader_lights_option_leaves_the_default_alone():
+    _, hgt, _ = _textures(CATALOG["cup_a"], CFG.camera.texture_res_mm, TAC_G.mm_per_px)
+    render = lambda **kw: make_tactile_renderer(  # noqa: E731
+        "shader", geometry=TAC_G, texture=hgt, rng=np.random.default_rng(0), noise_std=0,
+        **kw).render(q=np.zeros(3), shear_mm=np.zeros(2))
+    assert np.array_equal(render(), render(lights="default"))
+    gel = render(lights="gelsight")
+    assert gel.shape == (160, 120) and not np.array_equal(gel, render())
+    with pytest.raises(SimError, match="lights 'sun'"):
+        render(lights="sun")
+
+
+@pytest.mark.real
+def test_gelsight_light_constants_are_the_fit_on_the_real_ball_presses(real_data):
+    import runpy
+
+    from eval.sim.tactile import GELSIGHT_LIGHTS
+
+    bench = runpy.run_path(str(Path(__file__).resolve().parents[1] / "bench" / "sim_realism.py"))
+    fit = bench["_light_fit"](real_data / "gelsight_ball_press")
+    assert min(fit["r2_rgb"]) > 0.9  # a linear model of slope explains the real shading
+    np.testing.assert_allclose(fit["azimuth_deg_rgb"], GELSIGHT_LIGHTS["azimuth_deg"], atol=0.5)
+    np.testing.assert_allclose(fit["gain_per_slope_rgb"], GELSIGHT_LIGHTS["gain_per_slope"], atol=0.5)
+    np.testing.assert_allclose(fit["background_rgb"], GELSIGHT_LIGHTS["background_rgb"], atol=0.5)
 
 
 # -- datasets -----------------------------------------------------------------------------------
@@ -262,20 +313,56 @@ def test_generate_is_deterministic_valid_and_independent_of_workers(tmp_path):
 def test_cli_simulate_errors_are_one_line(tmp_path, capsys):
     assert main(["simulate", "--preset", "nope", "--out", str(tmp_path / "x")]) == 2
     assert "preset 'nope'" in capsys.readouterr().err
-    assert main(["simulate", "--tactile-renderer", "taxim", "--out", str(tmp_path / "y")]) == 2
+    assert main(["simulate", "--tactile-renderer", "magic", "--out", str(tmp_path / "y")]) == 2
+    assert "expected shader or taxim" in capsys.readouterr().err
 
 
 @pytest.mark.slow
-def test_cli_simulate_small_then_validate(tmp_path):
-    out = tmp_path / "small"
+def test_cli_simulate_small_then_validate_is_byte_identical(tmp_path):
+    out, again = tmp_path / "small", tmp_path / "again"
     assert main(["simulate", "--preset", "small", "--seed", "0", "--out", str(out)]) == 0
     assert main(["validate", str(out)]) == 0
     assert Dataset.open(out).split("train")
+    assert main(["simulate", "--preset", "small", "--seed", "0", "--out", str(again), "--workers", "2"]) == 0
+    a, b = Dataset.open(out), Dataset.open(again)
+    assert a.names == b.names
+    for name in a.names:
+        arr_b = b.load(name).arrays()
+        assert all(v.tobytes() == arr_b[k].tobytes() for k, v in a.load(name).arrays().items()), name
 
 
 def test_cli_sim_preview_writes_png(tmp_path):
     out = tmp_path / "p.png"
-    assert main(["sim-preview", "--object", "wood_block", "--motion", "rotation", "--frames", "3",
-                 "--out", str(out)]) == 0
+    assert main(["sim-preview", "--object", "wood_block", "--object", "box_a", "--motion", "rotation",
+                 "--frames", "3", "--tactile-channels", "3", "--out", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["sim-preview", "--object", "nothing", "--out", str(out)]) == 2
+    assert main(["sim-preview", "--tactile-renderer", "magic", "--out", str(out)]) == 2
+    assert main(["sim-preview", "--shader-lights", "sun", "--out", str(out)]) == 2
+    assert main(["sim-preview", "--object", "cup_a", "--shader-lights", "gelsight", "--frames", "2",
+                 "--out", str(out)]) == 0
+
+
+def test_bench_prints_json_with_a_baseline_ratio(no_taxim, monkeypatch, capsys):
+    import json
+    import runpy
+
+    bench = Path(__file__).resolve().parents[1] / "bench" / "sim_speed.py"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")  # restored afterwards
+    monkeypatch.setattr(sys, "argv", ["sim_speed.py", "--frames", "20", "--shadow-frames", "0"])
+    runpy.run_path(str(bench), run_name="__main__")
+    result = json.loads(capsys.readouterr().out)
+    assert result["baseline_bare_warp_pairs_per_s"] > 0 and result["tactile_hw"] == [160, 120]
+    shader = result["backends"]["shader"]
+    assert shader["pairs_per_s"] > 0 and shader["cost_vs_bare_warp"] > 1  # shading costs more than warping
+    taxim = result["backends"]["taxim"]
+    assert taxim["available"] is False and "inhand[taxim]" in taxim["reason"]
+
+
+def test_readme_shows_both_backends_small_images():
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    for name in ("sim_preview.png", "sim_taxim.png"):
+        assert f"docs/images/{name}" in readme
+        assert (root / "docs" / "images" / name).stat().st_size < 300_000
+    assert "../shared/data/real/gelsight_ball_press" in readme

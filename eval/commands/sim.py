@@ -1,4 +1,4 @@
-"""Simulator commands: ``simulate`` (and ``sim-preview``, phase 2)."""
+"""Simulator commands: ``simulate`` and ``sim-preview``."""
 
 from __future__ import annotations
 
@@ -6,6 +6,13 @@ import time
 from pathlib import Path
 
 import typer
+
+
+def _check_lights(lights: str) -> None:
+    from eval.sim.catalog import SimError
+
+    if lights not in ("default", "gelsight"):
+        raise SimError(f"--shader-lights {lights!r}: expected default or gelsight")
 
 
 def simulate(
@@ -17,6 +24,8 @@ def simulate(
     objects_file: list[Path] = typer.Option([], "--objects", help="extra object spec YAML files"),
     tactile_channels: int = typer.Option(1, help="1 or 3 tactile channels"),
     markers: bool = typer.Option(False, help="print markers on the gel"),
+    shader_lights: str = typer.Option("default", help="shader lighting: default, or gelsight "
+                                      "(fitted on a real sensor's ball presses)"),
 ) -> None:
     """Simulate a visuo-tactile grasp dataset (camera + GelSight, ground truth, splits)."""
     from tqdm import tqdm
@@ -29,7 +38,13 @@ def simulate(
         raise SimError(f"--tactile-renderer {tactile_renderer!r}: expected shader or taxim")
     if tactile_channels not in (1, 3):
         raise SimError(f"--tactile-channels {tactile_channels}: expected 1 or 3")
-    cfg = make_preset(preset, renderer=tactile_renderer, channels=tactile_channels, markers=markers)
+    if tactile_renderer == "taxim":  # before anything is written
+        from eval.sim.taxim_backend import require_taxim
+
+        require_taxim()
+    _check_lights(shader_lights)
+    cfg = make_preset(preset, renderer=tactile_renderer, channels=tactile_channels, markers=markers,
+                      shader_lights=shader_lights)
     cfg = cfg.model_copy(update={"extra_objects": [str(p) for p in objects_file]})
     total = len(plan(cfg, load_catalog(cfg.extra_objects)))
     t0 = time.perf_counter()
@@ -45,10 +60,15 @@ def sim_preview(
     out: Path = typer.Option(Path("sim_preview.png"), help="PNG to write"),
     dataset: Path = typer.Option(None, help="read a sequence from this dataset instead of simulating"),
     sequence: str = typer.Option(None, help="sequence name in --dataset (default: the first)"),
-    object_name: str = typer.Option("tape_a", "--object", help="catalog object to simulate"),
+    object_names: list[str] = typer.Option(["tape_a", "box_a"], "--object",
+                                           help="catalog object(s) to simulate, one strip each"),
     motion: str = typer.Option("combined", help="translation, rotation, combined or long"),
     seed: int = typer.Option(0, help="seed of the simulated sequence"),
     frames: int = typer.Option(6, min=1, max=20, help="frames in the strip"),
+    tactile_renderer: str = typer.Option("shader", help="shader or taxim"),
+    tactile_channels: int = typer.Option(1, help="1 or 3 tactile channels"),
+    markers: bool = typer.Option(False, help="print markers on the gel"),
+    shader_lights: str = typer.Option("default", help="shader lighting: default or gelsight"),
 ) -> None:
     """Write a PNG strip of camera and tactile frames with their ground truth."""
     import numpy as np
@@ -61,16 +81,24 @@ def sim_preview(
         from eval.store import Dataset
 
         ds = Dataset.open(dataset)
-        seq = ds.load(sequence or ds.names[0])
+        seqs = [ds.load(sequence or ds.names[0])]
     else:
         from eval.sim.scene import simulate_sequence
 
         catalog = load_catalog()
-        if object_name not in catalog:
-            raise SimError(f"--object {object_name!r}: not in the catalog (has {sorted(catalog)})")
+        missing = [n for n in object_names if n not in catalog]
+        if missing:
+            raise SimError(f"--object {missing[0]!r}: not in the catalog (has {sorted(catalog)})")
         if motion not in ("translation", "rotation", "combined", "long"):
             raise SimError(f"--motion {motion!r}: expected translation, rotation, combined or long")
-        cfg = preset("long" if motion == "long" else "paper")
-        seq = simulate_sequence(spec=catalog[object_name], kind=motion, index=0,
-                                seed=np.random.SeedSequence(seed), cfg=cfg)
-    typer.echo(f"{preview_png(seq, out, frames=frames)}: {seq.name}")
+        if tactile_channels not in (1, 3):
+            raise SimError(f"--tactile-channels {tactile_channels}: expected 1 or 3")
+        if tactile_renderer not in ("shader", "taxim"):
+            raise SimError(f"--tactile-renderer {tactile_renderer!r}: expected shader or taxim")
+        _check_lights(shader_lights)
+        cfg = preset("long" if motion == "long" else "paper", renderer=tactile_renderer,
+                     channels=tactile_channels, markers=markers, shader_lights=shader_lights)
+        seqs = [simulate_sequence(spec=catalog[name], kind=motion, index=0,
+                                  seed=np.random.SeedSequence(seed), cfg=cfg) for name in object_names]
+    path = preview_png(seqs, out, frames=frames)
+    typer.echo(f"{path}: {', '.join(s.name for s in seqs)}")

@@ -31,6 +31,19 @@ class TactileConfig(_Cfg):
     markers: bool = False
     renderer: Literal["shader", "taxim"] = "shader"
     noise_std: float = Field(2.0, ge=0)
+    saturation: float = Field(0.3, ge=0, le=1, description="shader, 3 channels: chroma kept")
+    shader_lights: Literal["default", "gelsight"] = Field(
+        "default", description="shader: 'gelsight' = lighting fitted on a real GelSight's ball presses")
+    taxim_press_mm: float = Field(1.0, gt=0, le=3, description="taxim: press depth into the gel")
+    taxim_shadow: bool = Field(False, description="taxim: cast shadows (3-5x slower on CPU)")
+    taxim_batch: int = Field(16, ge=1, le=256, description="taxim: frames per JAX call (fixed)")
+
+    def renderer_options(self) -> dict:
+        """Keyword arguments of the chosen backend's constructor beyond geometry and noise."""
+        if self.renderer == "taxim":
+            return {"press_depth_mm": self.taxim_press_mm, "shadow": self.taxim_shadow,
+                    "batch_size": self.taxim_batch}
+        return {"saturation": self.saturation, "lights": self.shader_lights}
 
 
 class MotionConfig(_Cfg):

@@ -102,15 +102,17 @@ def _frames(rng, cfg: SimConfig, vis_tex, hgt_tex, idx, q30, world30, stamps30):
     camera = CameraRenderer(geometry=cam_g, texture=vis_tex, rng=rng, noise_std=cfg.camera.noise_std,
                             blur=cfg.camera.blur)
     tactile = make_tactile_renderer(cfg.tactile.renderer, geometry=tac_g, texture=hgt_tex, rng=rng,
-                                    noise_std=cfg.tactile.noise_std)
+                                    noise_std=cfg.tactile.noise_std, **cfg.tactile.renderer_options())
     shear30 = _shear(q30)
     cams, tacs = [], []
-    for i in idx:
+    for i in idx:  # a per-frame backend draws its noise interleaved with the camera's (fixed order)
         j = max(i - 1, 0)  # the pose 1/30 s earlier, for motion blur
         cams.append(camera.render(q=q30[i], q_prev=q30[j], world=world30[i],
                                   world_prev=world30[j], t=stamps30[i]))
-        tacs.append(tactile.render(q=q30[i], shear_mm=shear30[i]))
-    return np.stack(cams), np.stack(tacs), tactile.name
+        if not tactile.batched:
+            tacs.append(tactile.render(q=q30[i], shear_mm=shear30[i]))
+    tac = tactile.render_batch(q=q30[idx], shear_mm=shear30[idx]) if tactile.batched else np.stack(tacs)
+    return np.stack(cams), tac, tactile.name
 
 
 def simulate_sequence(*, spec: ObjectSpec, kind: str, index: int, seed: np.random.SeedSequence,

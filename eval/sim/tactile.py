@@ -6,7 +6,10 @@ zero outside the object's outline, so edges show), smoothed elastically (Gaussia
 shaded photometrically from three lights 120 deg apart through the surface normals, as a GelSight
 sensor does (Johnson & Adelson 2009). Optional printed markers shift with the gel under shear;
 vignetting and sensor noise come last. A flat surface yields the same, featureless imprint in
-every frame. The ``taxim`` backend (phase 2) goes behind the same ``TactileRenderer`` protocol.
+every frame. ``lights="gelsight"`` replaces the three lights by a linear model fitted on a real
+GelSight (``GELSIGHT_LIGHTS``); the default stays what ``/work/data`` was rendered with. The
+``taxim`` backend (``eval.sim.taxim_backend``, optional extra) implements the same
+``TactileRenderer`` protocol.
 """
 
 from __future__ import annotations
@@ -22,27 +25,61 @@ from eval.sim.textures import TextureImage
 
 _FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
 _LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+#: ``lights="gelsight"``: a linear photometric model I_k = bg_k - g_k (gx cos a_k + gy sin a_k) per
+#: colour (R, G, B), fitted (R^2 about 0.95) on the 8 real presses of a 2 mm ball in
+#: ../shared/data/real/gelsight_ball_press by ``bench/sim_realism.py`` ("light_fit"); a_k in image
+#: axes (u right, v down), g_k grey levels per unit slope, bg_k the real no-contact frame's mean.
+GELSIGHT_LIGHTS = {"azimuth_deg": (-2.0, -117.0, 128.0), "gain_per_slope": (59.7, 40.5, 37.0),
+                   "background_rgb": (129.7, 133.5, 140.2)}
 
 
 class TactileRenderer(Protocol):
-    """Renders one tactile frame (H, W) or (H, W, C) uint8 per call."""
+    """Renders one tactile frame (H, W) or (H, W, C) uint8 per call. A backend with ``batched``
+    True also has ``render_batch(*, q (N, 3), shear_mm (N, 2)) -> (N, H, W[, C])``, which callers
+    should prefer (``taxim`` renders whole batches per call)."""
 
     name: str
+    batched: bool
 
     def render(self, *, q: np.ndarray, shear_mm: np.ndarray) -> np.ndarray:
         """``q`` (3,) in-hand object pose mm/mm/rad; ``shear_mm`` (2,) gel shear in hand x, y."""
         ...
 
 
+def marker_grid(height: int, width: int) -> np.ndarray:
+    """(N, 2) float32 pixel centres (u, v) of the printed marker grid."""
+    step = max(8, width // 8)
+    ys, xs = np.mgrid[step // 2:height:step, step // 2:width:step]
+    return np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float32)
+
+
+def draw_markers(img: np.ndarray, markers: np.ndarray, contact: np.ndarray, shift_px: np.ndarray,
+                 *, value: float = 30.0) -> np.ndarray:
+    """Dark dots printed on the gel, displaced by ``shift_px`` (2,) where ``contact`` (H, W) is 1.
+    ``img`` (H, W, C) float32 is drawn into and returned."""
+    r = max(1, int(round(0.02 * img.shape[1])))
+    for x, y in markers:
+        c = contact[int(y), int(x)]
+        cv2.circle(img, (int(round(x + c * shift_px[0])), int(round(y + c * shift_px[1]))), r,
+                   (value,) * img.shape[-1], -1, lineType=cv2.LINE_AA)
+    return img
+
+
 class ShaderTactileRenderer:
     """Fast photometric GelSight model; see the module docstring."""
 
     name = "shader"
+    batched = False
 
     def __init__(self, *, geometry: TactileGeometry, texture: TextureImage,
                  rng: np.random.Generator, indent_mm: float = 0.35, elastic_px: float = 1.2,
-                 elevation_deg: float = 35.0, noise_std: float = 2.0, gain: float = 2.5):
+                 elevation_deg: float = 35.0, noise_std: float = 2.0, gain: float = 2.5,
+                 saturation: float = 0.3, lights: str = "default"):
+        if lights not in ("default", "gelsight"):
+            raise SimError(f"shader lights {lights!r}: expected 'default' or 'gelsight'")
         self.g, self.tex, self.rng = geometry, texture, rng
+        self.saturation = saturation  # 3 channels only; see _shade
+        self.lights = lights  # 'default' made /work/data; 'gelsight': fitted on a real sensor
         self.indent, self.elastic, self.noise_std = indent_mm, elastic_px, noise_std
         self.gain = gain  # gel and camera contrast: real GelSight shading is strong
         self._tex_from_obj = texture.image_from_object()
@@ -57,7 +94,7 @@ class ShaderTactileRenderer:
         self._lights = np.column_stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az),
                                         np.full(3, np.sin(el))]).astype(np.float32)
         self._base = np.array([150.0, 140.0, 160.0], np.float32) * rng.uniform(0.95, 1.05, 3).astype(np.float32)
-        self._markers = self._marker_grid() if geometry.markers else None
+        self._markers = marker_grid(geometry.height, geometry.width) if geometry.markers else None
         # One warped field per frame: the indentation inside the outline plus the surface height.
         self._field = np.ascontiguousarray(indent_mm * texture.image[..., 1] + texture.image[..., 0])
         self._inside = np.ascontiguousarray(texture.image[..., 1])
@@ -67,12 +104,6 @@ class ShaderTactileRenderer:
         self._gray = (float(c.sum() * (1 - gain)), float(gain * c.sum()),
                       float(gain * (c * self._lights[:, 0] / lz).sum()),
                       float(gain * (c * self._lights[:, 1] / lz).sum()))
-
-    def _marker_grid(self) -> np.ndarray:
-        h, w = self.g.height, self.g.width
-        step = max(8, w // 8)
-        ys, xs = np.mgrid[step // 2:h:step, step // 2:w:step]
-        return np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float32)
 
     def _gradients(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Surface slopes dz/dx, dz/dy (mm/mm) and 1 / |(-gx, -gy, 1)|, each (H, W)."""
@@ -84,13 +115,25 @@ class ShaderTactileRenderer:
     def _shade(self, z: np.ndarray) -> np.ndarray:
         """(H, W, C) intensities before vignetting: base * (1 + gain (n . L_k / L_z,k - 1))."""
         gx, gy, inv = self._gradients(z)
+        if self.lights == "gelsight":
+            c = GELSIGHT_LIGHTS
+            # A portrait window is the sensor's landscape image turned by 90 deg, as in taxim.
+            turn = 90.0 if self.g.height > self.g.width else 0.0
+            az = np.deg2rad(np.asarray(c["azimuth_deg"], np.float32) + turn)
+            rgb = (np.asarray(c["background_rgb"], np.float32)
+                   - np.asarray(c["gain_per_slope"], np.float32)
+                   * (gx[..., None] * np.cos(az) + gy[..., None] * np.sin(az)))
+            return rgb @ _LUMA[:, None] if self.g.channels == 1 else rgb
         if self.g.channels == 1:
             a, b, cx, cy = self._gray
             return (a + inv * (b - cx * gx - cy * gy))[..., None]
         lx, ly, lz = self._lights[:, 0:1, None], self._lights[:, 1:2, None], self._lights[:, 2:3, None]
         dots = (lz - gx[None] * lx - gy[None] * ly) * inv[None] / lz
-        shade = np.maximum(1.0 + self.gain * (dots - 1.0), 0.0)
-        return np.moveaxis(shade, 0, -1) * self._base
+        shade = np.moveaxis(np.maximum(1.0 + self.gain * (dots - 1.0), 0.0), 0, -1) * self._base
+        # Real GelSight colour is faint (median HSV saturation about 30/255 on the frames in
+        # ../shared/data/real against 184 for this shading on tape_a): keep the luma, scale chroma.
+        luma = shade @ _LUMA[:, None]
+        return luma + self.saturation * (shade - luma)
 
     def render(self, *, q: np.ndarray, shear_mm: np.ndarray) -> np.ndarray:
         size = (self.g.width, self.g.height)
@@ -102,21 +145,12 @@ class ShaderTactileRenderer:
         if self._markers is not None:
             inside = cv2.warpAffine(self._inside, m, size, flags=_FLAGS,
                                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            img = self._draw_markers(np.ascontiguousarray(img), inside, shear_mm)
+            shift = np.asarray(shear_mm, np.float32)[:2] / self.g.mm_per_px
+            img = draw_markers(np.ascontiguousarray(img), self._markers, inside, shift)
         if self.noise_std > 0:
             img = img + self.rng.standard_normal(img.shape, dtype=np.float32) * self.noise_std
         out = np.clip(img, 0, 255).astype(np.uint8)
         return out[..., 0] if self.g.channels == 1 else out
-
-    def _draw_markers(self, img: np.ndarray, contact: np.ndarray, shear_mm: np.ndarray) -> np.ndarray:
-        """Dark dots printed on the gel, displaced by the shear where the object touches."""
-        shift = np.asarray(shear_mm, np.float32)[:2] / self.g.mm_per_px
-        r = max(1, int(round(0.02 * self.g.width)))
-        for x, y in self._markers:
-            c = contact[int(y), int(x)]
-            cv2.circle(img, (int(round(x + c * shift[0])), int(round(y + c * shift[1]))), r,
-                       (30.0,) * img.shape[-1], -1, lineType=cv2.LINE_AA)
-        return img
 
 
 def make_tactile_renderer(name: str, *, geometry: TactileGeometry, texture: TextureImage,
@@ -124,7 +158,8 @@ def make_tactile_renderer(name: str, *, geometry: TactileGeometry, texture: Text
     """The tactile backend called ``name`` ('shader' or 'taxim')."""
     if name == "shader":
         return ShaderTactileRenderer(geometry=geometry, texture=texture, rng=rng, **kwargs)
-    if name == "taxim":
-        raise SimError("tactile renderer 'taxim': not implemented yet (phase 2; install "
-                       "inhand[taxim]); use --tactile-renderer shader")
+    if name == "taxim":  # imported here: JAX and the calibration load only when asked for
+        from eval.sim.taxim_backend import TaximTactileRenderer
+
+        return TaximTactileRenderer(geometry=geometry, texture=texture, rng=rng, **kwargs)
     raise SimError(f"tactile renderer {name!r}: expected 'shader' or 'taxim'")
