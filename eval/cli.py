@@ -9,6 +9,7 @@ import typer
 from dgml.errors import DGMLError
 from estimators.errors import EstimatorError
 from eval.commands import data
+from eval.commands import importers as importer_cmds
 from eval.commands import sim as sim_commands
 from eval.errors import EvalError
 from fusion.errors import FusionError
@@ -31,6 +32,7 @@ def _root() -> None:
 
 
 app.command("validate")(data.validate)
+app.command("import-folder")(importer_cmds.import_folder)
 app.command("simulate")(sim_commands.simulate)
 app.command("sim-preview")(sim_commands.sim_preview)
 

@@ -1,0 +1,149 @@
+"""Depth from a GelSight image: photometric stereo with a ball calibration, Poisson integration.
+
+GelSight (Johnson & Adelson 2009) lights the gel from several colours so each pixel's colour
+change against the no-contact background encodes the surface gradient. The map colour ->
+gradient is calibrated from presses of a ball of known radius (the standard procedure): inside
+the contact circle the gradient of a spherical cap is known exactly, outside it is zero. Here
+that map is a least-squares polynomial in the colour difference (:class:`PhotometricModel`).
+The gradient field is integrated with Frankot-Chellappa (projection onto integrable fields by
+FFT). Single-channel (grey) sensors cannot give two gradients per pixel, so
+:func:`intensity_depth` uses the shading difference as a height proxy instead.
+
+Units: pixels in, millimetres out (``mm_per_px``); depth is positive into the gel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from estimators.errors import EstimatorError
+
+
+def frankot_chellappa(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """Integrate (H, W) gradients ``dz/du``, ``dz/dv`` (per pixel) into heights (H, W), zero mean.
+
+    Frankot & Chellappa 1988: the least-squares integrable surface in the Fourier domain. The
+    field is mirrored (even extension) so the borders are not forced periodic.
+    """
+    h, w = gx.shape
+    gx2 = np.block([[gx, -gx[:, ::-1]], [gx[::-1, :], -gx[::-1, ::-1]]])
+    gy2 = np.block([[gy, gy[:, ::-1]], [-gy[::-1, :], -gy[::-1, ::-1]]])
+    wx = 2 * np.pi * np.fft.fftfreq(2 * w)[None, :]
+    wy = 2 * np.pi * np.fft.fftfreq(2 * h)[:, None]
+    denom = wx**2 + wy**2
+    denom[0, 0] = 1.0
+    z = (-1j * wx * np.fft.fft2(gx2) - 1j * wy * np.fft.fft2(gy2)) / denom
+    z[0, 0] = 0.0
+    return np.real(np.fft.ifft2(z))[:h, :w]
+
+
+def _features(diff: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(N, C) colour differences and (N, 2) positions in [-1, 1] -> (N, F) features:
+    1, d, d_i d_j (i <= j), and d x (u, v) (the lights' falloff varies across the gel)."""
+    n, c = diff.shape
+    d = diff / 64.0
+    quad = [d[:, i] * d[:, j] for i in range(c) for j in range(i, c)]
+    pos = [d * uv[:, :1], d * uv[:, 1:]]
+    return np.column_stack([np.ones(n), d] + quad + pos)
+
+
+def _positions(shape, v, u) -> np.ndarray:
+    h, w = shape
+    return np.stack([2.0 * u / (w - 1) - 1.0, 2.0 * v / (h - 1) - 1.0], axis=-1).reshape(-1, 2)
+
+
+@dataclass(frozen=True)
+class PhotometricModel:
+    """Colour difference (0-255 scale, per channel) -> surface gradient (dz/dx, dz/dy), unitless.
+
+    ``coef``: (F, 2) float64 on the features of :func:`_features`; ``channels``: C.
+    """
+
+    coef: np.ndarray
+    channels: int
+
+    def gradients(self, image: np.ndarray, background: np.ndarray, *, blur_px: float = 1.0
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        diff = _difference(image, background, self.channels, blur_px)
+        v, u = np.mgrid[0:diff.shape[0], 0:diff.shape[1]]
+        g = _features(diff.reshape(-1, self.channels), _positions(diff.shape[:2], v, u)) @ self.coef
+        return g[:, 0].reshape(diff.shape[:2]), g[:, 1].reshape(diff.shape[:2])
+
+
+def _difference(image, background, channels: int, blur_px: float) -> np.ndarray:
+    image, background = np.asarray(image), np.asarray(background)
+    if image.shape != background.shape:
+        raise EstimatorError(f"image {image.shape} and background {background.shape} differ in shape")
+    diff = image.astype(np.float32) - background.astype(np.float32)
+    diff = diff.reshape(diff.shape[:2] + (-1,))
+    if diff.shape[2] != channels:
+        raise EstimatorError(f"image: expected {channels} channel(s), got {diff.shape[2]}")
+    if blur_px > 0:
+        diff = cv2.GaussianBlur(diff, (0, 0), blur_px).reshape(diff.shape)
+    return diff
+
+
+def sphere_cap(shape: tuple[int, int], center_uv, radius_px: float, *, ball_radius_mm: float,
+               mm_per_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """True press of a ball: (depth mm, dz/dx, dz/dy, inside mask) on an (H, W) grid.
+
+    Inside the contact circle of ``radius_px`` the gel takes the ball's shape: the cap
+    ``z = sqrt(R^2 - r^2) - sqrt(R^2 - a^2)``, zero outside.
+    """
+    h, w = shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    x, y = (u - center_uv[0]) * mm_per_px, (v - center_uv[1]) * mm_per_px
+    r2, a = x**2 + y**2, radius_px * mm_per_px
+    if a >= ball_radius_mm:
+        raise EstimatorError(f"contact radius {a:.3f} mm must be below the ball radius {ball_radius_mm} mm")
+    inside = r2 < a**2
+    root = np.sqrt(np.maximum(ball_radius_mm**2 - r2, 1e-12))
+    depth = np.where(inside, root - np.sqrt(ball_radius_mm**2 - a**2), 0.0)
+    gx = np.where(inside, -x / root, 0.0)  # d(depth)/dx; depth grows towards the centre
+    gy = np.where(inside, -y / root, 0.0)
+    return depth, gx, gy, inside
+
+
+def fit_photometric(images, background, centers, radii_px, *, ball_radius_mm: float,
+                    mm_per_px: float, blur_px: float = 1.0, edge: float = 0.9,
+                    stride: int = 3) -> PhotometricModel:
+    """Least-squares colour -> gradient map from ball presses (lists of (H, W[, C]) images,
+    (u, v) centres and radii in px). Pixels within ``edge`` x radius teach the cap's gradient,
+    pixels beyond 1.3 x radius teach zero; the rim in between is ambiguous and left out."""
+    background = np.asarray(background)
+    channels = 1 if background.ndim == 2 else background.shape[2]
+    feats, targets = [], []
+    for img, c, r in zip(images, centers, radii_px):
+        diff = _difference(img, background, channels, blur_px)
+        _, gx, gy, _ = sphere_cap(diff.shape[:2], c, r, ball_radius_mm=ball_radius_mm, mm_per_px=mm_per_px)
+        v, u = np.mgrid[0:diff.shape[0]:stride, 0:diff.shape[1]:stride]
+        rr = np.hypot(u - c[0], v - c[1]) / r
+        sel = (rr < edge) | (rr > 1.3)
+        feats.append(_features(diff[v[sel], u[sel]], _positions(diff.shape[:2], v[sel], u[sel])))
+        targets.append(np.stack([gx[v[sel], u[sel]], gy[v[sel], u[sel]]], axis=1))
+    if not feats:
+        raise EstimatorError("fit_photometric: no calibration presses given")
+    f, t = np.concatenate(feats), np.concatenate(targets)
+    coef, *_ = np.linalg.lstsq(f, t, rcond=None)
+    return PhotometricModel(coef=coef, channels=channels)
+
+
+def photometric_depth(image, background, model: PhotometricModel, *, mm_per_px: float,
+                      blur_px: float = 1.0) -> np.ndarray:
+    """(H, W) depth mm (into the gel, 0 at the no-contact level) from one GelSight image."""
+    gx, gy = model.gradients(image, background, blur_px=blur_px)
+    z = frankot_chellappa(gx, gy) * mm_per_px  # unitless slope x px spacing in mm
+    # the integration constant: the gel is at rest where the colour did not change
+    change = np.abs(_difference(image, background, model.channels, 2.0 * blur_px)).max(axis=2)
+    rest = change < max(np.percentile(change, 50), 1e-6)
+    return z - np.median(z[rest])
+
+
+def intensity_depth(image, background, *, mm_per_level: float, blur_px: float = 1.0) -> np.ndarray:
+    """Height proxy for one-channel sensors: ``mm_per_level x |I - I_background|`` (H, W) mm."""
+    diff = _difference(image, background, 1 if np.asarray(image).ndim == 2 else np.asarray(image).shape[2],
+                       blur_px)
+    return mm_per_level * np.abs(diff).mean(axis=2)

@@ -1,0 +1,203 @@
+"""Camera optical flow: sparse Lucas-Kanade on the object, a robust rigid fit in hand mm.
+
+The gripper camera looks at the object against a uniform (green) cloth, and the fingers hide
+fixed pixel boxes (``meta["sensor"]["camera"]["finger_rects"]``). The object is separated from
+the cloth by its difference to a background grey level (calibration field ``background_gray``
+when the sensor has it, else a robust estimate from the first frame's border), features are
+tracked from the reference (a keyframe or the previous frame) with forward-backward checked
+pyramidal LK, mapped through ``hand_from_image`` to millimetres on the contact plane and fitted
+with RANSAC + Kabsch. The covariance is the Gauss-Newton covariance of that fit from its own
+residuals and inlier geometry; few inliers (object left the view, hidden, blank image) give a
+"lost" measurement with a large covariance.
+"""
+
+from __future__ import annotations
+
+from typing import FrozenSet
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from estimators import geometry as geo
+from estimators.keyframe import Observation, Reference, ReferenceChain
+from fusion.protocols import Frame
+from fusion.types import Measurement
+
+
+class OpticalFlowConfig(BaseModel):
+    """Settings of :class:`OpticalFlowEstimator` (pixels unless named otherwise)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    reference: Reference = "keyframe"
+    min_overlap: float = Field(0.5, ge=0, le=1, description="renew the keyframe below this inlier share")
+    max_rotation: float = Field(0.05, gt=0, description="renew the keyframe beyond this rotation, rad")
+    max_corners: int = Field(120, ge=8)
+    corner_quality: float = Field(0.01, gt=0, lt=1)
+    min_corner_eig: float = Field(4e-4, ge=0, description="absolute corner strength (cv2.cornerMinEigenVal); "
+                                  "grey noise of std 2 gives about 6e-5")
+    corner_distance_px: float = Field(3.0, gt=0)
+    lk_window_px: int = Field(15, ge=5)
+    lk_levels: int = Field(3, ge=0)
+    fb_threshold_px: float = Field(1.0, gt=0)
+    ransac_threshold_px: float = Field(1.5, gt=0)
+    min_inliers: int = Field(8, ge=3)
+    background_k: float = Field(3.0, gt=0, description="foreground beyond k robust sigmas of the cloth")
+    background_min_diff: float = Field(10.0, ge=0, description="... and at least this many grey levels")
+    finger_margin_px: int = Field(2, ge=0)
+    silhouette_margin_px: int = Field(4, ge=0, description="features at least this far inside the object")
+    floor_px: float = Field(0.1, gt=0, description="tracking noise floor (quantisation)")
+    max_independent: float = Field(4.0, gt=0, description="correlated features count as at most this many")
+    lost_std: tuple[float, float, float] = (20.0, 20.0, 0.5)
+    max_std: tuple[float, float, float] = (50.0, 50.0, 1.0)
+
+
+class OpticalFlowEstimator:
+    """Camera-only estimator. ``camera``: the ``meta["sensor"]["camera"]`` dict."""
+
+    name = "optical_flow"
+    inputs: FrozenSet[str] = frozenset({"camera"})
+
+    def __init__(self, *, camera: dict, config: OpticalFlowConfig | None = None):
+        self.config = cfg = config or OpticalFlowConfig()
+        self.affine = geo.affine_2x3("sensor.camera.hand_from_image",
+                                     geo.sensor_field(camera, "hand_from_image", "sensor.camera"))
+        self.shape = (int(geo.sensor_field(camera, "height", "sensor.camera")),
+                      int(geo.sensor_field(camera, "width", "sensor.camera")))
+        self.scale = geo.mm_per_px(self.affine)
+        self.background_gray = camera.get("background_gray")
+        self.finger_mask = _rect_mask(self.shape, camera.get("finger_rects", []), cfg.finger_margin_px)
+        self.chain = ReferenceChain(source=self.name, reference=cfg.reference,
+                                    min_overlap=cfg.min_overlap, lost_std=cfg.lost_std,
+                                    max_rotation=cfg.max_rotation)
+        self._lk = dict(winSize=(cfg.lk_window_px, cfg.lk_window_px), maxLevel=cfg.lk_levels,
+                        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03))
+
+    # -- protocol ---------------------------------------------------------------------
+    def reset(self, *, first_frame: Frame) -> None:
+        img = self._image(first_frame)
+        self.bg = self._background(img)
+        self.chain.reset(index=first_frame.index, stamp=first_frame.stamp)
+        self._prev = img
+        self._set_reference(img)
+
+    def update(self, *, frame: Frame) -> Measurement | None:
+        img = self._image(frame)
+        obs = self._observe(img)
+        if not obs.ok and self.chain.can_fall_back():
+            self.chain.fall_back()
+            self._set_reference(self._prev)
+            obs = self._observe(img)
+        self._prev = img
+        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp)
+        self._last_motion = np.zeros(3) if self.chain.renewed else obs.motion
+        if self.chain.renewed:
+            self._set_reference(img)
+        return meas
+
+    # -- pieces -----------------------------------------------------------------------
+    def _image(self, frame: Frame) -> np.ndarray:
+        img = frame.camera
+        if img is None:
+            return np.zeros(self.shape, np.uint8)  # missing frame: nothing to track
+        img = np.asarray(img)
+        if img.dtype != np.uint8:  # bad sensor content (NaN, floats) must not crash the tracker
+            img = np.clip(np.nan_to_num(img.astype(np.float64)), 0, 255).astype(np.uint8)
+        return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+    def _background(self, img: np.ndarray) -> tuple[float, float]:
+        """Grey level and robust sigma of the cloth: calibration or the first frame's border."""
+        border = np.zeros(img.shape, bool)
+        border[:3, :], border[-3:, :], border[:, :3], border[:, -3:] = True, True, True, True
+        vals = img[border & ~self.finger_mask].astype(np.float64)
+        mu = float(self.background_gray) if self.background_gray is not None else float(np.median(vals))
+        sigma = 1.4826 * float(np.median(np.abs(vals - mu))) if vals.size else 0.0
+        return mu, sigma
+
+    def object_mask(self, img: np.ndarray) -> np.ndarray:
+        """(H, W) bool: pixels that may carry object features (not cloth, not fingers)."""
+        cfg = self.config
+        mu, sigma = self.bg
+        blur = cv2.blur(img, (3, 3)).astype(np.float32)
+        fg = np.abs(blur - mu) > max(cfg.background_k * sigma, cfg.background_min_diff)
+        if fg.mean() < 0.01:  # object and cloth alike in grey: let texture decide
+            fg = np.ones_like(fg)
+        # keep off the silhouette: its corners belong to object and cloth at once, and on
+        # round objects (tapes, cans) the outline does not move when the object turns
+        k = 2 * cfg.silhouette_margin_px + 1
+        fg = cv2.erode(fg.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+        return fg & ~self.finger_mask
+
+    def _set_reference(self, img: np.ndarray) -> None:
+        cfg = self.config
+        mask = self.object_mask(img).astype(np.uint8) * 255
+        pts = cv2.goodFeaturesToTrack(img, cfg.max_corners, cfg.corner_quality,
+                                      cfg.corner_distance_px, mask=mask, blockSize=5)
+        pts = np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2)
+        if len(pts):  # corners of sensor noise are not texture: absolute strength, not relative
+            eig = cv2.cornerMinEigenVal(img, 5, 3)
+            pts = pts[eig[pts[:, 1].astype(int), pts[:, 0].astype(int)] >= cfg.min_corner_eig]
+        self.ref_img = img
+        self.ref_pts = pts
+        self._last_motion = np.zeros(3)
+
+    def _observe(self, img: np.ndarray) -> Observation:
+        cfg = self.config
+        n_ref = len(self.ref_pts)
+        tracked = self._track(img)
+        if tracked is None:
+            return _lost(n_ref, 0)
+        p_px, q_px = tracked
+        p, q = geo.to_hand(self.affine, p_px), geo.to_hand(self.affine, q_px)
+        fit = geo.ransac_rigid(p, q, threshold=cfg.ransac_threshold_px * self.scale)
+        if fit is None or fit[1].sum() < cfg.min_inliers:
+            return _lost(n_ref, 0 if fit is None else int(fit[1].sum()))
+        motion, inl = fit
+        res = q[inl] - geo.apply(motion, p[inl])
+        cov = geo.rigid_fit_covariance(q[inl], res, floor_mm=cfg.floor_px * self.scale,
+                                       max_std=cfg.max_std, max_independent=cfg.max_independent)
+        n = int(inl.sum())
+        return Observation(motion=motion, covariance=cov, ok=True, overlap=n / max(n_ref, 1),
+                           extras={"inliers": float(n), "features": float(n_ref)})
+
+    def _track(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Forward-backward LK from the reference; (N, 2) pairs of pixels or None."""
+        if len(self.ref_pts) < self.config.min_inliers:
+            return None
+        p0 = self.ref_pts.reshape(-1, 1, 2)
+        guess = self._predict(self.ref_pts).reshape(-1, 1, 2).astype(np.float32)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(self.ref_img, img, p0, guess.copy(),
+                                             flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self._lk)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(img, self.ref_img, p1, p0.copy(),
+                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self._lk)
+        fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
+        good = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < self.config.fb_threshold_px)
+        q = p1.reshape(-1, 2)
+        inside = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < img.shape[1] - 1) & (q[:, 1] < img.shape[0] - 1)
+        good &= inside
+        qi = np.clip(q[good].astype(int), 0, [img.shape[1] - 1, img.shape[0] - 1])
+        keep = ~self.finger_mask[qi[:, 1], qi[:, 0]]  # landed behind a finger: occluded
+        if keep.sum() < 3:
+            return None
+        return self.ref_pts[good][keep].astype(np.float64), q[good][keep].astype(np.float64)
+
+    def _predict(self, pts: np.ndarray) -> np.ndarray:
+        """Reference pixels moved by the last motion (an initial guess for LK)."""
+        lin_inv = np.linalg.inv(self.affine[:, :2])
+        x = geo.apply(self._last_motion, geo.to_hand(self.affine, pts))
+        return (x - self.affine[:, 2]) @ lin_inv.T
+
+
+def _lost(n_ref: int, n_inliers: int) -> Observation:
+    return Observation(motion=np.zeros(3), covariance=np.eye(3), ok=False, overlap=0.0,
+                       extras={"inliers": float(n_inliers), "features": float(n_ref)})
+
+
+def _rect_mask(shape: tuple[int, int], rects, margin: int) -> np.ndarray:
+    """(H, W) bool, True inside the (dilated) finger boxes ``[u0, v0, u1, v1]``."""
+    mask = np.zeros(shape, bool)
+    for r in rects:
+        u0, v0, u1, v1 = (int(round(float(x))) for x in r)
+        mask[max(v0 - margin, 0):v1 + margin, max(u0 - margin, 0):u1 + margin] = True
+    return mask

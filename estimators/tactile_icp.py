@@ -1,0 +1,220 @@
+"""Tactile ICP: KISS-ICP (Vizzo et al. 2023) on millimetre point clouds of the gel's depth.
+
+Depth comes from :mod:`estimators.depth`: photometric stereo when a colour calibration and a
+no-contact background are given, else the shading high-pass as a height proxy (one-channel
+sensors). Each pixel of a coarse grid becomes a point ``(x mm, y mm, w * z mm)`` in the hand
+frame. Two things differ from KISS-ICP's metre-scale lidar defaults and are set explicitly:
+the voxel size, correspondence distance and kernel are in millimetres (a fraction of the gel's
+width), and the depth axis is scaled by ``depth_weight``: every cloud samples the same pixel
+grid, so with flat depth each point's nearest neighbour is its own pixel in the reference and
+ICP returns zero motion. Only points in relief (``|z|`` above a percentile) are kept, so the
+geometry, not the grid, decides the match. The reference cloud lives in a KISS voxel hash map
+(renewed with the keyframe); the planar part (x, y, yaw) of the 6-DoF result is the
+measurement. Its covariance is the direct-alignment covariance of the depth images under that
+motion (depth gradients and residuals), large when the imprint is flat.
+"""
+
+from __future__ import annotations
+
+from typing import FrozenSet, Literal
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from estimators import depth as dep
+from estimators import geometry as geo
+from estimators.keyframe import Observation, Reference, ReferenceChain
+from estimators.tactile_slip import TactileSlipConfig, closing_size, lowpass
+from estimators.errors import EstimatorError
+from fusion import se2
+from fusion.protocols import Frame
+from fusion.types import Measurement
+
+
+class TactileICPConfig(BaseModel):
+    """Settings of :class:`TactileICPEstimator` (mm unless named otherwise)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    reference: Reference = "keyframe"
+    min_overlap: float = Field(0.6, ge=0, le=1)
+    max_rotation: float = Field(0.15, gt=0, description="renew the keyframe beyond this rotation, rad")
+    depth: Literal["highpass", "photometric"] = "highpass"
+    highpass_sigma_px: float = Field(6.0, gt=0)
+    mm_per_level: float = Field(0.005, gt=0, description="height proxy: mm per grey level")
+    grid_step_px: int = Field(3, ge=1, description="source cloud and covariance grid spacing")
+    map_step_px: int = Field(1, ge=1, description="reference (map) cloud grid spacing")
+    relief_percentile: float = Field(70.0, ge=0, lt=100, description="keep points above this |z| percentile")
+    depth_weight: float = Field(20.0, gt=0, description="scale of the depth axis in the clouds")
+    voxel_mm: float = Field(0.25, gt=0)
+    max_points_per_voxel: int = Field(40, ge=1)
+    kernel_mm: float = Field(0.1, gt=0, description="robust kernel (KISS sigma)")
+    max_correspondence_mm: float = Field(0.6, gt=0)
+    max_iterations: int = Field(30, ge=1)
+    convergence: float = Field(1e-4, gt=0)
+    min_points: int = Field(50, ge=10)
+    search_rotation: float = Field(0.7, ge=0, description="phase-correlation re-start range, rad")
+    refine_iterations: int = Field(4, ge=0, description="Gauss-Newton steps on the depth maps after ICP")
+    max_residual_ratio: float = Field(0.6, gt=0, description="depth residual / relief above this: lost")
+    min_relief_mm: float = Field(0.01, ge=0, description="relief std below this: flat")
+    floor_mm: float = Field(0.002, gt=0, description="depth residual floor")
+    min_std_px: float = Field(0.03, ge=0, description="precision floor of the refined alignment, px")
+    max_independent: float = Field(200.0, gt=0)
+    lost_std: tuple[float, float, float] = (10.0, 10.0, 0.5)
+    max_std: tuple[float, float, float] = (30.0, 30.0, 1.0)
+
+
+class TactileICPEstimator:
+    """Tactile-only KISS-ICP estimator. ``tactile``: the ``meta["sensor"]["tactile"]`` dict;
+    ``photometric`` / ``background``: a colour calibration and no-contact frame (only for
+    ``depth="photometric"``)."""
+
+    name = "tactile_icp"
+    inputs: FrozenSet[str] = frozenset({"tactile"})
+
+    def __init__(self, *, tactile: dict, config: TactileICPConfig | None = None,
+                 photometric: dep.PhotometricModel | None = None,
+                 background: np.ndarray | None = None):
+        from kiss_icp.registration import Registration  # compiled extension, loaded on use
+
+        self.config = cfg = config or TactileICPConfig()
+        if cfg.depth == "photometric" and (photometric is None or background is None):
+            raise EstimatorError("TactileICPConfig.depth='photometric' needs a photometric "
+                                     "model and a no-contact background image")
+        self.photometric, self.background = photometric, background
+        self.affine = geo.affine_2x3("sensor.tactile.hand_from_image",
+                                     geo.sensor_field(tactile, "hand_from_image", "sensor.tactile"))
+        self.shape = (int(geo.sensor_field(tactile, "height", "sensor.tactile")),
+                      int(geo.sensor_field(tactile, "width", "sensor.tactile")))
+        self.scale = geo.mm_per_px(self.affine)
+        self.markers = bool(tactile.get("markers", False))
+        self._close_px: int | None = None
+        self.registration = Registration(max_num_iterations=cfg.max_iterations,
+                                         convergence_criterion=cfg.convergence, max_num_threads=1)
+        self.chain = ReferenceChain(source=self.name, reference=cfg.reference,
+                                    min_overlap=cfg.min_overlap, lost_std=cfg.lost_std,
+                                    max_rotation=cfg.max_rotation)
+
+    def reset(self, *, first_frame: Frame) -> None:
+        self.chain.reset(index=first_frame.index, stamp=first_frame.stamp)
+        self._prev = self.depth(first_frame)
+        self._set_reference(self._prev)
+
+    def update(self, *, frame: Frame) -> Measurement | None:
+        z = self.depth(frame)
+        obs = self._observe(z)
+        if not obs.ok and self.chain.can_fall_back():
+            self.chain.fall_back()
+            self._set_reference(self._prev)
+            obs = self._observe(z)
+        self._prev = z
+        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp)
+        self._last_motion = obs.motion if obs.ok else self._last_motion
+        if self.chain.renewed:
+            self._set_reference(z)
+        return meas
+
+    # -- depth and clouds -------------------------------------------------------------
+    def depth(self, frame: Frame) -> np.ndarray:
+        """(H, W) float32 depth (mm) of a frame's gel."""
+        img = frame.tactile
+        img = np.zeros(self.shape, np.uint8) if img is None else np.nan_to_num(np.asarray(img))
+        cfg = self.config
+        if cfg.depth == "photometric":
+            return dep.photometric_depth(img, self.background, self.photometric,
+                                         mm_per_px=self.scale).astype(np.float32)
+        gray = (img if img.ndim == 2 else img.mean(axis=2)).astype(np.float32)
+        if self.markers:  # printed markers are not relief: close them away (as tactile_slip)
+            if self._close_px is None:
+                hp0 = gray - lowpass(gray, cfg.highpass_sigma_px)
+                self._close_px = closing_size(hp0, TactileSlipConfig())
+            gray = cv2.morphologyEx(gray, cv2.MORPH_CLOSE, cv2.getStructuringElement(
+                cv2.MORPH_ELLIPSE, (self._close_px, self._close_px)))
+        hp = gray - lowpass(gray, cfg.highpass_sigma_px)
+        return cv2.GaussianBlur(hp, (0, 0), 1.0) * np.float32(cfg.mm_per_level)
+
+    def cloud(self, z: np.ndarray, *, step: int | None = None) -> np.ndarray:
+        """(N, 3) float64 points (x mm, y mm, depth_weight * z mm) of the relief on a grid of
+        ``step`` px (default ``grid_step_px``)."""
+        cfg = self.config
+        p_px, p_hand, _, vals = geo.grid_samples(z, self.affine, step or cfg.grid_step_px)
+        keep = np.abs(vals) >= np.percentile(np.abs(vals), cfg.relief_percentile)
+        return np.column_stack([p_hand[keep], cfg.depth_weight * vals[keep]])
+
+    def _set_reference(self, z: np.ndarray) -> None:
+        from kiss_icp.mapping import VoxelHashMap
+
+        cfg = self.config
+        self.ref_z, self.ref_samples = z, geo.grid_samples(z, self.affine, cfg.grid_step_px)
+        # the map samples every map_step_px: point-to-point ICP between two equally sparse
+        # samplings of one surface is biased towards zero motion by the sample spacing
+        self.ref_cloud = self.cloud(z, step=cfg.map_step_px)
+        self.map = VoxelHashMap(voxel_size=cfg.voxel_mm, max_distance=1e6,
+                                max_points_per_voxel=cfg.max_points_per_voxel)
+        self.map.add_points(self.ref_cloud)
+        self._last_motion = np.zeros(3)
+
+    # -- registration -------------------------------------------------------------------
+    def _observe(self, z: np.ndarray) -> Observation:
+        cfg = self.config
+        relief = float(min(self.ref_z.std(), z.std()))
+        src = self.cloud(z)
+        if relief < cfg.min_relief_mm or len(src) < cfg.min_points or len(self.ref_cloud) < cfg.min_points:
+            return _lost(relief, len(src))
+        motion, cov, rel = self._register(src, z, self._last_motion)
+        if rel >= cfg.max_residual_ratio and cfg.search_rotation > 0:
+            # too fast for ICP's correspondences: start again from a phase-correlation guess
+            warp = geo.phase_search(self.ref_z, z, predicted=float(self._last_motion[2]),
+                                    accept=0.3, search=cfg.search_rotation, step=0.05)
+            guess = geo.fit_rigid(self.ref_samples[1],
+                                  geo.to_hand(self.affine, self.ref_samples[0] @ warp[:, :2].T + warp[:, 2]))
+            motion, cov, rel = self._register(src, z, guess)
+        moved = geo.apply(motion, self.ref_cloud[:, :2])
+        lo, hi = self._hand_box()
+        overlap = float(np.mean(np.all((moved >= lo) & (moved <= hi), axis=1)))
+        # ICP converged to a wrong basin when the depth maps still disagree under its motion
+        return Observation(motion=motion, covariance=cov, ok=rel < cfg.max_residual_ratio,
+                           overlap=overlap,
+                           extras={"relief_mm": relief, "points": float(len(src)), "residual_ratio": rel})
+
+    def _register(self, src: np.ndarray, z: np.ndarray, guess: np.ndarray):
+        """KISS-ICP from a (3,) motion guess; (motion, covariance, residual ratio)."""
+        cfg = self.config
+        # KISS-ICP returns T with T . p_current ~ p_reference; the object moved by M = T^-1
+        t = self.registration.align_points_to_map(points=src, voxel_map=self.map,
+                                                  initial_guess=_to_4x4(se2.inverse(guess)),
+                                                  max_correspondance_distance=cfg.max_correspondence_mm,
+                                                  kernel=cfg.kernel_mm)
+        motion = se2.inverse(_planar(np.asarray(t)))
+        if cfg.refine_iterations:
+            motion = geo.direct_refine(self.ref_samples, z, motion, self.affine,
+                                       iterations=cfg.refine_iterations)
+        _, cov, rel = geo.direct_fit(self.ref_samples, z, geo.pixel_warp(self.affine, motion),
+                                     self.affine, floor=cfg.floor_mm, max_std=cfg.max_std,
+                                     max_independent=cfg.max_independent,
+                                     min_std_px=cfg.min_std_px, fit_gain=False)
+        return motion, cov, rel
+
+    def _hand_box(self) -> tuple[np.ndarray, np.ndarray]:
+        h, w = self.shape
+        corners = geo.to_hand(self.affine, np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]]))
+        return corners.min(axis=0), corners.max(axis=0)
+
+
+def _to_4x4(motion: np.ndarray) -> np.ndarray:
+    c, s = np.cos(motion[2]), np.sin(motion[2])
+    t = np.eye(4)
+    t[:2, :2] = [[c, -s], [s, c]]
+    t[:2, 3] = motion[:2]
+    return t
+
+
+def _planar(t: np.ndarray) -> np.ndarray:
+    """(x, y, yaw) of a 4x4 rigid transform (roll and pitch dropped)."""
+    return np.array([t[0, 3], t[1, 3], np.arctan2(t[1, 0], t[0, 0])])
+
+
+def _lost(relief: float, points: int) -> Observation:
+    return Observation(motion=np.zeros(3), covariance=np.eye(3), ok=False, overlap=0.0,
+                       extras={"relief_mm": relief, "points": float(points)})

@@ -1,0 +1,305 @@
+"""Tactile slip: motion of the contact imprint between GelSight frames.
+
+Two methods behind one estimator:
+
+* ``imprint`` (default): direct registration of the imprint with ECC (Evangelidis & Psarakis
+  2008) under a Euclidean warp at half size, started from phase correlation at the predicted
+  rotation (a sweep over rotations when that fails: fast motion). The gel's static illumination
+  field is removed by a high-pass filter and, on marker gels, the dark markers (which stay with
+  the gel, not the object) by a grey closing, so the registration follows the object's texture.
+  The covariance is the Gauss-Newton covariance of the alignment, ``sigma^2 (sum g g^T)^-1``
+  from the template's gradients and the residual after alignment. An imprint whose contrast is
+  near the pixel noise (texture SNR) is flat: large covariance and health flag down, never a
+  confident zero. Before a keyframe is renewed the contact frame is tried (loop closure).
+* ``markers``: dark blobs (connected components of the high-pass image), matched to the
+  reference's markers by nearest neighbour around their predicted positions; the markers that
+  moved are the contact (outside it the gel stays put) and their rigid RANSAC fit is the
+  object's motion while it sticks.
+
+Pixels map to hand millimetres through ``meta["sensor"]["tactile"]["hand_from_image"]``.
+"""
+
+from __future__ import annotations
+
+from typing import FrozenSet, Literal
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from estimators import geometry as geo
+from estimators.keyframe import Observation, Reference, ReferenceChain
+from fusion.protocols import Frame
+from fusion.types import Measurement
+
+
+class TactileSlipConfig(BaseModel):
+    """Settings of :class:`TactileSlipEstimator` (pixels unless named otherwise)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    method: Literal["imprint", "markers"] = "imprint"
+    reference: Reference = "keyframe"
+    min_overlap: float = Field(0.8, ge=0, le=1, description="renew the keyframe below this share in view")
+    max_rotation: float = Field(0.15, gt=0, description="renew the keyframe beyond this rotation, rad")
+    highpass_sigma_px: float = Field(6.0, gt=0, description="removes the gel's illumination field")
+    marker_close_px: int = Field(0, ge=0, description="grey closing size for markers; 0: from the image")
+    ecc_iterations: int = Field(40, ge=1)
+    ecc_eps: float = Field(1e-4, gt=0)
+    ecc_full_resolution: bool = Field(False, description="refine at full size (about 1 ms more)")
+    grid_step_px: int = Field(4, ge=1, description="pixel spacing of the covariance samples")
+    search_rotation: float = Field(0.7, ge=0, description="global search range +-rad when ECC fails")
+    search_step: float = Field(0.05, gt=0, description="global search step, rad")
+    anchor_correlation: float = Field(0.9, gt=0, le=1, description="re-register to the contact frame at "
+                                      "keyframe renewals when ECC reaches this; 1 disables")
+    min_correlation: float = Field(0.6, gt=0, lt=1, description="ECC below this: lost")
+    min_texture: float = Field(1.0, ge=0, description="imprint std (grey levels) below this: blank")
+    min_texture_snr: float = Field(1.7, ge=0, description="imprint std / pixel noise below this: flat "
+                                   "(measured: smooth 0.9-1.4, textured 1.9-2.9)")
+    marker_threshold: float = Field(3.0, gt=0, description="markers darker than k high-pass sigmas")
+    marker_area_px: tuple[int, int] = (4, 400)
+    ransac_threshold_px: float = Field(2.0, gt=0)
+    contact_motion_px: float = Field(1.0, ge=0, description="markers moving more are in the contact")
+    min_inliers: int = Field(6, ge=3)
+    floor_px: float = Field(0.5, gt=0, description="residual floor: grey levels (imprint; uint8 "
+                            "quantisation, JPEG) or px (markers)")
+    min_std_px: float = Field(0.03, ge=0, description="precision floor of the registration, px")
+    max_independent: float = Field(200.0, gt=0, description="correlated pixels count as this many")
+    lost_std: tuple[float, float, float] = (10.0, 10.0, 0.5)
+    max_std: tuple[float, float, float] = (30.0, 30.0, 1.0)
+
+
+class TactileSlipEstimator:
+    """Tactile-only estimator. ``tactile``: the ``meta["sensor"]["tactile"]`` dict."""
+
+    inputs: FrozenSet[str] = frozenset({"tactile"})
+
+    def __init__(self, *, tactile: dict, config: TactileSlipConfig | None = None):
+        self.config = cfg = config or TactileSlipConfig()
+        self.name = "tactile_slip" if cfg.method == "imprint" else "tactile_markers"
+        self.affine = geo.affine_2x3("sensor.tactile.hand_from_image",
+                                     geo.sensor_field(tactile, "hand_from_image", "sensor.tactile"))
+        self.shape = (int(geo.sensor_field(tactile, "height", "sensor.tactile")),
+                      int(geo.sensor_field(tactile, "width", "sensor.tactile")))
+        self.markers = bool(tactile.get("markers", False))
+        self._close_px: int | None = None
+        self.scale = geo.mm_per_px(self.affine)
+        self.chain = ReferenceChain(source=self.name, reference=cfg.reference,
+                                    min_overlap=cfg.min_overlap, lost_std=cfg.lost_std,
+                                    max_rotation=cfg.max_rotation)
+
+    def reset(self, *, first_frame: Frame) -> None:
+        self.chain.reset(index=first_frame.index, stamp=first_frame.stamp)
+        self._close_px = None
+        self._prev = self.prepare(first_frame)
+        self._anchor = (first_frame.index, first_frame.stamp, self._prev)
+        self._set_reference(self._prev)
+
+    def update(self, *, frame: Frame) -> Measurement | None:
+        img = self.prepare(frame)
+        obs = self._observe(img)
+        if not obs.ok and self.chain.can_fall_back():
+            self.chain.fall_back()
+            self._set_reference(self._prev)
+            obs = self._observe(img)
+        if (self.config.anchor_correlation < 1 and self.config.method == "imprint"
+                and self.chain.ref_index != self._anchor[0] and self.chain.renewal_due(obs)):
+            obs = self._try_anchor(img, obs)
+        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp)
+        self._last_motion = obs.motion if obs.ok else self._last_motion
+        if self.chain.renewed:
+            self._set_reference(img)
+        self._prev = img
+        return meas
+
+    def _try_anchor(self, img, obs: Observation) -> Observation:
+        """Before renewing a keyframe, try the contact frame itself (loop closure: an object
+        that rotates back is measured against where it started, so drift stays bounded)."""
+        saved = (self.chain.state(), self.ref, self._ref_samples, self._last_motion)
+        index, stamp, anchor = self._anchor
+        predicted = self.chain.pose.copy()  # hand motion since contact (gt[anchor] = 0)
+        self.chain.use(index=index, stamp=stamp, pose=np.zeros(3))
+        self._set_reference(anchor)
+        self._last_motion = predicted
+        cand = self._observe(img)
+        if cand.ok and cand.extras.get("correlation", 0.0) >= self.config.anchor_correlation:
+            return cand
+        (ri, rs, rp), self.ref, self._ref_samples, self._last_motion = saved
+        self.chain.use(index=ri, stamp=rs, pose=rp)
+        return obs
+
+    def _observe(self, img) -> Observation:
+        return self._observe_markers(img) if self.config.method == "markers" else self._observe_imprint(img)
+
+    # -- images -----------------------------------------------------------------------
+    def prepare(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, float]:
+        """(imprint image (H, W) float32, marker high-pass (H, W) float32, pixel noise std).
+
+        Colour gels give the imprint as the norm of the per-channel high-pass (the contact's
+        coloured edges); markers are removed by a grey closing wider than a marker."""
+        img = frame.tactile
+        img = np.zeros(self.shape, np.uint8) if img is None else np.asarray(img)
+        img = np.nan_to_num(img.astype(np.float32))
+        if img.ndim == 3 and img.shape[2] == 1:
+            img = img[..., 0]
+        gray = img if img.ndim == 2 else img.mean(axis=2)
+        sigma = self.config.highpass_sigma_px
+        marker_hp = gray - lowpass(gray, sigma)
+        if self.markers:
+            if self._close_px is None:
+                self._close_px = self.config.marker_close_px or closing_size(marker_hp, self.config)
+            kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (self._close_px, self._close_px))
+            img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, kernel)
+        hp = img - lowpass(img, sigma)
+        imprint = hp if hp.ndim == 2 else np.sqrt(np.sum(hp**2, axis=2))
+        fine = gray[::2, ::2] - cv2.GaussianBlur(gray, (0, 0), 1.0)[::2, ::2]  # mostly pixel noise
+        noise = 1.4826 * float(np.median(np.abs(fine - np.median(fine))))  # robust: texture edges
+        return cv2.GaussianBlur(imprint, (0, 0), 1.0), marker_hp, noise
+
+    def _set_reference(self, img: tuple[np.ndarray, np.ndarray]) -> None:
+        self.ref = img
+        self.ref_markers = _blobs(img[1], self.config) if self.config.method == "markers" else None
+        self._spacing = _spacing(self.ref_markers) if self.ref_markers is not None and len(self.ref_markers) > 1 else 0.0
+        self._ref_samples = (geo.grid_samples(img[0], self.affine, self.config.grid_step_px)
+                             if self.config.method == "imprint" else None)
+        self._last_motion = np.zeros(3)
+
+    # -- imprint (ECC) ------------------------------------------------------------------
+    def _observe_imprint(self, img: tuple[np.ndarray, np.ndarray]) -> Observation:
+        cfg = self.config
+        ref, cur = self.ref[0], img[0]
+        texture = float(min(ref.std(), cur.std()))
+        snr = texture / max(self.ref[2], img[2], 1e-6)
+        if texture < cfg.min_texture or snr < cfg.min_texture_snr:
+            return _lost({"texture": texture, "texture_snr": snr})
+        # phase correlation at the predicted rotation gives ECC a start inside its basin
+        # (a few pixels of motion a step already defeat ECC from the previous estimate)
+        pred = float(self._last_motion[2])
+        start = geo.phase_search(ref, cur, predicted=pred, accept=0.0, search=0.0, step=1.0)
+        warp, rho = _try_ecc(ref, cur, start, cfg)
+        if rho < cfg.min_correlation and cfg.search_rotation > 0:
+            # fast rotation: sweep the rotations, then refine
+            start = geo.phase_search(ref, cur, predicted=pred, accept=np.inf,
+                                     search=cfg.search_rotation, step=cfg.search_step)
+            warp2, rho2 = _try_ecc(ref, cur, start, cfg)
+            if rho2 > rho:
+                warp, rho = warp2, rho2
+        if warp is None:
+            return _lost({"texture": texture, "correlation": 0.0})
+        motion, cov = self._imprint_fit(ref, cur, warp)
+        ok = rho >= cfg.min_correlation
+        return Observation(motion=motion, covariance=cov, ok=ok, overlap=_overlap(warp, ref.shape),
+                           extras={"texture": texture, "texture_snr": snr, "correlation": float(rho)})
+
+    def _imprint_fit(self, ref, cur, warp) -> tuple[np.ndarray, np.ndarray]:
+        cfg = self.config
+        motion, cov, _ = geo.direct_fit(self._ref_samples, cur, warp, self.affine,
+                                        floor=cfg.floor_px, max_std=cfg.max_std,
+                                        max_independent=cfg.max_independent,
+                                        min_std_px=cfg.min_std_px, fit_gain=True)  # ECC ignores gain
+        return motion, cov
+
+    def _pixel_warp(self, motion: np.ndarray) -> np.ndarray:
+        return geo.pixel_warp(self.affine, motion)
+
+    # -- markers ------------------------------------------------------------------------
+    def _observe_markers(self, img: tuple[np.ndarray, np.ndarray]) -> Observation:
+        cfg = self.config
+        ref_pts, cur_pts = self.ref_markers, _blobs(img[1], cfg)
+        n_ref = len(ref_pts)
+        if n_ref < cfg.min_inliers or len(cur_pts) < cfg.min_inliers:
+            return _lost({"markers": float(n_ref)})
+        pred = self._pixel_warp(self._last_motion).astype(np.float64)
+        guess = ref_pts @ pred[:, :2].T + pred[:, 2]
+        d = np.linalg.norm(guess[:, None, :] - cur_pts[None, :, :], axis=2)
+        j = np.argmin(d, axis=1)
+        near = d[np.arange(n_ref), j] < 0.5 * self._spacing  # markers move less than half a spacing
+        p, q = geo.to_hand(self.affine, ref_pts[near]), geo.to_hand(self.affine, cur_pts[j[near]])
+        # markers outside the contact stay put and say nothing about the object: when enough
+        # markers moved, the object's motion is the rigid motion of those (the stick region)
+        moved = np.linalg.norm(q - p, axis=1) > cfg.contact_motion_px * self.scale
+        if moved.sum() >= max(cfg.min_inliers, 0.1 * len(p)):
+            p, q = p[moved], q[moved]
+        fit = geo.ransac_rigid(p, q, threshold=cfg.ransac_threshold_px * self.scale)
+        if fit is None or fit[1].sum() < cfg.min_inliers:
+            return _lost({"markers": float(n_ref)})
+        motion, inl = fit
+        res = q[inl] - geo.apply(motion, p[inl])
+        cov = geo.rigid_fit_covariance(q[inl], res, floor_mm=cfg.floor_px * self.scale,
+                                       max_std=cfg.max_std)
+        return Observation(motion=motion, covariance=cov, ok=True,
+                           overlap=float(inl.sum()) / n_ref,
+                           extras={"markers": float(n_ref), "inliers": float(inl.sum())})
+
+
+def _try_ecc(ref, cur, warp, cfg) -> tuple[np.ndarray | None, float]:
+    try:
+        return _ecc_pyramid(ref, cur, warp, cfg)
+    except cv2.error:  # OpenCV raises when ECC diverges
+        return None, 0.0
+
+
+def lowpass(img: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian low-pass of (H, W[, C]) float32; wide kernels run at a quarter size (~6x faster,
+    the result is smooth anyway)."""
+    if sigma < 4.0:
+        return cv2.GaussianBlur(img, (0, 0), sigma)
+    h, w = img.shape[:2]
+    small = cv2.resize(img, (max(w // 4, 1), max(h // 4, 1)), interpolation=cv2.INTER_AREA)
+    return cv2.resize(cv2.GaussianBlur(small, (0, 0), sigma / 4.0), (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def _ecc_pyramid(ref, cur, warp, cfg) -> tuple[np.ndarray, float]:
+    """Euclidean ECC at half size (the imprint's texture survives it; 4x fewer pixels), then
+    optionally a few full-resolution iterations; (2, 3) warp ref->cur and the correlation."""
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.ecc_iterations, cfg.ecc_eps)
+    half = warp.copy()
+    half[:, 2] *= 0.5
+    rho, half = cv2.findTransformECC(cv2.pyrDown(ref), cv2.pyrDown(cur), half,
+                                     cv2.MOTION_EUCLIDEAN, crit, None, 1)
+    half[:, 2] *= 2.0
+    if not cfg.ecc_full_resolution:
+        return half, float(rho)
+    rho, warp = cv2.findTransformECC(ref, cur, half, cv2.MOTION_EUCLIDEAN,
+                                     (crit[0], max(cfg.ecc_iterations // 4, 3), cfg.ecc_eps), None, 1)
+    return warp, float(rho)
+
+
+def closing_size(hp: np.ndarray, cfg: TactileSlipConfig) -> int:
+    """Odd closing kernel about twice the median marker diameter (markers: dark blobs)."""
+    sigma = 1.4826 * float(np.median(np.abs(hp - np.median(hp)))) + 1e-6
+    n, _, stats, _ = cv2.connectedComponentsWithStats((hp < -cfg.marker_threshold * sigma).astype(np.uint8))
+    area = stats[1:, cv2.CC_STAT_AREA]
+    area = area[(area >= cfg.marker_area_px[0]) & (area <= cfg.marker_area_px[1])]
+    diameter = 2.0 * np.sqrt(np.median(area) / np.pi) if area.size else 5.0
+    return int(2 * round(diameter) + 1)
+
+
+def _overlap(warp: np.ndarray, shape) -> float:
+    """Share of reference pixels that stay inside the image under ``warp``."""
+    h, w = shape
+    v, u = np.mgrid[0:h:8, 0:w:8]
+    q = np.stack([u.ravel(), v.ravel()], 1) @ warp[:, :2].T + warp[:, 2]
+    return float(np.mean((q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < w) & (q[:, 1] < h)))
+
+
+def _blobs(hp: np.ndarray, cfg: TactileSlipConfig) -> np.ndarray:
+    """(N, 2) centroids (u, v) px of dark markers in a high-pass image."""
+    sigma = 1.4826 * float(np.median(np.abs(hp - np.median(hp)))) + 1e-6
+    mask = (hp < -cfg.marker_threshold * sigma).astype(np.uint8)
+    n, _, stats, cent = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    area = stats[1:, cv2.CC_STAT_AREA]
+    keep = (area >= cfg.marker_area_px[0]) & (area <= cfg.marker_area_px[1])
+    return cent[1:][keep].astype(np.float64)
+
+
+def _spacing(pts: np.ndarray) -> float:
+    """Median nearest-neighbour distance of (N, 2) points."""
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    return float(np.median(d.min(axis=1)))
+
+
+def _lost(extras: dict) -> Observation:
+    return Observation(motion=np.zeros(3), covariance=np.eye(3), ok=False, overlap=0.0,
+                       extras={k: float(v) for k, v in extras.items()})

@@ -1,0 +1,1 @@
+"""Importers: turn recordings (ROS bags, image folders) into the sequence store."""

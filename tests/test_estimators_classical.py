@@ -1,0 +1,152 @@
+"""The classical estimators on seeded synthetic sequences with known rigid in-hand motion."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+import estimators_synth as S
+from estimators.flow import OpticalFlowConfig, OpticalFlowEstimator
+from estimators.runner import build_classical, normalised_errors, run
+from estimators.tactile_icp import TactileICPConfig, TactileICPEstimator
+from estimators.tactile_slip import TactileSlipConfig, TactileSlipEstimator
+from fusion import se2
+from fusion.protocols import Estimator, Frame
+
+MARKER_GEL = dict(S.TACTILE, markers=True)
+
+
+def _flow(ref="keyframe"):
+    return OpticalFlowEstimator(camera=S.CAMERA, config=OpticalFlowConfig(reference=ref))
+
+
+def _slip(ref="keyframe"):
+    return TactileSlipEstimator(tactile=S.TACTILE, config=TactileSlipConfig(reference=ref))
+
+
+def _markers(ref="keyframe"):
+    return TactileSlipEstimator(tactile=MARKER_GEL, config=TactileSlipConfig(reference=ref, method="markers"))
+
+
+def _icp(ref="keyframe"):
+    return TactileICPEstimator(tactile=S.TACTILE, config=TactileICPConfig(reference=ref))
+
+
+CASES = {  # estimator factory, frames of a trajectory, frame field, L1 bounds (mm, deg)
+    "optical_flow": (_flow, lambda gt: S.camera_frames(gt, seed=1), "camera", (0.1, 0.8)),
+    "tactile_slip": (_slip, lambda gt: S.tactile_frames(gt, seed=1), "tactile", (0.02, 0.1)),
+    "tactile_markers": (_markers, lambda gt: S.marker_frames(gt, seed=1), "tactile", (0.05, 0.1)),
+    "tactile_icp": (_icp, lambda gt: S.tactile_frames(gt, seed=1), "tactile", (0.05, 0.2)),
+}
+GT = S.trajectory(30, seed=2, trans_mm=2.0, rot_deg=10.0)
+
+
+def _run(make, frames, field, ref="keyframe"):
+    return run(make(ref), stamps=np.arange(len(frames)) / 15.0, **{field: frames})
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return {k: c[1](GT) for k, c in CASES.items()}
+
+
+@pytest.mark.parametrize("kind", list(CASES))
+def test_accurate_with_ground_truth_convention(kind, frames):
+    make, _, field, (tol_mm, tol_deg) = CASES[kind]
+    poses, ms = _run(make, frames[kind], field)
+    err = np.abs(poses - GT)
+    assert np.mean(err[:, 0] + err[:, 1]) < tol_mm
+    assert np.rad2deg(np.mean(err[:, 2])) < tol_deg
+    m = ms[-1]  # a measurement i0 -> i1 means between(gt[i0], gt[i1])
+    assert np.allclose(m.mean, se2.between(GT[m.i0], GT[m.i1]), atol=max(tol_mm, 0.02) * 3)
+    assert isinstance(make(), Estimator) and all(x.extras["health_ok"] == 1.0 for x in ms)
+
+
+@pytest.mark.parametrize("kind", ["optical_flow", "tactile_slip", "tactile_icp"])
+def test_keyframe_drifts_less_than_previous_frame(kind, frames):
+    make, _, field, _ = CASES[kind]
+    end = {}
+    for ref in ("previous", "keyframe"):
+        poses, _ = _run(make, frames[kind], field, ref)
+        end[ref] = np.linalg.norm(poses[-1, :2] - GT[-1, :2])
+    assert end["keyframe"] < end["previous"]
+
+
+@pytest.mark.parametrize("kind", list(CASES))
+def test_normalised_error_within_chi_square_bound(kind, frames):
+    """At most a fifth of the measurements beyond the 99 % chi-square(3) quantile."""
+    make, _, field, _ = CASES[kind]
+    _, ms = _run(make, frames[kind], field)
+    nees = normalised_errors(ms, GT)
+    assert np.mean(nees > chi2.ppf(0.99, 3)) <= 0.2, np.round(nees, 1)
+
+
+@pytest.mark.parametrize("kind,field,shape", [("optical_flow", "camera", (80, 120)),
+                                               ("tactile_slip", "tactile", (160, 120)),
+                                               ("tactile_icp", "tactile", (160, 120))])
+def test_flat_input_gives_large_covariance_not_confident_zero(kind, field, shape):
+    make = CASES[kind][0]
+    _, ms = _run(make, S.flat_frames(6, shape, noise=2.0), field)
+    for m in ms:
+        assert m.extras["health_ok"] == 0.0
+        assert np.all(np.sqrt(np.diag(m.covariance))[:2] >= 5.0)
+
+
+def test_markers_track_the_gel_and_imprint_sees_a_flat_gel(frames):
+    """On a marker-only gel the imprint method (markers removed) finds no texture."""
+    est = TactileSlipEstimator(tactile=MARKER_GEL)
+    _, ms = run(est, stamps=np.arange(6) / 15.0, tactile=frames["tactile_markers"][:6])
+    assert all(m.extras["health_ok"] == 0.0 for m in ms)
+
+
+@pytest.mark.parametrize("kind", list(CASES))
+def test_bad_sensor_content_never_crashes(kind, frames):
+    make, _, field, _ = CASES[kind]
+    good = frames[kind]
+    bad = [good[0], good[1], np.zeros_like(good[2]), None, good[4].astype(np.float64) * np.nan,
+           np.random.default_rng(0).integers(0, 256, good[5].shape).astype(np.uint8), good[6]]
+    est = make()
+    est.reset(first_frame=Frame(0, 0.0, **{field: bad[0]}))
+    for t, img in enumerate(bad[1:], start=1):
+        m = est.update(frame=Frame(t, t / 15.0, **{field: img}))
+        assert m is None or (np.all(np.isfinite(m.mean)) and np.all(np.isfinite(m.covariance)))
+    assert m.extras["health_ok"] in (0.0, 1.0)
+
+
+def test_blackout_raises_the_health_flag_and_the_covariance():
+    gt = GT[:8]
+    frames = S.camera_frames(gt, seed=1)
+    frames[4:] = 0
+    _, ms = run(_flow(), stamps=np.arange(8) / 15.0, camera=frames)
+    assert [m.extras["health_ok"] for m in ms][:3] == [1.0, 1.0, 1.0]
+    assert ms[-1].extras["health_ok"] == 0.0
+    assert np.sqrt(ms[-1].covariance[0, 0]) > 100 * np.sqrt(ms[0].covariance[0, 0])
+
+
+def test_build_classical_maps_config_and_rejects_bad_fields():
+    from estimators.errors import EstimatorError
+
+    sensor = {"camera": S.CAMERA, "tactile": S.TACTILE}
+    est = build_classical("tactile_markers", sensor, {"reference": "previous"})
+    assert est.name == "tactile_markers" and est.config.reference == "previous"
+    with pytest.raises(EstimatorError, match="max_corners"):
+        build_classical("optical_flow", sensor, {"max_corners": 1})
+    with pytest.raises(EstimatorError, match="no 'camera' section"):
+        build_classical("optical_flow", {"tactile": S.TACTILE})
+
+
+def test_contact_frame_anchor_closes_the_loop_when_the_object_returns():
+    """Rotate out by 25 deg and back: re-registering to the contact frame at keyframe renewals
+    removes the accumulated drift (measured: final error 0.0001 mm vs 0.007 mm without)."""
+    t = np.linspace(0, 2 * np.pi, 60)
+    gt = np.stack([0.8 * np.sin(t), 0.5 * np.sin(t), np.deg2rad(25) * np.sin(t)], 1)
+    noise = np.random.default_rng(0).normal(0, 4, (60, 160, 120))
+    frames = np.clip(S.tactile_frames(gt, seed=4) + noise, 0, 255).astype(np.uint8)
+    end = {}
+    for anchor in (1.0, 0.9):
+        est = TactileSlipEstimator(tactile=S.TACTILE, config=TactileSlipConfig(anchor_correlation=anchor))
+        poses, ms = run(est, stamps=np.arange(60) / 15.0, tactile=frames)
+        end[anchor] = np.linalg.norm(poses[-1, :2] - gt[-1, :2])
+        anchored = sum(m.i0 == 0 for m in ms)
+    assert end[0.9] < 0.3 * end[1.0] and anchored > 4

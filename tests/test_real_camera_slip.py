@@ -1,0 +1,83 @@
+"""``gelsight_camera_slip``: import the numbered folders, run every estimator (skips without data).
+
+What is measured (``out/real/camera_slip.json``, README): the markers estimator (rigid motion
+of the markers in the contact, which move with the object while it sticks) sees about 2.7x more
+in-hand motion in the slipping grasp ``065_50`` than in the stable ``065_40``. The box's flat
+face leaves no imprint texture or relief, so the imprint and ICP estimators report themselves
+uninformative (health flag down, large covariance) in both grasps. The camera estimator does not
+separate the grasps: the box slips by rotating about the grasp axis, out of the external
+camera's image plane, which a planar rigid fit cannot represent; kept as a strict xfail.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from estimators.runner import build_classical, run
+from eval.importers.folder import FolderOptions, import_folders
+from eval.store import Dataset
+from tests_real_util import results_dir
+
+# the gripper (static in the external view) hides these 80x120 pixel boxes around the box
+GRIPPER_RECTS = [[0, 25, 58, 80], [86, 30, 120, 80]]
+KINDS = ("optical_flow", "tactile_slip", "tactile_markers", "tactile_icp")
+
+
+@lru_cache(maxsize=1)
+def _measure(root: str) -> dict:
+    out = results_dir() / "camera_slip_dataset"
+    names = import_folders(Path(root) / "gelsight_camera_slip", out,
+                           FolderOptions(camera_prefix="external_img", tactile_prefix="gelsight_img",
+                                         object="object002"), overwrite=True, progress=False)
+    ds = Dataset.open(out)
+    report = {}
+    for name in names:
+        seq = ds.load(name)
+        sensor = dict(seq.meta["sensor"])
+        sensor["camera"] = dict(sensor["camera"], finger_rects=GRIPPER_RECTS)
+        for kind in KINDS:
+            poses, ms = run(build_classical(kind, sensor), stamps=seq.stamps, camera=seq.camera,
+                            tactile=seq.tactile)
+            report[f"{name}/{kind}"] = {
+                "frames": seq.length, "max_mm": float(np.linalg.norm(poses[:, :2], axis=1).max()),
+                "max_deg": float(np.rad2deg(np.abs(poses[:, 2]).max())),
+                "healthy": float(np.mean([m.extras["health_ok"] for m in ms]))}
+    (results_dir() / "camera_slip.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+@pytest.mark.real
+def test_import_and_estimators_run_on_both_grasps(real_data):
+    report = _measure(str(real_data))
+    for grasp in ("object002_065_40", "object002_065_50"):
+        assert report[f"{grasp}/optical_flow"]["frames"] == 21
+        for kind in ("optical_flow", "tactile_markers"):
+            r = report[f"{grasp}/{kind}"]
+            assert r["healthy"] > 0.9 and np.isfinite(r["max_mm"]) and r["max_mm"] < 5.0
+        # the flat box face leaves no imprint texture or relief: those estimators say so
+        assert report[f"{grasp}/tactile_slip"]["healthy"] < 0.2
+        assert report[f"{grasp}/tactile_icp"]["healthy"] < 0.2
+
+
+def _clearly_more(report: dict, kind: str) -> bool:
+    slip, stable = report[f"object002_065_50/{kind}"], report[f"object002_065_40/{kind}"]
+    return slip["max_mm"] > 2 * stable["max_mm"] or slip["max_deg"] > 2 * stable["max_deg"] + 1
+
+
+@pytest.mark.real
+def test_markers_see_clearly_more_in_hand_motion_when_slipping(real_data):
+    report = _measure(str(real_data))
+    assert _clearly_more(report, "tactile_markers")  # measured: 1.58 mm vs 0.59 mm
+
+
+@pytest.mark.real
+@pytest.mark.xfail(strict=True, reason="measured: the camera planar rigid fit sees 1.58 mm slipping vs "
+                                       "1.38 mm stable; the slip is out of the image plane (README)")
+def test_camera_sees_clearly_more_in_hand_motion_when_slipping(real_data):
+    report = _measure(str(real_data))
+    assert _clearly_more(report, "optical_flow")

@@ -1,0 +1,86 @@
+"""Tactile slip on the real GelSight Mini videos (skips without data).
+
+``..._wiggle``: the screwdriver's imprint rotates back and forth by tens of degrees without
+slipping; the imprint estimator must follow it, with opposite signs on the two facing fingers
+(one gel sees the other's rotation mirrored). ``..._slip``: reported, see the README. Plots and
+JSON go to ``out/real/``.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from estimators.runner import build_classical, run
+from tests_real_util import mini_sensor, read_video, results_dir
+
+WIGGLE = "screw_driver_blue_gray_exp_num_1_wiggle"
+SLIPS = ("screw_driver_blue_gray_exp_num_3_slip", "blue_mug_exp_num_6_slip")
+
+
+def _trace(real_data, clip: str, cam: str, kind: str = "tactile_slip"):
+    frames = read_video(real_data / "gelsight_mini_slip" / clip / f"{cam}.avi")
+    poses, ms = run(build_classical(kind, mini_sensor()), stamps=np.arange(len(frames)) / 25.0,
+                    tactile=frames)
+    return poses, np.array([m.extras["health_ok"] for m in ms])
+
+
+def _plot(traces: dict, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for label, poses in traces.items():
+        ax.plot(np.arange(len(poses)) / 25.0, np.rad2deg(poses[:, 2]), label=label)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("imprint rotation (deg)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+@pytest.mark.real
+@pytest.mark.slow
+def test_wiggle_rotation_follows_back_and_forth(real_data):
+    traces, report = {}, {}
+    for cam in ("camera_0", "camera_2"):
+        poses, ok = _trace(real_data, WIGGLE, cam)
+        traces[f"{WIGGLE}/{cam}"] = poses
+        deg = np.rad2deg(poses[:, 2])
+        peak = int(np.argmax(np.abs(deg)))
+        report[cam] = {"peak_deg": float(deg[peak]), "peak_s": peak / 25.0, "final_deg": float(deg[-1]),
+                       "healthy": float(ok.mean())}
+    _plot(traces, results_dir() / "wiggle_rotation.png")
+    (results_dir() / "wiggle.json").write_text(json.dumps(report, indent=1))
+    a, b = report["camera_0"], report["camera_2"]
+    for r in (a, b):
+        assert abs(r["peak_deg"]) > 20.0 and r["healthy"] > 0.9  # measured: +36 and -31 deg
+        assert abs(r["final_deg"]) < 0.55 * abs(r["peak_deg"])  # back towards the start
+    assert np.sign(a["peak_deg"]) != np.sign(b["peak_deg"])  # facing fingers: mirrored
+
+
+@pytest.mark.real
+@pytest.mark.slow
+def test_slip_videos_report_what_they_see(real_data):
+    """On the slip clips the object slides off the gel: the imprint estimator flags it (no
+    texture), the markers in the contact are dragged 0.2-2 mm and stay tracked. As measured."""
+    report = {}
+    for clip in SLIPS:
+        for cam in ("camera_0", "camera_2"):
+            imprint, ok_imprint = _trace(real_data, clip, cam)
+            markers, ok_markers = _trace(real_data, clip, cam, "tactile_markers")
+            report[f"{clip}/{cam}"] = {
+                "imprint_healthy": float(ok_imprint.mean()),
+                "markers_healthy": float(ok_markers.mean()),
+                "markers_max_mm": float(np.linalg.norm(markers[:, :2], axis=1).max()),
+                "markers_median_mm": float(np.median(np.linalg.norm(markers[:, :2], axis=1))),
+                "markers_max_deg": float(np.rad2deg(np.abs(markers[:, 2]).max()))}
+    (results_dir() / "slip_videos.json").write_text(json.dumps(report, indent=1))
+    for r in report.values():
+        assert r["imprint_healthy"] < 0.2 and r["markers_healthy"] > 0.9
+        assert r["markers_max_mm"] < 3.0  # measured 0.20-2.06 mm
