@@ -49,3 +49,17 @@ def make_sequence(name: str = "seq", length: int = 24, seed: int = 0) -> Sequenc
 @pytest.fixture
 def sequence() -> Sequence:
     return make_sequence()
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory) -> Path:
+    """The simulator's ``small`` preset (seed 0), made once per session (or ``$INHAND_SMALL_DATA``)."""
+    env = os.environ.get("INHAND_SMALL_DATA")
+    if env:
+        return Path(env)
+    from eval.sim.config import preset
+    from eval.sim.generate import generate
+
+    out = tmp_path_factory.mktemp("sim") / "small"
+    generate(preset("small"), out, seed=0, workers=1)
+    return out

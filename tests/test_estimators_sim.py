@@ -1,4 +1,4 @@
-"""Classical estimators on the simulator's ``small`` dataset (skips when it is absent).
+"""Classical estimators on the simulator's ``small`` dataset (made once per test session).
 
 Informative sequences: textured objects for the tactile estimators, objects that stay in view
 for the camera; uninformative ones (smooth box/can for tactile) must say so by their health
@@ -7,8 +7,6 @@ flag and covariance. Full per-object table: ``python bench/estimators_accuracy.p
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,18 +15,11 @@ from scipy.stats import chi2
 from estimators.runner import build_classical, normalised_errors, run
 
 
-def _small() -> Path:
-    root = Path(os.environ.get("INHAND_SMALL_DATA", "/work/data/small"))
-    if not (root / "manifest.json").is_file():
-        pytest.skip(f"simulated dataset {root} absent")
-    return root
-
-
 @pytest.fixture(scope="module")
-def dataset():
+def dataset(small_dataset):
     from eval.store import Dataset
 
-    return Dataset.open(_small())
+    return Dataset.open(small_dataset)
 
 
 INFORMATIVE = [  # (estimator, sequence, paper-metric bounds mm / deg)

@@ -1,0 +1,132 @@
+"""Build an :class:`fusion.api.InHandTracker` from a typed configuration.
+
+Configuration objects are mapped onto plain constructors here and only here; names resolve
+through the explicit dicts :data:`ESTIMATORS` and :data:`TRACKERS` (no class names from strings).
+Example::
+
+    cfg = InHandConfig(estimators=[EstimatorConfig(name="tactile_slip")],
+                       tracker=TrackerConfig(backend="isam2", robust="huber"))
+    tracker = build(cfg, sensor=seq.meta["sensor"])
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Literal, Mapping
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from estimators.errors import EstimatorError
+from estimators.runner import build_classical
+from fusion.api import InHandTracker
+from fusion.health import GateMonitor
+from fusion.protocols import Estimator
+from fusion.trackers import DeadReckoning, EKFTracker, FactorGraphTracker, Tracker
+
+
+class EstimatorConfig(BaseModel):
+    """One estimator: a name from :data:`ESTIMATORS` and its config fields."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+class TrackerConfig(BaseModel):
+    """Back-end settings (see :mod:`fusion.trackers`)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    backend: Literal["isam2", "ekf", "dead_reckoning"] = "isam2"
+    process_sigma: tuple[float, float, float] = (5.0, 5.0, 0.1)
+    gate_chi2: float | None = Field(16.266, gt=0)
+    robust: Literal["huber", "cauchy"] | None = None
+    robust_k: float = Field(1.345, gt=0)
+    lag: int | None = Field(None, ge=2)
+    factorization: Literal["QR", "CHOLESKY"] = "QR"
+    slots: int = Field(8, ge=2)
+    ekf_backend: Literal["numpy", "filterpy"] = "numpy"
+    iterations: int = Field(1, ge=1)
+
+
+class HealthConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    saturation_low: float = Field(0.02, ge=0, le=1)
+    saturation_high: float = Field(0.98, ge=0, le=1)
+    saturation_steps: int = Field(5, ge=1)
+    failure_steps: int = Field(10, ge=1)
+
+
+class InHandConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    estimators: list[EstimatorConfig] = Field(min_length=1)
+    tracker: TrackerConfig = TrackerConfig()
+    health: HealthConfig = HealthConfig()
+    strict: bool = False
+
+
+def _dgml(sensor: Mapping[str, Any], params: Mapping[str, Any]) -> Estimator:
+    """DGML (torch) is imported only when asked for; ``params`` go to its constructor."""
+    try:
+        from estimators.dgml import DGMLEstimator
+    except ImportError as exc:
+        raise EstimatorError(f"estimator 'dgml' is not available in this build ({exc})") from None
+    params = dict(params)
+    build = getattr(DGMLEstimator, "from_checkpoint", None)
+    if build is not None and "checkpoint" in params:
+        return build(params.pop("checkpoint"), **params)
+    return DGMLEstimator(**params)
+
+
+def _classical(kind: str) -> Callable[[Mapping[str, Any], Mapping[str, Any]], Estimator]:
+    return lambda sensor, params: build_classical(kind, sensor, params)
+
+
+#: estimator name -> builder(sensor meta, params)
+ESTIMATORS: dict[str, Callable[[Mapping[str, Any], Mapping[str, Any]], Estimator]] = {
+    "dgml": _dgml,
+    "optical_flow": _classical("optical_flow"),
+    "tactile_slip": _classical("tactile_slip"),
+    "tactile_markers": _classical("tactile_markers"),
+    "tactile_icp": _classical("tactile_icp"),
+}
+
+
+def build_tracker(cfg: TrackerConfig) -> Tracker:
+    """The back-end named by ``cfg.backend`` with its settings."""
+    common = dict(process_sigma=cfg.process_sigma)
+    if cfg.backend == "isam2":
+        return FactorGraphTracker(**common, gate_chi2=cfg.gate_chi2, robust=cfg.robust,
+                                  robust_k=cfg.robust_k, lag=cfg.lag, factorization=cfg.factorization)
+    if cfg.backend == "ekf":
+        return EKFTracker(**common, gate_chi2=cfg.gate_chi2, slots=cfg.slots,
+                          backend=cfg.ekf_backend, iterations=cfg.iterations)
+    return DeadReckoning(**common)
+
+
+TRACKERS: dict[str, Callable[[TrackerConfig], Tracker]] = {
+    "isam2": build_tracker, "ekf": build_tracker, "dead_reckoning": build_tracker}
+
+
+def build(cfg: InHandConfig | Mapping[str, Any], *, sensor: Mapping[str, Any] | None = None,
+          registry: Mapping[str, Callable] | None = None) -> InHandTracker:
+    """An :class:`InHandTracker` for ``cfg`` (a config or its dict); ``sensor`` is the
+    sequence's ``meta["sensor"]``; ``registry`` adds or overrides estimator builders."""
+    if not isinstance(cfg, InHandConfig):
+        try:
+            cfg = InHandConfig.model_validate(cfg)
+        except ValueError as exc:
+            raise EstimatorError(f"tracker config: {exc}") from None
+    table = {**ESTIMATORS, **(registry or {})}
+    ests = []
+    for e in cfg.estimators:
+        if e.name not in table:
+            raise EstimatorError(f"tracker config: unknown estimator {e.name!r}; expected one of {sorted(table)}")
+        ests.append(table[e.name](dict(sensor or {}), e.params))
+    h = cfg.health
+    monitor = GateMonitor(low=h.saturation_low, high=h.saturation_high, steps=h.saturation_steps,
+                          failure_steps=h.failure_steps)
+    return InHandTracker(estimators=ests, backend=TRACKERS[cfg.tracker.backend](cfg.tracker),
+                         monitor=monitor, strict=cfg.strict)

@@ -1,0 +1,253 @@
+"""EKF tracker with delayed-state cloning (filterpy, or a lean numpy path with the same math).
+
+State: the poses of the last ``slots`` steps stacked, ``(x, y, theta)`` each (additive vector
+parameterisation, mm/mm/rad). Advancing a step clones the newest pose into a free slot and adds
+the motion model's noise (the filterpy ``predict`` with a copy matrix F). A measurement from
+``i0`` to ``i1`` updates the two slots it links through ``h = inv(x_i0) . x_i1`` with its
+analytic Jacobians; ``i0`` the previous step is odometry-style, ``i0`` an older keyframe is the
+delayed-state case, both one code path. The update is linearised IEKF-style at a
+chosen point: a fresh clone sits at ``x_i0``, where ``dh/dtheta_i0`` (the lever arm) vanishes, so
+a plain EKF would lose the translation-rotation correlation that dead reckoning has (NEES 12 instead
+of 3 in a 60-step test); the first measurement into a clone is therefore linearised at
+``x_i0 . z``, the point a second Gauss-Newton iteration would reach (``iterations`` adds more). The angle residual is wrapped. Slots are recycled oldest
+step first, except each source's newest keyframe (the ``i0`` of its latest measurement spanning
+more than one step), so a keyframe estimator keeps its reference; measurements reaching an
+evicted step are counted as stale (use ``slots`` > the longest span).
+
+Covariances enter and leave in the tangent space (gtsam convention): a pose perturbation
+``p . exp(xi)`` is the vector perturbation ``Rb(theta) xi`` to first order, so
+``P_vec = Rb P_tan Rb^T``. The update uses the Joseph form, so P stays symmetric PSD.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from fusion.errors import FusionError
+from fusion.se2 import wrap_angle
+from fusion.trackers.base import CHI2_3_999, DEFAULT_PROCESS_SIGMA, BaseTracker, compose1
+from fusion.types import Measurement, PoseEstimate
+
+BACKENDS = ("numpy", "filterpy")
+
+
+def _rb(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _wrap(theta: float) -> float:
+    """Scalar wrap into [-pi, pi) (fast path of :func:`fusion.se2.wrap_angle`)."""
+    return (theta + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def inv3(s: np.ndarray) -> np.ndarray:
+    """Inverse of a 3x3 matrix by cofactors (no LAPACK call overhead on the hot path)."""
+    (a, b, c), (d, e, f), (g, h, i) = s.tolist()
+    co = [[e * i - f * h, c * h - b * i, b * f - c * e],
+          [f * g - d * i, a * i - c * g, c * d - a * f],
+          [d * h - e * g, b * g - a * h, a * e - b * d]]
+    det = a * co[0][0] + b * co[1][0] + c * co[2][0]
+    if not det > 0.0:  # S is SPD: anything else means a broken covariance
+        raise np.linalg.LinAlgError("innovation covariance is not positive definite")
+    return np.array(co) / det
+
+
+def between_jacobians(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``h = inv(a) . b`` (3,) and its Jacobians (3, 3) w.r.t. the vectors ``a`` and ``b``."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    c, s = math.cos(a2), math.sin(a2)
+    dx, dy = b0 - a0, b1 - a1
+    h = np.array([c * dx + s * dy, -s * dx + c * dy, _wrap(b2 - a2)])
+    ha = np.array([[-c, -s, -s * dx + c * dy], [s, -c, -c * dx - s * dy], [0.0, 0.0, -1.0]])
+    hb = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    return h, ha, hb
+
+
+class EKFTracker(BaseTracker):
+    """EKF over the last ``slots`` step poses; ``backend`` "numpy" (lean) or "filterpy"."""
+
+    name = "ekf"
+
+    def __init__(self, *, process_sigma: tuple[float, float, float] = DEFAULT_PROCESS_SIGMA,
+                 gate_chi2: float | None = CHI2_3_999, slots: int = 8, backend: str = "numpy",
+                 iterations: int = 1) -> None:
+        super().__init__(process_sigma=process_sigma, gate_chi2=gate_chi2)
+        if backend not in BACKENDS:
+            raise FusionError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+        if int(slots) < 2:
+            raise FusionError(f"slots: expected >= 2, got {slots}")
+        if int(iterations) < 1:
+            raise FusionError(f"iterations: expected >= 1, got {iterations}")
+        self.slots, self.backend, self.iterations = int(slots), backend, int(iterations)
+
+    # ------------------------------------------------------------------ state
+    def _start(self, prior: PoseEstimate) -> None:
+        n = 3 * self.slots
+        self._x, self._p = np.zeros(n), np.zeros((n, n))
+        self._slot_of: dict[int, int] = {}
+        self._index_of: dict[int, int] = {}
+        self._keyframe: dict[str, int] = {}   # source -> newest i0 of a multi-step measurement
+        self._cols = [np.arange(3 * s, 3 * s + 3) for s in range(self.slots)]
+        self._lin: tuple | None = None   # linearisation cached between the gate and the update
+        self._fresh: set[int] = set()    # clones that no measurement has updated yet
+        self._hist: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._x[:3] = prior.pose
+        rb = _rb(prior.pose[2])
+        self._p[:3, :3] = rb @ prior.covariance @ rb.T
+        self._bind(self._index, 0)
+        if self.backend == "filterpy":
+            self._kf = ExtendedKalmanFilter(dim_x=n, dim_z=3)
+
+    def _bind(self, i: int, slot: int) -> None:
+        old = self._index_of.pop(slot, None)
+        if old is not None:   # keep the raw block; converted to the tangent on demand
+            sl = slice(3 * slot, 3 * slot + 3)
+            self._hist[old] = (self._x[sl].copy(), self._p[sl, sl].copy())
+            del self._slot_of[old]
+        self._slot_of[i], self._index_of[slot] = slot, i
+
+    def _read(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
+        sl = slice(3 * slot, 3 * slot + 3)
+        return self._tangent(self._x[sl].copy(), self._p[sl, sl])
+
+    @staticmethod
+    def _tangent(pose: np.ndarray, p_vec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rb = _rb(float(pose[2]))
+        cov = rb.T @ p_vec @ rb
+        return pose, 0.5 * (cov + cov.T)
+
+    def _advance_one(self, i: int, stamp: float) -> None:
+        cur = self._slot_of[i - 1]
+        new = next((s for s in range(self.slots) if s not in self._index_of), None)
+        if new is None:
+            keep = set(self._keyframe.values())
+            old = [j for j in self._slot_of if j != i - 1 and j not in keep] or \
+                [j for j in self._slot_of if j != i - 1]
+            new = self._slot_of[min(old)]
+        self._bind(i, new)
+        self._fresh.add(i)
+        src, dst = slice(3 * cur, 3 * cur + 3), slice(3 * new, 3 * new + 3)
+        rb = _rb(self._x[src][2])
+        q = rb @ self.q @ rb.T
+        self._lin = None
+        if self.backend == "filterpy":
+            kf = self._kf
+            f = np.eye(len(self._x))
+            f[dst, :] = 0.0
+            f[dst, src] = np.eye(3)
+            qa = np.zeros_like(self._p)
+            qa[dst, dst] = q
+            kf.x, kf.P, kf.F, kf.Q = self._x.reshape(-1, 1), self._p, f, qa
+            kf.predict()
+            self._x, self._p = kf.x.ravel().copy(), np.array(kf.P)
+        else:
+            self._x[dst] = self._x[src]
+            self._p[dst, :] = self._p[src, :]
+            self._p[:, dst] = self._p[:, src]
+            self._p[dst, dst] += q
+
+    def _has(self, i: int) -> bool:
+        return i in self._slot_of
+
+    def _predict(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        return self._read(self._slot_of[i])
+
+    # ------------------------------------------------------------------ update
+    def _linearise(self, m: Measurement, xl: np.ndarray | None = None):
+        """Linearisation at ``xl`` (IEKF form): ``H`` there, ``y = z - h(xl) - H (x - xl)``,
+        ``P H^T`` and ``S^-1``. Default point: the prior, except a fresh clone (no measurement
+        yet) which is placed at ``x_i0 . z`` so the lever arm ``dh/dtheta_i0`` is not lost."""
+        a, b = self._slot_of[m.i0], self._slot_of[m.i1]
+        idx = np.concatenate([self._cols[a], self._cols[b]])
+        if xl is None:
+            xl = self._x
+            if m.i1 in self._fresh:
+                xl = self._x.copy()
+                xl[3 * b:3 * b + 3] = compose1(self._x[3 * a:3 * a + 3], m.mean)
+        h, ha, hb = between_jacobians(xl[3 * a:3 * a + 3], xl[3 * b:3 * b + 3])
+        h6 = np.hstack([ha, hb])
+        y = m.mean - h
+        y[2] = _wrap(float(y[2]))
+        if xl is not self._x:
+            dx = self._x[idx] - xl[idx]
+            dx[2::3] = (dx[2::3] + math.pi) % (2.0 * math.pi) - math.pi
+            y = y - h6 @ dx
+        rb = _rb(float(m.mean[2]))
+        r = rb @ m.covariance @ rb.T
+        pht = self._p[:, idx] @ h6.T
+        sinv = inv3(h6 @ pht[idx] + r)
+        return idx, h6, y, r, pht, sinv
+
+    def _cached(self, m: Measurement):
+        if self._lin is None or self._lin[0] is not m:
+            self._lin = (m, self._linearise(m))
+        return self._lin[1]
+
+    def _innovation(self, m: Measurement) -> float:
+        """Normalised innovation squared ``y^T S^-1 y``, ``S = H P H^T + R`` (joint P: exact)."""
+        try:
+            _, _, y, _, _, sinv = self._cached(m)
+        except np.linalg.LinAlgError:
+            self._lin = None
+            return float("inf")
+        return float(y @ sinv @ y)
+
+    def _add(self, m: Measurement) -> bool:
+        lin = self._cached(m)
+        self._lin = None
+        for _ in range(self.iterations - 1):   # further Gauss-Newton steps on the mean
+            idx, h6, y, r, pht, sinv = lin
+            lin = self._linearise(m, self._x + pht @ (sinv @ y))
+        if self.backend == "filterpy":
+            self._update_filterpy(m, *lin)
+        else:
+            self._update_numpy(*lin)
+        t = self._x[2::3]
+        self._x[2::3] = (t + math.pi) % (2.0 * math.pi) - math.pi
+        self._fresh.discard(m.i1)
+        if m.i1 - m.i0 > 1:
+            self._keyframe[m.source] = m.i0
+        return True
+
+    def _update_numpy(self, idx, h6, y, r, pht, sinv) -> None:
+        """Joseph-form update touching only the six linked columns (O(n^2) not O(n^3))."""
+        p = self._p
+        k = pht @ sinv                               # (n, 3); S symmetric
+        self._x += k @ y
+        m = p - k @ (h6 @ p[idx, :])                 # (I - K H) P
+        m = m - (m[:, idx] @ h6.T) @ k.T             # ... (I - K H)^T
+        m += k @ r @ k.T
+        self._p = 0.5 * (m + m.T)
+
+    def _update_filterpy(self, m: Measurement, idx, h6, y, r, pht, sinv) -> None:
+        kf, n = self._kf, len(self._x)
+        h = m.mean - y   # the effective prediction (h(x) itself when linearised at the prior)
+        big = np.zeros((3, n))
+        big[:, idx] = h6
+
+        def residual(z, hx):
+            d = (z - hx).ravel()
+            d[2] = wrap_angle(d[2])
+            return d.reshape(-1, 1)
+
+        kf.x, kf.P = self._x.reshape(-1, 1), self._p
+        kf.update(m.mean.reshape(-1, 1), lambda x: big, lambda x: h.reshape(-1, 1), R=r,
+                  residual=residual)
+        self._x, self._p = kf.x.ravel().copy(), 0.5 * (kf.P + kf.P.T)
+
+    # ------------------------------------------------------------------ output
+    def current(self, *, index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Estimate at ``index``: from its slot (fixed-lag smoothed by later measurements) or,
+        once evicted, the last value it had."""
+        i = self._check_index(index)
+        return self._read(self._slot_of[i]) if i in self._slot_of else self._tangent(*self._hist[i])
+
+    def smooth(self) -> tuple[np.ndarray, np.ndarray]:
+        """A filter has no full smoother: the latest value per step (clones are smoothed)."""
+        est = [self.current(index=i) for i in range(self._first, self._index + 1)]
+        return np.stack([p for p, _ in est]), np.stack([c for _, c in est])

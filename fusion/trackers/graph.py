@@ -1,0 +1,228 @@
+"""Factor-graph tracker on GTSAM iSAM2 (optionally a fixed-lag window for long grasps).
+
+One ``Pose2`` variable per step (key = step index), a ``PriorFactorPose2`` at the start step from
+the tracker prior, a ``BetweenFactorPose2`` per step from the motion model (see
+:mod:`fusion.trackers.base`) and one ``BetweenFactorPose2`` per accepted measurement of any source
+and span (windowed DGML, keyframe ICP, overlapping ones: all just factors), optionally wrapped in a
+robust kernel (``gtsam.noiseModel.Robust``). Factors are buffered and sent to iSAM2 once per step
+(at the next ``advance`` or ``estimate``). ``factorization="QR"`` (default) survives measurement covariances spanning many orders of
+magnitude, where CHOLESKY (faster) raises "indeterminate system" (found by the property test).
+``lag`` (steps) switches to ``gtsam.IncrementalFixedLagSmoother``, which marginalises variables older than the lag so that the
+cost per step stays flat over 10 000-step grasps; measurements reaching further back are counted
+as stale. ``smooth()`` re-solves every factor ever added in one batch (Levenberg-Marquardt) and
+returns the smoothed poses with their marginal covariances.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from fusion.errors import FusionError
+from fusion.trackers.base import (CHI2_3_999, DEFAULT_PROCESS_SIGMA, BaseTracker, adjoint_inv1,
+                                  between1, compose1, log1)
+from fusion.types import Measurement, PoseEstimate
+
+ROBUST_KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber,
+                  "cauchy": gtsam.noiseModel.mEstimator.Cauchy}
+_MIN_VAR = np.array([1e-6, 1e-6, 1e-10])  # eigenvalue floor: keeps iSAM2's systems well-posed
+
+
+def _pose2(p: np.ndarray) -> gtsam.Pose2:
+    return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
+
+
+def _vec(p: gtsam.Pose2) -> np.ndarray:
+    return np.array([p.x(), p.y(), p.theta()])
+
+
+def _floored(cov: np.ndarray) -> np.ndarray:
+    """Raise tiny eigenvalues of ``cov`` (in units scaled per axis) to the floor."""
+    s = np.sqrt(_MIN_VAR)
+    w, v = np.linalg.eigh(cov / np.outer(s, s))
+    return np.outer(s, s) * ((v * np.maximum(w, 1.0)) @ v.T)
+
+
+class FactorGraphTracker(BaseTracker):
+    """iSAM2 tracker. ``robust``: None, "huber" or "cauchy" (threshold ``robust_k`` in sigmas);
+    ``lag``: None (full iSAM2) or a window in steps (fixed-lag smoother)."""
+
+    name = "isam2"
+
+    def __init__(self, *, process_sigma: tuple[float, float, float] = DEFAULT_PROCESS_SIGMA,
+                 gate_chi2: float | None = CHI2_3_999, robust: str | None = None,
+                 robust_k: float = 1.345, lag: int | None = None, relinearize_skip: int = 10,
+                 factorization: str = "QR", keep_history: bool = True) -> None:
+        super().__init__(process_sigma=process_sigma, gate_chi2=gate_chi2)
+        if robust is not None and robust not in ROBUST_KERNELS:
+            raise FusionError(f"robust: expected None or one of {sorted(ROBUST_KERNELS)}, got {robust!r}")
+        if lag is not None and int(lag) < 2:
+            raise FusionError(f"lag: expected None or >= 2 steps, got {lag}")
+        self.robust, self.robust_k = robust, float(robust_k)
+        self.lag = None if lag is None else int(lag)
+        if factorization not in ("QR", "CHOLESKY"):
+            raise FusionError(f"factorization: expected 'QR' or 'CHOLESKY', got {factorization!r}")
+        self.relinearize_skip, self.factorization = int(relinearize_skip), factorization
+        self.keep_history = keep_history
+        self._q_noise = gtsam.noiseModel.Gaussian.Covariance(self.q)
+
+    # ------------------------------------------------------------------ set-up
+    def _new_smoother(self):
+        params = gtsam.ISAM2Params()
+        params.relinearizeSkip = self.relinearize_skip
+        params.setFactorization(self.factorization)
+        if self.lag is None:
+            return gtsam.ISAM2(params)
+        return gtsam.IncrementalFixedLagSmoother(float(self.lag), params)
+
+    def _clear_pending(self) -> None:
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        self._process_only: set[int] = set()   # pending steps whose guess is the motion model's
+        # pending step -> (anchor step, pose relative to it, covariance given the anchor): the
+        # gate of a measurement from that anchor is then exact instead of conservative
+        self._rel: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
+
+    def _start(self, prior: PoseEstimate) -> None:
+        self._sm = self._new_smoother()
+        self._all = gtsam.NonlinearFactorGraph()
+        self._clear_pending()
+        self._belief: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._restart = self._index   # first step the current smoother holds
+        self._anchor(self._index, prior.pose, prior.covariance)
+        self._flush()
+
+    def _anchor(self, i: int, pose: np.ndarray, cov: np.ndarray) -> None:
+        factor = gtsam.PriorFactorPose2(i, _pose2(pose), gtsam.noiseModel.Gaussian.Covariance(_floored(cov)))
+        self._push(factor)
+        self._insert(i, pose, cov)
+
+    def _push(self, factor) -> None:
+        self._graph.add(factor)
+        if self.keep_history:
+            self._all.add(factor)
+
+    def _insert(self, i: int, pose: np.ndarray, cov: np.ndarray) -> None:
+        self._values.insert(i, _pose2(pose))
+        self._ts.insert((i, float(i)))
+        self._belief[i] = (np.asarray(pose, float), np.asarray(cov, float))
+
+    # ------------------------------------------------------------------ BaseTracker hooks
+    def _advance_one(self, i: int, stamp: float) -> None:
+        pose, cov = self._belief[i - 1]
+        self._push(gtsam.BetweenFactorPose2(i - 1, i, gtsam.Pose2(), self._q_noise))
+        self._insert(i, pose, cov + self.q)
+        self._process_only.add(i)
+        prev = self._rel.get(i - 1)
+        self._rel[i] = (i - 1, np.zeros(3), self.q) if prev is None else \
+            (prev[0], prev[1], prev[2] + self.q)   # still relative to the flushed anchor
+
+    def advance(self, *, index: int, stamp: float) -> None:
+        if self._index >= 0 and int(index) > self._index:
+            self._flush()  # one iSAM2 update per step: send the previous step's factors
+        super().advance(index=index, stamp=stamp)
+
+    def _has(self, i: int) -> bool:
+        if not self._restart <= i <= self._index:
+            return False
+        return self.lag is None or i > self._index - self.lag
+
+    def _predict(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        return self._belief[i]
+
+    def _innovation(self, m: Measurement) -> float:
+        rel = self._rel.get(m.i1)
+        if rel is None or rel[0] != m.i0:
+            return super()._innovation(m)
+        r = log1(between1(rel[1], m.mean))
+        try:
+            return float(r @ np.linalg.solve(rel[2] + m.covariance, r))
+        except np.linalg.LinAlgError:
+            return float("inf")
+
+    def _noise(self, cov: np.ndarray):
+        gauss = gtsam.noiseModel.Gaussian.Covariance(_floored(cov))
+        if self.robust is None:
+            return gauss
+        return gtsam.noiseModel.Robust.Create(ROBUST_KERNELS[self.robust].Create(self.robust_k), gauss)
+
+    def _add(self, m: Measurement) -> bool:
+        self._push(gtsam.BetweenFactorPose2(m.i0, m.i1, _pose2(m.mean), self._noise(m.covariance)))
+        if m.i1 in self._process_only:  # a better initial guess than the motion model's
+            p0, c0 = self._belief[m.i0]
+            ad = adjoint_inv1(m.mean)
+            guess = compose1(p0, m.mean)
+            self._values.update(m.i1, _pose2(guess))
+            self._belief[m.i1] = (guess, ad @ c0 @ ad.T + m.covariance)
+            self._process_only.discard(m.i1)
+            self._rel[m.i1] = (m.i0, np.asarray(m.mean), np.asarray(m.covariance))
+        return True
+
+    # ------------------------------------------------------------------ solving
+    def _update(self, graph, values, ts) -> None:
+        if self.lag is None:
+            self._sm.update(graph, values)
+        else:
+            self._sm.update(graph, values, ts)
+
+    def _flush(self) -> bool:
+        """Send pending factors to iSAM2; True when something was sent (beliefs refreshed)."""
+        if self._graph.size() == 0 and self._values.size() == 0:
+            return False
+        try:
+            self._update(self._graph, self._values, self._ts)
+        except RuntimeError:
+            self._recover()
+        self._clear_pending()
+        self._refresh(self._index)
+        return True
+
+    def _recover(self) -> None:
+        """The back-end refused the update (ill-posed system): restart it anchored at the newest
+        step's pending belief (which holds this step's measurements composed dead-reckoning
+        style); the window's smoothing is lost. Counted once as ``rejected_solver``."""
+        self.health.reject("solver")
+        pose, cov = self._belief[self._index]
+        self._sm = self._new_smoother()
+        self._restart = self._index  # older steps keep their last belief (see current)
+        self._clear_pending()
+        self._anchor(self._index, pose, cov)
+        self._update(self._graph, self._values, self._ts)
+
+    def _refresh(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        pose = _vec(self._sm.calculateEstimatePose2(i))
+        cov = np.asarray(self._sm.marginalCovariance(i))
+        self._belief[i] = (pose, 0.5 * (cov + cov.T))
+        return self._belief[i]
+
+    def current(self, *, index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Current (filtered, or fixed-lag smoothed) estimate at ``index`` (None = newest)."""
+        i = self._check_index(index)
+        if i in self._belief and not self._has(i):
+            return self._belief[i]   # marginalised: the last value it had in the window
+        if self._flush() and i == self._index:
+            return self._belief[i]
+        return self._refresh(i)
+
+    def smooth(self) -> tuple[np.ndarray, np.ndarray]:
+        """Batch re-solve of every factor added since ``start`` (needs ``keep_history``).
+
+        Returns poses (T, 3) and marginal covariances (T, 3, 3) for steps start..newest.
+        """
+        self._require_started()
+        if not self.keep_history:
+            raise FusionError("smooth: the tracker was built with keep_history=False")
+        self._flush()
+        keys = sorted(self._belief)
+        init = gtsam.Values()
+        for k in keys:
+            init.insert(k, _pose2(self._belief[k][0]))
+        try:
+            result = gtsam.LevenbergMarquardtOptimizer(self._all, init).optimize()
+            marginals = gtsam.Marginals(self._all, result)
+        except RuntimeError as exc:
+            raise FusionError(f"smooth: the batch solve failed ({str(exc).strip().splitlines()[0]})") from None
+        poses = np.stack([_vec(result.atPose2(k)) for k in keys])
+        covs = np.stack([np.asarray(marginals.marginalCovariance(k)) for k in keys])
+        return poses, 0.5 * (covs + np.swapaxes(covs, 1, 2))

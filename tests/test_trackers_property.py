@@ -1,0 +1,71 @@
+"""Property test: covariances stay symmetric positive definite over long random streams."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
+
+from fusion.trackers import EKFTracker, FactorGraphTracker, exact_start
+from fusion.types import Measurement
+
+
+def random_stream(rng: np.random.Generator, n: int, dropout: float, outlier: float, max_span: int):
+    """(index, measurements) per step: dropouts skip steps, outliers are 100x off, spans vary,
+    covariances are random SPD over six orders of magnitude."""
+    t, out = 0, []
+    while len(out) < n:
+        t += 1 + int(rng.random() < dropout) * int(rng.integers(1, 4))
+        ms = []
+        for _ in range(int(rng.integers(0, 3))):
+            span = int(rng.integers(1, max_span + 1))
+            a = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-3, 0)
+            cov = a @ a.T + np.diag([1e-4, 1e-4, 1e-7])
+            z = rng.normal([0.2 * span, 0.0, 0.0], [0.1, 0.1, 0.01])
+            if rng.random() < outlier:
+                z = z * 100.0 + rng.normal(0, 50, 3)
+            ms.append(Measurement(mean=z, covariance=cov, i0=max(t - span, 0), i1=t,
+                                  t0=0.0, t1=float(t), source=f"s{span}"))
+        out.append((t, ms))
+    return out
+
+
+def check_spd(cov: np.ndarray) -> None:
+    assert np.all(np.isfinite(cov))
+    np.testing.assert_allclose(cov, cov.T, rtol=1e-9, atol=1e-12)
+    assert np.linalg.eigvalsh(cov)[0] > 0.0
+
+
+def run(tracker, stream, every: int = 1) -> None:
+    tracker.start(prior=exact_start())
+    for k, (t, ms) in enumerate(stream):
+        tracker.advance(index=t, stamp=float(t))
+        for m in ms:
+            tracker.add(measurement=m)
+        if k % every == 0:
+            check_spd(tracker.current()[1])
+    c = tracker.health.counters()
+    assert c.accepted + c.rejected_outlier + c.rejected_stale == sum(len(ms) for _, ms in stream)
+    assert c.rejected_solver == 0
+
+
+params = dict(seed=st.integers(0, 2**31 - 1), dropout=st.floats(0.0, 0.3),
+              outlier=st.floats(0.0, 0.2), max_span=st.integers(1, 12))
+
+
+FAST = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow],
+            phases=(Phase.explicit, Phase.generate))   # no shrinking: each example is a long stream
+
+
+@settings(max_examples=2, **FAST)
+@given(**params)
+def test_ekf_covariance_stays_spd_over_10000_updates(seed, dropout, outlier, max_span):
+    stream = random_stream(np.random.default_rng(seed), 10_000, dropout, outlier, max_span)
+    run(EKFTracker(slots=16), stream)
+
+
+@settings(max_examples=2, **FAST)
+@given(**params, robust=st.sampled_from([None, "huber", "cauchy"]))
+def test_isam2_covariance_stays_spd_over_random_updates(seed, dropout, outlier, max_span, robust):
+    stream = random_stream(np.random.default_rng(seed), 1000, dropout, outlier, max_span)
+    run(FactorGraphTracker(lag=20, robust=robust, keep_history=False), stream, every=5)
