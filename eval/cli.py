@@ -9,8 +9,11 @@ import typer
 from dgml.errors import DGMLError
 from estimators.errors import EstimatorError
 from eval.commands import data
+from eval.commands import evaluate as eval_cmd
 from eval.commands import importers as importer_cmds
+from eval.commands import ros as ros_commands
 from eval.commands import sim as sim_commands
+from eval.commands import train as train_cmd
 from eval.errors import EvalError
 from fusion.errors import FusionError
 
@@ -33,8 +36,16 @@ def _root() -> None:
 
 app.command("validate")(data.validate)
 app.command("import-folder")(importer_cmds.import_folder)
+app.command("import-bag")(ros_commands.import_bag)
+app.command("track")(ros_commands.track)
+app.command("export")(ros_commands.export)
 app.command("simulate")(sim_commands.simulate)
 app.command("sim-preview")(sim_commands.sim_preview)
+app.command("train")(train_cmd.train)
+app.command("calibrate")(train_cmd.calibrate)
+app.command("export-onnx")(train_cmd.export_onnx)
+app.command("eval")(eval_cmd.evaluate)
+app.command("demo")(eval_cmd.demo)
 
 
 def main(argv: list[str] | None = None) -> int:

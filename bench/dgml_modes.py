@@ -1,0 +1,101 @@
+"""Which DGML sequence mode should the trackers chain? Windowed vs paper mode on held-out grasps.
+
+    python bench/dgml_modes.py --windowed RUN_W --paper RUN_P --data DIR [--split eval_unknown]
+                               [--max-sequences N]
+
+Streams every sequence through :class:`estimators.dgml.DGMLEstimator` (``emit="window"``) for
+both checkpoints. Windowed measurements (``i0 -> i0 + W - 1``) are chained by plain composition
+(dead reckoning, what a tracker does without other sources); paper-mode measurements are already
+``0 -> t``. Both give the pose change since grasp start at the same steps (multiples of W - 1);
+the JSON reports the paper's L1 metrics there (mean |dx| + |dy| mm, |dtheta| deg), at each
+sequence's last such step, and the zero-motion predictor's, plus the mean NEES of the chained
+covariance (first-order, compounded) when the checkpoints are calibrated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+from dgml.calibrate import _sequences
+from estimators.dgml import DGMLEstimator
+from fusion import se2
+from fusion.protocols import Frame
+
+
+def _track(est, seq) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """Steps, poses since grasp start (N, 3), covariances (N, 3, 3) at emission steps."""
+    frames = [Frame(index=t, stamp=float(seq.stamps[t]), camera=seq.camera[t], tactile=seq.tactile[t])
+              for t in range(len(seq.stamps))]
+    est.reset(first_frame=frames[0])
+    pose, cov = np.zeros(3), np.zeros((3, 3))
+    steps, poses, covs = [], [], []
+    for f in frames[1:]:
+        m = est.update(frame=f)
+        if m is None:
+            continue
+        if m.i0 == 0:
+            pose, cov = m.mean, m.covariance
+        else:  # compose: pose <- pose . m, covariance through the adjoint
+            ad = se2.adjoint(se2.inverse(m.mean))
+            pose, cov = se2.compose(pose, m.mean), ad @ cov @ ad.T + m.covariance
+        steps.append(m.i1)
+        poses.append(pose)
+        covs.append(cov)
+    return steps, np.array(poses).reshape(-1, 3), np.array(covs).reshape(-1, 3, 3)
+
+
+def _stats(errs: list[np.ndarray], last: list[np.ndarray], nees: list[float]) -> dict:
+    e, el = np.concatenate(errs), np.array(last)
+    return {"acc_trans_mm": float(np.mean(np.abs(e[:, 0]) + np.abs(e[:, 1]))),
+            "acc_rot_deg": float(np.degrees(np.mean(np.abs(e[:, 2])))),
+            "final_trans_mm": float(np.mean(np.abs(el[:, 0]) + np.abs(el[:, 1]))),
+            "final_rot_deg": float(np.degrees(np.mean(np.abs(el[:, 2])))),
+            "mean_nees": float(np.mean(nees)) if nees else None, "steps": int(len(e))}
+
+
+def compare(runs: dict[str, str], data: str, split: str, max_sequences: int | None) -> dict:
+    seqs = _sequences(data, split, max_sequences)
+    out = {}
+    zero_e, zero_l = [], []
+    for name, run in runs.items():
+        est = DGMLEstimator.from_checkpoint(run)
+        errs, last, nees = [], [], []
+        for seq in seqs:
+            gt = np.asarray(seq.ground_truth, np.float64)
+            steps, poses, covs = _track(est, seq)
+            if not steps:
+                continue
+            e = poses - gt[steps]
+            e[:, 2] = se2.wrap_angle(e[:, 2])
+            errs.append(e)
+            last.append(e[-1])
+            nees += [float(x @ np.linalg.solve(c, x)) for x, c in zip(e, covs)]
+            if name == next(iter(runs)):
+                zero_e.append(gt[steps])
+                zero_l.append(gt[steps[-1]])
+        out[name] = {"checkpoint": run, "calibrated": est.calibrated, **_stats(errs, last, nees)}
+    out["zero_motion"] = _stats(zero_e, zero_l, [])
+    return {"data": data, "split": split, "sequences": len(seqs), "modes": out}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--windowed", required=True)
+    ap.add_argument("--paper", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--split", default="eval_unknown")
+    ap.add_argument("--max-sequences", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    res = compare({"windowed_chained": args.windowed, "paper": args.paper}, args.data, args.split,
+                  args.max_sequences)
+    print(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()

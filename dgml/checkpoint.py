@@ -1,0 +1,124 @@
+"""Checkpoints: atomic save, ``weights_only=True`` load, one clear error for bad files.
+
+A checkpoint is a plain dict of tensors and plain containers (so ``torch.load(...,
+weights_only=True)`` reads it without unpickling code):
+
+``format`` ("inhand-dgml-checkpoint"), ``version``, ``model`` (``ModelConfig.to_dict()``:
+preset, variant, mode, window, gate_norm), ``state_dict`` (weights, BN statistics and the
+normalisation buffers), ``normalisation`` (the same values as plain floats, for readers without
+torch), ``optimizer``, ``epoch`` (epochs completed), ``rng`` (torch, numpy global, python, and
+the sampler's numpy Generator state), ``config`` (resolved training config), ``history``.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import random
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dgml.errors import DGMLError
+from dgml.model import DGMLNet, build_model
+
+FORMAT = "inhand-dgml-checkpoint"
+VERSION = 1
+
+
+def atomic_write_bytes(path: Path | str, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temp file in the same folder, fsync and os.replace."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def plain(obj: Any) -> Any:
+    """``obj`` with numpy scalars/arrays turned into Python numbers / tensors, recursively,
+    so that ``weights_only=True`` loading accepts it."""
+    if isinstance(obj, dict):
+        return {k: plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(plain(v) for v in obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(obj.copy())
+    return obj
+
+
+def save_checkpoint(path: Path | str, payload: dict[str, Any]) -> None:
+    """Write ``payload`` (plus format and version) to ``path`` via a temp file + os.replace."""
+    buf = io.BytesIO()
+    torch.save(plain({"format": FORMAT, "version": VERSION, **payload}), buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read a checkpoint; a missing, corrupt or foreign file raises one :class:`DGMLError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise DGMLError(f"{path}: no such checkpoint file")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many kinds (pickle, zip, EOF, RuntimeError)
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise DGMLError(f"{path}: not a readable DGML checkpoint ({msg})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise DGMLError(f"{path}: not a DGML checkpoint (field 'format' must be {FORMAT!r})")
+    if ckpt.get("version") != VERSION:
+        raise DGMLError(f"{path}: checkpoint version {ckpt.get('version')!r}, "
+                        f"this code reads version {VERSION}")
+    for key in ("model", "state_dict"):
+        if key not in ckpt:
+            raise DGMLError(f"{path}: checkpoint lacks field {key!r}")
+    return ckpt
+
+
+def model_from_checkpoint(ckpt: dict[str, Any], *, where: str = "checkpoint") -> DGMLNet:
+    """The model of a loaded checkpoint dict, in eval mode, float32 (half-precision weights of
+    packed checkpoints, ``dgml.pretrained``, are widened here)."""
+    model = build_model(ckpt["model"])
+    state = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v
+             for k, v in ckpt["state_dict"].items()}
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as exc:
+        raise DGMLError(f"{where}: weights do not fit the stored model config ({exc})") from None
+    return model.eval()
+
+
+def load_model(path: Path | str, map_location: str | torch.device = "cpu") -> DGMLNet:
+    """Rebuild the model stored in a checkpoint, in eval mode."""
+    return model_from_checkpoint(load_checkpoint(path, map_location), where=str(path))
+
+
+def rng_state(sampler: np.random.Generator) -> dict[str, Any]:
+    """Every RNG the training loop uses, as tensors and plain containers."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"torch": torch.get_rng_state(),
+            "numpy": [name, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached],
+            "python": random.getstate(),
+            "sampler": sampler.bit_generator.state}
+
+
+def restore_rng_state(state: dict[str, Any], sampler: np.random.Generator) -> None:
+    """Inverse of :func:`rng_state` (restores into the globals and into ``sampler``)."""
+    torch.set_rng_state(state["torch"])
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    sampler.bit_generator.state = state["sampler"]

@@ -1,0 +1,257 @@
+"""Regenerate and pack the shipped DGML checkpoints.
+
+``python -m dgml.pretrained pack --runs runs --out dgml/pretrained [--data DIR]``: for every
+recipe name with a run directory ``RUNS/NAME``, take ``calibrated.pt`` (else ``best.pt``, else
+``last.pt``); when it has no gate covariance model, calibrate it first on ``--data`` (default:
+the dataset the run trained on; ``--no-calibrate`` skips this) with
+:func:`dgml.calibrate.calibrate` on ``eval_known`` into a temp folder (the run is not touched);
+then write a packed copy: floating tensors of >= 256 elements in float16, the optimiser and RNG
+states dropped (a packed file cannot resume training), everything else (model config,
+normalisation, history, training config, gate covariance, calibration report) kept. The packed
+file is re-loaded with ``weights_only=True`` and its outputs compared with the source's over a
+few streamed steps (``max_abs_output_error`` in ``MANIFEST.json``); a file over ``--max-mb``
+(default 5) is an error.
+
+``python -m dgml.pretrained make --work DIR`` is the whole pipeline: simulate the paper data
+(``inhand simulate --preset paper --seed 0 --workers 2``) unless ``--data`` is given, train every
+recipe with the settings of the shipped runs (:data:`RECIPES`; time-bounded like the shipped
+runs, or ``--epochs`` from ``MANIFEST.json`` with ``--exact`` for the same number of epochs),
+calibrate, pack.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from dgml.checkpoint import atomic_write_bytes, load_checkpoint, model_from_checkpoint
+from dgml.errors import DGMLError
+from dgml.pretrained import EXTENSIONS, ROOT, VARIANTS
+
+#: Settings of the training runs of 2026-12-13 (read from their runs/*/config.json). The shipped
+#: set is ``motion`` (run directories ``runs/m-NAME``, preset ``quarter-motion``, 46 min each, six
+#: runs in parallel on the shared 2-core CPU); ``faithful`` is the paper-faithful ``quarter`` set
+#: (``runs/faithful-NAME``, stopped after 10 epochs without beating the zero-motion predictor).
+#: Command: ``inhand train --data DATA --preset P --epochs 500 --max-minutes M --threads 1
+#: --no-progress --variant V --out runs/PREFIX-NAME [--modality-dropout 0.2 | --mode paper
+#: --windows-per-epoch 16]``.
+COMMON: dict[str, Any] = dict(preset="quarter-motion", mode="windowed", window=20, seq_len=150,
+                              epochs=500, windows_per_epoch=256, batch_size=8, lr=1e-3, seed=0,
+                              threads=1, max_minutes=46.0, modality_dropout=0.0, gate_norm=False,
+                              train_split="train", val_split="eval", val_max_sequences=16)
+RECIPES: dict[str, dict[str, Any]] = {
+    "dgml": dict(variant="dgml"),
+    "image": dict(variant="image"),
+    "tactile": dict(variant="tactile"),
+    "nogate": dict(variant="nogate"),
+    "dgml-md": dict(variant="dgml", modality_dropout=0.2),
+    "dgml-paper": dict(variant="dgml", mode="paper", windows_per_epoch=16),
+}
+#: recipe set -> (run directory prefix, overrides of COMMON)
+SETS: dict[str, tuple[str, dict[str, Any]]] = {
+    "motion": ("m-", {}),
+    "faithful": ("faithful-", dict(preset="quarter", max_minutes=72.0)),
+}
+HALF_MIN_NUMEL = 256
+
+
+def recipe(name: str, recipe_set: str = "motion") -> dict[str, Any]:
+    """Full training options of recipe ``name`` (``TrainConfig`` fields except data/out)."""
+    if name not in RECIPES:
+        raise DGMLError(f"recipe {name!r}: expected one of {sorted(RECIPES)}")
+    if recipe_set not in SETS:
+        raise DGMLError(f"recipe set {recipe_set!r}: expected one of {sorted(SETS)}")
+    return {**COMMON, **SETS[recipe_set][1], **RECIPES[name]}
+
+
+def run_dir(runs: Path, name: str, prefix: str) -> Path:
+    """``runs/PREFIXNAME`` when it exists, else ``runs/NAME``."""
+    return runs / f"{prefix}{name}" if (runs / f"{prefix}{name}").is_dir() else runs / name
+
+
+def _half(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.half() if v.is_floating_point() and v.numel() >= HALF_MIN_NUMEL else v
+            for k, v in sd.items()}
+
+
+def _output_error(a: torch.nn.Module, b: torch.nn.Module, steps: int = 5) -> float:
+    """Max abs difference of the streamed outputs (pose mm/rad, alpha) of two models."""
+    g = torch.Generator().manual_seed(0)
+    p = a.config.preset
+    sa, sb, worst = a.initial_state(1), b.initial_state(1), 0.0
+    prev = (None, None)
+    for _ in range(steps):
+        cam = torch.randint(0, 256, (1, *p.camera_hw), generator=g, dtype=torch.uint8)
+        tac = torch.randint(0, 256, (1, *p.tactile_hw), generator=g, dtype=torch.uint8)
+        c, t = (cam if a.uses_camera else None), (tac if a.uses_tactile else None)
+        pc, pt = (x if y is not None else None for x, y in zip(prev, (c, t)))
+        with torch.no_grad():
+            ya, aa, _, sa = a.step(c, t, sa, pc, pt)
+            yb, ab, _, sb = b.step(c, t, sb, pc, pt)
+        prev = (cam, tac)
+        worst = max(worst, float((ya - yb).abs().max()), float((aa - ab).abs().max()))
+    return worst
+
+
+def pack_checkpoint(src: Path | str, dest: Path | str, *, max_mb: float = 5.0) -> dict[str, Any]:
+    """Write the packed (half-precision, inference-only) copy of ``src`` to ``dest``."""
+    ckpt = load_checkpoint(src)
+    packed = {k: v for k, v in ckpt.items() if k not in ("optimizer", "rng", "format", "version")}
+    packed["state_dict"] = _half(ckpt["state_dict"])
+    packed["packed"] = {"source": str(src), "dtype": "float16", "min_numel": HALF_MIN_NUMEL}
+    buf = io.BytesIO()
+    from dgml.checkpoint import FORMAT, VERSION, plain
+
+    torch.save(plain({"format": FORMAT, "version": VERSION, **packed}), buf)
+    size_mb = len(buf.getvalue()) / 2**20
+    if size_mb > max_mb:
+        raise DGMLError(f"{dest}: packed checkpoint is {size_mb:.2f} MB, over --max-mb {max_mb}")
+    atomic_write_bytes(dest, buf.getvalue())
+    Path(dest).chmod(0o644)  # shipped package data: world-readable (mkstemp makes 0600)
+    err = _output_error(model_from_checkpoint(ckpt, where=str(src)),
+                        model_from_checkpoint(load_checkpoint(dest), where=str(dest)))
+    hist = ckpt.get("history") or []
+    best = min(hist, key=lambda h: h["val_loss"]) if hist else {}
+    return {"file": str(dest), "source": str(src), "size_mb": round(size_mb, 3),
+            "max_abs_output_error": err, "epochs": int(ckpt.get("epoch", len(hist))),
+            "train_seconds": float(sum(h.get("seconds", 0.0) for h in hist)),
+            "best_epoch": best.get("epoch"), "best_val_acc_trans_mm": best.get("val_acc_trans_mm"),
+            "best_val_acc_rot_deg": best.get("val_acc_rot_deg"),
+            "calibrated": "gate_covariance" in ckpt, "config": ckpt.get("config")}
+
+
+def _train_data(ckpt: dict[str, Any]) -> Path | None:
+    d = (ckpt.get("config") or {}).get("data")
+    return Path(d) if d and (Path(d) / "manifest.json").is_file() else None
+
+
+def _source(run: Path) -> Path | None:
+    for name in ("calibrated.pt", "best.pt", "last.pt"):
+        if (run / name).is_file():
+            return run / name
+    return None
+
+
+def _dest(out: Path, name: str) -> Path:
+    return out / f"{name}.pt" if name in VARIANTS else out / "extensions" / f"{name}.pt"
+
+
+def pack(runs: Path | str, out: Path | str = ROOT, *, data: Path | str | None = None,
+         names: tuple[str, ...] | None = None, max_sequences: int | None = None,
+         max_mb: float = 5.0, progress: bool = True, calibrate_missing: bool = True,
+         prefix: str = SETS["motion"][0]) -> dict[str, Any]:
+    """Pack every recipe found under ``runs`` into ``out``; writes ``out/MANIFEST.json``.
+    An uncalibrated checkpoint is calibrated on ``data``, else on the dataset it was trained
+    on (its config's ``data``, when that folder exists), unless ``calibrate_missing`` is off."""
+    from dgml.calibrate import calibrate
+
+    runs, out = Path(runs), Path(out)
+    manifest: dict[str, Any] = {"packed_at": time.strftime("%Y-%m-%d %H:%M:%S"), "runs": str(runs),
+                                "calibration_data": None if data is None else str(data),
+                                "models": {}}
+    dirs = {n: run_dir(runs, n, prefix) for n in (names or tuple(RECIPES))}
+    found = [n for n, d in dirs.items() if d.is_dir() and _source(d)]
+    if not found:
+        raise DGMLError(f"{runs}: no run directory with a checkpoint among {list(names or RECIPES)}")
+    with tempfile.TemporaryDirectory(prefix="inhand-pack-") as tmp:
+        for name in found:
+            src = _source(dirs[name])
+            note = None
+            ckpt = load_checkpoint(src)
+            cal_data = data if data is not None else _train_data(ckpt) if calibrate_missing else None
+            if "gate_covariance" not in ckpt and cal_data is not None:
+                rep = calibrate(src, cal_data, out=Path(tmp) / f"{name}.pt",
+                                max_sequences=max_sequences, progress=progress)
+                src, note = Path(rep["out"]), rep
+            entry = pack_checkpoint(src, _dest(out, name), max_mb=max_mb)
+            entry["source"] = str(dirs[name]) if note else entry["source"]
+            if note is not None:
+                entry["calibration"] = note["splits"]
+            manifest["models"][name] = entry
+    atomic_write_bytes(out / "MANIFEST.json", (json.dumps(manifest, indent=1) + "\n").encode())
+    (out / "MANIFEST.json").chmod(0o644)
+    return manifest
+
+
+def make(work: Path | str, *, out: Path | str = ROOT, data: Path | str | None = None,
+         names: tuple[str, ...] = tuple(RECIPES), exact: bool = False, progress: bool = True,
+         recipe_set: str = "motion", overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Simulate (unless ``data``), train every recipe into ``work/runs``, calibrate, pack.
+    ``overrides`` replace recipe options (tests use a tiny preset and one epoch)."""
+    from dgml.train import TrainConfig, train
+    from eval.cli import main as cli
+
+    work = Path(work)
+    if data is None:
+        data = work / "data" / "paper"
+        if not (data / "manifest.json").exists():
+            if cli(["simulate", "--preset", "paper", "--seed", "0", "--workers", "2",
+                    "--out", str(data)]) != 0:
+                raise DGMLError(f"{data}: simulation failed")
+    shipped = _shipped_epochs(Path(out)) if exact else {}
+    for name in names:
+        opts = recipe(name, recipe_set)
+        if name in shipped:
+            opts.update(epochs=shipped[name], max_minutes=None)
+        opts.update(overrides or {})
+        run = work / "runs" / f"{SETS[recipe_set][0]}{name}"
+        if not (run / "last.pt").exists():
+            train(TrainConfig(data=str(data), out=str(run), **opts), progress=progress)
+    return pack(work / "runs", out, data=data, names=names, progress=progress,
+                prefix=SETS[recipe_set][0])
+
+
+def _shipped_epochs(out: Path) -> dict[str, int]:
+    f = out / "MANIFEST.json"
+    if not f.is_file():
+        raise DGMLError(f"{f}: --exact needs the shipped MANIFEST.json (epochs per model)")
+    return {k: int(v["epochs"]) for k, v in json.loads(f.read_text())["models"].items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m dgml.pretrained", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("pack", help="pack finished runs into half-precision shipped checkpoints")
+    p.add_argument("--runs", type=Path, default=Path("runs"))
+    p.add_argument("--out", type=Path, default=ROOT)
+    p.add_argument("--data", type=Path, default=None,
+                   help="calibrate uncalibrated runs on it (default: each run's training data)")
+    p.add_argument("--no-calibrate", action="store_true", help="pack uncalibrated runs as they are")
+    p.add_argument("--prefix", default=SETS["motion"][0],
+                   help="run directories are RUNS/PREFIXNAME (else RUNS/NAME); default m-")
+    p.add_argument("--names", default=",".join(RECIPES))
+    p.add_argument("--max-sequences", type=int, default=None,
+                   help="per calibration split (default all: ~75 s a run here; 32: ~25 s)")
+    p.add_argument("--max-mb", type=float, default=5.0)
+    m = sub.add_parser("make", help="simulate, train, calibrate and pack everything")
+    m.add_argument("--work", type=Path, required=True)
+    m.add_argument("--out", type=Path, default=ROOT)
+    m.add_argument("--data", type=Path, default=None)
+    m.add_argument("--names", default=",".join(RECIPES))
+    m.add_argument("--exact", action="store_true", help="train the shipped runs' epoch counts")
+    m.add_argument("--set", dest="recipe_set", default="motion", choices=sorted(SETS))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    names = tuple(n for n in args.names.split(",") if n)
+    try:
+        if args.cmd == "pack":
+            res = pack(args.runs, args.out, data=args.data, names=names,
+                       max_sequences=args.max_sequences, max_mb=args.max_mb,
+                       calibrate_missing=not args.no_calibrate, prefix=args.prefix)
+        else:
+            res = make(args.work, out=args.out, data=args.data, names=names, exact=args.exact,
+                       recipe_set=args.recipe_set)
+    except DGMLError as exc:
+        print(f"python -m dgml.pretrained: error: {exc}")
+        return 2
+    for name, e in res["models"].items():
+        print(f"{name}: {e['file']} {e['size_mb']} MB, {e['epochs']} epochs, calibrated "
+              f"{e['calibrated']}, max output error {e['max_abs_output_error']:.2e}")
+    return 0

@@ -1,0 +1,251 @@
+"""Training loop of DGML (Sec. IV-B): Huber loss (Eq. 5), Adam, windows of the training split.
+
+``train(config)`` is the whole run: load and cache the splits, fit normalisation, build the
+model, train epoch by epoch (time-bounded as well as epoch-bounded), validate on the held-out
+split after every epoch, write ``curves.csv/png``, ``metrics.json``, ``config.json`` and an
+atomic checkpoint ``last.pt`` (plus ``best.pt``, lowest validation loss) into the run directory.
+``resume=True`` continues from ``last.pt`` with weights, optimiser and every RNG restored.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from dgml.checkpoint import (atomic_write_bytes, load_checkpoint, restore_rng_state, rng_state,
+                             save_checkpoint)
+from dgml import distributed
+from dgml.curves import write_curves
+from dgml.data import FrameCache, fit_input_norm, fit_target_scale, load_split, sample_batch
+from dgml.errors import DGMLError
+from dgml.evaluate import evaluate, huber_loss
+from dgml.model import DGMLNet, ModelConfig, build_model
+from dgml.presets import get_preset
+
+
+class TrainConfig(BaseModel):
+    """Resolved training configuration (saved as ``config.json`` and in every checkpoint)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    data: str
+    out: str
+    preset: str = "half"
+    variant: Literal["image", "tactile", "nogate", "dgml"] = "dgml"
+    mode: Literal["paper", "windowed"] = "windowed"
+    window: int = Field(20, ge=1, description="state reset (windowed) / TBPTT length (paper)")
+    seq_len: int = Field(150, ge=1, description="paper mode: steps per training sequence")
+    epochs: int = Field(10, ge=1)
+    windows_per_epoch: int = Field(256, ge=1, description="training samples per epoch")
+    batch_size: int = Field(8, ge=1)
+    lr: float = Field(1e-3, gt=0)
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    threads: int = Field(2, ge=1)
+    max_minutes: float | None = Field(None, gt=0)
+    modality_dropout: float = Field(0.0, ge=0, le=1)
+    gate_norm: bool = False
+    bf16: bool = Field(False, description="CPU/CUDA bfloat16 autocast of the forward pass")
+    channels_last: bool = Field(False, description="channels_last memory format for the CNNs")
+    train_split: str = "train"
+    val_split: str = "eval"
+    val_max_sequences: int | None = Field(16, ge=1)
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise DGMLError("device: 'cuda' requested but torch sees no CUDA device")
+    return torch.device(name)
+
+
+def _seed_everything(seed: int) -> np.random.Generator:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def _new_model(cfg: TrainConfig, train: FrameCache) -> DGMLNet:
+    mc = ModelConfig(get_preset(cfg.preset), variant=cfg.variant, mode=cfg.mode,
+                     window=cfg.window, gate_norm=cfg.gate_norm)
+    model = build_model(mc)
+    mean, std = fit_input_norm(train)
+    model.set_normalisation(input_mean=mean, input_std=std,
+                            target_scale=fit_target_scale(train, mode=cfg.mode, window=cfg.window))
+    return model
+
+
+def _to(x: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.from_numpy(x).to(device)
+
+
+def train_step(model: DGMLNet, opt: torch.optim.Optimizer, batch, cfg: TrainConfig,
+               device: torch.device, net: torch.nn.Module | None = None
+               ) -> tuple[float, float, float]:
+    """One batch: TBPTT chunks of ``window`` steps (one chunk in windowed mode), an Adam step
+    per chunk, state detached between chunks. Returns mean loss, alpha, beta over the batch.
+    ``net``: the module to call (a DDP wrapper of ``model``), default ``model``."""
+    net = model if net is None else net
+    cam, tac = _to(batch.camera, device), _to(batch.tactile, device)
+    tgt, mask = _to(batch.target, device), _to(batch.mask, device)
+    state, losses, alphas, betas, length = None, [], [], [], tgt.shape[1]
+    for c0 in range(0, length, cfg.window):
+        sl = slice(c0, c0 + cfg.window)
+        if mask[:, sl].sum() == 0:
+            break
+        with torch.autocast(device.type, torch.bfloat16, enabled=cfg.bf16):
+            out, alpha, beta, state = net(cam[:, sl] if model.uses_camera else None,
+                                          tac[:, sl] if model.uses_tactile else None, state)
+        loss = huber_loss(out.float(), tgt[:, sl], mask[:, sl], model.target_scale)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        state = (state[0].detach().float(), state[1].detach().float())
+        m = mask[:, sl]
+        losses.append(loss.item())
+        alphas.append(float((alpha.detach() * m).sum() / m.sum()))
+        betas.append(float((beta.detach() * m).sum() / m.sum()))
+    return float(np.mean(losses)), float(np.mean(alphas)), float(np.mean(betas))
+
+
+def _run_epoch(model: DGMLNet, opt: torch.optim.Optimizer, cache: FrameCache,
+               rng: np.random.Generator, cfg: TrainConfig, device: torch.device, epoch: int,
+               deadline: float | None, progress: bool,
+               dist: distributed.Dist = distributed.Dist(), net: torch.nn.Module | None = None
+               ) -> dict[str, Any]:
+    """Train one epoch (``windows_per_epoch`` samples per rank); stops early past
+    ``deadline``. Under DDP every rank draws the same global batch and trains on its slice."""
+    from tqdm import tqdm
+
+    model.train()
+    n_batches = -(-cfg.windows_per_epoch // cfg.batch_size)
+    length = cfg.window if cfg.mode == "windowed" else cfg.seq_len
+    sums, frames, t0, timed_out = np.zeros(3), 0, time.monotonic(), False
+    bar = tqdm(range(n_batches), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
+               leave=False)
+    done = 0
+    for _ in bar:
+        batch = sample_batch(cache, rng, batch=cfg.batch_size * dist.world, length=length,
+                             mode=cfg.mode, modality_dropout=cfg.modality_dropout)
+        frames += int(batch.mask.sum())  # all ranks' frames
+        sums += train_step(model, opt, distributed.shard(batch, dist), cfg, device, net)
+        done += 1
+        bar.set_postfix(loss=f"{sums[0] / done:.4f}", alpha=f"{sums[1] / done:.3f}",
+                        beta=f"{sums[2] / done:.3f}")
+        if distributed.any_rank(deadline is not None and time.monotonic() > deadline, dist,
+                                device):
+            timed_out = True
+            break
+    bar.close()
+    seconds = time.monotonic() - t0
+    return {"train_loss": sums[0] / done, "train_alpha": sums[1] / done,
+            "train_beta": sums[2] / done, "frames": frames, "seconds": seconds,
+            "frames_per_s": frames / max(seconds, 1e-9), "batches": done, "timed_out": timed_out}
+
+
+def _resumed(cfg: TrainConfig, run: Path) -> tuple[TrainConfig, dict[str, Any]]:
+    """The stored config (with this call's epochs/max_minutes/device/threads) and checkpoint."""
+    ckpt = load_checkpoint(run / "last.pt")
+    stored = dict(ckpt["config"])
+    stored.update(epochs=cfg.epochs, max_minutes=cfg.max_minutes, device=cfg.device,
+                  threads=cfg.threads, data=cfg.data, out=cfg.out)
+    return TrainConfig(**stored), ckpt
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=1) + "\n").encode())
+
+
+def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) a training run; returns the metrics written to ``metrics.json``."""
+    run = Path(cfg.out)
+    if resume:
+        if not (run / "last.pt").is_file():
+            raise DGMLError(f"{run / 'last.pt'}: nothing to resume (no checkpoint)")
+        cfg, ckpt = _resumed(cfg, run)
+    elif (run / "last.pt").exists():
+        raise DGMLError(f"{run}: already holds a checkpoint; pass --resume or another --out")
+    torch.set_num_threads(cfg.threads)
+    dist, device = distributed.init(_device(cfg.device))
+    rng = _seed_everything(cfg.seed)
+    preset = get_preset(cfg.preset)
+    train_cache = load_split(cfg.data, cfg.train_split, preset)
+    val_cache = load_split(cfg.data, cfg.val_split, preset, max_sequences=cfg.val_max_sequences)
+    model = _new_model(cfg, train_cache).to(device)
+    if cfg.channels_last:  # a memory format only: the state_dict (checkpoint) is unchanged
+        model = model.to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    history: list[dict[str, Any]] = []
+    if resume:
+        model.load_state_dict(ckpt["state_dict"])
+        opt.load_state_dict(ckpt["optimizer"])
+        restore_rng_state(ckpt["rng"], rng)
+        history = list(ckpt["history"])
+    net = distributed.wrap(model, dist, device)
+    if dist.main:
+        run.mkdir(parents=True, exist_ok=True)
+        _write_json(run / "config.json", {"train": cfg.model_dump(),
+                                          "model": model.config.to_dict(), "world_size": dist.world})
+    deadline = None if cfg.max_minutes is None else time.monotonic() + 60 * cfg.max_minutes
+    metrics: dict[str, Any] = {}
+    for epoch in range(len(history), cfg.epochs):
+        stats = _run_epoch(model, opt, train_cache, rng, cfg, device, epoch, deadline,
+                           progress and dist.main, dist, net)
+        distributed.sync_buffers(model, dist)
+        if dist.active:
+            stats.update(world_size=dist.world, rank_weight_spread=distributed.weight_spread(
+                model, dist))
+        val = evaluate(model, val_cache, device, progress=progress and dist.main)
+        history.append({"epoch": epoch + 1, **stats, **{f"val_{k}": v for k, v in val.items()}})
+        if dist.main:
+            metrics = _finish_epoch(run, model, opt, rng, cfg, history, train_cache, val_cache)
+        distributed.barrier(dist)  # no rank runs ahead of the checkpoint
+        if stats["timed_out"]:
+            break
+    distributed.finish(dist)
+    if not dist.main:
+        return {"rank": dist.rank, "epochs_completed": len(history)}
+    return metrics or json.loads((run / "metrics.json").read_text())
+
+
+def _finish_epoch(run: Path, model: DGMLNet, opt: torch.optim.Optimizer,
+                  rng: np.random.Generator, cfg: TrainConfig, history: list[dict[str, Any]],
+                  train_cache: FrameCache, val_cache: FrameCache) -> dict[str, Any]:
+    """Checkpoint (last.pt, best.pt), curves and metrics.json after an epoch."""
+    payload = {"model": model.config.to_dict(),
+               "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+               "normalisation": {"input_mean": model.input_mean.tolist(),
+                                 "input_std": model.input_std.tolist(),
+                                 "target_scale": model.target_scale.tolist()},
+               "optimizer": opt.state_dict(), "epoch": len(history), "rng": rng_state(rng),
+               "config": cfg.model_dump(), "history": history}
+    save_checkpoint(run / "last.pt", payload)
+    best = min(history, key=lambda h: h["val_loss"])
+    if best is history[-1]:
+        save_checkpoint(run / "best.pt", payload)
+    write_curves(run, history)
+    last = history[-1]
+    metrics = {"epochs_completed": len(history), "best_epoch": best["epoch"],
+               "final": {k: v for k, v in last.items() if k.startswith("val_")},
+               "best": {k: v for k, v in best.items() if k.startswith("val_")},
+               "train_frames": sum(h["frames"] for h in history),
+               "train_seconds": sum(h["seconds"] for h in history),
+               "train_frames_per_s": sum(h["frames"] for h in history)
+               / max(sum(h["seconds"] for h in history), 1e-9),
+               "stopped": "time" if last["timed_out"] else "epochs",
+               "train_sequences": len(train_cache.names), "val_sequences": len(val_cache.names),
+               "parameters": sum(p.numel() for p in model.parameters())}
+    if "world_size" in last:
+        metrics.update(world_size=last["world_size"],
+                       rank_weight_spread=last["rank_weight_spread"])
+    _write_json(run / "metrics.json", metrics)
+    return metrics

@@ -1,0 +1,246 @@
+"""DGML as a streaming :class:`fusion.protocols.Estimator`: frames in, ``Measurement``s out.
+
+The network (:class:`dgml.model.DGMLNet`) runs one step per frame with its LSTM state carried
+(``DGMLNet.step``). Windows follow the checkpoint's mode:
+
+- ``windowed`` (state reset every ``W`` steps, output = change since the window's first step
+  ``i0``): windows **overlap by one step** (``i0 = 0, W-1, 2(W-1), ...``: after a reset the new
+  window re-reads the previous window's last frame as its first step), so consecutive window
+  measurements chain with no unobserved step between them (as ``eval.experiments.dgml_predictor``).
+- ``paper`` (state carried through the grasp, output = change since grasp start): ``i0 = 0``
+  forever.
+
+Emission (``emit``): ``"window"`` (default) emits at each window end the span ``i0 -> t``
+(``paper`` mode: ``0 -> t`` every ``W - 1`` steps). Window measurements of ``windowed`` mode are
+disjoint, so a tracker may treat them as independent BetweenFactors. ``"partial"`` emits at every
+step the partial-window change ``i0 -> t``: the freshest estimate for a planner, but successive
+measurements share their start and most of their inputs, so a tracker fusing all of them as
+independent factors is over-confident (use it with a tracker that keeps only the latest, or for
+display). ``paper`` mode measurements all start at 0 and are never independent.
+
+Covariance: ``GateCovarianceModel.covariance(alpha=mean alpha over the span's steps, beta=...,
+span=t - i0)``, stored in the checkpoint under ``"gate_covariance"`` by ``inhand calibrate``.
+Without one a documented **residual-based default** is used: ``DEFAULT_VARIANCES`` (per step,
+growing linearly with span), derived from the validation L1 errors stored in the checkpoint's
+history when present (mean L1 ``m`` of a Laplace-like error -> variance ``2 m^2``, per axis);
+``calibrated`` is False and ``extras["calibrated"] = 0`` say so.
+
+Bad input never raises: a missing, wrongly shaped or non-finite frame is replaced by the
+training mean intensity (NaN pixels of a float frame are replaced alone), counted in
+``extras["bad_steps"]``, and the covariance is multiplied by ``1 + BAD_STEP_INFLATION * bad /
+span``. A non-finite network output yields no measurement (``None``) and resets the window.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, FrozenSet
+
+import numpy as np
+import torch
+
+from estimators.errors import EstimatorError
+from estimators.preprocess import resize, to_gray
+from fusion import se2
+from fusion.gate_covariance import GateCovarianceModel
+from fusion.protocols import Frame
+from fusion.types import Measurement
+
+#: uncalibrated default per-step variances (mm^2, mm^2, rad^2) when a checkpoint has no
+#: gate model and no validation history: per-step std 0.5 mm, 0.5 mm, 0.5 deg
+DEFAULT_VARIANCES = (0.25, 0.25, float(np.radians(0.5)) ** 2)
+BAD_STEP_INFLATION = 10.0
+EMITS = ("window", "partial")
+CHECKPOINT_NAMES = ("calibrated.pt", "best.pt", "last.pt")
+
+
+def checkpoint_file(path: Path | str) -> Path:
+    """``path`` itself (a .pt file) or a run directory's ``calibrated.pt``, else ``best.pt``,
+    else ``last.pt``."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    for name in CHECKPOINT_NAMES:
+        if (path / name).is_file():
+            return path / name
+    raise EstimatorError(f"{path}: no checkpoint (expected a .pt file or a run directory "
+                         f"holding one of {list(CHECKPOINT_NAMES)})")
+
+
+def default_gate_model(history: list[dict[str, Any]] | None = None, window: int = 20
+                       ) -> GateCovarianceModel:
+    """Gate-independent fallback: variances from the best validation L1 errors when known.
+
+    The validation errors are per step of windows of ``window`` steps (mean span ~window/2),
+    so the per-step variance is ``2 m^2 / (window / 2)`` with the span law linear."""
+    best = min(history, key=lambda h: h.get("val_loss", np.inf)) if history else None
+    if not best or "val_acc_trans_mm" not in best:
+        return GateCovarianceModel.constant(variances=DEFAULT_VARIANCES)
+    m_xy = 0.5 * float(best["val_acc_trans_mm"])  # acc_trans = |dx| + |dy|
+    m_th = float(np.radians(best["val_acc_rot_deg"]))
+    per = max(window / 2.0, 1.0)
+    var = (2 * m_xy ** 2 / per, 2 * m_xy ** 2 / per, 2 * m_th ** 2 / per)
+    return GateCovarianceModel.constant(variances=tuple(max(v, 1e-6) for v in var))
+
+
+class DGMLEstimator:
+    """Streams frames through a DGML model; see the module docstring.
+
+    ``model``: a :class:`dgml.model.DGMLNet` (eval mode is set here); ``gate_model``: the
+    calibrated :class:`GateCovarianceModel` or None (residual-based default, ``history`` feeds
+    it); ``emit``: ``"window"`` | ``"partial"``; ``step_fn``: optional replacement of
+    ``model.step`` with the same signature; ``fast=True`` (default on CPU; False = eager
+    ``model.step``) uses :func:`dgml.fast.fast_step` (BN folded, TorchScript; same outputs to
+    float rounding), ``fast="bf16"`` the
+    same in bfloat16 autocast (about 3x faster on AVX512-BF16/AMX CPUs, outputs change by
+    ~1e-3 of their scale; see ``bench/dgml_speed.py``)."""
+
+    def __init__(self, *, model: Any, gate_model: GateCovarianceModel | None = None,
+                 emit: str = "window", name: str = "dgml", device: str = "cpu",
+                 history: list[dict[str, Any]] | None = None, step_fn: Any = None,
+                 fast: bool | str | None = None):
+        if emit not in EMITS:
+            raise EstimatorError(f"emit: expected one of {EMITS}, got {emit!r}")
+        self.model = model.eval().to(device)
+        cfg = model.config
+        self.mode, self.window = cfg.mode, int(cfg.window)
+        if self.mode == "windowed" and self.window < 2:
+            raise EstimatorError("windowed DGML needs window >= 2 (windows overlap by one step)")
+        self.calibrated = gate_model is not None
+        self.gate_model = gate_model or default_gate_model(history, self.window)
+        self.emit, self.name, self.device = emit, name, torch.device(device)
+        self.inputs: FrozenSet[str] = frozenset(
+            m for m, used in (("camera", model.uses_camera), ("tactile", model.uses_tactile)) if used)
+        if fast is None:  # default: the exact fused step on CPU (about 2x faster, see bench)
+            fast = torch.device(device).type == "cpu"
+        if fast and step_fn is None:
+            from dgml.fast import fast_step
+
+            step_fn = fast_step(model, bf16=fast == "bf16", channels_last=fast == "bf16")
+        self._step = step_fn or model.step
+        self._means = (float(model.input_mean[0]), float(model.input_mean[1]))
+        self.health: dict[str, int] = {"bad_frames": 0, "bad_outputs": 0}
+        self._state = None
+
+    @classmethod
+    def from_checkpoint(cls, path: Path | str, **kwargs: Any) -> "DGMLEstimator":
+        """Load a checkpoint (a .pt file or a run directory, see :func:`checkpoint_file`)."""
+        from dgml.checkpoint import load_checkpoint, model_from_checkpoint
+
+        file = checkpoint_file(path)
+        ckpt = load_checkpoint(file, map_location=kwargs.get("device", "cpu"))
+        model = model_from_checkpoint(ckpt, where=str(file))
+        gate = ckpt.get("gate_covariance")
+        gate_model = GateCovarianceModel.from_dict(dict(gate)) if isinstance(gate, dict) else None
+        return cls(model=model, gate_model=gate_model, history=list(ckpt.get("history") or []),
+                   **kwargs)
+
+    # -- input ------------------------------------------------------------------------------
+    def _prepare(self, image: Any, k: int) -> tuple[torch.Tensor, bool]:
+        """One frame -> (1, H, W) uint8 tensor at the preset size, and whether it was bad."""
+        p = self.model.config.preset
+        hw = p.camera_hw if k == 0 else p.tactile_hw
+        fill = np.uint8(np.clip(round(self._means[k]), 0, 255))
+        bad = False
+        try:
+            a = np.asarray(image)
+            if a.dtype != np.uint8:
+                a = a.astype(np.float64)
+                bad = not np.all(np.isfinite(a))
+                a = np.clip(np.nan_to_num(a, nan=float(fill), posinf=255, neginf=0), 0, 255)
+                a = a.round().astype(np.uint8)
+            if a.ndim not in (2, 3) or a.shape[0] < 1 or a.shape[1] < 1:
+                raise ValueError(a.shape)
+            a = to_gray(a[None])
+            if a.ndim == 4:
+                a = a.mean(axis=-1).astype(np.uint8)
+            a = resize(a, hw)
+        except Exception:  # None, wrong shape or dtype: a constant frame, flagged
+            a, bad = np.full((1,) + tuple(hw), fill, np.uint8), True
+        return torch.from_numpy(np.ascontiguousarray(a)).to(self.device), bad
+
+    # -- protocol ---------------------------------------------------------------------------
+    def reset(self, *, first_frame: Frame) -> None:
+        """Start a grasp: step ``first_frame.index`` is the first window's first step."""
+        self._i0, self._t0 = int(first_frame.index), float(first_frame.stamp)
+        self._state = self.model.initial_state(1, self.device)
+        self._alphas: list[float] = []
+        self._betas: list[float] = []
+        self._bad = 0
+        self._steps = 0
+        self._total = 0  # steps since the grasp start (paper mode's motion-input chunks)
+        self._prev: tuple = (None, None)
+        self._last = first_frame
+        self._feed(first_frame)
+
+    def _feed(self, frame: Frame) -> np.ndarray | None:
+        """Run one network step; returns the output (3,) or None when it is non-finite."""
+        cam = tac = None
+        bad = False
+        if self.model.uses_camera:
+            cam, b = self._prepare(frame.camera, 0)
+            bad |= b
+        if self.model.uses_tactile:
+            tac, b = self._prepare(frame.tactile, 1)
+            bad |= b
+        extra = ()
+        if self.model.config.preset.motion_input:  # frame difference as a second channel
+            # a chunk's first step is its own previous frame (zero difference), as in training:
+            # the window start (windowed) or every ``window``-th step (paper mode's TBPTT chunks)
+            first = self._steps == 0 if self.mode == "windowed" else self._total % self.window == 0
+            extra = (cam, tac) if first else self._prev
+            self._prev = (cam, tac)
+        with torch.inference_mode():
+            out, alpha, beta, self._state = self._step(cam, tac, self._state, *extra)
+        self._steps += 1
+        self._total += 1
+        self._bad += int(bad)
+        self.health["bad_frames"] += int(bad)
+        if self._steps > 1:  # the window's first step is its reference (output ~ 0)
+            self._alphas.append(float(alpha[0]))
+            self._betas.append(float(beta[0]))
+        y = out[0].double().cpu().numpy()
+        return y if np.all(np.isfinite(y)) else None
+
+    def _new_window(self, frame: Frame) -> None:
+        """Reset the state and re-read ``frame`` as the next window's first step."""
+        self._i0, self._t0 = int(frame.index), float(frame.stamp)
+        self._state = self.model.initial_state(1, self.device)
+        self._alphas, self._betas, self._bad, self._steps = [], [], 0, 0
+        self._feed(frame)
+
+    def update(self, *, frame: Frame) -> Measurement | None:
+        """Feed one frame; a Measurement ``i0 -> frame.index`` when one is due, else None."""
+        if self._state is None:
+            raise EstimatorError("DGMLEstimator.update: call reset(first_frame=...) first")
+        if int(frame.index) <= int(self._last.index):
+            raise EstimatorError(f"DGMLEstimator.update: frame index {frame.index} is not after "
+                                 f"{self._last.index}")
+        y = self._feed(frame)
+        self._last = frame
+        if y is None:
+            self.health["bad_outputs"] += 1
+            self._new_window(frame)
+            return None
+        span = int(frame.index) - self._i0
+        full = self._steps >= self.window  # W steps read, including the reference step
+        due = self.emit == "partial" or full
+        m = self._measurement(y, frame, span) if due else None
+        if full and self.mode == "windowed":
+            self._new_window(frame)
+        elif full:  # paper mode: keep the state, next emission W - 1 steps later
+            self._steps = 1
+        return m
+
+    def _measurement(self, y: np.ndarray, frame: Frame, span: int) -> Measurement:
+        alpha = float(np.mean(self._alphas)) if self._alphas else 0.5
+        beta = float(np.mean(self._betas)) if self._betas else 0.5
+        cov = self.gate_model.covariance(alpha=alpha, beta=beta, span=max(span, 1))
+        n_steps = max(len(self._alphas), 1)
+        cov = cov * (1.0 + BAD_STEP_INFLATION * min(self._bad, n_steps) / n_steps)
+        extras = {"alpha": alpha, "beta": beta, "span": float(span), "bad_steps": float(self._bad),
+                  "calibrated": float(self.calibrated)}
+        y = y.copy()
+        y[2] = float(se2.wrap_angle(y[2]))
+        return Measurement(y, cov, self._i0, int(frame.index), self._t0, float(frame.stamp),
+                           self.name, extras)

@@ -1,0 +1,130 @@
+"""Evaluation commands: ``eval`` (every experiment on a dataset) and ``demo`` (the main job)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+#: the demo's embedded default: the unknown objects, one rotation and one combined motion each
+#: (small objects: rotation only), plus one long grasp; sized for 5 minutes on 2 CPU cores
+DEMO_OBJECTS = ("tape_b", "can_b", "cup_b", "green_bottle")
+DEMO_MOTIONS = {"rotation": 1, "combined": 1}
+DEMO_LONG_OBJECT = "box_a"
+DEMO_LONG_STEPS = 1500
+
+
+def _set_threads(n: int) -> None:
+    """torch intra-op threads for DGML inference. 1 by default: on a loaded 2-core machine two
+    OpenMP threads made a tiny model's sequence 60x slower (24.6 s vs 0.40 s, measured)."""
+    import torch
+
+    torch.set_num_threads(max(1, int(n)))
+
+
+def _split_paths(values: list[Path]) -> list[Path]:
+    """``--checkpoints a --checkpoints b`` and ``--checkpoints a,b`` both give [a, b]."""
+    out = []
+    for v in values:
+        out += [Path(p) for p in str(v).split(",") if p]
+    return out
+
+
+def evaluate(
+    data: Path = typer.Option(..., help="dataset directory with eval_known / eval_unknown (or eval) splits"),
+    checkpoints: list[Path] = typer.Option([], "--checkpoints", help="DGML run directories or .pt files (repeat, or comma-separate)"),
+    out: Path = typer.Option(..., help="results directory"),
+    long_data: Optional[Path] = typer.Option(None, help="dataset of long grasps (simulate --preset long)"),
+    max_sequences: Optional[int] = typer.Option(None, min=1, help="at most this many sequences per group"),
+    max_long: Optional[int] = typer.Option(None, min=1, help="at most this many long grasps"),
+    seed: int = typer.Option(0, help="seed of the corruptions"),
+    scenario: list[str] = typer.Option([], help="extra tracking scenario NAME=SPEC, e.g. "
+                                                "'drop=tactile:dropout(p=0.3)' (repeat)"),
+    threads: int = typer.Option(1, min=1, help="torch threads for DGML inference"),
+) -> None:
+    """Paper Tables I/II, gate under noise, gate per object, learning curves, tracking comparison."""
+    from eval.experiments.learning import find_checkpoint
+    from eval.experiments.runner import EvalConfig, run_evaluation
+
+    from eval.corruptions import parse
+    from eval.errors import EvalError
+
+    ckpts = tuple(find_checkpoint(p) for p in _split_paths(checkpoints))
+    if ckpts:
+        _set_threads(threads)
+    scenarios = {}
+    for item in scenario:
+        name, sep, spec = item.partition("=")
+        if not sep or not name.strip():
+            raise EvalError(f"--scenario {item!r}: expected NAME=SPEC, e.g. drop=tactile:dropout(p=0.3)")
+        parse(spec)  # fail before any work on a bad spec
+        scenarios[name.strip()] = spec
+    cfg = EvalConfig(data=data, out=out, checkpoints=ckpts, long_data=long_data, scenarios=scenarios,
+                     max_sequences=max_sequences, max_long=max_long, seed=seed)
+    run_evaluation(cfg, echo=typer.echo)
+    typer.echo(f"{out}: metrics.json, details.json, report.md, figures/")
+
+
+def shipped_checkpoints() -> list[Path]:
+    """The shipped checkpoints of the paper's four variants (``dgml.pretrained.path``; the
+    extensions in ``dgml/pretrained/extensions/`` are not part of the demo)."""
+    from dgml.errors import DGMLError
+
+    try:
+        from dgml import pretrained
+    except ImportError:
+        return []
+    out = []
+    for variant in getattr(pretrained, "VARIANTS", ()):
+        try:
+            out.append(Path(pretrained.path(variant)))
+        except DGMLError:  # a variant not shipped in this build is simply absent
+            continue
+    return out
+
+
+def simulate_demo(out: Path, *, seed: int, long_steps: int = DEMO_LONG_STEPS) -> tuple[Path, Path]:
+    """The demo's held-out set (unknown objects, one motion per kind) and one long grasp."""
+    from tqdm import tqdm
+
+    from eval.sim.config import MotionConfig, preset
+    from eval.sim.generate import generate
+
+    short, long_ = out / "data" / "heldout", out / "data" / "long"
+    base = preset("paper")
+    cfg = base.model_copy(update={"preset": "demo", "objects": list(DEMO_OBJECTS), "motion": MotionConfig(
+        counts=dict(DEMO_MOTIONS), train_counts={})})
+    lcfg = preset("long")
+    lcfg = lcfg.model_copy(update={"preset": "demo-long", "objects": [DEMO_LONG_OBJECT],
+                                   "motion": lcfg.motion.model_copy(update={"steps": long_steps})})
+    for c, path, what in ((cfg, short, "held-out"), (lcfg, long_, "long grasp")):
+        if not (path / "manifest.json").exists():
+            with tqdm(desc=f"simulate {what}", unit="seq") as bar:
+                generate(c, path, seed=seed, progress=bar.update)
+    return short, long_
+
+
+def demo(
+    out: Path = typer.Option(Path("inhand-demo"), help="results directory"),
+    seed: int = typer.Option(0, help="seed of the simulation and the corruptions"),
+    checkpoints: list[Path] = typer.Option([], "--checkpoints", help="override the shipped checkpoints"),
+    long_steps: int = typer.Option(DEMO_LONG_STEPS, min=20, help="steps of the long grasp"),
+    max_sequences: Optional[int] = typer.Option(None, min=1, help="at most this many held-out sequences"),
+    threads: int = typer.Option(1, min=1, help="torch threads for DGML inference"),
+) -> None:
+    """The main job: simulate held-out data, load the shipped checkpoints, compare, report."""
+    from eval.experiments.learning import find_checkpoint
+    from eval.experiments.runner import EvalConfig, run_evaluation
+
+    t0 = time.perf_counter()
+    ckpts = [find_checkpoint(p) for p in _split_paths(checkpoints)] or shipped_checkpoints()
+    notes = [] if ckpts else ["no shipped DGML checkpoints found (dgml/pretrained/*.pt): DGML rows are missing"]
+    if ckpts:
+        _set_threads(threads)
+    short, long_ = simulate_demo(out, seed=seed, long_steps=long_steps)
+    cfg = EvalConfig(data=short, out=out, checkpoints=tuple(ckpts), long_data=long_, seed=seed,
+                     max_sequences=max_sequences)
+    run_evaluation(cfg, notes=notes, echo=typer.echo)
+    typer.echo(f"{out}/report.md written in {time.perf_counter() - t0:.0f} s")

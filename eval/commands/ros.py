@@ -1,0 +1,145 @@
+"""Real-robot commands: ``import-bag`` (ROS 1 / ROS 2 bags), ``export`` and ``track``.
+
+Thin typer wrappers: the work is in :mod:`eval.importers.rosbag`, :mod:`eval.export` and
+:mod:`eval.tracking`; heavy imports (rosbags, cv2, gtsam, torch) happen inside the commands.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def import_bag(
+    bag: Path = typer.Argument(..., help="ROS 1 .bag file or ROS 2 bag directory (sqlite3 or mcap)"),
+    out: Path = typer.Option(..., help="output dataset directory (created atomically)"),
+    camera_topic: Optional[str] = typer.Option(None, help="sensor_msgs/Image or CompressedImage"),
+    tactile_topic: Optional[str] = typer.Option(None, help="sensor_msgs/Image or CompressedImage"),
+    pose_topic: Optional[str] = typer.Option(None, help="PoseStamped (or similar) topic, or /tf"),
+    pose_frame: Optional[str] = typer.Option(None, help="parent:child frames of a TF chain"),
+    rate: Optional[float] = typer.Option(None, help="target rate in Hz (default 15, the paper's)"),
+    mapping: Optional[Path] = typer.Option(None, help="YAML mapping file with any of these settings"),
+    grasp_topic: Optional[str] = typer.Option(None, help="gripper state: Bool, JointState or Float"),
+    grasps: Optional[str] = typer.Option(None, help="grasps as t0:t1,t0:t1 (s from the bag start)"),
+    tolerance: Optional[float] = typer.Option(None, help="sync tolerance in seconds (default 0.02)"),
+    overwrite: bool = typer.Option(False, help="replace an existing output directory"),
+) -> None:
+    """Import a ROS bag: synchronise, resample, split into grasps, write the sequence store."""
+    from eval.importers.mapping import load_mapping, parse_grasps
+    from eval.importers.rosbag import import_bag as run_import
+
+    cfg = load_mapping(mapping, camera_topic=camera_topic, tactile_topic=tactile_topic,
+                       pose_topic=pose_topic, pose_frame=pose_frame, rate_hz=rate,
+                       grasp_topic=grasp_topic, sync_tolerance_s=tolerance,
+                       grasps=parse_grasps(grasps) if grasps else None)
+    report = run_import(bag, out, cfg, overwrite=overwrite, progress=True)
+    for line in report.warnings:
+        typer.echo(f"inhand: warning: {line}", err=True)
+    typer.echo(f"{out}: {len(report.sequences)} grasp(s), {sum(report.lengths)} steps at "
+               f"{cfg.rate_hz:g} Hz, {report.dropped} step(s) dropped")
+
+
+def _checkpoint_file(path: Path | None) -> Path | None:
+    """A checkpoint file, or a training run directory's ``best.pt`` (else ``last.pt``)."""
+    if path is None or path.is_file():
+        return path
+    for name in ("best.pt", "last.pt"):
+        if (path / name).is_file():
+            return path / name
+    from eval.offline import TrackError
+
+    raise TrackError(f"{path}: no checkpoint (expected a .pt file or a run directory with best.pt or last.pt)")
+
+
+def _estimator_factory(name: str, checkpoint: Path | None):
+    """``seq -> Estimator`` for ``dgml`` or a classical estimator (``estimators.runner``)."""
+    import importlib
+
+    from estimators.runner import CLASSICAL, build_classical
+    from eval.offline import TrackError
+
+    if name == "dgml":
+        if checkpoint is None:
+            raise TrackError("--estimators dgml needs --checkpoint (a .pt file or a training run directory)")
+        try:
+            cls = importlib.import_module("estimators.dgml").DGMLEstimator
+        except (ImportError, AttributeError):
+            raise TrackError("estimators.dgml.DGMLEstimator is not available in this build") from None
+        build = getattr(cls, "from_checkpoint", None)
+        return lambda seq: build(checkpoint) if build else cls(checkpoint=checkpoint)
+    if name not in CLASSICAL:
+        raise TrackError(f"--estimators: unknown estimator {name!r} (dgml, {', '.join(CLASSICAL)})")
+    return lambda seq: build_classical(name, dict(seq.meta.get("sensor", {})))
+
+
+def tracker_factory(*, tracker: str, checkpoint: Path | None, estimators: list[str]):
+    """``seq -> fusion.api.InHandTracker`` with fresh estimators per grasp."""
+    from eval.offline import TrackError
+
+    if tracker not in ("graph", "ekf"):
+        raise TrackError(f"--tracker {tracker!r}: expected graph or ekf")
+    makers = [_estimator_factory(n, checkpoint) for n in estimators]
+    try:
+        from fusion.api import InHandTracker
+    except ImportError:
+        raise TrackError("inhand track needs fusion.api.InHandTracker, not available in this build") from None
+    return lambda seq: InHandTracker(estimators=[m(seq) for m in makers], backend=tracker)
+
+
+def _is_bag(path: Path) -> bool:
+    return (path.is_file() and path.suffix == ".bag") or (path / "metadata.yaml").is_file()
+
+
+def track(
+    data: Path = typer.Option(..., help="dataset directory, or a ROS bag (imported with --mapping)"),
+    out: Path = typer.Option(..., help="results directory"),
+    checkpoint: Optional[Path] = typer.Option(None, help="DGML checkpoint file or training run directory"),
+    tracker: str = typer.Option("graph", help="graph (GTSAM iSAM2) or ekf (filterpy)"),
+    estimators: str = typer.Option("dgml", help="comma list: dgml, optical_flow, tactile_slip, tactile_markers, tactile_icp"),
+    split: Optional[str] = typer.Option(None, help="track only this split of the dataset"),
+    mapping: Optional[Path] = typer.Option(None, help="bag mapping file (when --data is a bag)"),
+    bag_format: str = typer.Option("ros2", help="pose bag: ros1, ros2, mcap or none"),
+) -> None:
+    """Track recorded grasps offline: TUM/CSV/bag exports, a plot per grasp, config and metrics."""
+    from eval.offline import run_track
+    from eval.store import Dataset
+
+    ckpt = _checkpoint_file(checkpoint)
+    make = tracker_factory(tracker=tracker, checkpoint=ckpt,
+                           estimators=[e.strip() for e in estimators.split(",") if e.strip()])
+    config = {"data": str(data), "checkpoint": None if ckpt is None else str(ckpt), "tracker": tracker,
+              "estimators": estimators, "split": split, "bag_format": bag_format}
+    if _is_bag(data):
+        from eval.importers.mapping import load_mapping
+        from eval.importers.rosbag import import_bag as run_import
+
+        cfg = load_mapping(mapping)
+        report = run_import(data, out / "imported", cfg, overwrite=True, progress=True)
+        for line in report.warnings:
+            typer.echo(f"inhand: warning: {line}", err=True)
+        config["mapping"] = cfg.model_dump(mode="json")
+        data = out / "imported"
+    ds = Dataset.open(data)
+    names = ds.split(split) if split else ds.names
+    metrics = run_track(ds, names, make, out, config=config, bag_format=bag_format)
+    pooled = metrics.get("pooled", {}).get("in_hand")
+    summary = (f", in-hand ATE {pooled['ate_trans_mm']:.3f} mm / {pooled['ate_rot_deg']:.3f} deg"
+               if pooled else "")
+    typer.echo(f"{out}: {len(names)} grasp(s) tracked{summary}")
+
+
+def export(
+    source: Path = typer.Argument(..., help="a dataset directory (ground truth) or a track results directory"),
+    out: Path = typer.Option(..., help="output directory"),
+    formats: str = typer.Option("tum,csv,bag", help="comma list of tum, csv, bag (poses), "
+                                "sensorbag (a dataset's frames, gripper poses and state as a bag)"),
+    bag_format: str = typer.Option("ros2", help="ros1, ros2 or mcap"),
+) -> None:
+    """Export trajectories as TUM files (evo), CSV with covariances and a pose bag."""
+    from eval.offline import export_tracks
+
+    written = export_tracks(source, out, formats=[f.strip() for f in formats.split(",") if f.strip()],
+                            bag_format=bag_format)
+    typer.echo(f"{out}: {len(written)} file(s) written")

@@ -1,0 +1,123 @@
+"""``inhand train``: train a DGML variant (torch is imported inside the command)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+Opt = typer.Option
+
+
+def train(
+    data: Path = Opt(..., "--data", help="Dataset directory (manifest splits train / eval)."),
+    preset: str = Opt("half", help="Network preset: paper | half | half-lite | tiny."),
+    variant: str = Opt("dgml", help="image | tactile | nogate | dgml."),
+    out: Path = Opt(..., "--out", help="Run directory (config, metrics, curves, checkpoints)."),
+    mode: str = Opt("windowed", help="paper (state carried, TBPTT) | windowed (reset every W)."),
+    window: int = Opt(20, help="W: state reset (windowed) or TBPTT length (paper), steps."),
+    seq_len: int = Opt(150, help="paper mode: steps per training sequence from grasp start."),
+    epochs: int = Opt(10, help="Epochs (upper bound; --max-minutes may end the run earlier)."),
+    windows_per_epoch: int = Opt(256, help="Windows (sequences in paper mode) per epoch."),
+    batch_size: int = Opt(8, help="Windows per batch."),
+    lr: float = Opt(1e-3, help="Adam learning rate."),
+    seed: int = Opt(0, help="Seed of every RNG (reproducible on CPU)."),
+    device: str = Opt("auto", help="auto | cpu | cuda."),
+    resume: bool = Opt(False, "--resume", help="Continue from RUN/last.pt."),
+    modality_dropout: float = Opt(0.0, help="P of replacing a window's modality by noise."),
+    gate_norm: bool = Opt(False, "--gate-norm", help="LayerNorm the gate's input features."),
+    bf16: bool = Opt(False, "--bf16", help="bfloat16 autocast (fast on AVX512-BF16/AMX CPUs)."),
+    channels_last: bool = Opt(False, "--channels-last", help="channels_last CNN memory format."),
+    max_minutes: Optional[float] = Opt(None, help="Stop training after this many minutes."),
+    threads: int = Opt(2, help="torch CPU threads."),
+    val_max_sequences: int = Opt(16, help="Validate on at most this many eval sequences."),
+    no_progress: bool = Opt(False, "--no-progress", help="Hide the progress bars."),
+) -> None:
+    """Train DGML (or a comparison variant) with Huber loss and Adam; validate every epoch."""
+    from pydantic import ValidationError
+
+    from dgml.errors import DGMLError
+    from dgml.train import TrainConfig
+    from dgml.train import train as run_training
+
+    options = dict(locals())
+    fields = {k: options[k] for k in TrainConfig.model_fields if k in options}
+    fields.update(data=str(data), out=str(out))
+    try:
+        cfg = TrainConfig(**fields)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        name = "-".join(map(str, err["loc"])).replace("_", "-")
+        raise DGMLError(f"--{name}: {err['msg']}") from None
+    metrics = run_training(cfg, resume=resume, progress=not no_progress)
+    if "best" not in metrics:  # a non-zero rank of a torchrun job: rank 0 reports
+        return
+    best = metrics["best"]
+    typer.echo(f"{out}: {metrics['epochs_completed']} epoch(s), best epoch "
+               f"{metrics['best_epoch']}: val loss {best['val_loss']:.4f}, trans "
+               f"{best['val_acc_trans_mm']:.3f} mm, rot {best['val_acc_rot_deg']:.3f} deg, "
+               f"alpha {best['val_alpha']:.3f}; {metrics['train_frames_per_s']:.0f} frames/s")
+
+
+def calibrate(
+    run: Path = typer.Argument(..., help="Run directory (best.pt, else last.pt) or a .pt file."),
+    data: Path = Opt(..., "--data", help="Dataset directory with the held-out split."),
+    split: str = Opt("eval_known", help="Fitting split (known objects; never eval_unknown)."),
+    report: str = Opt("eval_unknown", help="Comma-separated splits to report NEES on."),
+    out: Optional[Path] = Opt(None, help="Calibrated checkpoint (default RUN/calibrated.pt)."),
+    max_sequences: Optional[int] = Opt(None, help="Use at most this many sequences per split."),
+    kind: str = Opt("auto", help="auto | logit_quadratic | binned."),
+    target: str = Opt("coverage", help="coverage (95% of rows in their 95% ellipse) | nees (mean 3)."),
+    threads: int = Opt(1, help="torch CPU threads."),
+    no_progress: bool = Opt(False, "--no-progress", help="Hide the progress bars."),
+) -> None:
+    """Fit DGML's gate -> covariance model on held-out sequences; write a calibrated checkpoint."""
+    import json
+
+    import torch
+
+    from dgml.calibrate import calibrate as run_calibration
+    from eval.store import atomic_write_text
+
+    torch.set_num_threads(threads)
+    splits = tuple(s for s in report.split(",") if s)
+    rep = run_calibration(run, data, split=split, report_splits=splits, out=out,
+                          max_sequences=max_sequences, kind=kind, target=target,
+                          progress=not no_progress)
+    dest = Path(rep["out"])
+    atomic_write_text(dest.with_suffix(".json"), json.dumps(rep, indent=1) + "\n")
+    raw = rep["before_target"]["all"]
+    typer.echo(f"{split} [fit, before --target]: mean NEES {raw['mean_nees']:.2f}, 95% coverage "
+               f"{raw['coverage95']:.3f}; total inflation after it {rep['inflation']:.3g}")
+    for name, stats in rep["splits"].items():
+        for rows, s in stats.items():
+            if isinstance(s, dict):
+                typer.echo(f"{name} [{rows}]: {s['rows']} rows, mean NEES {s['mean_nees']:.2f} "
+                           f"(3 = calibrated), 95% coverage {s['coverage95']:.3f}")
+            else:
+                typer.echo(f"{name}: {s}")
+    typer.echo(f"{dest}: gate covariance model ({rep['kind']}) fitted on {split}")
+
+
+def export_onnx(
+    run: Path = typer.Argument(..., help="Run directory (best.pt, else last.pt) or a .pt file."),
+    out: Optional[Path] = Opt(None, help="ONNX file (default: beside the checkpoint, step.onnx)."),
+    check: bool = Opt(True, help="Check parity with torch when onnxruntime is installed."),
+) -> None:
+    """Export the streaming step (CNNs + gate + one LSTM step, explicit state) to ONNX."""
+    from dgml.onnx_export import export_step, parity
+
+    from dgml.calibrate import _source
+
+    src = _source(run)
+    dest = out or src.with_name(src.stem + "-step.onnx")
+    export_step(src, dest)
+    typer.echo(f"{dest}: ONNX streaming step of {src}")
+    if check:
+        try:
+            err = parity(src, dest)
+        except ImportError:
+            typer.echo("parity check skipped (onnxruntime not installed)")
+            return
+        typer.echo(f"parity vs torch: max abs difference {err:.2e}")

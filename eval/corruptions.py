@@ -1,0 +1,178 @@
+"""Named, parametrised, seeded sensor corruptions, applied at evaluation time to frame arrays.
+
+Nothing here is ever written into a dataset: experiments load a clean ``Sequence`` and call
+:func:`corrupt_sequence` with a :class:`CorruptionSpec`, so one stored dataset serves every
+condition. Each corruption maps frames ``(T, H, W[, C]) uint8`` to a new array of the same shape
+and dtype; randomness comes from a generator seeded by ``(seed, sequence name, spec)``, so a
+run is reproducible and different sequences get different noise.
+
+Registry (``CORRUPTIONS``):
+
+- ``uniform_noise()``: the modality is replaced by uniform random noise on 0..255 (the paper's
+  "replaced by random noise", Table I / II).
+- ``gaussian_noise(variance)``: additive zero-mean Gaussian noise of ``variance`` on the 0..255
+  scale, clipped (the paper's gate-under-noise experiment: 400, 450, 500).
+- ``dead(value=-1, start=0)``: from step ``start`` on, a constant frame: the frame at ``start``
+  frozen (``value=-1``) or every pixel ``value``.
+- ``dropout(p=0.2, value=0)``: each step independently, with probability ``p``, a blank frame.
+- ``occlusion(rate=0.05, length=10, size=0.4, value=0)``: bursts of ``length`` steps starting
+  with probability ``rate`` per step, during which a random box of ``size`` times the image
+  sides is painted ``value``.
+
+Spec strings (CLI): ``"tactile:gaussian_noise(variance=400)"``, ``"camera:uniform_noise"``,
+several joined by ``+``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import zlib
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+import numpy as np
+
+from eval.errors import EvalError
+from eval.sequence import Sequence
+
+Corrupt = Callable[..., np.ndarray]
+MODALITIES = ("camera", "tactile")
+
+
+def _uniform_noise(frames: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    return rng.integers(0, 256, size=frames.shape, dtype=np.uint8)
+
+
+def _gaussian_noise(frames: np.ndarray, rng: np.random.Generator, *, variance: float) -> np.ndarray:
+    if variance < 0:
+        raise EvalError(f"gaussian_noise: variance must be >= 0, got {variance}")
+    if variance == 0:
+        return frames.copy()
+    noisy = frames.astype(np.float32) + rng.normal(0.0, np.sqrt(variance), frames.shape).astype(np.float32)
+    return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+
+
+def _dead(frames: np.ndarray, rng: np.random.Generator, *, value: int = -1, start: int = 0) -> np.ndarray:
+    out = frames.copy()
+    start = int(np.clip(start, 0, len(frames)))
+    if start < len(frames):
+        out[start:] = frames[start] if value < 0 else np.uint8(np.clip(value, 0, 255))
+    return out
+
+
+def _dropout(frames: np.ndarray, rng: np.random.Generator, *, p: float = 0.2, value: int = 0) -> np.ndarray:
+    out = frames.copy()
+    out[rng.random(len(frames)) < p] = np.uint8(np.clip(value, 0, 255))
+    return out
+
+
+def _occlusion(frames: np.ndarray, rng: np.random.Generator, *, rate: float = 0.05,
+               length: int = 10, size: float = 0.4, value: int = 0) -> np.ndarray:
+    out = frames.copy()
+    h, w = frames.shape[1:3]
+    bh, bw = max(1, int(round(h * size))), max(1, int(round(w * size)))
+    t = 0
+    while t < len(frames):
+        if rng.random() < rate:
+            v0, u0 = rng.integers(0, h - bh + 1), rng.integers(0, w - bw + 1)
+            out[t:t + length, v0:v0 + bh, u0:u0 + bw] = np.uint8(np.clip(value, 0, 255))
+            t += length
+        else:
+            t += 1
+    return out
+
+
+#: name -> function(frames, rng, **params)
+CORRUPTIONS: dict[str, Corrupt] = {
+    "uniform_noise": _uniform_noise,
+    "gaussian_noise": _gaussian_noise,
+    "dead": _dead,
+    "dropout": _dropout,
+    "occlusion": _occlusion,
+}
+
+
+@dataclass(frozen=True)
+class CorruptionSpec:
+    """One corruption of one modality: ``kind`` in :data:`CORRUPTIONS` with ``params``."""
+
+    modality: str
+    kind: str
+    params: Mapping[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.modality not in MODALITIES:
+            raise EvalError(f"corruption: modality must be one of {MODALITIES}, got {self.modality!r}")
+        if self.kind not in CORRUPTIONS:
+            raise EvalError(f"corruption: unknown kind {self.kind!r} (known: {sorted(CORRUPTIONS)})")
+        object.__setattr__(self, "params", dict(self.params))
+
+    def label(self) -> str:
+        args = ",".join(f"{k}={v:g}" for k, v in sorted(self.params.items()))
+        return f"{self.modality}:{self.kind}" + (f"({args})" if args else "")
+
+    def apply(self, frames: np.ndarray, *, rng: np.random.Generator) -> np.ndarray:
+        """Corrupted copy of ``frames`` (T, H, W[, C]) uint8."""
+        try:
+            return CORRUPTIONS[self.kind](np.asarray(frames), rng, **_int_params(self))
+        except TypeError as exc:
+            raise EvalError(f"corruption {self.label()}: bad parameters ({exc})") from None
+
+
+_SPEC = re.compile(r"^\s*(\w+)\s*:\s*(\w+)\s*(?:\((.*)\))?\s*$")
+
+
+def parse(text: str) -> tuple[CorruptionSpec, ...]:
+    """Specs from ``"tactile:gaussian_noise(variance=400)+camera:dropout(p=0.1)"``; "" -> ()."""
+    specs = []
+    for part in filter(None, (p.strip() for p in text.split("+"))):
+        m = _SPEC.match(part)
+        if not m:
+            raise EvalError(f"corruption {part!r}: expected MODALITY:KIND or MODALITY:KIND(k=v,...)")
+        params = {}
+        for kv in filter(None, (s.strip() for s in (m.group(3) or "").split(","))):
+            key, sep, val = kv.partition("=")
+            try:
+                if not sep:
+                    raise ValueError(kv)
+                params[key.strip()] = float(val)
+            except ValueError:
+                raise EvalError(f"corruption {part!r}: parameter {kv!r} is not k=number") from None
+        specs.append(CorruptionSpec(m.group(1), m.group(2), params))
+    return tuple(specs)
+
+
+def _int_params(spec: CorruptionSpec) -> dict[str, float]:
+    # length/start/value are step or pixel counts; CLI parsing gives floats
+    return {k: (int(v) if k in ("length", "start", "value") else v) for k, v in spec.params.items()}
+
+
+def corrupt_sequence(seq: Sequence, specs: tuple[CorruptionSpec, ...], *, seed: int = 0) -> Sequence:
+    """A copy of ``seq`` with each spec applied to its modality; ``()`` returns ``seq`` itself."""
+    if not specs:
+        return seq
+    arrays = {"camera": seq.camera, "tactile": seq.tactile}
+    for spec in specs:
+        if arrays[spec.modality] is None:
+            raise EvalError(f"{seq.name}: corruption {spec.label()} needs {spec.modality} frames, "
+                            "the sequence has none")
+        key = zlib.crc32(f"{seq.name}|{spec.label()}".encode())
+        rng = np.random.default_rng([int(seed), key])
+        arrays[spec.modality] = spec.apply(arrays[spec.modality], rng=rng)
+    meta = dict(seq.meta)
+    meta["corruption"] = [s.label() for s in specs]
+    return dataclasses.replace(seq, camera=arrays["camera"], tactile=arrays["tactile"], meta=meta)
+
+
+#: The paper's conditions (Table I / II): the named modality replaced by uniform random noise.
+CONDITIONS: dict[str, tuple[CorruptionSpec, ...]] = {
+    "normal": (),
+    "no_image": (CorruptionSpec("camera", "uniform_noise"),),
+    "no_tactile": (CorruptionSpec("tactile", "uniform_noise"),),
+}
+
+
+def tactile_noise(variance: float) -> tuple[CorruptionSpec, ...]:
+    """The gate-under-noise condition: Gaussian noise of ``variance`` (0..255 scale) on tactile."""
+    return (CorruptionSpec("tactile", "gaussian_noise", {"variance": float(variance)}),) if variance else ()

@@ -1,0 +1,115 @@
+"""Sensor bags from sequences: camera and tactile images, gripper poses, gripper state, and
+the pre-grasp pose estimate, as a real rig would record them.
+
+Lets a ROS pipeline be exercised with simulated grasps (``inhand export DATA --formats
+sensorbag``) and is what the import tests read back. Built on :class:`eval.export.BagWriter`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Iterable, Literal
+
+import numpy as np
+
+from eval.export import BagWriter, ExportError, pose_with_covariance
+
+#: default topics of a sensor bag: camera, tactile, gripper pose, gripper closed, pre-grasp pose
+TOPICS = {"camera": "/camera/image_raw", "tactile": "/tactile/image_raw", "pose": "/gripper/pose",
+          "closed": "/gripper/closed", "pregrasp": "/object/pregrasp"}
+
+
+def image_message(bag: BagWriter, t_ns: int, frame: np.ndarray, *, encoding: str = "mono8",
+                  frame_id: str = "camera") -> Any:
+    """A ``sensor_msgs/Image``: (H, W) uint8 as mono8/mono16, (H, W, 3) RGB as rgb8/bgr8."""
+    frame = np.asarray(frame)
+    if encoding == "mono16":
+        frame = frame.astype("<u2") * 257  # 0..255 -> 0..65535, little-endian
+    elif encoding == "bgr8":
+        frame = frame[..., ::-1]
+    elif encoding not in ("mono8", "rgb8"):
+        raise ExportError(f"image_message: encoding {encoding!r} not written (mono8, mono16, rgb8, bgr8)")
+    data = np.ascontiguousarray(frame).view(np.uint8).ravel()
+    h, w = frame.shape[:2]
+    return bag.types["sensor_msgs/msg/Image"](
+        header=bag.header(t_ns, frame_id), height=h, width=w, encoding=encoding,
+        is_bigendian=0, step=data.size // h, data=data)
+
+
+def compressed_message(bag: BagWriter, t_ns: int, frame: np.ndarray, *, fmt: str = "png",
+                       frame_id: str = "camera") -> Any:
+    """A ``sensor_msgs/CompressedImage`` (png or jpeg) of an (H, W) or (H, W, 3) RGB frame."""
+    import cv2
+
+    frame = np.asarray(frame)
+    ok, buf = cv2.imencode(f".{'jpg' if fmt == 'jpeg' else fmt}",
+                           frame[..., ::-1] if frame.ndim == 3 else frame)
+    if not ok:
+        raise ExportError(f"compressed_message: cannot encode a {frame.shape} frame as {fmt}")
+    return bag.types["sensor_msgs/msg/CompressedImage"](
+        header=bag.header(t_ns, frame_id), format=fmt, data=buf.ravel().astype(np.uint8))
+
+
+def pose_stamped(bag: BagWriter, t_ns: int, pose: np.ndarray, frame_id: str = "world") -> Any:
+    """A ``geometry_msgs/PoseStamped`` of a planar pose (mm, rad)."""
+    inner = pose_with_covariance(bag, t_ns, pose, None, frame_id).pose.pose
+    return bag.types["geometry_msgs/msg/PoseStamped"](header=bag.header(t_ns, frame_id), pose=inner)
+
+
+def _write_grasp(bag: BagWriter, conns: dict[str, Any], seq: Any, start_ns: int,
+                 compressed: bool) -> int:
+    """One grasp's messages from ``start_ns``; returns the stamp (ns) of its last step."""
+    t_ns = start_ns + np.round((np.asarray(seq.stamps, np.float64) - float(seq.stamps[0])) * 1e9
+                               ).astype(np.int64)
+    if "pregrasp" in conns:  # the vision system's estimate, published just before contact
+        t = int(t_ns[0]) - 1_000_000
+        bag.write(conns["pregrasp"], t, pose_with_covariance(
+            bag, t, np.asarray(seq.pregrasp_pose, float), np.asarray(seq.pregrasp_cov, float), "world"))
+    for i, t in enumerate(t_ns):
+        for key, frames in (("camera", seq.camera), ("tactile", seq.tactile)):
+            frame = frames[i][..., 0] if frames[i].ndim == 3 and frames[i].shape[2] == 1 else frames[i]
+            msg = (compressed_message(bag, t, frame) if compressed else
+                   image_message(bag, t, frame, encoding="mono8" if frame.ndim == 2 else "rgb8"))
+            bag.write(conns[key], t, msg)
+        bag.write(conns["pose"], t, pose_stamped(bag, t, seq.gripper_poses[i]))
+        if "closed" in conns:
+            bag.write(conns["closed"], t, bag.types["std_msgs/msg/Bool"](data=True))
+    return int(t_ns[-1])
+
+
+def write_dataset_bag(path: Path | str, sequences: Iterable[Any], *, ros: Literal[1, 2] = 2,
+                      storage: Literal["sqlite3", "mcap"] = "sqlite3", compressed: bool = False,
+                      gap_s: float = 1.0, topics: dict[str, str] | None = None,
+                      start_ns: int = 1_700_000_000_000_000_000) -> Path:
+    """Several grasps in one sensor bag, ``gap_s`` apart, with the gripper state (Bool, true
+    while grasping, false in the gaps) and the pre-grasp estimate (PoseWithCovarianceStamped)."""
+    names = {**TOPICS, **(topics or {})}
+    image = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
+    types = {"camera": image, "tactile": image, "pose": "geometry_msgs/msg/PoseStamped",
+             "closed": "std_msgs/msg/Bool", "pregrasp": "geometry_msgs/msg/PoseWithCovarianceStamped"}
+    with BagWriter(path, ros=ros, storage=storage) as bag:
+        conns = {k: bag.connection(names[k], types[k]) for k in types}
+        t = int(start_ns)
+        for seq in sequences:
+            if seq.camera is None or seq.tactile is None or seq.gripper_poses is None:
+                raise ExportError(f"{seq.name}: a sensor bag needs camera, tactile and gripper_poses")
+            last = _write_grasp(bag, conns, seq, t, compressed)
+            bag.write(conns["closed"], last + int(gap_s * 5e8), bag.types["std_msgs/msg/Bool"](data=False))
+            t = last + int(gap_s * 1e9)
+    return Path(path)
+
+
+def write_sequence_bag(path: Path | str, seq: Any, *, ros: Literal[1, 2] = 2,
+                       storage: Literal["sqlite3", "mcap"] = "sqlite3",
+                       topics: tuple[str, str, str] = (TOPICS["camera"], TOPICS["tactile"], TOPICS["pose"]),
+                       compressed: bool = False, start_ns: int = 1_700_000_000_000_000_000) -> Path:
+    """One grasp as a sensor bag: camera, tactile and gripper pose at ``start_ns + seq.stamps``.
+
+    Images are mono8 / rgb8 (png when ``compressed``); what the import tests read back.
+    """
+    with BagWriter(path, ros=ros, storage=storage) as bag:
+        typ = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
+        conns = {"camera": bag.connection(topics[0], typ), "tactile": bag.connection(topics[1], typ),
+                 "pose": bag.connection(topics[2], "geometry_msgs/msg/PoseStamped")}
+        _write_grasp(bag, conns, seq, int(start_ns), compressed)
+    return Path(path)
