@@ -25,6 +25,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from dgml.data import evenly_spaced
 from dgml.errors import DGMLError
 
 CHI2_3_95 = 7.814727903251178  # chi-square(3) 95 % quantile: the 95 % ellipse
@@ -98,10 +99,7 @@ def _sequences(data: Path | str, split: str, max_sequences: int | None) -> list[
     names = ds.split(split)
     if not names:
         raise DGMLError(f"{data}: split {split!r} is empty or missing")
-    if max_sequences is not None and len(names) > max_sequences:
-        keep = np.linspace(0, len(names) - 1, max_sequences).round().astype(int)
-        names = [names[i] for i in sorted(set(keep))]
-    return [ds.load(n) for n in names]
+    return [ds.load(n) for n in evenly_spaced(names, max_sequences)]
 
 
 def _rows_for(checkpoint: Path, data: Path | str, split: str, max_sequences: int | None,

@@ -56,6 +56,14 @@ def prepare_frames(frames: np.ndarray, hw: tuple[int, int], where: str) -> np.nd
 _prepare = prepare_frames  # older name, used by eval.experiments.dgml_predictor
 
 
+def evenly_spaced(names: list[str], limit: int | None) -> list[str]:
+    """At most ``limit`` of ``names``, evenly spaced and in order (deterministic); all if None."""
+    if limit is None or len(names) <= limit:
+        return list(names)
+    keep = np.linspace(0, len(names) - 1, limit).round().astype(int)
+    return [names[i] for i in sorted(set(keep))]
+
+
 def load_split(root: Path | str, split: str, preset: Preset, *,
                max_sequences: int | None = None) -> FrameCache:
     """Read ``split`` of the dataset at ``root`` into a :class:`FrameCache` at the preset's size.
@@ -67,9 +75,7 @@ def load_split(root: Path | str, split: str, preset: Preset, *,
     names = ds.split(split)
     if not names:
         raise DGMLError(f"{root}: split {split!r} is empty")
-    if max_sequences is not None and len(names) > max_sequences:
-        keep = np.linspace(0, len(names) - 1, max_sequences).round().astype(int)
-        names = [names[i] for i in sorted(set(keep))]
+    names = evenly_spaced(names, max_sequences)
     cams, tacs, gts = [], [], []
     for name in names:
         w = ds.window(name, 0, ds.length(name), ("camera", "tactile", "ground_truth"))
