@@ -74,6 +74,9 @@ def _fit_log_variance(x: np.ndarray, r2: np.ndarray, offset: np.ndarray) -> np.n
     for _ in range(100):
         v = np.exp(np.clip(x @ w + offset, -700, 700))
         step = np.linalg.solve(info, x.T @ (r2 / v - 1.0))
+        # Damped: a full scoring step overshoots when a few huge residuals dominate (heavy
+        # tails on thousands of rows), and exp() then overflows; a bounded step converges.
+        step = np.clip(np.nan_to_num(step, nan=0.0), -1.0, 1.0)
         w = w + step
         if np.max(np.abs(step)) < 1e-10:
             break
@@ -339,12 +342,21 @@ def _fit_kind(alpha: np.ndarray, res: np.ndarray, spans: np.ndarray, kind: str,
                                 span_power=tuple(power), floor=floor,
                                 logit_range=(lo, hi) if hi > lo else (lo - 1.0, lo + 1.0), n=len(l))
     sd = np.sqrt(np.diagonal(model.covariances(alpha=alpha, spans=spans), axis1=1, axis2=2))
-    z = res / sd
-    corr = np.corrcoef(z.T) if len(z) > 3 else np.eye(3)
+    corr = _correlation(res / sd)
     corr = 0.95 * corr + 0.05 * np.eye(3)  # shrink towards identity: keeps R well-conditioned
     model = replace(model, correlation=tuple(tuple(float(c) for c in r) for r in corr))
     # Inflation: mean NEES on the fitting rows = 3 (chi-square(3) mean).
     return replace(model, inflation=float(np.mean(model.nees(alpha=alpha, residuals=res, spans=spans)) / 3.0))
+
+
+def _correlation(z: np.ndarray) -> np.ndarray:
+    """Correlation (3, 3) of standardised residuals ``z`` (N, 3); identity where it is undefined
+    (too few finite rows, or a channel without spread, e.g. a variant that never moves in it)."""
+    z = z[np.all(np.isfinite(z), axis=1)]
+    if len(z) <= 3 or np.any(np.std(z, axis=0) < 1e-12):
+        return np.eye(3)
+    corr = np.corrcoef(z.T)
+    return corr if np.all(np.isfinite(corr)) else np.eye(3)
 
 
 def _bins(l: np.ndarray, r2n: np.ndarray) -> tuple[tuple, tuple]:

@@ -151,3 +151,21 @@ def test_consistency_helpers_match_definitions():
     est = np.array([[1.0, 2.0, 0.1]])
     truth = np.array([[1.1, 2.0, 0.1]])
     np.testing.assert_allclose(pose_errors(est, truth)[0, 0], 0.1 * np.cos(0.1), atol=1e-3)
+
+
+def test_fit_survives_heavy_tailed_residuals_and_a_still_channel():
+    # regression: thousands of heavy-tailed rows made undamped Fisher scoring overflow (NaN
+    # inflation), and a channel without spread made the residual correlation undefined.
+    rng = np.random.default_rng(5)
+    n = 20000
+    alpha = rng.uniform(0.1, 0.999, n)
+    res = rng.standard_t(1.2, size=(n, 3)) * np.array([0.5, 1.0, 0.02])
+    spans = rng.integers(1, 20, n)
+    model = GateCovarianceModel.fit(alpha=alpha, residuals=res, spans=spans)
+    cov = model.covariance(alpha=0.5, beta=0.5, span=5)
+    assert np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov) > 0)
+    still = res.copy()
+    still[:, 2] = 0.0
+    cov = GateCovarianceModel.fit(alpha=alpha, residuals=still, spans=spans).covariance(
+        alpha=0.5, beta=0.5, span=5)
+    assert np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov) > 0)
