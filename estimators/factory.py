@@ -44,7 +44,9 @@ class TrackerConfig(BaseModel):
     robust_k: float = Field(1.345, gt=0)
     lag: int | None = Field(None, ge=2)
     factorization: Literal["QR", "CHOLESKY"] = "QR"
-    slots: int = Field(8, ge=2)
+    # EKF clone slots must outnumber the longest measurement span, or measurements from an
+    # evicted step are dropped as stale: DGML's windowed measurements span window - 1 = 19.
+    slots: int = Field(24, ge=2)
     ekf_backend: Literal["numpy", "filterpy"] = "numpy"
     iterations: int = Field(1, ge=1)
 

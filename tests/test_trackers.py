@@ -336,3 +336,19 @@ def test_solver_failure_is_survived_counted_and_flagged(monkeypatch):
     assert tr.add(measurement=meas([0.2, 0, 0], cov, 6, 7))
     assert tr.estimate().pose[0] == pytest.approx(1.4, abs=1e-2)
     assert tr.estimate(index=3).pose[0] == pytest.approx(0.6, abs=1e-2)   # before the restart
+
+
+def test_ekf_default_slots_cover_a_dgml_window_span():
+    # regression: with 8 clone slots the EKF dropped DGML's 19-step window measurements as stale
+    from fusion.trackers.base import exact_start
+    from fusion.trackers.ekf import EKFTracker
+    from fusion.types import Measurement
+
+    ekf = EKFTracker()
+    ekf.start(prior=exact_start(0.0), index=0)
+    for t in range(1, 20):
+        ekf.advance(index=t, stamp=t / 15.0)
+    m = Measurement(mean=[3.0, -1.0, 0.05], covariance=np.diag([0.01, 0.01, 1e-5]), i0=0, i1=19,
+                    t0=0.0, t1=19 / 15.0, source="dgml")
+    assert ekf.add(measurement=m)
+    assert np.allclose(ekf.estimate(index=19).pose, [3.0, -1.0, 0.05], atol=0.05)

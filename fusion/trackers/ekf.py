@@ -12,7 +12,8 @@ of 3 in a 60-step test); the first measurement into a clone is therefore lineari
 ``x_i0 . z``, the point a second Gauss-Newton iteration would reach (``iterations`` adds more). The angle residual is wrapped. Slots are recycled oldest
 step first, except each source's newest keyframe (the ``i0`` of its latest measurement spanning
 more than one step), so a keyframe estimator keeps its reference; measurements reaching an
-evicted step are counted as stale (use ``slots`` > the longest span).
+evicted step are counted as stale (use ``slots`` > the longest span; the default 24 covers
+DGML's windowed measurements, which span ``window - 1`` = 19 steps).
 
 Covariances enter and leave in the tangent space (gtsam convention): a pose perturbation
 ``p . exp(xi)`` is the vector perturbation ``Rb(theta) xi`` to first order, so
@@ -74,7 +75,7 @@ class EKFTracker(BaseTracker):
     name = "ekf"
 
     def __init__(self, *, process_sigma: tuple[float, float, float] = DEFAULT_PROCESS_SIGMA,
-                 gate_chi2: float | None = CHI2_3_999, slots: int = 8, backend: str = "numpy",
+                 gate_chi2: float | None = CHI2_3_999, slots: int = 24, backend: str = "numpy",
                  iterations: int = 1) -> None:
         super().__init__(process_sigma=process_sigma, gate_chi2=gate_chi2)
         if backend not in BACKENDS:
