@@ -84,11 +84,8 @@ class OpticalFlowEstimator:
 
     def update(self, *, frame: Frame) -> Measurement | None:
         img = self._image(frame)
-        obs = self._observe(img)
-        if not obs.ok and self.chain.can_fall_back():
-            self.chain.fall_back()
-            self._set_reference(self._prev)
-            obs = self._observe(img)
+        obs = self.chain.observe(img, observe=self._observe, set_reference=self._set_reference,
+                                 previous=self._prev)
         self._prev = img
         meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp)
         self._last_motion = np.zeros(3) if self.chain.renewed else obs.motion

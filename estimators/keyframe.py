@@ -71,6 +71,16 @@ class ReferenceChain:
         keyframe lost to fast motion is retried frame-to-frame before giving up."""
         self.ref_index, self.ref_stamp, self.ref_pose = self.prev_index, self.prev_stamp, self.pose
 
+    def observe(self, current, *, observe, set_reference, previous) -> Observation:
+        """``observe(current)`` against the reference; when that fails and the previous frame
+        differs from the keyframe, fall back to it (``set_reference(previous)``) and retry once."""
+        obs = observe(current)
+        if not obs.ok and self.can_fall_back():
+            self.fall_back()
+            set_reference(previous)
+            obs = observe(current)
+        return obs
+
     def renewal_due(self, obs: Observation) -> bool:
         """Whether this observation would renew the reference (see the class docstring)."""
         return (self.reference == "previous" or not obs.ok or obs.overlap < self.min_overlap

@@ -103,11 +103,8 @@ class TactileICPEstimator:
 
     def update(self, *, frame: Frame) -> Measurement | None:
         z = self.depth(frame)
-        obs = self._observe(z)
-        if not obs.ok and self.chain.can_fall_back():
-            self.chain.fall_back()
-            self._set_reference(self._prev)
-            obs = self._observe(z)
+        obs = self.chain.observe(z, observe=self._observe, set_reference=self._set_reference,
+                                 previous=self._prev)
         self._prev = z
         meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp)
         self._last_motion = obs.motion if obs.ok else self._last_motion

@@ -97,11 +97,8 @@ class TactileSlipEstimator:
 
     def update(self, *, frame: Frame) -> Measurement | None:
         img = self.prepare(frame)
-        obs = self._observe(img)
-        if not obs.ok and self.chain.can_fall_back():
-            self.chain.fall_back()
-            self._set_reference(self._prev)
-            obs = self._observe(img)
+        obs = self.chain.observe(img, observe=self._observe, set_reference=self._set_reference,
+                                 previous=self._prev)
         if (self.config.anchor_correlation < 1 and self.config.method == "imprint"
                 and self.chain.ref_index != self._anchor[0] and self.chain.renewal_due(obs)):
             obs = self._try_anchor(img, obs)
