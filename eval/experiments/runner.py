@@ -16,6 +16,7 @@ from typing import Callable, Iterable, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from dgml.data import evenly_spaced
 from eval.errors import EvalError
 from eval.experiments import paper, plots
 from eval.experiments.base import Predictor, eval_groups, run_conditions
@@ -43,14 +44,6 @@ class EvalConfig(BaseModel):
     tracking_conditions: tuple[str, ...] = ("normal", "no_image", "no_tactile")
     scenarios: dict[str, str] = Field({}, description="extra tracking scenarios: name -> corruption spec "
                                                       "(eval.corruptions.parse), e.g. tactile:dropout(p=0.3)")
-
-
-def _thin(names: list[str], n: int | None) -> list[str]:
-    """At most ``n`` names, evenly spaced (deterministic), so known/unknown objects stay mixed."""
-    if n is None or len(names) <= n:
-        return names
-    keep = sorted(set(np.linspace(0, len(names) - 1, n).round().astype(int)))
-    return [names[i] for i in keep]
 
 
 def _tqdm(desc: str):
@@ -151,7 +144,7 @@ def tracking_experiment(ds: Dataset, groups: Mapping[str, list[str]], long_ds: D
                               inputs=components.SOURCE_INPUTS)
     if long_ds is None:
         return metrics, {}, {}
-    long_names = _thin(long_ds.names, cfg.max_long)
+    long_names = evenly_spaced(long_ds.names, cfg.max_long)
     m_long, kept = run_tracking(long_ds, {"long": (long_names, ())}, sources, trackers, setups,
                                 seed=cfg.seed, rpe_delta=cfg.rpe_delta, progress=_tqdm("tracking"),
                                 keep=lambda s, n: True, notes=notes, inputs=components.SOURCE_INPUTS)
@@ -252,7 +245,7 @@ def run_evaluation(cfg: EvalConfig, *, predictors: Mapping[str, Predictor] | Non
     atomic_write_text(out / "config.json", cfg.model_dump_json(indent=1))
     notes = list(notes or [])
     ds = Dataset.open(cfg.data)
-    groups = {g: _thin(n, cfg.max_sequences) for g, n in eval_groups(ds).items()}
+    groups = {g: evenly_spaced(n, cfg.max_sequences) for g, n in eval_groups(ds).items()}
     predictors, sources, trackers, ckpt_variant = _components(cfg, ds, predictors, sources, trackers, notes)
     long_ds = Dataset.open(cfg.long_data) if cfg.long_data else None
     track_groups = _tracking_groups(groups, ckpt_variant, notes)
