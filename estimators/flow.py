@@ -8,7 +8,10 @@ tracked from the reference (a keyframe or the previous frame) with forward-backw
 pyramidal LK, mapped through ``hand_from_image`` to millimetres on the contact plane and fitted
 with RANSAC + Kabsch. The covariance is the Gauss-Newton covariance of that fit from its own
 residuals and inlier geometry; few inliers (object left the view, hidden, blank image) give a
-"lost" measurement with a large covariance.
+"lost" measurement with a large covariance. An affine fit beside it measures what the planar
+rigid model cannot represent (scale and shear of the object's image, from motion out of the
+image plane); beyond ``max_stretch`` that motion is added to the covariance and reported in
+``extras`` (``stretch``, ``nonrigid_mm``).
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ class OpticalFlowConfig(BaseModel):
     silhouette_margin_px: int = Field(4, ge=0, description="features at least this far inside the object")
     floor_px: float = Field(0.1, gt=0, description="tracking noise floor (quantisation)")
     max_independent: float = Field(4.0, gt=0, description="correlated features count as at most this many")
+    max_stretch: float = Field(0.06, ge=0, description="principal stretch of the features' affine "
+                               "fit beyond which the motion counts as leaving the image plane")
     lost_std: tuple[float, float, float] = (20.0, 20.0, 0.5)
     max_std: tuple[float, float, float] = (50.0, 50.0, 1.0)
 
@@ -147,16 +152,23 @@ class OpticalFlowEstimator:
             return _lost(n_ref, 0)
         p_px, q_px = tracked
         p, q = geo.to_hand(self.affine, p_px), geo.to_hand(self.affine, q_px)
+        stretch, nonrigid = out_of_plane(p, q)
         fit = geo.ransac_rigid(p, q, threshold=cfg.ransac_threshold_px * self.scale)
         if fit is None or fit[1].sum() < cfg.min_inliers:
-            return _lost(n_ref, 0 if fit is None else int(fit[1].sum()))
+            return _lost(n_ref, 0 if fit is None else int(fit[1].sum()), stretch, nonrigid)
         motion, inl = fit
         res = q[inl] - geo.apply(motion, p[inl])
         cov = geo.rigid_fit_covariance(q[inl], res, floor_mm=cfg.floor_px * self.scale,
                                        max_std=cfg.max_std, max_independent=cfg.max_independent)
+        if stretch > cfg.max_stretch:
+            # scale or shear of the object's image: it turns or moves out of the plane the
+            # rigid fit measures (a camera looking along the contact plane sees in-hand rotation
+            # about the grasp axis only so), so the planar motion is uncertain by that much
+            cov = cov + np.diag([nonrigid ** 2, nonrigid ** 2, stretch ** 2])
         n = int(inl.sum())
         return Observation(motion=motion, covariance=cov, ok=True, overlap=n / max(n_ref, 1),
-                           extras={"inliers": float(n), "features": float(n_ref)})
+                           extras={"inliers": float(n), "features": float(n_ref),
+                                   "stretch": stretch, "nonrigid_mm": nonrigid})
 
     def _track(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Forward-backward LK from the reference; (N, 2) pairs of pixels or None."""
@@ -186,9 +198,24 @@ class OpticalFlowEstimator:
         return (x - self.affine[:, 2]) @ lin_inv.T
 
 
-def _lost(n_ref: int, n_inliers: int) -> Observation:
+def out_of_plane(p: np.ndarray, q: np.ndarray) -> tuple[float, float]:
+    """Non-rigid part of the motion ``p -> q`` ((N, 2) hand mm, N >= 3): a least-median affine
+    fit ``A`` split by polar decomposition ``A = R S``; returns the largest principal stretch
+    ``max |eig(S) - 1|`` and the RMS displacement (mm) that ``S - I`` gives the features about
+    their centroid, i.e. the motion a planar rigid model cannot represent."""
+    fit, _ = cv2.estimateAffine2D(p.astype(np.float32), q.astype(np.float32), method=cv2.LMEDS)
+    if fit is None:
+        return 0.0, 0.0
+    u, sv, vt = np.linalg.svd(fit[:, :2])
+    sym = vt.T @ np.diag(sv) @ vt  # S of A = R S
+    d = (p - p.mean(0)) @ (sym - np.eye(2)).T
+    return float(np.max(np.abs(sv - 1.0))), float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+def _lost(n_ref: int, n_inliers: int, stretch: float = 0.0, nonrigid: float = 0.0) -> Observation:
     return Observation(motion=np.zeros(3), covariance=np.eye(3), ok=False, overlap=0.0,
-                       extras={"inliers": float(n_inliers), "features": float(n_ref)})
+                       extras={"inliers": float(n_inliers), "features": float(n_ref),
+                               "stretch": stretch, "nonrigid_mm": nonrigid})
 
 
 def _rect_mask(shape: tuple[int, int], rects, margin: int) -> np.ndarray:

@@ -150,3 +150,40 @@ def test_contact_frame_anchor_closes_the_loop_when_the_object_returns():
         end[anchor] = np.linalg.norm(poses[-1, :2] - gt[-1, :2])
         anchored = sum(m.i0 == 0 for m in ms)
     assert end[0.9] < 0.3 * end[1.0] and anchored > 4
+
+
+def test_out_of_plane_is_zero_for_rigid_motion_and_measures_foreshortening():
+    from estimators.flow import out_of_plane
+
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-10, 10, (60, 2))
+    c, s = np.cos(0.2), np.sin(0.2)
+    q = p @ np.array([[c, -s], [s, c]]).T + [1.0, -0.5]
+    stretch, nonrigid = out_of_plane(p, q)
+    assert stretch < 1e-6 and nonrigid < 1e-5
+    # a face turning about the x axis by 30 deg, seen orthographically: y shrinks by cos 30
+    squeezed = p * [1.0, np.cos(np.deg2rad(30))]
+    stretch, nonrigid = out_of_plane(p, squeezed)
+    assert stretch == pytest.approx(1 - np.cos(np.deg2rad(30)), rel=1e-4)
+    expected = np.sqrt(np.mean(((p[:, 1] - p[:, 1].mean()) * (1 - np.cos(np.deg2rad(30)))) ** 2))
+    assert nonrigid == pytest.approx(expected, rel=1e-3)
+
+
+def test_foreshortened_object_inflates_the_flow_covariance(frames):
+    """The same textured object, its image squeezed along v (out-of-plane turn): the planar
+    fit's covariance grows by the motion it cannot represent and extras report it."""
+    import cv2
+
+    still = frames["optical_flow"][0]
+    est = _flow()
+    est.reset(first_frame=Frame(index=0, stamp=0.0, camera=still))
+    flat = est.update(frame=Frame(index=1, stamp=0.1, camera=still))
+    h, w = still.shape
+    warp = np.array([[1.0, 0.0, 0.0], [0.0, 0.85, 0.15 * h / 2]])
+    squeezed = cv2.warpAffine(still, warp, (w, h), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REPLICATE)
+    m = est.update(frame=Frame(index=2, stamp=0.2, camera=squeezed))
+    assert flat.extras["stretch"] < 0.01
+    # (reported whether the rigid fit still holds or the squeeze cost it its inliers)
+    assert m is not None and m.extras["stretch"] > 0.1 and m.extras["nonrigid_mm"] > 0.3
+    assert np.trace(m.covariance[:2, :2]) > 10 * np.trace(flat.covariance[:2, :2])

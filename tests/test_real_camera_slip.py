@@ -4,9 +4,12 @@ What is measured (``out/real/camera_slip.json``, README): the markers estimator 
 of the markers in the contact, which move with the object while it sticks) sees about 2.7x more
 in-hand motion in the slipping grasp ``065_50`` than in the stable ``065_40``. The box's flat
 face leaves no imprint texture or relief, so the imprint and ICP estimators report themselves
-uninformative (health flag down, large covariance) in both grasps. The camera estimator does not
-separate the grasps: the box slips by rotating about the grasp axis, out of the external
-camera's image plane, which a planar rigid fit cannot represent; kept as a strict xfail.
+uninformative (health flag down, large covariance) in both grasps. The box slips by rotating
+about the grasp axis, which the external camera sees edge-on: out of its image plane. The camera
+estimator's planar rigid motion does not separate the grasps (kept as a strict xfail); its
+out-of-plane evidence does: the image of the box's face is foreshortened (vertical stretch of
+the affine fit of its features) and the motion that the rigid model cannot represent,
+accumulated over the keyframes, is clearly larger when it slips.
 """
 
 from __future__ import annotations
@@ -46,9 +49,22 @@ def _measure(root: str) -> dict:
             report[f"{name}/{kind}"] = {
                 "frames": seq.length, "max_mm": float(np.linalg.norm(poses[:, :2], axis=1).max()),
                 "max_deg": float(np.rad2deg(np.abs(poses[:, 2]).max())),
-                "healthy": float(np.mean([m.extras["health_ok"] for m in ms]))}
+                "healthy": float(np.mean([m.extras["health_ok"] for m in ms])),
+                **_out_of_plane(ms)}
     (results_dir() / "camera_slip.json").write_text(json.dumps(report, indent=1))
     return report
+
+
+def _out_of_plane(ms) -> dict:
+    """Largest stretch, and the non-rigid motion (mm) accumulated over keyframes: the largest
+    ``nonrigid_mm`` of each keyframe's measurements, summed (a renewal restarts it at zero)."""
+    if not ms or "nonrigid_mm" not in ms[0].extras:
+        return {}
+    per_key: dict[int, float] = {}
+    for m in ms:
+        per_key[m.i0] = max(per_key.get(m.i0, 0.0), m.extras["nonrigid_mm"])
+    return {"max_stretch": max(m.extras["stretch"] for m in ms),
+            "out_of_plane_mm": float(sum(per_key.values()))}
 
 
 @pytest.mark.real
@@ -76,8 +92,17 @@ def test_markers_see_clearly_more_in_hand_motion_when_slipping(real_data):
 
 
 @pytest.mark.real
+def test_camera_sees_clearly_more_out_of_plane_motion_when_slipping(real_data):
+    report = _measure(str(real_data))
+    slip, stable = report["object002_065_50/optical_flow"], report["object002_065_40/optical_flow"]
+    assert slip["out_of_plane_mm"] > 2 * stable["out_of_plane_mm"]  # measured: 4.3 vs 1.1 mm
+    # the estimator does not hide what it cannot represent: its covariance grew with it
+    assert slip["max_stretch"] > 0.06
+
+
+@pytest.mark.real
 @pytest.mark.xfail(strict=True, reason="measured: the camera planar rigid fit sees 1.58 mm slipping vs "
                                        "1.38 mm stable; the slip is out of the image plane (README)")
-def test_camera_sees_clearly_more_in_hand_motion_when_slipping(real_data):
+def test_camera_planar_motion_is_clearly_more_when_slipping(real_data):
     report = _measure(str(real_data))
     assert _clearly_more(report, "optical_flow")
