@@ -8,7 +8,7 @@ import io
 from pathlib import Path
 from typing import Any, Sequence
 
-COLUMNS = ("epoch", "train_loss", "val_loss", "val_acc_trans_mm", "val_acc_rot_deg",
+COLUMNS = ("epoch", "lr", "train_loss", "val_loss", "val_acc_trans_mm", "val_acc_rot_deg",
            "train_alpha", "train_beta", "val_alpha", "val_beta", "frames", "seconds",
            "val_zero_loss", "val_zero_acc_trans_mm", "val_zero_acc_rot_deg")
 

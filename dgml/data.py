@@ -64,6 +64,15 @@ def evenly_spaced(names: list[str], limit: int | None) -> list[str]:
     return [names[i] for i in sorted(set(keep))]
 
 
+def default_val_split(root: Path | str) -> str:
+    """``eval_known`` where the dataset's manifest has that split (the simulator's presets),
+    else ``eval``: validation picks the best epoch, so it stays off the unknown objects."""
+    from eval.store import Dataset
+
+    return "eval_known" if Dataset.open(root).manifest.get("splits", {}).get("eval_known") \
+        else "eval"
+
+
 def load_split(root: Path | str, split: str, preset: Preset, *,
                max_sequences: int | None = None) -> FrameCache:
     """Read ``split`` of the dataset at ``root`` into a :class:`FrameCache` at the preset's size.

@@ -23,7 +23,8 @@ from dgml.checkpoint import (atomic_write_bytes, load_checkpoint, restore_rng_st
                              save_checkpoint)
 from dgml import distributed
 from dgml.curves import write_curves
-from dgml.data import FrameCache, fit_input_norm, fit_target_scale, load_split, sample_batch
+from dgml.data import (FrameCache, default_val_split, fit_input_norm, fit_target_scale, load_split,
+                       sample_batch)
 from dgml.errors import DGMLError
 from dgml.evaluate import evaluate, huber_loss
 from dgml.model import DGMLNet, ModelConfig, build_model
@@ -55,8 +56,14 @@ class TrainConfig(BaseModel):
     bf16: bool = Field(False, description="CPU/CUDA bfloat16 autocast of the forward pass")
     channels_last: bool = Field(False, description="channels_last memory format for the CNNs")
     train_split: str = "train"
-    val_split: str = "eval"
+    # "auto": eval_known where the manifest has it (best.pt must not be picked on the unknown
+    # objects it is scored on), else eval; the resolved name is what config.json records
+    val_split: str = "auto"
     val_max_sequences: int | None = Field(16, ge=1)
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    lr_min: float = Field(1e-5, ge=0, description="cosine: learning rate of the last epoch")
+    init_from: tuple[str, ...] = Field((), description="checkpoints whose matching tensors "
+                                       "(same name and shape) initialise the model")
 
 
 def _device(name: str) -> torch.device:
@@ -82,6 +89,50 @@ def _new_model(cfg: TrainConfig, train: FrameCache) -> DGMLNet:
     model.set_normalisation(input_mean=mean, input_std=std,
                             target_scale=fit_target_scale(train, mode=cfg.mode, window=cfg.window))
     return model
+
+
+def _initialise(model: DGMLNet, sources: tuple[str, ...]) -> dict[str, list[str]]:
+    """Copy every tensor of each source checkpoint whose name and shape match the model's
+    (later sources win): warm starts and unimodal encoders for a fused model. A single-modality
+    source's LSTM input weights go into that modality's columns of a fused model, the other
+    modality's columns set to zero, so the fused model starts from the source's function (up to
+    the gate's scaling). Normalisation buffers stay as fitted on this run's training split."""
+    own, loaded = model.state_dict(), {}
+    for src in sources:
+        ckpt = load_checkpoint(src)
+        sd = dict(ckpt["state_dict"])
+        sd.update(_lstm_columns(model, ckpt["model"].get("variant"), sd))
+        keys = [k for k, v in sd.items() if k in own and own[k].shape == v.shape
+                and not k.startswith(("input_", "target_"))]
+        if not keys:
+            raise DGMLError(f"{src}: init-from checkpoint shares no tensor (name and shape) "
+                            "with this model; use the same preset")
+        model.load_state_dict({k: sd[k] for k in keys}, strict=False)
+        loaded[src] = keys
+    return loaded
+
+
+def _lstm_columns(model: DGMLNet, variant: str | None, sd: dict) -> dict[str, torch.Tensor]:
+    """``lstm.weight_ih_l0`` of a single-modality source laid into a fused model's columns."""
+    key, fused = "lstm.weight_ih_l0", model.uses_camera and model.uses_tactile
+    if variant not in ("image", "tactile") or not fused or key not in sd:
+        return {}
+    own, src = model.state_dict()[key], sd[key]
+    n_img = own.shape[1] - src.shape[1] if variant == "tactile" else src.shape[1]
+    if own.shape[0] != src.shape[0] or not 0 < n_img < own.shape[1]:
+        return {}
+    w = torch.zeros_like(own)
+    cols = slice(0, n_img) if variant == "image" else slice(n_img, own.shape[1])
+    w[:, cols] = src
+    return {key: w}
+
+
+def learning_rate(cfg: TrainConfig, epoch: int) -> float:
+    """Learning rate of 0-based ``epoch``: constant, or cosine from ``lr`` to ``lr_min`` over
+    ``epochs`` (a function of the epoch index only, so a resumed run follows the same curve)."""
+    if cfg.lr_schedule == "constant" or cfg.epochs <= 1:
+        return cfg.lr
+    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + np.cos(np.pi * epoch / (cfg.epochs - 1)))
 
 
 def _to(x: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -174,13 +225,18 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True) -> d
         cfg, ckpt = _resumed(cfg, run)
     elif (run / "last.pt").exists():
         raise DGMLError(f"{run}: already holds a checkpoint; pass --resume or another --out")
+    if cfg.val_split == "auto":
+        cfg = cfg.model_copy(update={"val_split": default_val_split(cfg.data)})
     torch.set_num_threads(cfg.threads)
     dist, device = distributed.init(_device(cfg.device))
     rng = _seed_everything(cfg.seed)
     preset = get_preset(cfg.preset)
     train_cache = load_split(cfg.data, cfg.train_split, preset)
     val_cache = load_split(cfg.data, cfg.val_split, preset, max_sequences=cfg.val_max_sequences)
-    model = _new_model(cfg, train_cache).to(device)
+    model = _new_model(cfg, train_cache)
+    if cfg.init_from and not resume:
+        _initialise(model, cfg.init_from)
+    model = model.to(device)
     if cfg.channels_last:  # a memory format only: the state_dict (checkpoint) is unchanged
         model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -198,6 +254,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True) -> d
     deadline = None if cfg.max_minutes is None else time.monotonic() + 60 * cfg.max_minutes
     metrics: dict[str, Any] = {}
     for epoch in range(len(history), cfg.epochs):
+        for group in opt.param_groups:
+            group["lr"] = learning_rate(cfg, epoch)
         stats = _run_epoch(model, opt, train_cache, rng, cfg, device, epoch, deadline,
                            progress and dist.main, dist, net)
         distributed.sync_buffers(model, dist)
@@ -205,7 +263,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True) -> d
             stats.update(world_size=dist.world, rank_weight_spread=distributed.weight_spread(
                 model, dist))
         val = evaluate(model, val_cache, device, progress=progress and dist.main)
-        history.append({"epoch": epoch + 1, **stats, **{f"val_{k}": v for k, v in val.items()}})
+        history.append({"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"], **stats,
+                        **{f"val_{k}": v for k, v in val.items()}})
         if dist.main:
             metrics = _finish_epoch(run, model, opt, rng, cfg, history, train_cache, val_cache)
         distributed.barrier(dist)  # no rank runs ahead of the checkpoint

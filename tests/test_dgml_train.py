@@ -151,3 +151,52 @@ def test_cli_train_smoke(dataset, tmp_path, capsys):
     assert main(bad) == 2
     assert "variant" in capsys.readouterr().err
     assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "y")]) == 2
+
+
+def test_cosine_schedule_runs_from_lr_to_lr_min_and_is_recorded(dataset, tmp_path):
+    from dgml.train import learning_rate
+
+    cfg = _cfg(dataset, tmp_path / "s", epochs=5, lr=1e-3, lr_schedule="cosine", lr_min=1e-5)
+    lrs = [learning_rate(cfg, e) for e in range(5)]
+    assert lrs[0] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(1e-5)
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    assert learning_rate(_cfg(dataset, tmp_path / "c"), 3) == 1e-2  # constant by default
+    train(cfg.model_copy(update={"epochs": 2, "windows_per_epoch": 8}), progress=False)
+    hist = load_checkpoint(tmp_path / "s" / "last.pt")["history"]
+    assert [h["lr"] for h in hist] == pytest.approx([1e-3, 1e-5])
+
+
+def test_init_from_a_single_modality_run_starts_the_fused_model_from_it(dataset, tmp_path):
+    train(_cfg(dataset, tmp_path / "img", variant="image", epochs=1, windows_per_epoch=8),
+          progress=False)
+    src = load_checkpoint(tmp_path / "img" / "last.pt")["state_dict"]
+    train(_cfg(dataset, tmp_path / "fused", init_from=(str(tmp_path / "img" / "last.pt"),),
+               epochs=1, windows_per_epoch=8, lr=1e-12), progress=False)
+    fused = load_checkpoint(tmp_path / "fused" / "last.pt")
+    sd, n_img = fused["state_dict"], src["lstm.weight_ih_l0"].shape[1]
+    for key in ("cnn_img.layers.0.weight", "lstm.weight_hh_l0", "fc_out.weight"):
+        torch.testing.assert_close(sd[key], src[key], rtol=0, atol=1e-9)
+    torch.testing.assert_close(sd["lstm.weight_ih_l0"][:, :n_img], src["lstm.weight_ih_l0"],
+                               rtol=0, atol=1e-9)
+    assert float(sd["lstm.weight_ih_l0"][:, n_img:].abs().max()) < 1e-9  # tactile columns: zero
+    assert tuple(fused["config"]["init_from"]) == (str(tmp_path / "img" / "last.pt"),)
+    other = tmp_path / "other.pt"
+    save_checkpoint(other, {"model": {"variant": "image"}, "state_dict": {"x": torch.zeros(2)}})
+    with pytest.raises(DGMLError, match="shares no tensor"):
+        train(_cfg(dataset, tmp_path / "bad", init_from=(str(other),), epochs=1), progress=False)
+
+
+def test_validation_split_defaults_to_known_objects_when_the_manifest_has_them(dataset,
+                                                                              tmp_path):
+    train(_cfg(dataset, tmp_path / "a", epochs=1, windows_per_epoch=8), progress=False)
+    assert json.loads((tmp_path / "a" / "config.json").read_text())["train"]["val_split"] == "eval"
+    root = tmp_path / "with_known"
+    ds, rng = Dataset.create(root), np.random.default_rng(0)
+    names = [f"s{i}" for i in range(4)]
+    for n in names:
+        ds.add(_sequence(n, rng, t=12))
+    ds.set_splits({"train": names[:2], "eval_known": names[2:3], "eval_unknown": names[3:],
+                   "eval": names[2:]})
+    metrics = train(_cfg(root, tmp_path / "b", epochs=1, windows_per_epoch=8), progress=False)
+    cfg = json.loads((tmp_path / "b" / "config.json").read_text())["train"]
+    assert cfg["val_split"] == "eval_known" and metrics["val_sequences"] == 1

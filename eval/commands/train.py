@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
@@ -21,7 +21,12 @@ def train(
     epochs: int = Opt(10, help="Epochs (upper bound; --max-minutes may end the run earlier)."),
     windows_per_epoch: int = Opt(256, help="Windows (sequences in paper mode) per epoch."),
     batch_size: int = Opt(8, help="Windows per batch."),
-    lr: float = Opt(1e-3, help="Adam learning rate."),
+    lr: float = Opt(1e-3, help="Adam learning rate (first epoch's under --lr-schedule cosine)."),
+    lr_schedule: str = Opt("constant", help="constant | cosine (lr -> --lr-min over --epochs)."),
+    lr_min: float = Opt(1e-5, help="cosine: learning rate of the last epoch."),
+    init_from: Optional[List[Path]] = Opt(None, "--init-from", help="Checkpoint whose tensors "
+                                          "of equal name and shape initialise the model "
+                                          "(repeatable; later ones win)."),
     seed: int = Opt(0, help="Seed of every RNG (reproducible on CPU)."),
     device: str = Opt("auto", help="auto | cpu | cuda."),
     resume: bool = Opt(False, "--resume", help="Continue from RUN/last.pt."),
@@ -31,7 +36,9 @@ def train(
     channels_last: bool = Opt(False, "--channels-last", help="channels_last CNN memory format."),
     max_minutes: Optional[float] = Opt(None, help="Stop training after this many minutes."),
     threads: int = Opt(2, help="torch CPU threads."),
-    val_max_sequences: int = Opt(16, help="Validate on at most this many eval sequences."),
+    val_split: str = Opt("auto", help="Validation split, picks best.pt (auto: eval_known if "
+                         "the manifest has it, else eval; unknown objects stay held out)."),
+    val_max_sequences: int = Opt(16, help="Validate on at most this many sequences."),
     no_progress: bool = Opt(False, "--no-progress", help="Hide the progress bars."),
 ) -> None:
     """Train DGML (or a comparison variant) with Huber loss and Adam; validate every epoch."""
@@ -43,7 +50,8 @@ def train(
 
     options = dict(locals())
     fields = {k: options[k] for k in TrainConfig.model_fields if k in options}
-    fields.update(data=str(data), out=str(out))
+    fields.update(data=str(data), out=str(out),
+                  init_from=tuple(str(p) for p in (init_from or ())))
     try:
         cfg = TrainConfig(**fields)
     except ValidationError as exc:
