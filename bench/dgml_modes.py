@@ -2,6 +2,11 @@
 
     python bench/dgml_modes.py --windowed RUN_W --paper RUN_P --data DIR [--split eval_unknown]
                                [--max-sequences N]
+    python bench/dgml_modes.py --model NAME=CKPT [--model ...] --data DIR
+                               --split eval_known,eval_unknown    # any models, every grasp
+
+The second form compares any checkpoints the same way (the shipped variants on whole splits:
+the numbers behind "DGML beats both single-modality variants" in the README).
 
 Streams every sequence through :class:`estimators.dgml.DGMLEstimator` (``emit="window"``) for
 both checkpoints. Windowed measurements (``i0 -> i0 + W - 1``) are chained by plain composition
@@ -84,17 +89,27 @@ def compare(runs: dict[str, str], data: str, split: str, max_sequences: int | No
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--windowed", required=True)
-    ap.add_argument("--paper", required=True)
+    ap.add_argument("--windowed")
+    ap.add_argument("--paper")
+    ap.add_argument("--model", action="append", default=[], metavar="NAME=CKPT",
+                    help="compare these instead (repeat)")
     ap.add_argument("--data", required=True)
-    ap.add_argument("--split", default="eval_unknown")
+    ap.add_argument("--split", default="eval_unknown", help="comma-separated splits")
     ap.add_argument("--max-sequences", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
+    if args.model:
+        if any("=" not in m for m in args.model):
+            ap.error("--model: expected NAME=CHECKPOINT")
+        runs = dict(m.split("=", 1) for m in args.model)
+    elif args.windowed and args.paper:
+        runs = {"windowed_chained": args.windowed, "paper": args.paper}
+    else:
+        ap.error("give --windowed and --paper, or --model NAME=CKPT (repeat)")
     torch.set_num_threads(args.threads)
-    res = compare({"windowed_chained": args.windowed, "paper": args.paper}, args.data, args.split,
-                  args.max_sequences)
-    print(json.dumps(res, indent=1))
+    splits = [s for s in args.split.split(",") if s]
+    res = [compare(runs, args.data, split, args.max_sequences) for split in splits]
+    print(json.dumps(res[0] if len(res) == 1 else res, indent=1))
 
 
 if __name__ == "__main__":

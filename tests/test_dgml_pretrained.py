@@ -13,7 +13,8 @@ torch = pytest.importorskip("torch")
 from dgml import pretrained  # noqa: E402
 from dgml.checkpoint import load_checkpoint  # noqa: E402
 from dgml.errors import DGMLError  # noqa: E402
-from dgml.pretrained.build import COMMON, main, recipe  # noqa: E402
+from dgml.pretrained.build import (COMMON, FINETUNE_PREFIX, FINETUNES, finetune_recipe,  # noqa: E402
+                                   main, recipe)
 from dgml.train import TrainConfig, train  # noqa: E402
 from estimators.dgml import DGMLEstimator  # noqa: E402
 from eval.store import Dataset  # noqa: E402
@@ -99,18 +100,28 @@ def test_recipes_are_the_shipped_runs_settings():
     assert recipe("dgml", "faithful")["preset"] == "quarter"
     assert set(COMMON) | {"variant"} == set(TrainConfig.model_fields) - {
         "data", "out", "device", "bf16", "channels_last"}  # added after the shipped runs (defaults)
+    defaults = {k: f.default for k, f in TrainConfig.model_fields.items()}
     seen = 0
     for rset, (prefix, _) in SETS.items():
         for name in ("dgml", "image", "tactile", "nogate", "dgml-md", "dgml-paper"):
-            cfg = REPO / "runs" / f"{prefix}{name}" / "config.json"
-            if not cfg.is_file():
-                continue
-            stored = json.loads(cfg.read_text())["train"]
-            want = recipe(name, rset)
-            assert {k: stored[k] for k in want} == want, (rset, name)
-            seen += 1
+            seen += _matches(REPO / "runs" / f"{prefix}{name}", recipe(name, rset), defaults)
+    for name in FINETUNES:  # the second stage, init sources under the same runs folder
+        seen += _matches(REPO / "runs" / f"{FINETUNE_PREFIX}{name}",
+                         finetune_recipe(name, Path("runs")), defaults)
     if not seen:
         pytest.skip("no runs/*/config.json here to compare with")
+
+
+def _matches(run: Path, want: dict, defaults: dict) -> int:
+    """1 when ``run/config.json`` holds ``want`` (fields it predates count as their defaults)."""
+    cfg = run / "config.json"
+    if not cfg.is_file():
+        return 0
+    stored = json.loads(cfg.read_text())["train"]
+    got = {k: stored.get(k, defaults[k]) for k in want}
+    got["init_from"] = tuple(got["init_from"])
+    assert got == want, run
+    return 1
 
 
 def test_make_trains_calibrates_and_packs(runs, tmp_path):
@@ -121,5 +132,26 @@ def test_make_trains_calibrates_and_packs(runs, tmp_path):
                progress=False, overrides=tiny)
     entry = res["models"]["tactile"]
     assert entry["calibrated"] and entry["epochs"] == 1
-    assert (tmp_path / "work" / "runs" / "m-tactile" / "last.pt").is_file()
+    assert (tmp_path / "work" / "runs" / "m-tactile" / "last.pt").is_file()  # first stage
+    ft = load_checkpoint(tmp_path / "work" / "runs" / "ft-tactile" / "last.pt")  # second
+    assert tuple(ft["config"]["init_from"]) == (str(tmp_path / "work" / "runs" / "m-tactile"
+                                                    / "last.pt"),)
+    assert ft["config"]["lr_schedule"] == "cosine" and entry["source"].endswith("ft-tactile")
     assert load_checkpoint(tmp_path / "shipped" / "tactile.pt")["model"]["variant"] == "tactile"
+
+
+def test_bench_dgml_modes_compares_any_models_on_whole_splits(runs, capsys):
+    import runpy
+
+    bench = runpy.run_path(str(REPO / "bench" / "dgml_modes.py"))
+    run = runs / "runs"
+    bench["main"](["--model", f"dgml={run / 'dgml' / 'last.pt'}",
+                   "--model", f"image={run / 'image' / 'last.pt'}",
+                   "--data", str(runs / "data"), "--split", "eval_known,eval_unknown"])
+    res = json.loads(capsys.readouterr().out)
+    assert [r["split"] for r in res] == ["eval_known", "eval_unknown"]
+    for r in res:
+        assert set(r["modes"]) == {"dgml", "image", "zero_motion"} and r["sequences"] == 2
+        assert all(np.isfinite(m["acc_trans_mm"]) for m in r["modes"].values())
+    with pytest.raises(SystemExit):
+        bench["main"](["--model", "nonsense", "--data", str(runs / "data")])

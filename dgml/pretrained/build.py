@@ -14,9 +14,11 @@ few streamed steps (``max_abs_output_error`` in ``MANIFEST.json``); a file over 
 
 ``python -m dgml.pretrained make --work DIR`` is the whole pipeline: simulate the paper data
 (``inhand simulate --preset paper --seed 0 --workers 2``) unless ``--data`` is given, train every
-recipe with the settings of the shipped runs (:data:`RECIPES`; time-bounded like the shipped
-runs, or ``--epochs`` from ``MANIFEST.json`` with ``--exact`` for the same number of epochs),
-calibrate, pack.
+recipe with the settings of the shipped runs (:data:`RECIPES`, first stage ``runs/m-NAME``,
+time-bounded like the shipped runs), then for the shipped four the fine-tuning stage
+(:data:`FINETUNE`, :data:`FINETUNES`: ``runs/ft-NAME`` from the runs it starts from; ``--exact``
+trains the shipped number of epochs from ``MANIFEST.json``), calibrate, pack (``ft-NAME``, else
+``m-NAME``).
 """
 
 from __future__ import annotations
@@ -45,7 +47,8 @@ from dgml.pretrained import EXTENSIONS, ROOT, VARIANTS
 COMMON: dict[str, Any] = dict(preset="quarter-motion", mode="windowed", window=20, seq_len=150,
                               epochs=500, windows_per_epoch=256, batch_size=8, lr=1e-3, seed=0,
                               threads=1, max_minutes=46.0, modality_dropout=0.0, gate_norm=False,
-                              train_split="train", val_split="eval", val_max_sequences=16)
+                              train_split="train", val_split="eval", val_max_sequences=16,
+                              lr_schedule="constant", lr_min=1e-5, init_from=())
 RECIPES: dict[str, dict[str, Any]] = {
     "dgml": dict(variant="dgml"),
     "image": dict(variant="image"),
@@ -59,6 +62,22 @@ SETS: dict[str, tuple[str, dict[str, Any]]] = {
     "motion": ("m-", {}),
     "faithful": ("faithful-", dict(preset="quarter", max_minutes=72.0)),
 }
+#: Second stage, the shipped four (session of 2026-12-13, 23:17-): every variant fine-tuned from
+#: its first-stage run ``runs/m-NAME/last.pt`` with a cosine learning rate 5e-4 -> 1e-5 over 30
+#: epochs, best epoch picked on 32 eval_known grasps (no unknown object seen), into
+#: ``runs/ft-NAME``. FINETUNES lists each one's init sources (run directory, file), in order
+#: (see :func:`dgml.train._initialise`; later sources win).
+FINETUNE: dict[str, Any] = dict(lr=5e-4, lr_schedule="cosine", lr_min=1e-5, epochs=30,
+                                max_minutes=40.0, val_split="eval_known", val_max_sequences=32)
+FINETUNE_PREFIX = "ft-"
+FINETUNES: dict[str, tuple[tuple[str, str], ...]] = {
+    "image": (("m-image", "last.pt"),),
+    "tactile": (("m-tactile", "last.pt"),),
+    "nogate": (("m-nogate", "last.pt"),),
+    # DGML starts from the two unimodal encoders: tactile CNN from the first-stage tactile run,
+    # image CNN, LSTM (tactile columns zero) and output layer from the fine-tuned image run
+    "dgml": (("m-tactile", "last.pt"), ("ft-image", "best.pt")),
+}
 HALF_MIN_NUMEL = 256
 
 
@@ -71,9 +90,22 @@ def recipe(name: str, recipe_set: str = "motion") -> dict[str, Any]:
     return {**COMMON, **SETS[recipe_set][1], **RECIPES[name]}
 
 
+def finetune_recipe(name: str, runs: Path) -> dict[str, Any]:
+    """Options of the second stage of ``name``: its first-stage options with FINETUNE on top
+    and ``init_from`` the FINETUNES sources under ``runs``."""
+    if name not in FINETUNES:
+        raise DGMLError(f"recipe {name!r}: no fine-tuning stage (have {sorted(FINETUNES)})")
+    return {**recipe(name), **FINETUNE,
+            "init_from": tuple(str(runs / d / f) for d, f in FINETUNES[name])}
+
+
 def run_dir(runs: Path, name: str, prefix: str) -> Path:
-    """``runs/PREFIXNAME`` when it exists, else ``runs/NAME``."""
-    return runs / f"{prefix}{name}" if (runs / f"{prefix}{name}").is_dir() else runs / name
+    """The first ``runs/PREFIXNAME`` that exists for the comma-separated prefixes, else
+    ``runs/NAME``."""
+    for p in (x for x in prefix.split(",") if x):
+        if (runs / f"{p}{name}").is_dir():
+            return runs / f"{p}{name}"
+    return runs / name
 
 
 def _half(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -124,7 +156,19 @@ def pack_checkpoint(src: Path | str, dest: Path | str, *, max_mb: float = 5.0) -
             "train_seconds": float(sum(h.get("seconds", 0.0) for h in hist)),
             "best_epoch": best.get("epoch"), "best_val_acc_trans_mm": best.get("val_acc_trans_mm"),
             "best_val_acc_rot_deg": best.get("val_acc_rot_deg"),
-            "calibrated": "gate_covariance" in ckpt, "config": ckpt.get("config")}
+            "calibrated": "gate_covariance" in ckpt, "config": ckpt.get("config"),
+            "init": [_init_entry(Path(p)) for p in (ckpt.get("config") or {}).get("init_from", ())]}
+
+
+def _init_entry(src: Path) -> dict[str, Any]:
+    """What a fine-tuned model started from: the source checkpoint's epochs and training time
+    (None where that file is no longer there)."""
+    if not src.is_file():
+        return {"source": str(src), "epochs": None, "train_seconds": None}
+    ckpt = load_checkpoint(src)
+    hist = ckpt.get("history") or []
+    return {"source": str(src), "epochs": int(ckpt.get("epoch", len(hist))),
+            "train_seconds": float(sum(h.get("seconds", 0.0) for h in hist))}
 
 
 def _train_data(ckpt: dict[str, Any]) -> Path | None:
@@ -146,7 +190,7 @@ def _dest(out: Path, name: str) -> Path:
 def pack(runs: Path | str, out: Path | str = ROOT, *, data: Path | str | None = None,
          names: tuple[str, ...] | None = None, max_sequences: int | None = None,
          max_mb: float = 5.0, progress: bool = True, calibrate_missing: bool = True,
-         prefix: str = SETS["motion"][0]) -> dict[str, Any]:
+         prefix: str = f"{FINETUNE_PREFIX},{SETS['motion'][0]}") -> dict[str, Any]:
     """Pack every recipe found under ``runs`` into ``out``; writes ``out/MANIFEST.json``.
     An uncalibrated checkpoint is calibrated on ``data``, else on the dataset it was trained
     on (its config's ``data``, when that folder exists), unless ``calibrate_missing`` is off."""
@@ -182,10 +226,12 @@ def pack(runs: Path | str, out: Path | str = ROOT, *, data: Path | str | None = 
 
 def make(work: Path | str, *, out: Path | str = ROOT, data: Path | str | None = None,
          names: tuple[str, ...] = tuple(RECIPES), exact: bool = False, progress: bool = True,
-         recipe_set: str = "motion", overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Simulate (unless ``data``), train every recipe into ``work/runs``, calibrate, pack.
-    ``overrides`` replace recipe options (tests use a tiny preset and one epoch)."""
-    from dgml.train import TrainConfig, train
+         recipe_set: str = "motion", overrides: dict[str, Any] | None = None,
+         finetune: bool = True) -> dict[str, Any]:
+    """Simulate (unless ``data``), train every recipe into ``work/runs`` (then, for the shipped
+    four, the fine-tuning stage), calibrate, pack. ``overrides`` replace recipe options of both
+    stages (tests use a tiny preset and one epoch); ``--exact`` trains the shipped epochs of the
+    second stage (the first stage keeps its time bound: its epoch count is not recorded)."""
     from eval.cli import main as cli
 
     work = Path(work)
@@ -196,16 +242,40 @@ def make(work: Path | str, *, out: Path | str = ROOT, data: Path | str | None = 
                     "--out", str(data)]) != 0:
                 raise DGMLError(f"{data}: simulation failed")
     shipped = _shipped_epochs(Path(out)) if exact else {}
+    runs, prefix = work / "runs", SETS[recipe_set][0]
+    staged = finetune and recipe_set == "motion"
     for name in names:
-        opts = recipe(name, recipe_set)
+        if staged and name in FINETUNES:
+            _ensure(runs, f"{FINETUNE_PREFIX}{name}", data, shipped, overrides, progress)
+        else:
+            _ensure(runs, f"{prefix}{name}", data, shipped, overrides, progress, recipe_set)
+    prefix = f"{FINETUNE_PREFIX},{prefix}" if staged else prefix
+    return pack(runs, out, data=data, names=names, progress=progress, prefix=prefix)
+
+
+def _ensure(runs: Path, run: str, data: Path | str, shipped: dict[str, int],
+            overrides: dict[str, Any] | None, progress: bool, recipe_set: str = "motion") -> None:
+    """Train ``runs/RUN`` unless it has a checkpoint: a first-stage run (``m-NAME``, time-bound
+    like the shipped ones) or a fine-tuning run (``ft-NAME``, after the runs it starts from)."""
+    from dgml.train import TrainConfig, train
+
+    out = runs / run
+    if (out / "last.pt").exists():
+        return
+    if run.startswith(FINETUNE_PREFIX):
+        name = run[len(FINETUNE_PREFIX):]
+        for source, _ in FINETUNES[name]:
+            _ensure(runs, source, data, shipped, overrides, progress)
+        opts = finetune_recipe(name, runs)
         if name in shipped:
             opts.update(epochs=shipped[name], max_minutes=None)
-        opts.update(overrides or {})
-        run = work / "runs" / f"{SETS[recipe_set][0]}{name}"
-        if not (run / "last.pt").exists():
-            train(TrainConfig(data=str(data), out=str(run), **opts), progress=progress)
-    return pack(work / "runs", out, data=data, names=names, progress=progress,
-                prefix=SETS[recipe_set][0])
+    else:
+        name = run[len(SETS[recipe_set][0]):]
+        opts = recipe(name, recipe_set)
+        if name in shipped and name not in FINETUNES:
+            opts.update(epochs=shipped[name], max_minutes=None)
+    opts.update({k: v for k, v in (overrides or {}).items() if k != "init_from"})
+    train(TrainConfig(data=str(data), out=str(out), **opts), progress=progress)
 
 
 def _shipped_epochs(out: Path) -> dict[str, int]:
@@ -224,8 +294,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", type=Path, default=None,
                    help="calibrate uncalibrated runs on it (default: each run's training data)")
     p.add_argument("--no-calibrate", action="store_true", help="pack uncalibrated runs as they are")
-    p.add_argument("--prefix", default=SETS["motion"][0],
-                   help="run directories are RUNS/PREFIXNAME (else RUNS/NAME); default m-")
+    p.add_argument("--prefix", default=f"{FINETUNE_PREFIX},{SETS['motion'][0]}",
+                   help="run directories: the first RUNS/PREFIXNAME of these comma-separated "
+                   "prefixes, else RUNS/NAME; default ft-,m- (fine-tuned, else first stage)")
     p.add_argument("--names", default=",".join(RECIPES))
     p.add_argument("--max-sequences", type=int, default=None,
                    help="per calibration split (default all: ~75 s a run here; 32: ~25 s)")
@@ -237,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--names", default=",".join(RECIPES))
     m.add_argument("--exact", action="store_true", help="train the shipped runs' epoch counts")
     m.add_argument("--set", dest="recipe_set", default="motion", choices=sorted(SETS))
+    m.add_argument("--no-finetune", action="store_true", help="stop after the first stage")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     names = tuple(n for n in args.names.split(",") if n)
@@ -247,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
                        calibrate_missing=not args.no_calibrate, prefix=args.prefix)
         else:
             res = make(args.work, out=args.out, data=args.data, names=names, exact=args.exact,
-                       recipe_set=args.recipe_set)
+                       recipe_set=args.recipe_set, finetune=not args.no_finetune)
     except DGMLError as exc:
         print(f"python -m dgml.pretrained: error: {exc}")
         return 2
