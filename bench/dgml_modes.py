@@ -68,7 +68,7 @@ def compare(runs: dict[str, str], data: str, split: str, max_sequences: int | No
     zero_e, zero_l = [], []
     for name, run in runs.items():
         est = DGMLEstimator.from_checkpoint(run)
-        errs, last, nees = [], [], []
+        errs, last, nees, per_seq = [], [], [], {}
         for seq in seqs:
             gt = np.asarray(seq.ground_truth, np.float64)
             steps, poses, covs = _track(est, seq)
@@ -78,13 +78,36 @@ def compare(runs: dict[str, str], data: str, split: str, max_sequences: int | No
             e[:, 2] = se2.wrap_angle(e[:, 2])
             errs.append(e)
             last.append(e[-1])
+            per_seq[seq.name] = float(np.mean(np.abs(e[:, 0]) + np.abs(e[:, 1])))
             nees += [float(x @ np.linalg.solve(c, x)) for x, c in zip(e, covs)]
             if name == next(iter(runs)):
                 zero_e.append(gt[steps])
                 zero_l.append(gt[steps[-1]])
-        out[name] = {"checkpoint": run, "calibrated": est.calibrated, **_stats(errs, last, nees)}
+        out[name] = {"checkpoint": run, "calibrated": est.calibrated, **_stats(errs, last, nees),
+                     "per_sequence_trans_mm": per_seq}
     out["zero_motion"] = _stats(zero_e, zero_l, [])
-    return {"data": data, "split": split, "sequences": len(seqs), "modes": out}
+    return {"data": data, "split": split, "sequences": len(seqs), "modes": out,
+            "paired": _paired(out, list(runs))}
+
+
+def _paired(out: dict, names: list[str], resamples: int = 2000) -> dict:
+    """Each model against the first, grasp by grasp (the same grasps): mean difference of the
+    per-grasp trans error (other - first; > 0: the first is better), its 95 % bootstrap interval
+    over grasps (seeded), and the share of grasps where the first is better."""
+    rng, res = np.random.default_rng(0), {}
+    first = out[names[0]]["per_sequence_trans_mm"]
+    for name in names[1:]:
+        other = out[name]["per_sequence_trans_mm"]
+        keys = sorted(set(first) & set(other))
+        if not keys:
+            continue
+        d = np.array([other[k] - first[k] for k in keys])
+        boot = d[rng.integers(0, len(d), (resamples, len(d)))].mean(1)
+        res[f"{name}-{names[0]}"] = {
+            "mean_diff_trans_mm": float(d.mean()),
+            "ci95_trans_mm": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+            "first_better_share": float(np.mean(d > 0)), "grasps": len(d)}
+    return res
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -153,5 +153,8 @@ def test_bench_dgml_modes_compares_any_models_on_whole_splits(runs, capsys):
     for r in res:
         assert set(r["modes"]) == {"dgml", "image", "zero_motion"} and r["sequences"] == 2
         assert all(np.isfinite(m["acc_trans_mm"]) for m in r["modes"].values())
+        pair = r["paired"]["image-dgml"]
+        lo, hi = pair["ci95_trans_mm"]
+        assert pair["grasps"] == 2 and lo <= pair["mean_diff_trans_mm"] <= hi
     with pytest.raises(SystemExit):
         bench["main"](["--model", "nonsense", "--data", str(runs / "data")])

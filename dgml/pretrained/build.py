@@ -16,9 +16,9 @@ few streamed steps (``max_abs_output_error`` in ``MANIFEST.json``); a file over 
 (``inhand simulate --preset paper --seed 0 --workers 2``) unless ``--data`` is given, train every
 recipe with the settings of the shipped runs (:data:`RECIPES`, first stage ``runs/m-NAME``,
 time-bounded like the shipped runs), then for the shipped four the fine-tuning stage
-(:data:`FINETUNE`, :data:`FINETUNES`: ``runs/ft-NAME`` from the runs it starts from; ``--exact``
-trains the shipped number of epochs from ``MANIFEST.json``), calibrate, pack (``ft-NAME``, else
-``m-NAME``).
+(:data:`FINETUNE`, :data:`FINETUNES`: ``runs/ft-NAME`` from the runs it starts from, 30 epochs;
+``--exact`` drops its time bound and trains the extensions' shipped epochs from
+``MANIFEST.json``), calibrate, pack (``ft-NAME``, else ``m-NAME``).
 """
 
 from __future__ import annotations
@@ -231,7 +231,7 @@ def make(work: Path | str, *, out: Path | str = ROOT, data: Path | str | None = 
     """Simulate (unless ``data``), train every recipe into ``work/runs`` (then, for the shipped
     four, the fine-tuning stage), calibrate, pack. ``overrides`` replace recipe options of both
     stages (tests use a tiny preset and one epoch); ``--exact`` trains the shipped epochs of the
-    second stage (the first stage keeps its time bound: its epoch count is not recorded)."""
+    second stage without its time bound (the first stage keeps its own)."""
     from eval.cli import main as cli
 
     work = Path(work)
@@ -267,8 +267,8 @@ def _ensure(runs: Path, run: str, data: Path | str, shipped: dict[str, int],
         for source, _ in FINETUNES[name]:
             _ensure(runs, source, data, shipped, overrides, progress)
         opts = finetune_recipe(name, runs)
-        if name in shipped:
-            opts.update(epochs=shipped[name], max_minutes=None)
+        if name in shipped:  # epoch-bound already (the cosine spans its epochs): no time bound
+            opts.update(max_minutes=None)
     else:
         name = run[len(SETS[recipe_set][0]):]
         opts = recipe(name, recipe_set)
