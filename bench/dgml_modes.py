@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -120,6 +122,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--split", default="eval_unknown", help="comma-separated splits")
     ap.add_argument("--max-sequences", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default=None, help="also write DIR/results.json (with the command "
+                    "and options) and DIR/trans_error.png")
     args = ap.parse_args(argv)
     if args.model:
         if any("=" not in m for m in args.model):
@@ -133,6 +137,37 @@ def main(argv: list[str] | None = None) -> None:
     splits = [s for s in args.split.split(",") if s]
     res = [compare(runs, args.data, split, args.max_sequences) for split in splits]
     print(json.dumps(res[0] if len(res) == 1 else res, indent=1))
+    if args.out:
+        _write(args.out, {"command": ["python", "bench/dgml_modes.py", *(argv or sys.argv[1:])],
+                          "options": vars(args), "results": res})
+
+
+def _write(out: str, doc: dict) -> None:
+    """``results.json`` (temp file + rename) and a bar plot of trans error per model and split."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = root / ".results.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    tmp.replace(root / "results.json")
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    res = doc["results"]
+    names = list(res[0]["modes"])
+    width = 0.8 / len(res)
+    for k, r in enumerate(res):
+        ax.bar(np.arange(len(names)) + k * width, [r["modes"][n]["acc_trans_mm"] for n in names],
+               width, label=f"{r['split']} ({r['sequences']} grasps)")
+    ax.set(xticks=np.arange(len(names)) + width * (len(res) - 1) / 2, xticklabels=names,
+           ylabel="trans error, mm (change since grasp start)", title="DGML models, windows chained")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(root / ".trans_error.png.tmp", format="png", dpi=100)
+    plt.close(fig)
+    (root / ".trans_error.png.tmp").replace(root / "trans_error.png")
 
 
 if __name__ == "__main__":

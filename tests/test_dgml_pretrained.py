@@ -147,8 +147,12 @@ def test_bench_dgml_modes_compares_any_models_on_whole_splits(runs, capsys):
     run = runs / "runs"
     bench["main"](["--model", f"dgml={run / 'dgml' / 'last.pt'}",
                    "--model", f"image={run / 'image' / 'last.pt'}",
-                   "--data", str(runs / "data"), "--split", "eval_known,eval_unknown"])
+                   "--data", str(runs / "data"), "--split", "eval_known,eval_unknown",
+                   "--out", str(runs / "modes")])
     res = json.loads(capsys.readouterr().out)
+    doc = json.loads((runs / "modes" / "results.json").read_text())
+    assert doc["results"] == res and doc["command"][1] == "bench/dgml_modes.py"
+    assert (runs / "modes" / "trans_error.png").stat().st_size > 1000
     assert [r["split"] for r in res] == ["eval_known", "eval_unknown"]
     for r in res:
         assert set(r["modes"]) == {"dgml", "image", "zero_motion"} and r["sequences"] == 2
