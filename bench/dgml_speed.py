@@ -6,7 +6,8 @@ reference measured in the same run (interleaved rounds, so load changes hit both
 Prints JSON. Streaming: batch 1, one step with carried LSTM state, median and p99 ms per step;
 ``reference`` is ``DGMLNet.step`` in eager mode under ``torch.no_grad``; candidates are
 ``inference_mode``, :func:`dgml.fast.fast_step` (BN folded, explicit LSTM cell, TorchScript
-freeze) with and without channels_last, and in bfloat16 autocast; ``max_abs_error`` is the
+freeze) with and without channels_last, and in bfloat16 autocast, and the ONNX step graph in
+onnxruntime (when the ``onnx`` extra is installed); ``max_abs_error`` is the
 largest output difference (mm / rad / alpha) from the reference over the timed steps.
 Training: frames/s of full steps (forward, Huber loss, backward, Adam) on batches of 8 windows
 of 20 steps; reference eager float32; candidates channels_last and bfloat16 autocast (oneDNN uses
@@ -50,7 +51,18 @@ def _stream_impls(model):
     return {"reference_eager_no_grad": eager, "inference_mode": inference,
             "fused_jit": fast_step(model), "fused_jit_channels_last": fast_step(model, channels_last=True),
             "fused_jit_bf16": fast_step(model, bf16=True),
-            "fused_jit_bf16_channels_last": fast_step(model, bf16=True, channels_last=True)}
+            "fused_jit_bf16_channels_last": fast_step(model, bf16=True, channels_last=True),
+            **_onnx(model)}
+
+
+def _onnx(model) -> dict:
+    """The onnxruntime step graph, where the ``onnx`` extra is installed."""
+    try:
+        from dgml.onnx_export import onnx_step
+
+        return {"onnxruntime": onnx_step(model)}
+    except ImportError:
+        return {}
 
 
 def streaming(model, rounds: int, steps: int) -> dict:

@@ -153,8 +153,10 @@ class DGMLNet(nn.Module):
             return torch.cat([x_img, x_tac], 1), ones, ones
         g_img, g_tac = x_img, x_tac
         if self.config.gate_norm:
-            g_img = nn.functional.layer_norm(x_img, x_img.shape[1:])
-            g_tac = nn.functional.layer_norm(x_tac, x_tac.shape[1:])
+            # sizes as Python ints: fixed per preset, and the ONNX exporter cannot trace a
+            # shape slice here
+            g_img = nn.functional.layer_norm(x_img, (int(x_img.shape[1]),))
+            g_tac = nn.functional.layer_norm(x_tac, (int(x_tac.shape[1]),))
         alpha = torch.sigmoid(self.fc_img(g_img) + self.fc_tac(g_tac)).squeeze(1)  # Eq. 1
         beta = 1.0 - alpha  # Eq. 2
         h = torch.cat([alpha[:, None] * x_img, beta[:, None] * x_tac], 1)  # Eq. 3

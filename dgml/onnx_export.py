@@ -65,9 +65,18 @@ def example_inputs(model: DGMLNet, batch: int = 1, seed: int = 0) -> tuple[torch
 
 def export_step(checkpoint: Path | str, out: Path | str) -> Path:
     """Write the ONNX step graph of ``checkpoint`` to ``out`` (temp file + rename)."""
+    atomic_write_bytes(out, _graph_bytes(load_model(checkpoint)))
+    return Path(out)
+
+
+def _graph_bytes(model: DGMLNet) -> bytes:
+    """The serialised ONNX step graph of ``model`` (see the module docstring). A copy is
+    exported: the legacy exporter updates BatchNorm running statistics of the module it traces
+    (measured: every BN layer's running mean/var changed), which would corrupt a model in use."""
+    import copy
     import io
 
-    model = load_model(checkpoint)
+    model = copy.deepcopy(model).eval()
     names = _names(model)
     outputs = ["pose", "alpha", "beta", "h_out", "c_out"]
     axes = {n: {0: "batch"} for n in names if n not in ("h", "c")}
@@ -81,8 +90,39 @@ def export_step(checkpoint: Path | str, out: Path | str) -> Path:
         torch.onnx.export(StepGraph(model), example_inputs(model), buf, input_names=names,
                           output_names=outputs, dynamic_axes=axes, opset_version=OPSET,
                           dynamo=False)
-    atomic_write_bytes(out, buf.getvalue())
-    return Path(out)
+    return buf.getvalue()
+
+
+def onnx_step(model: DGMLNet, *, threads: int | None = None):
+    """A ``DGMLNet.step``-compatible callable running the step graph in onnxruntime (CPU):
+    ``(camera (B, H, W) u8 | None, tactile | None, (h, c), prev_camera=None, prev_tactile=None)
+    -> (pose (B, 3), alpha (B,), beta (B,), (h, c))`` as torch tensors; a missing previous
+    frame means zero difference. ``threads``: intra-op threads (default torch's). Raises
+    ImportError without onnxruntime (the ``onnx`` extra)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(threads or torch.get_num_threads())
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    sess = ort.InferenceSession(_graph_bytes(model.eval()), opts,
+                                providers=["CPUExecutionProvider"])
+    names, motion = _names(model), model.config.preset.motion_input
+    used = [u for u in (model.uses_camera, model.uses_tactile)]
+
+    def step(camera, tactile, state, prev_camera=None, prev_tactile=None):
+        frames = [f for f, u in zip((camera, tactile), used) if u]
+        prev = [f if p is None else p for f, p, u in
+                zip((camera, tactile), (prev_camera, prev_tactile), used) if u]
+        arrays = [np.asarray(f, dtype=np.float32) for f in frames]
+        arrays += [state[0].detach().cpu().numpy().astype(np.float32, copy=False),
+                   state[1].detach().cpu().numpy().astype(np.float32, copy=False)]
+        if motion:
+            arrays += [np.asarray(f, dtype=np.float32) for f in prev]
+        pose, alpha, beta, h, c = sess.run(None, dict(zip(names, arrays)))
+        t = torch.from_numpy
+        return t(pose), t(alpha), t(beta), (t(h), t(c))
+
+    return step
 
 
 def parity(checkpoint: Path | str, onnx_file: Path | str, *, batch: int = 2, steps: int = 3

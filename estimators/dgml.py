@@ -93,7 +93,9 @@ class DGMLEstimator:
     ``model.step``) uses :func:`dgml.fast.fast_step` (BN folded, TorchScript; same outputs to
     float rounding), ``fast="bf16"`` the
     same in bfloat16 autocast (about 3x faster on AVX512-BF16/AMX CPUs, outputs change by
-    ~1e-3 of their scale; see ``bench/dgml_speed.py``)."""
+    ~1e-3 of their scale; see ``bench/dgml_speed.py``), ``fast="onnx"`` the step graph in
+    onnxruntime (the ``onnx`` extra; fastest on this CPU at the paper preset, same outputs to
+    float rounding)."""
 
     def __init__(self, *, model: Any, gate_model: GateCovarianceModel | None = None,
                  emit: str = "window", name: str = "dgml", device: str = "cpu",
@@ -113,7 +115,11 @@ class DGMLEstimator:
             m for m, used in (("camera", model.uses_camera), ("tactile", model.uses_tactile)) if used)
         if fast is None:  # default: the exact fused step on CPU (about 2x faster, see bench)
             fast = torch.device(device).type == "cpu"
-        if fast and step_fn is None:
+        if fast == "onnx" and step_fn is None:  # onnxruntime (the ``onnx`` extra)
+            from dgml.onnx_export import onnx_step
+
+            step_fn = onnx_step(model)
+        elif fast and step_fn is None:
             from dgml.fast import fast_step
 
             step_fn = fast_step(model, bf16=fast == "bf16", channels_last=fast == "bf16")

@@ -171,6 +171,18 @@ def test_calibrate_writes_a_gate_model_the_estimator_uses(dataset, run, capsys):
         calibrate(run / "best.pt", dataset, out=run / "best.pt", progress=False)
 
 
+def test_estimator_on_onnxruntime_streams_the_same_measurements(dataset, motion_run):
+    pytest.importorskip("onnxruntime")
+    seq = Dataset.open(dataset).load("s07")
+    ref = _stream(DGMLEstimator.from_checkpoint(motion_run, fast=False), _frames(seq))
+    got = _stream(DGMLEstimator.from_checkpoint(motion_run, fast="onnx"), _frames(seq))
+    assert len(got) == len(ref) > 0
+    for a, b in zip(ref, got):
+        assert (a.i0, a.i1) == (b.i0, b.i1)
+        np.testing.assert_allclose(b.mean, a.mean, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-3, atol=1e-8)
+
+
 def test_onnx_step_matches_torch(any_run, tmp_path, capsys):
     run = any_run
     pytest.importorskip("onnxruntime")
@@ -182,9 +194,10 @@ def test_onnx_step_matches_torch(any_run, tmp_path, capsys):
     assert parity(run / "best.pt", out, batch=1, steps=4) < 1e-4
 
 
+@pytest.mark.parametrize("impl", ["fused", "onnx"])
 @pytest.mark.parametrize("variant", ["dgml", "image", "tactile", "nogate"])
 @pytest.mark.parametrize("preset", ["tiny", "tiny-motion"])
-def test_fast_step_equals_model_step(variant, preset):
+def test_fast_step_equals_model_step(variant, preset, impl):
     from dgml.fast import fast_step
     from dgml.model import ModelConfig, build_model
     from dgml.presets import get_preset
@@ -199,7 +212,13 @@ def test_fast_step_equals_model_step(variant, preset):
                 m.running_mean.uniform_(-0.5, 0.5)
                 m.running_var.uniform_(0.5, 2.0)
     model.eval()
-    fast = fast_step(model)
+    if impl == "onnx":
+        pytest.importorskip("onnxruntime")
+        from dgml.onnx_export import onnx_step
+
+        fast = onnx_step(model, threads=1)
+    else:
+        fast = fast_step(model)
     s1 = s2 = model.initial_state(1)
     prev = (None, None)
     for _ in range(4):
