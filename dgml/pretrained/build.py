@@ -15,7 +15,7 @@ few streamed steps (``max_abs_output_error`` in ``MANIFEST.json``); a file over 
 ``python -m dgml.pretrained make --work DIR`` is the whole pipeline: simulate the paper data
 (``inhand simulate --preset paper --seed 0 --workers 2``) unless ``--data`` is given, train every
 recipe with the settings of the shipped runs (:data:`RECIPES`, first stage ``runs/m-NAME``,
-time-bounded like the shipped runs), then for the shipped four the fine-tuning stage
+time-bounded like the shipped runs), then for the shipped four and ``dgml-md`` the fine-tuning stage
 (:data:`FINETUNE`, :data:`FINETUNES`: ``runs/ft-NAME`` from the runs it starts from, 30 epochs;
 ``--exact`` drops its time bound and trains the extensions' shipped epochs from
 ``MANIFEST.json``), calibrate, pack (``ft-NAME``, else ``m-NAME``).
@@ -62,10 +62,10 @@ SETS: dict[str, tuple[str, dict[str, Any]]] = {
     "motion": ("m-", {}),
     "faithful": ("faithful-", dict(preset="quarter", max_minutes=72.0)),
 }
-#: Second stage, the shipped four (session of 2026-12-13, 23:17-): every variant fine-tuned from
-#: its first-stage run ``runs/m-NAME/last.pt`` with a cosine learning rate 5e-4 -> 1e-5 over 30
-#: epochs, best epoch picked on 32 eval_known grasps (no unknown object seen), into
-#: ``runs/ft-NAME``. FINETUNES lists each one's init sources (run directory, file), in order
+#: Second stage, the shipped four and dgml-md (session of 2026-12-13, 23:17-): each fine-tuned
+#: from the runs FINETUNES names (image, tactile, w/o gate: their own first-stage
+#: ``runs/m-NAME/last.pt``) with a cosine learning rate 5e-4 -> 1e-5 over 30 epochs, best epoch
+#: picked on 32 eval_known grasps (no unknown object seen), into ``runs/ft-NAME``. FINETUNES lists each one's init sources (run directory, file), in order
 #: (see :func:`dgml.train._initialise`; later sources win).
 FINETUNE: dict[str, Any] = dict(lr=5e-4, lr_schedule="cosine", lr_min=1e-5, epochs=30,
                                 max_minutes=40.0, val_split="eval_known", val_max_sequences=32)
@@ -77,6 +77,8 @@ FINETUNES: dict[str, tuple[tuple[str, str], ...]] = {
     # DGML starts from the two unimodal encoders: tactile CNN from the first-stage tactile run,
     # image CNN, LSTM (tactile columns zero) and output layer from the fine-tuned image run
     "dgml": (("m-tactile", "last.pt"), ("ft-image", "best.pt")),
+    # the modality-dropout extension: the shipped DGML fine-tuned with --modality-dropout 0.2
+    "dgml-md": (("ft-dgml", "best.pt"),),
 }
 HALF_MIN_NUMEL = 256
 
