@@ -132,7 +132,8 @@ def learning_rate(cfg: TrainConfig, epoch: int) -> float:
     ``epochs`` (a function of the epoch index only, so a resumed run follows the same curve)."""
     if cfg.lr_schedule == "constant" or cfg.epochs <= 1:
         return cfg.lr
-    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + np.cos(np.pi * epoch / (cfg.epochs - 1)))
+    return float(cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min)
+                 * (1 + np.cos(np.pi * epoch / (cfg.epochs - 1))))
 
 
 def _to(x: np.ndarray, device: torch.device) -> torch.Tensor:
