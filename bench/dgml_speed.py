@@ -65,8 +65,10 @@ def _onnx(model) -> dict:
         return {}
 
 
-def streaming(model, rounds: int, steps: int) -> dict:
-    """Per-step latency of each implementation, interleaved by round."""
+def streaming(model, rounds: int, steps: int, settle: float = 0.0) -> dict:
+    """Per-step latency of each implementation, interleaved by round; ``settle`` seconds of
+    pause after each implementation's block, so that one runtime's idle worker threads (torch's
+    OpenMP pool spins after its ops) do not steal the cores from the next one."""
     impls = _stream_impls(model)
     frames = _frames(model.config.preset, steps)
     times = {k: [] for k in impls}
@@ -75,6 +77,7 @@ def streaming(model, rounds: int, steps: int) -> dict:
         outs = {}
         for name, fn in impls.items():
             s, ys = model.initial_state(1), []
+            time.sleep(settle)
             for cam, tac in frames:
                 t0 = time.perf_counter()
                 y, a, _, s = fn(cam, tac, s)
@@ -152,6 +155,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=20, help="streamed steps per round")
     ap.add_argument("--train-seconds", type=float, default=20.0, help="per implementation")
     ap.add_argument("--skip-training", action="store_true")
+    ap.add_argument("--settle", type=float, default=0.3,
+                    help="pause (s) before each implementation's block of streamed steps")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -166,7 +171,8 @@ def main(argv: list[str] | None = None) -> None:
     model.eval()
     result = {"preset": args.preset, "variant": args.variant, "threads": args.threads,
               "torch": torch.__version__, "loadavg_before": os.getloadavg()[0],
-              "streaming": streaming(model, args.rounds, args.steps)}
+              "settle_s": args.settle,
+              "streaming": streaming(model, args.rounds, args.steps, args.settle)}
     if not args.skip_training:
         result["training"] = training(model, args.train_seconds)
     result["loadavg_after"] = os.getloadavg()[0]
