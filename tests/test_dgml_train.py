@@ -147,6 +147,14 @@ def test_cli_train_smoke(dataset, tmp_path, capsys):
     assert json.loads((out / "config.json").read_text())["model"]["variant"] == "image"
     assert main(args) == 2  # refuses to overwrite a run
     assert "--resume" in capsys.readouterr().err
+    warm = ["train", "--data", str(dataset), "--preset", "tiny", "--variant", "dgml",
+            "--out", str(tmp_path / "warm"), "--epochs", "2", "--windows-per-epoch", "8",
+            "--window", "5", "--threads", "1", "--no-progress", "--init-from",
+            str(out / "last.pt"), "--lr-schedule", "cosine", "--lr-min", "1e-4"]
+    assert main(warm) == 0
+    cfg = json.loads((tmp_path / "warm" / "config.json").read_text())["train"]
+    assert cfg["init_from"] == [str(out / "last.pt")] and cfg["lr_schedule"] == "cosine"
+    assert cfg["val_split"] == "eval"  # this dataset has no eval_known split
     bad = ["train", "--data", str(dataset), "--variant", "both", "--out", str(tmp_path / "x")]
     assert main(bad) == 2
     assert "variant" in capsys.readouterr().err
