@@ -17,8 +17,7 @@ from dgml.pretrained.build import (COMMON, FINETUNE_PREFIX, FINETUNES, finetune_
                                    main, recipe)
 from dgml.train import TrainConfig, train  # noqa: E402
 from estimators.dgml import DGMLEstimator  # noqa: E402
-from eval.store import Dataset  # noqa: E402
-from tests.test_dgml_train import _sequence  # noqa: E402
+from tests.test_dgml_train import synthetic_dataset  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -32,13 +31,9 @@ def _one_thread():
 def runs(tmp_path_factory):
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("pack")
-    ds = Dataset.create(root / "data")
-    rng = np.random.default_rng(3)
-    names = [f"p{i}" for i in range(7)]
-    for n in names:
-        ds.add(_sequence(n, rng, t=20))
-    ds.set_splits({"train": names[:3], "eval": names[3:], "eval_known": names[3:5],
-                   "eval_unknown": names[5:]})
+    synthetic_dataset(root / "data", [f"p{i}" for i in range(7)], seed=3, t=20,
+                      splits={"train": slice(3), "eval": slice(3, None), "eval_known": slice(3, 5),
+                              "eval_unknown": slice(5, None)})
     for variant, name in (("dgml", "dgml"), ("image", "image"), ("dgml", "dgml-md")):
         train(TrainConfig(data=str(root / "data"), out=str(root / "runs" / name), preset="tiny",
                           variant=variant, window=5, epochs=1, windows_per_epoch=8, threads=1),

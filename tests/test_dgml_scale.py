@@ -19,22 +19,16 @@ torch = pytest.importorskip("torch")
 
 from dgml.checkpoint import load_checkpoint  # noqa: E402
 from eval.cli import main  # noqa: E402
-from eval.store import Dataset  # noqa: E402
-from tests.test_dgml_train import _sequence  # noqa: E402
+from tests.test_dgml_train import synthetic_dataset  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("dgml_scale_data")
-    ds = Dataset.create(root)
-    rng = np.random.default_rng(11)
-    names = [f"q{i:02d}" for i in range(7)]
-    for n in names:
-        ds.add(_sequence(n, rng, t=24))
-    ds.set_splits({"train": names[:5], "eval": names[5:]})
-    return root
+    return synthetic_dataset(tmp_path_factory.mktemp("dgml_scale_data"),
+                             [f"q{i:02d}" for i in range(7)], seed=11, t=24,
+                             splits={"train": slice(5), "eval": slice(5, None)})
 
 
 def _args(data, out, epochs, extra=()):

@@ -19,7 +19,7 @@ from eval.cli import main  # noqa: E402
 from eval.store import Dataset  # noqa: E402
 from fusion.gate_covariance import GateCovarianceModel  # noqa: E402
 from fusion.protocols import Estimator, Frame  # noqa: E402
-from tests.test_dgml_train import _sequence  # noqa: E402
+from tests.test_dgml_train import synthetic_dataset  # noqa: E402
 
 W = 5
 
@@ -31,15 +31,10 @@ def _one_thread():
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("dgml_stream_data")
-    ds = Dataset.create(root)
-    rng = np.random.default_rng(7)
-    names = [f"s{i:02d}" for i in range(10)]
-    for n in names:
-        ds.add(_sequence(n, rng, t=24))
-    ds.set_splits({"train": names[:4], "eval": names[4:], "eval_known": names[4:7],
-                   "eval_unknown": names[7:]})
-    return root
+    return synthetic_dataset(tmp_path_factory.mktemp("dgml_stream_data"),
+                             [f"s{i:02d}" for i in range(10)], seed=7, t=24,
+                             splits={"train": slice(4), "eval": slice(4, None),
+                                     "eval_known": slice(4, 7), "eval_unknown": slice(7, None)})
 
 
 def _train(data, out, mode, preset="tiny"):

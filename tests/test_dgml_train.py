@@ -41,16 +41,21 @@ def _sequence(name, rng, t=30):
                     ground_truth=gt, meta={"object": "synthetic", "known": True})
 
 
+def synthetic_dataset(root, names, *, seed, t=30, splits):
+    """A store at ``root`` of :func:`_sequence` grasps ``names`` (one seeded rng, in order);
+    ``splits``: split name -> slice of ``names``."""
+    ds, rng = Dataset.create(root), np.random.default_rng(seed)
+    for n in names:
+        ds.add(_sequence(n, rng, t=t))
+    ds.set_splits({k: names[v] for k, v in splits.items()})
+    return root
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("dgml_data")
-    ds = Dataset.create(root)
-    rng = np.random.default_rng(42)
-    names = [f"seq{i:02d}" for i in range(8)]
-    for n in names:
-        ds.add(_sequence(n, rng))
-    ds.set_splits({"train": names[:6], "eval": names[6:]})
-    return root
+    return synthetic_dataset(tmp_path_factory.mktemp("dgml_data"),
+                             [f"seq{i:02d}" for i in range(8)], seed=42,
+                             splits={"train": slice(6), "eval": slice(6, None)})
 
 
 @pytest.fixture(autouse=True)
@@ -198,13 +203,9 @@ def test_validation_split_defaults_to_known_objects_when_the_manifest_has_them(d
                                                                               tmp_path):
     train(_cfg(dataset, tmp_path / "a", epochs=1, windows_per_epoch=8), progress=False)
     assert json.loads((tmp_path / "a" / "config.json").read_text())["train"]["val_split"] == "eval"
-    root = tmp_path / "with_known"
-    ds, rng = Dataset.create(root), np.random.default_rng(0)
-    names = [f"s{i}" for i in range(4)]
-    for n in names:
-        ds.add(_sequence(n, rng, t=12))
-    ds.set_splits({"train": names[:2], "eval_known": names[2:3], "eval_unknown": names[3:],
-                   "eval": names[2:]})
+    root = synthetic_dataset(tmp_path / "with_known", [f"s{i}" for i in range(4)], seed=0, t=12,
+                             splits={"train": slice(2), "eval_known": slice(2, 3),
+                                     "eval_unknown": slice(3, None), "eval": slice(2, None)})
     metrics = train(_cfg(root, tmp_path / "b", epochs=1, windows_per_epoch=8), progress=False)
     cfg = json.loads((tmp_path / "b" / "config.json").read_text())["train"]
     assert cfg["val_split"] == "eval_known" and metrics["val_sequences"] == 1
