@@ -35,7 +35,7 @@ import torch
 
 from dgml.checkpoint import atomic_write_bytes, load_checkpoint, model_from_checkpoint
 from dgml.errors import DGMLError
-from dgml.pretrained import EXTENSIONS, ROOT, VARIANTS
+from dgml.pretrained import ROOT, VARIANTS
 
 #: Settings of the training runs of 2026-12-13 (read from their runs/*/config.json). The shipped
 #: set is ``motion`` (run directories ``runs/m-NAME``, preset ``quarter-motion``, 46 min each, six
@@ -154,12 +154,18 @@ def pack_checkpoint(src: Path | str, dest: Path | str, *, max_mb: float = 5.0) -
     hist = ckpt.get("history") or []
     best = min(hist, key=lambda h: h["val_loss"]) if hist else {}
     return {"file": str(dest), "source": str(src), "size_mb": round(size_mb, 3),
-            "max_abs_output_error": err, "epochs": int(ckpt.get("epoch", len(hist))),
-            "train_seconds": float(sum(h.get("seconds", 0.0) for h in hist)),
+            "max_abs_output_error": err, **_training_record(ckpt),
             "best_epoch": best.get("epoch"), "best_val_acc_trans_mm": best.get("val_acc_trans_mm"),
             "best_val_acc_rot_deg": best.get("val_acc_rot_deg"),
             "calibrated": "gate_covariance" in ckpt, "config": ckpt.get("config"),
             "init": [_init_entry(Path(p)) for p in (ckpt.get("config") or {}).get("init_from", ())]}
+
+
+def _training_record(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """Epochs and seconds of training (validation excluded) behind a checkpoint."""
+    hist = ckpt.get("history") or []
+    return {"epochs": int(ckpt.get("epoch", len(hist))),
+            "train_seconds": float(sum(h.get("seconds", 0.0) for h in hist))}
 
 
 def _init_entry(src: Path) -> dict[str, Any]:
@@ -167,10 +173,7 @@ def _init_entry(src: Path) -> dict[str, Any]:
     (None where that file is no longer there)."""
     if not src.is_file():
         return {"source": str(src), "epochs": None, "train_seconds": None}
-    ckpt = load_checkpoint(src)
-    hist = ckpt.get("history") or []
-    return {"source": str(src), "epochs": int(ckpt.get("epoch", len(hist))),
-            "train_seconds": float(sum(h.get("seconds", 0.0) for h in hist))}
+    return {"source": str(src), **_training_record(load_checkpoint(src))}
 
 
 def _train_data(ckpt: dict[str, Any]) -> Path | None:
