@@ -143,18 +143,13 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _write(out: str, doc: dict) -> None:
-    """``results.json`` (temp file + rename) and a bar plot of trans error per model and split."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """``results.json`` and a bar plot of trans error per model and split (both atomic)."""
+    from eval.experiments.plots import _plt, _save
+    from eval.store import atomic_write_text
 
     root = Path(out)
-    root.mkdir(parents=True, exist_ok=True)
-    tmp = root / ".results.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    tmp.replace(root / "results.json")
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    atomic_write_text(root / "results.json", json.dumps(doc, indent=1) + "\n")
+    fig, ax = _plt().subplots(figsize=(7, 3.5))
     res = doc["results"]
     names = list(res[0]["modes"])
     width = 0.8 / len(res)
@@ -164,11 +159,7 @@ def _write(out: str, doc: dict) -> None:
     ax.set(xticks=np.arange(len(names)) + width * (len(res) - 1) / 2, xticklabels=names,
            ylabel="trans error, mm (change since grasp start)", title="DGML models, windows chained")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(root / ".trans_error.png.tmp", format="png", dpi=100)
-    plt.close(fig)
-    (root / ".trans_error.png.tmp").replace(root / "trans_error.png")
-
+    _save(fig, root / "trans_error.png")
 
 if __name__ == "__main__":
     main()
