@@ -107,7 +107,7 @@ def onnx_step(model: DGMLNet, *, threads: int | None = None):
     sess = ort.InferenceSession(_graph_bytes(model.eval()), opts,
                                 providers=["CPUExecutionProvider"])
     names, motion = _names(model), model.config.preset.motion_input
-    used = [u for u in (model.uses_camera, model.uses_tactile)]
+    used = (model.uses_camera, model.uses_tactile)
 
     def step(camera, tactile, state, prev_camera=None, prev_tactile=None):
         frames = [f for f, u in zip((camera, tactile), used) if u]

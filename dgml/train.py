@@ -101,7 +101,7 @@ def _initialise(model: DGMLNet, sources: tuple[str, ...]) -> dict[str, list[str]
     for src in sources:
         ckpt = load_checkpoint(src)
         sd = dict(ckpt["state_dict"])
-        sd.update(_lstm_columns(model, ckpt["model"].get("variant"), sd))
+        sd.update(_lstm_columns(model, own, ckpt["model"].get("variant"), sd))
         keys = [k for k, v in sd.items() if k in own and own[k].shape == v.shape
                 and not k.startswith(("input_", "target_"))]
         if not keys:
@@ -112,12 +112,14 @@ def _initialise(model: DGMLNet, sources: tuple[str, ...]) -> dict[str, list[str]
     return loaded
 
 
-def _lstm_columns(model: DGMLNet, variant: str | None, sd: dict) -> dict[str, torch.Tensor]:
-    """``lstm.weight_ih_l0`` of a single-modality source laid into a fused model's columns."""
+def _lstm_columns(model: DGMLNet, own_sd: dict, variant: str | None, sd: dict
+                  ) -> dict[str, torch.Tensor]:
+    """``lstm.weight_ih_l0`` of a single-modality source laid into a fused model's columns
+    (``own_sd``: the model's state dict)."""
     key, fused = "lstm.weight_ih_l0", model.uses_camera and model.uses_tactile
     if variant not in ("image", "tactile") or not fused or key not in sd:
         return {}
-    own, src = model.state_dict()[key], sd[key]
+    own, src = own_sd[key], sd[key]
     n_img = own.shape[1] - src.shape[1] if variant == "tactile" else src.shape[1]
     if own.shape[0] != src.shape[0] or not 0 < n_img < own.shape[1]:
         return {}
