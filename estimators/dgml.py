@@ -118,7 +118,11 @@ class DGMLEstimator:
         if fast == "onnx" and step_fn is None:  # onnxruntime (the ``onnx`` extra)
             from dgml.onnx_export import onnx_step
 
-            step_fn = onnx_step(model)
+            try:
+                step_fn = onnx_step(model)
+            except ImportError:
+                raise EstimatorError("fast='onnx' needs onnxruntime: pip install "
+                                     "'inhand[onnx]'") from None
         elif fast and step_fn is None:
             from dgml.fast import fast_step
 

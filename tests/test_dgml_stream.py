@@ -178,6 +178,14 @@ def test_estimator_on_onnxruntime_streams_the_same_measurements(dataset, motion_
         np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-3, atol=1e-8)
 
 
+def test_onnx_without_onnxruntime_is_one_clear_error(run, monkeypatch):
+    from estimators.errors import EstimatorError
+
+    monkeypatch.setitem(__import__("sys").modules, "onnxruntime", None)  # import fails
+    with pytest.raises(EstimatorError, match=r"needs onnxruntime: pip install 'inhand\[onnx\]'"):
+        DGMLEstimator.from_checkpoint(run, fast="onnx")
+
+
 def test_onnx_step_matches_torch(any_run, tmp_path, capsys):
     run = any_run
     pytest.importorskip("onnxruntime")

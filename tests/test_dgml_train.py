@@ -160,6 +160,10 @@ def test_cli_train_smoke(dataset, tmp_path, capsys):
     cfg = json.loads((tmp_path / "warm" / "config.json").read_text())["train"]
     assert cfg["init_from"] == [str(out / "last.pt")] and cfg["lr_schedule"] == "cosine"
     assert cfg["val_split"] == "eval"  # this dataset has no eval_known split
+    bad_schedule = ["train", "--data", str(dataset), "--preset", "tiny", "--out",
+                    str(tmp_path / "sched"), "--lr-schedule", "step", "--no-progress"]
+    assert main(bad_schedule) == 2
+    assert "--lr-schedule" in capsys.readouterr().err and not (tmp_path / "sched").exists()
     bad = ["train", "--data", str(dataset), "--variant", "both", "--out", str(tmp_path / "x")]
     assert main(bad) == 2
     assert "variant" in capsys.readouterr().err
@@ -197,6 +201,10 @@ def test_init_from_a_single_modality_run_starts_the_fused_model_from_it(dataset,
     save_checkpoint(other, {"model": {"variant": "image"}, "state_dict": {"x": torch.zeros(2)}})
     with pytest.raises(DGMLError, match="shares no tensor"):
         train(_cfg(dataset, tmp_path / "bad", init_from=(str(other),), epochs=1), progress=False)
+    with pytest.raises(DGMLError, match="missing.pt: no such checkpoint file"):
+        train(_cfg(dataset, tmp_path / "bad", init_from=(str(tmp_path / "missing.pt"),),
+                   epochs=1), progress=False)
+    assert not (tmp_path / "bad").exists()  # refused before anything is written
 
 
 def test_validation_split_defaults_to_known_objects_when_the_manifest_has_them(dataset,
