@@ -22,27 +22,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from common.atomic import atomic_write_bytes  # noqa: F401  (re-exported)
 from dgml.errors import DGMLError
 from dgml.model import DGMLNet, build_model
 
 FORMAT = "inhand-dgml-checkpoint"
 VERSION = 1
-
-
-def atomic_write_bytes(path: Path | str, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temp file in the same folder, fsync and os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def plain(obj: Any) -> Any:
