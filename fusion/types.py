@@ -52,6 +52,9 @@ class Measurement:
     ``covariance``: (3, 3) float64 in the tangent space of ``mean`` (mm^2, rad^2).
     ``t0`` / ``t1``: stamps in seconds of the two steps. ``source``: estimator name.
     ``extras``: optional scalars such as the gate values ``alpha`` and ``beta``.
+    ``health``: named input-quality flags the estimator raised for this span (e.g.
+    ``"camera_noise"``, ``"flat_surface"``); a flagged measurement carries a covariance already
+    inflated for it, and trackers pass the flags on to ``TrackState.health``.
     """
 
     mean: np.ndarray
@@ -62,6 +65,7 @@ class Measurement:
     t1: float
     source: str
     extras: Mapping[str, float] = field(default_factory=dict)
+    health: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mean", _vector3("Measurement.mean", self.mean))
@@ -76,6 +80,7 @@ class Measurement:
         object.__setattr__(self, "i0", int(self.i0))
         object.__setattr__(self, "i1", int(self.i1))
         object.__setattr__(self, "extras", dict(self.extras))
+        object.__setattr__(self, "health", tuple(str(h) for h in self.health))
 
 
 @dataclass(frozen=True)
