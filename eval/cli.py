@@ -21,16 +21,43 @@ KNOWN_ERRORS = (EvalError, DGMLError, EstimatorError, FusionError)
 
 app = typer.Typer(
     name="inhand",
-    help="In-hand object pose estimation: simulate, train DGML, estimate, track, evaluate.",
+    help="In-hand object pose estimation: simulate, train DGML, estimate, track, evaluate.\n\n"
+         "Example: inhand demo --out inhand-demo",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
 
 
+def version() -> str:
+    """The installed distribution's version, else the one in the source tree's
+    ``pyproject.toml`` (a checkout run as ``python -m eval.cli`` without ``pip install``)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("inhand")
+    except metadata.PackageNotFoundError:
+        import re
+        from pathlib import Path
+
+        pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
+        text = pyproject.read_text() if pyproject.is_file() else ""
+        found = re.search(r'^version\s*=\s*"([^"]+)"', text, re.MULTILINE)
+        return found.group(1) if found else "unknown"
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"inhand {version()}")
+        raise typer.Exit()
+
 
 @app.callback()
-def _root() -> None:
+def _root(
+    show_version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                      help="Print the version and exit."),
+) -> None:
     """In-hand object pose estimation: simulate, train DGML, estimate, track, evaluate."""
 
 

@@ -8,7 +8,10 @@ import typer
 
 
 def validate(directory: Path = typer.Argument(..., help="Dataset directory (holds manifest.json).")) -> None:
-    """Check a dataset: files, checksums, shapes, dtypes, stamps, NaN in ground truth."""
+    """Check a dataset: files, checksums, shapes, dtypes, stamps, NaN in ground truth.
+
+    Example: inhand validate DATA/small
+    """
     from eval.validate import validate_dataset
 
     problems = validate_dataset(directory)

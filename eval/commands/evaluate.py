@@ -44,7 +44,10 @@ def evaluate(
                                                 "'drop=tactile:dropout(p=0.3)' (repeat)"),
     threads: int = typer.Option(1, min=1, help="torch threads for DGML inference"),
 ) -> None:
-    """Paper Tables I/II, gate under noise, gate per object, learning curves, tracking comparison."""
+    """Paper Tables I/II, gate under noise, gate per object, learning curves, tracking comparison.
+
+    Example: inhand eval --data DATA/paper --checkpoints dgml/pretrained/dgml.pt --out OUT
+    """
     from eval.experiments.learning import find_checkpoint
     from eval.experiments.runner import EvalConfig, run_evaluation
 
@@ -114,7 +117,10 @@ def demo(
     max_sequences: Optional[int] = typer.Option(None, min=1, help="at most this many held-out sequences"),
     threads: int = typer.Option(1, min=1, help="torch threads for DGML inference"),
 ) -> None:
-    """The main job: simulate held-out data, load the shipped checkpoints, compare, report."""
+    """The main job: simulate held-out data, load the shipped checkpoints, compare, report.
+
+    Example: inhand demo --out inhand-demo
+    """
     from eval.experiments.learning import find_checkpoint
     from eval.experiments.runner import EvalConfig, run_evaluation
 

@@ -32,7 +32,10 @@ def import_folder(
     object_name: str = typer.Option("unknown", "--object", help="Object name for meta['object']."),
     overwrite: bool = typer.Option(False, help="Add to / replace sequences of an existing dataset."),
 ) -> None:
-    """Import numbered image frames (one folder per grasp) into a dataset."""
+    """Import numbered image frames (one folder per grasp) into a dataset.
+
+    Example: inhand import-folder recordings DATA/real --camera-prefix external_img --tactile-prefix gelsight_img
+    """
     from eval.importers.folder import FolderOptions, import_folders, load_sensor_yaml
 
     options = FolderOptions(

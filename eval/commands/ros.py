@@ -26,7 +26,10 @@ def import_bag(
     tolerance: Optional[float] = typer.Option(None, help="sync tolerance in seconds (default 0.02)"),
     overwrite: bool = typer.Option(False, help="replace an existing output directory"),
 ) -> None:
-    """Import a ROS bag: synchronise, resample, split into grasps, write the sequence store."""
+    """Import a ROS bag: synchronise, resample, split into grasps, write the sequence store.
+
+    Example: inhand import-bag recording.bag --out DATA/robot --mapping robot.yaml
+    """
     from eval.importers.mapping import load_mapping, parse_grasps
     from eval.importers.rosbag import import_bag as run_import
 
@@ -102,7 +105,10 @@ def track(
     mapping: Optional[Path] = typer.Option(None, help="bag mapping file (when --data is a bag)"),
     bag_format: str = typer.Option("ros2", help="pose bag: ros1, ros2, mcap or none"),
 ) -> None:
-    """Track recorded grasps offline: TUM/CSV/bag exports, a plot per grasp, config and metrics."""
+    """Track recorded grasps offline: TUM/CSV/bag exports, a plot per grasp, config and metrics.
+
+    Example: inhand track --data DATA/robot --out OUT --estimators tactile_slip --tracker graph
+    """
     from eval.offline import run_track
     from eval.store import Dataset
 
@@ -137,7 +143,10 @@ def export(
                                 "sensorbag (a dataset's frames, gripper poses and state as a bag)"),
     bag_format: str = typer.Option("ros2", help="ros1, ros2 or mcap"),
 ) -> None:
-    """Export trajectories as TUM files (evo), CSV with covariances and a pose bag."""
+    """Export trajectories as TUM files (evo), CSV with covariances and a pose bag.
+
+    Example: inhand export OUT --out OUT/exports --formats tum,csv
+    """
     from eval.offline import export_tracks
 
     written = export_tracks(source, out, formats=[f.strip() for f in formats.split(",") if f.strip()],

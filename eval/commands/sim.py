@@ -27,7 +27,10 @@ def simulate(
     shader_lights: str = typer.Option("default", help="shader lighting: default, or gelsight "
                                       "(fitted on a real sensor's ball presses)"),
 ) -> None:
-    """Simulate a visuo-tactile grasp dataset (camera + GelSight, ground truth, splits)."""
+    """Simulate a visuo-tactile grasp dataset (camera + GelSight, ground truth, splits).
+
+    Example: inhand simulate --preset small --seed 0 --out DATA/small
+    """
     from tqdm import tqdm
 
     from eval.sim.catalog import SimError, load_catalog
@@ -70,7 +73,10 @@ def sim_preview(
     markers: bool = typer.Option(False, help="print markers on the gel"),
     shader_lights: str = typer.Option("default", help="shader lighting: default or gelsight"),
 ) -> None:
-    """Write a PNG strip of camera and tactile frames with their ground truth."""
+    """Write a PNG strip of camera and tactile frames with their ground truth.
+
+    Example: inhand sim-preview --object tape_a --object box_a --out preview.png
+    """
     import numpy as np
 
     from eval.sim.catalog import SimError, load_catalog

@@ -41,7 +41,10 @@ def train(
     val_max_sequences: int = Opt(16, help="Validate on at most this many sequences."),
     no_progress: bool = Opt(False, "--no-progress", help="Hide the progress bars."),
 ) -> None:
-    """Train DGML (or a comparison variant) with Huber loss and Adam; validate every epoch."""
+    """Train DGML (or a comparison variant) with Huber loss and Adam; validate every epoch.
+
+    Example: inhand train --data DATA/small --preset tiny --variant dgml --out RUN --epochs 2
+    """
     from pydantic import ValidationError
 
     from dgml.errors import DGMLError
@@ -80,7 +83,10 @@ def calibrate(
     threads: int = Opt(1, help="torch CPU threads."),
     no_progress: bool = Opt(False, "--no-progress", help="Hide the progress bars."),
 ) -> None:
-    """Fit DGML's gate -> covariance model on held-out sequences; write a calibrated checkpoint."""
+    """Fit DGML's gate -> covariance model on held-out sequences; write a calibrated checkpoint.
+
+    Example: inhand calibrate RUN --data DATA/paper
+    """
     import json
 
     import torch
@@ -113,7 +119,10 @@ def export_onnx(
     out: Optional[Path] = Opt(None, help="ONNX file (default: beside the checkpoint, step.onnx)."),
     check: bool = Opt(True, help="Check parity with torch when onnxruntime is installed."),
 ) -> None:
-    """Export the streaming step (CNNs + gate + one LSTM step, explicit state) to ONNX."""
+    """Export the streaming step (CNNs + gate + one LSTM step, explicit state) to ONNX.
+
+    Example: inhand export-onnx RUN --out RUN/step.onnx
+    """
     from dgml.onnx_export import export_step, parity
 
     from dgml.calibrate import _source
