@@ -46,14 +46,15 @@ def main(argv: list[str] | None = None) -> int:
                         help="dgml, optical_flow, tactile_slip, tactile_markers or tactile_icp")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    seq = simulated_grasp(steps=args.steps, seed=args.seed)
+    seq = simulated_grasp(steps=args.steps, seed=args.seed)   # an eval.sequence.Sequence
+    estimators = [estimator_config(args.estimator)]              # e.g. [{"name": "tactile_slip"}]
 
     # --- planner loop (README) ---
     from estimators.factory import build
     from fusion.health import ESTIMATOR_FAILED, INCONSISTENT, NO_MEASUREMENTS
 
-    tracker = build({"estimators": [estimator_config(args.estimator)],
-                     "tracker": {"backend": "isam2"}}, sensor=seq.meta["sensor"])
+    tracker = build({"estimators": estimators, "tracker": {"backend": "isam2"}},
+                    sensor=seq.meta["sensor"])
     state = tracker.start(pre_grasp_pose=seq.pregrasp_pose, covariance=seq.pregrasp_cov,
                           gripper_pose=seq.gripper_poses[0], stamp=seq.stamps[0],
                           camera=seq.camera[0], tactile=seq.tactile[0])
