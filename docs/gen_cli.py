@@ -43,38 +43,56 @@ increasing, NaN in ground truth); exit 1 if there is any.
 
 A dataset is a directory: `manifest.json` (format name, schema version, splits, per-sequence
 file, SHA-256 checksum, array shapes and metadata) and `sequences/NAME.CHECKSUM.h5`, one HDF5
-file per sequence (chunked gzip datasets, 16 steps a chunk, so training reads windows without
-loading a sequence). Writes go to a temporary file, are fsynced and renamed, and only then is
-the manifest pointed at them, so a writer killed with SIGKILL leaves either the old dataset or
-the new one.""",
+file per sequence. **Why HDF5**: one self-describing file per sequence is easy to checksum and
+to replace atomically by a rename; chunked gzip datasets (16 steps a chunk) let training read
+windows without loading a sequence; every language reads it. zarr would be a directory tree per
+sequence (no single-rename replacement, checksums over many files); npz cannot read partially.
+Writes go to a temporary file, are fsynced and renamed, and only then is the manifest (also
+written by temporary file and rename) pointed at them, so a writer killed with SIGKILL leaves
+either the old dataset or the new one.""",
     "import-folder": """\
 Streams are chosen by file-name prefix and frames matched by number; stamp = (frame number -
 first) / `--rate-hz`. Each frame is made gray (tactile may keep RGB with
 `--tactile-channels 3`) and resized. Without `--sensor` the geometry defaults to 0.25 mm per
 camera pixel and 0.0295 mm per tactile pixel; give real calibration when you have it.""",
     "import-bag": """\
-Needs the `ros` extra. Reads ROS 1 `.bag` files and ROS 2 bag directories (sqlite3, mcap).
+Needs the extra `pip install -e ".[ros]"` (rosbags; `.[evo]` to check exports with evo).
+`inhand import-bag` reads ROS 1 `.bag` files and ROS 2 bag directories (sqlite3 and mcap) with
+`rosbags.highlevel.AnyReader`:
+
+```bash
+inhand import-bag recording.bag --out DATA/robot --camera-topic /gripper/camera/image_raw \\
+    --tactile-topic /gelsight/image/compressed --pose-topic /tf --pose-frame base_link:tool0 \\
+    --grasp-topic /gripper/joint_states --rate 15
+inhand import-bag rosbag2_recording --out DATA/robot2 --mapping robot.yaml --grasps 2.0:9.5,14:20
+```
 
 - Images: `sensor_msgs/Image` (mono8, 8UC1, mono16, 16UC1, rgb8, bgr8, 8UC3, rgba8, bgra8,
-  rgb16, bgr16; 16 bit keeps the high byte) and `sensor_msgs/CompressedImage` (jpeg, png).
-  Frames are made gray (tactile may keep RGB: `tactile_channels: 3`) and resized as they are
-  read (camera 80x120, tactile 160x120 by default).
+  rgb16, bgr16; padded rows and big-endian data handled; 16 bit keeps the high byte) and
+  `sensor_msgs/CompressedImage` (jpeg, png via `cv2.imdecode`). Each frame is made gray (the
+  tactile stream may keep RGB: `tactile_channels: 3`) and resized as it is read
+  (`estimators.preprocess`; camera 80x120, tactile 160x120 by default).
 - Gripper pose: `geometry_msgs/PoseStamped`, `PoseWithCovarianceStamped`, `TransformStamped`,
-  `nav_msgs/Odometry`, or a TF chain `parent:child` through `/tf` and `/tf_static` (yaw of the
-  composed rotation). Metres become millimetres.
+  `nav_msgs/Odometry`, or a TF chain `parent:child` through `/tf` and `/tf_static`
+  (any tree path; yaw of the composed rotation). Metres become millimetres.
 - Grasps: a gripper-state topic (`std_msgs/Bool` true = closed; `sensor_msgs/JointState` or
-  `std_msgs/Float32/64` width below `grasp_width_m`), explicit `--grasps t0:t1,...` (seconds
-  from the bag start), or the whole bag as one grasp.
-- Sync: the camera is the clock; its frames are resampled to `--rate`, each step takes the
-  nearest tactile frame and the gripper pose (interpolated) within `sync_tolerance_s`; steps
-  without them are dropped and counted in a warning. Ground truth is the gripper motion
-  (`fusion.frames.pose_changes`, paper Eq. 6).
-- Bad input (truncated bag, missing topic, wrong message type, unsupported encoding, image size
-  change, broken TF chain) is one error line naming the bag, topic and problem; the store is
-  built beside `--out` and renamed at the end, so a failed import leaves `--out` as it was.
+  `std_msgs/Float32/64` width below `grasp_width_m`, joints summed per `grasp_joints`), explicit
+  `--grasps t0:t1,...` (seconds from the bag start), or the whole bag as one grasp. The state
+  topic is read first; images received more than 2 s outside every grasp are not decoded.
+- Sync: the camera is the clock. Its frames in each grasp are resampled to `--rate`
+  (`resample_indices`: 30 Hz -> 15 Hz keeps every second frame); each step takes the nearest
+  tactile frame and the gripper pose (interpolated between neighbours) within
+  `sync_tolerance_s` (0.02 s); steps without them are dropped and counted in a warning.
+  Ground truth is `fusion.frames.pose_changes(gripper_poses)` (paper Eq. 6). Stamps are seconds
+  from the bag start; `meta["stamp_offset_ns"]` keeps the ROS time.
+- Bad input: a truncated or corrupt bag, a missing topic, a wrong message type, an unsupported
+  encoding, an image size change or a broken TF chain is one `BagImportError` line naming the
+  bag, topic and problem; different stream rates, out-of-order stamps (sorted) and
+  duplicate stamps (dropped) are warnings with counts. The store is built in a temporary
+  directory beside `--out` and renamed at the end, so a failed import leaves `--out` as it was.
 
-A mapping file (YAML; an unknown or malformed field is an error naming the file and field;
-command-line options override it):
+A mapping file (YAML, `yaml.safe_load`, validated by `eval.importers.mapping.BagMapping`; an
+unknown or malformed field is an error naming the file and the field; options override it):
 
 ```yaml
 camera_topic: /gripper/camera/image_raw
@@ -91,7 +109,7 @@ camera_size: [80, 120]
 tactile_size: [160, 120]
 camera_info_topic: /gripper/camera/camera_info   # intrinsics, scaled to camera_size
 plane_distance_mm: 60           # with them: hand_from_image = pinhole on the contact plane
-camera_mm_per_px: 0.25          # else default geometry (per recorded pixel)
+camera_mm_per_px: 0.25          # else default geometry (per recorded pixel), as the folder importer
 tactile_mm_per_px: 0.0295
 pregrasp_topic: /vision/object_pose   # PoseWithCovarianceStamped: latest before each grasp
 pregrasp_pose: [412.0, -35.5, 0.12]   # else this (mm, mm, rad, pose frame), else gripper at contact
@@ -99,19 +117,21 @@ pregrasp_sigma: [2.0, 2.0, 0.035]
 # sensor: {camera: {...}, tactile: {...}}   # full meta["sensor"] sections, used as given
 ```""",
     "track": """\
-Tracks every grasp step by step through `fusion.api.InHandTracker`. `--data` is a dataset or a
-ROS bag (read with `--mapping`). OUT holds `config.json`, `metrics.json` (per grasp and pooled:
-ATE / RPE RMSE, ANEES, 95 % coverage of the in-hand and world pose against the ground truth;
-mean gate values) and per grasp `grasps/NAME/{in_hand,world}.tum` (TUM `stamp tx ty tz qx qy qz
-qw`, metres, readable by evo), `{in_hand,world}_reference.tum`, `{in_hand,world}.csv` (pose,
-covariance upper triangle in mm^2 / mm rad / rad^2, gate values, health flags), `track.npz`,
-`trajectory.png`, and a pose bag with `geometry_msgs/PoseWithCovarianceStamped` on
-`/inhand/NAME/in_hand` (frame `gripper`) and `/inhand/NAME/world` (frame `world`).""",
+Tracks every grasp step by step through `fusion.api.InHandTracker` (a bag is first imported
+into `OUT/imported`). OUT holds `config.json`, `metrics.json` (per grasp and pooled over all
+steps: ATE / RPE RMSE, ANEES, 95 % coverage of the in-hand and the world pose against the
+paper's ground truth; mean gate values), per grasp `grasps/NAME/{in_hand,world}.tum` (TUM:
+`stamp tx ty tz qx qy qz qw`, metres, readable by evo), `{in_hand,world}_reference.tum`,
+`{in_hand,world}.csv` (pose, covariance upper triangle in mm^2 / mm rad / rad^2, gate values,
+health flags), `track.npz`, `trajectory.png`, and a pose bag (`poses.bag` or `poses/`) with
+`geometry_msgs/PoseWithCovarianceStamped` on `/inhand/NAME/in_hand` (frame `gripper`) and
+`/inhand/NAME/world` (frame `world`), stamped in the recording's ROS time, for RViz and planners.""",
     "export": """\
-From a dataset: its ground truth; from a `track` results directory: its estimates. `sensorbag`
-writes a dataset as one sensor bag (camera and tactile images, gripper pose, `/gripper/closed`
-Bool, the pre-grasp estimate as PoseWithCovarianceStamped, grasps 1 s apart) to exercise a ROS
-pipeline with simulated grasps; `examples/track_bag.py` tracks such a bag back.""",
+Writes the files `inhand track` writes (TUM, CSV, pose bag) from a dataset's ground truth or
+from a track run; `sensorbag` writes a dataset as one sensor bag
+(camera and tactile images, gripper pose, `/gripper/closed` Bool, the pre-grasp estimate as
+PoseWithCovarianceStamped, grasps 1 s apart) to exercise a ROS pipeline with simulated grasps.
+`examples/track_bag.py` tracks such a bag back.""",
     "simulate": """\
 Presets: `paper` (15 objects, 414 grasps, the paper's splits train / eval_known / eval_unknown
 / eval), `small` (6 objects, 32 grasps), `long` (3 grasps of 3000 steps). The same seed gives
@@ -146,13 +166,28 @@ all steps; variants image / tactile / nogate / dgml; normal input and image or t
 by uniform noise; known and unknown objects), Table II (mean alpha / beta), alpha under Gaussian
 tactile noise (variance 0 / 400 / 450 / 500), alpha per object, learning curves and a tracking
 comparison (ATE / RPE RMSE, ANEES, 95 % coverage) over DGML and the classical estimators.
-Tables print `ours (paper)`. OUT holds `config.json`, `metrics.json`, `details.json`,
-`report.md` and `figures/*.png`.
+Tables print `ours (paper)`.
 
-Corruption specs for `--scenario NAME=SPEC` are applied to the loaded frames, never stored:
-`uniform_noise`, `gaussian_noise(variance)`, `dead(value, start)`, `dropout(p, value)`,
-`occlusion(rate, length, size, value)`, joined with `+`, e.g.
-`tactile:gaussian_noise(variance=400)+camera:dropout(p=0.1)`.""",
+OUT holds `config.json` (resolved configuration), `metrics.json` (the shape below),
+`details.json` (per-object gate values, noise spread, learning-curve summaries, the paper's
+findings checked PASS/FAIL, notes on missing pieces), `report.md` and `figures/*.png`.
+
+```
+{"table1": {VARIANT: {CONDITION: {"known": {"trans_mm", "rot_deg"}, "unknown": {...}}}},
+ "table2": {CONDITION: {"known": {"alpha", "beta"}, "unknown": {...}}},
+ "noise_sweep": {"0": {"alpha_mean"}, "400": ..., "450": ..., "500": ...},
+ "tracking": {TRACKER/SOURCES: {SCENARIO: {"ate_trans_mm", "ate_rot_deg", "rpe_trans_mm",
+              "rpe_rot_deg", "anees", "coverage95", "steps"}}},
+ "meta": {"version", "seed", "data", "checkpoints", "seconds"}}
+```
+
+Corruptions (`eval/corruptions.py`) are applied at evaluation time to the loaded frames (for
+DGML after its own gray/resize input conversion, so a noise variance means what it means in
+the paper at any preset size), never stored: `uniform_noise`, `gaussian_noise(variance)`,
+`dead(value, start)`, `dropout(p, value)`, `occlusion(rate, length, size, value)`, seeded per
+(seed, sequence, corruption); spec strings such as
+`tactile:gaussian_noise(variance=400)+camera:dropout(p=0.1)`.
+Extra tracking scenarios take such a spec: `--scenario NAME=SPEC`.""",
     "demo": """\
 Simulates the four unknown objects (one rotation and one combined motion each) and one 1500-step
 long grasp, loads the DGML checkpoints shipped in `dgml/pretrained/`, runs `eval` on them and

@@ -99,3 +99,29 @@ def test_readme_links_to_files_that_exist():
         if "://" in target or target in pending:
             continue
         assert (ROOT / target).exists(), f"README links to missing {target}"
+
+
+@pytest.mark.parametrize("page", ["README.md", "docs/cli.md"])
+def test_shell_examples_are_accepted_by_the_cli(page):
+    """Every ``inhand ...`` line of the page's shell blocks parses (options exist, required ones
+    given), so the README and the notes in docs/cli.md cannot drift from the commands."""
+    text = (ROOT / page).read_text().replace("\\\n", " ")
+    lines = [line.split("  #")[0].strip() for block in re.findall(r"```bash\n(.*?)```", text, re.S)
+             for line in block.splitlines()]
+    cmds = registered()
+    checked = 0
+    for line in lines:
+        for part in line.split("&&"):
+            words = shlex.split(part.strip())
+            if len(words) >= 2 and words[0] == "inhand" and words[1] in cmds:
+                cmds[words[1]].make_context(words[1], words[2:])
+                checked += 1
+    assert checked >= 4
+
+
+@pytest.mark.slow
+def test_cli_md_is_what_gen_cli_writes():
+    """docs/cli.md is regenerated after a change to a command's options or help."""
+    from docs.gen_cli import OUT, render
+
+    assert OUT.read_text() == render(), "docs/cli.md is stale: run python -m docs.gen_cli"
