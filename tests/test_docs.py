@@ -125,3 +125,17 @@ def test_cli_md_is_what_gen_cli_writes():
     from docs.gen_cli import OUT, render
 
     assert OUT.read_text() == render(), "docs/cli.md is stale: run python -m docs.gen_cli"
+
+
+@pytest.mark.parametrize("page", ["README.md", "docs/cli.md"])
+def test_mapping_files_shown_are_valid(page, tmp_path):
+    """The mapping files the pages show load without error (field names and forms checked)."""
+    from eval.importers.mapping import load_mapping
+
+    blocks = re.findall(r"```yaml\n(.*?)```", (ROOT / page).read_text(), re.S)
+    assert blocks
+    for i, block in enumerate(blocks):
+        path = tmp_path / f"mapping{i}.yaml"
+        path.write_text(block)
+        cfg = load_mapping(path)
+        assert cfg.camera_topic and cfg.tactile_topic and cfg.pose_topic

@@ -361,8 +361,8 @@ def test_bench_prints_json_with_a_baseline_ratio(no_taxim, monkeypatch, capsys):
 
 def test_readme_shows_both_backends_small_images():
     root = Path(__file__).resolve().parents[1]
-    readme = (root / "README.md").read_text()
+    readme = (root / "docs" / "results.md").read_text()  # the simulator's measurements page
     for name in ("sim_preview.png", "sim_taxim.png"):
-        assert f"docs/images/{name}" in readme
+        assert f"](images/{name})" in readme
         assert (root / "docs" / "images" / name).stat().st_size < 300_000
     assert "../shared/data/real/gelsight_ball_press" in readme
