@@ -34,6 +34,9 @@ class TactileConfig(_Cfg):
     saturation: float = Field(0.3, ge=0, le=1, description="shader, 3 channels: chroma kept")
     shader_lights: Literal["default", "gelsight"] = Field(
         "default", description="shader: 'gelsight' = lighting fitted on a real GelSight's ball presses")
+    gel: Literal["default", "real"] = Field(
+        "default", description="shader: gel profile (eval.sim.gel); 'real' = fitted on real GelSight "
+        "frames, its own pixel noise unless noise_std is set")
     taxim_press_mm: float = Field(1.0, gt=0, le=3, description="taxim: press depth into the gel")
     taxim_shadow: bool = Field(False, description="taxim: cast shadows (3-5x slower on CPU)")
     taxim_batch: int = Field(16, ge=1, le=256, description="taxim: frames per JAX call (fixed)")
@@ -43,7 +46,10 @@ class TactileConfig(_Cfg):
         if self.renderer == "taxim":
             return {"press_depth_mm": self.taxim_press_mm, "shadow": self.taxim_shadow,
                     "batch_size": self.taxim_batch}
-        return {"saturation": self.saturation, "lights": self.shader_lights}
+        opts = {"saturation": self.saturation, "lights": self.shader_lights}
+        if self.gel != "default":  # only then: the default renderer's arguments stay as they were
+            opts.update(gel=self.gel, profile_noise="noise_std" not in self.model_fields_set)
+        return opts
 
 
 class MotionConfig(_Cfg):
