@@ -10,7 +10,18 @@
    real one (3 channels, inside twice the contact radius). Caveat: Taxim's calibration pack was
    fitted on these very presses, so its score is a consistency check, not an independent test.
    The baseline in the same run is the real press against the real press shifted by a radius.
-Run: ``OMP_NUM_THREADS=1 python bench/sim_realism.py [--real DIR]`` (skips what is absent).
+4. Gel statistics (``eval.sim.realism``; grey at 0.15 mm/px) for the default renderer, the
+   ``real`` gel profile (``eval.sim.gel``) and the real samples: contrast per unit slope and
+   imprint size of the ball presses, spatial and temporal noise and their spectrum slopes,
+   vignetting, marker density / size / spacing / contrast.
+5. The classical tactile estimators' quality signals (``eval.sim.realism_signals``: texture SNR,
+   relief, marker count, inlier share, claimed std, health; error on simulated frames) on real
+   contact frames and on simulated grasps of each gel, and whether each simulated median lies
+   inside the real 10-90 % range.
+``--fit`` re-fits the ``real`` profile to the real medians and prints it; ``--out DIR`` writes
+``sim_realism.json`` and ``sim_realism.png`` (sample frames and the statistics side by side).
+Run: ``OMP_NUM_THREADS=1 python bench/sim_realism.py [--real DIR] [--out DIR] [--photometric]``
+(skips what is absent; ``--photometric`` adds sections 1-3).
 """
 
 from __future__ import annotations
@@ -18,11 +29,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from dataclasses import asdict
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from common.atomic import atomic_write_text
+from eval.sim import gel, realism
+from eval.sim import realism_signals as signals
 from eval.sim.catalog import SimError, load_catalog
 from eval.sim.config import preset
 from eval.sim.geometry import TactileGeometry
@@ -138,13 +153,9 @@ def _ball_press(folder: Path, backend: str, count: int, **options) -> dict:
             "baseline_real_vs_real_shifted_by_radius": round(float(np.mean(base)), 3)}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--real", type=Path, default=Path(os.environ.get("INHAND_REAL_DATA", "../shared/data/real")))
-    ap.add_argument("--presses", type=int, default=4)
-    args = ap.parse_args()
-    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
-    result: dict = {"real_dir": str(args.real), "colour": {}, "ball_press": {}}
+def _photometric(args) -> dict:
+    """Sections 1-3 of the module docstring."""
+    result: dict = {"colour": {}, "ball_press": {}}
     ball = args.real / "gelsight_ball_press"
     if ball.is_dir():
         d = np.load(ball / "subset.npz")
@@ -162,7 +173,117 @@ def main() -> None:
                 result["ball_press"][label] = _ball_press(ball, backend, args.presses, **options)
             except SimError as exc:
                 result["ball_press"][label] = {"available": False, "reason": str(exc)}
-    print(json.dumps(result, indent=1))
+    return result
+
+
+#: presses rendered when the real ball press is absent: one 1.8 mm contact at the centre
+_FALLBACK_PRESSES = [((94, 126), (62.5, 46.5), 12.0)]
+
+
+def _statistics(real_root: Path, gels) -> tuple[dict, list]:
+    """statistic -> {gel: summary, ..., "real_samples": summary with sources}; and the presses used."""
+    real, presses = realism.real_statistics(real_root)
+    presses = presses or _FALLBACK_PRESSES
+    table: dict = {}
+    for g in gels:
+        for k, v in realism.sim_statistics(g, presses).items():
+            table.setdefault(k, {})[g] = realism.summary(v)
+    for k, v in real.items():
+        table.setdefault(k, {})["real_samples"] = dict(realism.summary(v), sources={s: round(x, 4) for s, x in v})
+    return table, presses
+
+
+def _signals(real_root: Path, gels, args) -> dict:
+    groups = {}
+    if real_root.is_dir():
+        for name, seqs in (("real_markers", signals.real_sequences(real_root, mini_frames=args.mini_frames)),
+                           ("real_markerless", signals.real_markerless(real_root))):
+            if seqs:
+                groups[name] = [(n, f, m, None) for n, f, m in seqs]
+    for g in gels:
+        for markers in (True, False):
+            sims = signals.sim_sequences(g, objects=args.objects, steps=args.steps, markers=markers)
+            groups[f"sim_{g}" + ("_markers" if markers else "")] = [
+                (n, s.tactile, s.meta["sensor"], s.ground_truth) for n, s in sims]
+    # the real sensors' window as imported (160x120 landscape, 0.12 mm/px, 19 x 14 mm) instead
+    # of the simulator's 24 x 18 mm: the claimed rotation std shrinks with the window's size
+    sims = signals.sim_sequences("real", objects=args.objects, steps=args.steps, markers=True,
+                                 height=120, width=160, mm_per_px=0.16)
+    groups["sim_real_markers_real_window"] = [(n, s.tactile, s.meta["sensor"], s.ground_truth) for n, s in sims]
+    report = signals.collect(groups)
+    return {"per_group": report, "vs_real": signals.compare(report)}
+
+
+def _figure(path: Path, table: dict, real_root: Path, gels) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    frames = {f"sim {g}": realism.sim_gel_frames(g, markers=True, frames=1)[0] for g in gels}
+    ball = real_root / "gelsight_ball_press" / "subset.npz"
+    if ball.is_file():
+        frames["real ball press"] = realism.grey_at_scale(np.load(ball)["imgs"][0], realism.REAL_MM_PER_PX["gelsight_ball_press"])
+    slip = sorted((real_root / "gelsight_camera_slip").glob("*/gelsight_img*.jpg"))
+    if slip:
+        frames["real camera_slip gel"] = realism.grey_at_scale(cv2.imread(str(slip[0])), 0.0295)
+    keys = [k for k in table if "real_samples" in table[k] and all(g in table[k] for g in gels)]
+    fig = plt.figure(figsize=(14, 8))
+    for i, (label, img) in enumerate(frames.items()):
+        ax = fig.add_subplot(2, len(frames), i + 1)
+        ax.imshow(img, cmap="gray", vmin=0, vmax=255)
+        ax.set_title(label, fontsize=9)
+        ax.axis("off")
+    ax = fig.add_subplot(2, 1, 2)
+    x = np.arange(len(keys))
+    ref = [max(abs(table[k]["real_samples"]["sensor_median"]), 1e-9) for k in keys]
+    for j, g in enumerate([*gels, "real_samples"]):
+        med = "sensor_median" if g == "real_samples" else "median"
+        vals = [table[k][g][med] / r for k, r in zip(keys, ref)]
+        ax.bar(x + (j - 1) * 0.27, vals, 0.27, label={"real": "real profile"}.get(g, g))
+    ax.set_xticks(x, keys, rotation=35, ha="right", fontsize=8)
+    ax.set_yscale("symlog", linthresh=1)
+    ax.set_ylabel("median / |real median|")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--real", type=Path, default=Path(os.environ.get("INHAND_REAL_DATA", "../shared/data/real")))
+    ap.add_argument("--presses", type=int, default=4)
+    ap.add_argument("--out", type=Path, default=None, help="write sim_realism.json and .png here")
+    ap.add_argument("--photometric", action="store_true", help="add colour, light fit, ball correlation")
+    ap.add_argument("--fit", action="store_true", help="re-fit the real profile and print it")
+    ap.add_argument("--no-estimators", action="store_true", help="skip the estimators' signals")
+    ap.add_argument("--objects", nargs="+", default=["tape_a", "box_a", "wood_block", "mustard_bottle",
+                                                      "tape_b", "can_b"])
+    ap.add_argument("--steps", type=int, default=20, help="steps of each simulated grasp")
+    ap.add_argument("--mini-frames", type=int, default=30, help="contact frames per GelSight Mini video")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+    gels = ("default", "real")
+    result: dict = {"real_dir": str(args.real), "scale_mm_per_px": realism.SCALE_MM,
+                    "profiles": {g: asdict(gel.profile(g)) for g in gels}}
+    table, presses = _statistics(args.real, gels)
+    result["statistics"] = table
+    if args.fit:
+        targets = {k: v["real_samples"]["sensor_median"] for k, v in table.items() if "real_samples" in v}
+        fitted, got = gel.fit_profile(targets, presses)
+        result["fit"] = {"profile": asdict(fitted), "statistics": got, "targets": targets}
+    if not args.no_estimators:
+        result["estimators"] = _signals(args.real, gels, args)
+    if args.photometric:
+        result.update(_photometric(args))
+    text = json.dumps(result, indent=1)
+    print(text)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.out / "sim_realism.json", text + "\n")
+        _figure(args.out / "sim_realism.png", table, args.real, gels)
+    return result
 
 
 if __name__ == "__main__":

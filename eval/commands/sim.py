@@ -15,6 +15,15 @@ def _check_lights(lights: str) -> None:
         raise SimError(f"--shader-lights {lights!r}: expected default or gelsight")
 
 
+def _check_gel(gel: str, renderer: str) -> None:
+    from eval.sim.catalog import SimError
+
+    if gel not in ("default", "real"):
+        raise SimError(f"--gel {gel!r}: expected default or real")
+    if gel != "default" and renderer != "shader":
+        raise SimError(f"--gel {gel}: gel profiles are for --tactile-renderer shader only")
+
+
 def simulate(
     preset: str = typer.Option("small", help="paper (15 objects, paper's split), small, or long"),
     seed: int = typer.Option(0, help="seed; the same seed gives byte-identical arrays"),
@@ -26,6 +35,8 @@ def simulate(
     markers: bool = typer.Option(False, help="print markers on the gel"),
     shader_lights: str = typer.Option("default", help="shader lighting: default, or gelsight "
                                       "(fitted on a real sensor's ball presses)"),
+    gel: str = typer.Option("default", help="shader gel profile: default, or real (fitted on real "
+                            "GelSight frames; docs/sim_realism.md)"),
 ) -> None:
     """Simulate a visuo-tactile grasp dataset (camera + GelSight, ground truth, splits)."""
     from tqdm import tqdm
@@ -43,8 +54,9 @@ def simulate(
 
         require_taxim()
     _check_lights(shader_lights)
+    _check_gel(gel, tactile_renderer)
     cfg = make_preset(preset, renderer=tactile_renderer, channels=tactile_channels, markers=markers,
-                      shader_lights=shader_lights)
+                      shader_lights=shader_lights, **({} if gel == "default" else {"gel": gel}))
     cfg = cfg.model_copy(update={"extra_objects": [str(p) for p in objects_file]})
     total = len(plan(cfg, load_catalog(cfg.extra_objects)))
     t0 = time.perf_counter()

@@ -69,10 +69,19 @@ DEFAULT = RendererProfile(name="default", gain=2.5, elastic_mm=0.18, indent_mm=0
 
 #: Fitted by ``python bench/sim_realism.py --fit`` on the real samples (medians over them); the
 #: numbers behind each value are in docs/sim_realism.md.
-REAL = RendererProfile(name="real", gain=0.11, elastic_mm=0.30, indent_mm=0.35, noise_std=0.6,
-                       noise_corr_px=0.8, pattern_std=0.45, pattern_corr_px=1.5, vignette=0.35,
-                       marker_spacing_mm=1.75, marker_diameter_mm=0.95, marker_contrast=65.0,
-                       marker_blur_px=0.7)
+REAL = RendererProfile(name="real", gain=0.2795, elastic_mm=0.9, indent_mm=0.35,
+                       noise_std=0.6042, noise_corr_px=0.7, pattern_std=1.689,
+                       pattern_corr_px=3, vignette=0.2427,
+                       marker_spacing_mm=1.864, marker_diameter_mm=0.6345,
+                       marker_contrast=66.16, marker_blur_px=0.7)
+
+#: The real medians the ``real`` profile was fitted to (median of each sensor's median; the
+#: ``--fit`` run of docs/sim_realism.md): statistic -> value, for the tolerance test.
+REAL_TARGETS = {"contrast_per_slope": 8.484, "imprint_radius_ratio": 1.237, "noise_std": 0.558,
+                "pattern_std": 1.627, "spectrum_slope": -2.94, "temporal_std": 0.6701,
+                "temporal_spectrum_slope": -1.374, "corner_falloff": 0.2372,
+                "marker_density_per_cm2": 29.58, "marker_diameter_mm": 0.6083,
+                "marker_spacing_mm": 1.808, "marker_contrast": 58.37}
 
 PROFILES = {"default": DEFAULT, "real": REAL}
 
@@ -119,6 +128,7 @@ class ProfiledShaderRenderer(ShaderTactileRenderer):
                  profile_noise: bool = False, **kwargs):
         p = profile(gel) if isinstance(gel, str) else gel
         self.profile = p
+        self.name = f"shader/{p.name}"  # recorded as meta["generator"]["renderer"]
         super().__init__(geometry=geometry, texture=texture, rng=rng, gain=p.gain,
                          elastic_px=p.elastic_mm / geometry.mm_per_px,
                          indent_mm=kwargs.pop("indent_mm", p.indent_mm), noise_std=0.0, **kwargs)

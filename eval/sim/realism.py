@@ -72,13 +72,15 @@ def temporal_noise(greys: list[np.ndarray]) -> dict:
             "temporal_spectrum_slope": float(np.median([spectrum_slope(d) for d in diffs]))}
 
 
-def vignetting(grey: np.ndarray) -> dict:
+def vignetting(grey: np.ndarray, blocks: tuple[int, int] = (16, 12)) -> dict:
     """Low-order radial fit of the background ``I(r) = a (1 + b r^2 + c r^4)`` with r = 1 at the
-    image corner (after a wide blur); ``corner_falloff`` = 1 - I(1) / I(0)."""
-    g = cv2.GaussianBlur(np.asarray(grey, np.float32), (0, 0), 0.05 * max(grey.shape))
-    h, w = g.shape
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    r2 = (((xs - (w - 1) / 2) / (w / 2)) ** 2 + ((ys - (h - 1) / 2) / (h / 2)) ** 2) / 2
+    image corner, on block means (``blocks`` (nx, ny); no blur, whose borders would bias the
+    corners); ``corner_falloff`` = 1 - I(1) / I(0)."""
+    g = cv2.resize(np.asarray(grey, np.float32), blocks, interpolation=cv2.INTER_AREA)
+    h, w = np.asarray(grey).shape
+    ys, xs = np.mgrid[0:blocks[1], 0:blocks[0]].astype(np.float64)
+    u, v = (xs + 0.5) * w / blocks[0] - 0.5, (ys + 0.5) * h / blocks[1] - 0.5
+    r2 = (((u - (w - 1) / 2) / (w / 2)) ** 2 + ((v - (h - 1) / 2) / (h / 2)) ** 2) / 2
     a = np.column_stack([np.ones(r2.size), r2.ravel(), r2.ravel() ** 2])
     c = np.linalg.lstsq(a, g.ravel().astype(np.float64), rcond=None)[0]
     return {"background_mean": float(g.mean()), "corner_falloff": float(1 - c.sum() / c[0]),
@@ -285,13 +287,14 @@ def real_mini(folder) -> dict:
 
     stats: dict = {}
     for path in sorted(Path(folder).glob("*/camera_*.avi")):
-        src = f"mini_{path.parent.name[:14]}_{path.stem[-1]}"
+        src = f"mini_{path.parent.name}_{path.stem}"
         greys = [grey_at_scale(x, REAL_MM_PER_PX["gelsight_mini_slip"]) for x in read_video(path, 15)]
         run = quiet_run(greys)
         if len(run) >= 3:
             _add(stats, temporal_noise(run), src)
         gel = close_markers(run[0])
-        _add(stats, spatial_noise(gel), src)
+        # the closing leaves structure around each marker: pattern_std comes from marker-free gels
+        _add(stats, {k: v for k, v in spatial_noise(gel).items() if k != "pattern_std"}, src)
         _add(stats, vignetting(gel), src)
         _add(stats, markers(run[0]), src)
     return stats

@@ -36,6 +36,18 @@ def _grey(frames, native_width: int) -> tuple[np.ndarray, float]:
     return np.clip(np.round(out), 0, 255).astype(np.uint8), native_width / SIZE_WH[0]
 
 
+def real_markerless(root: Path) -> list[tuple[str, np.ndarray, dict]]:
+    """The marker-free real gel: ``gelsight_ball_press``'s no-contact frame and its 8 presses as
+    one (9, 120, 160) 'sequence' (the motion between them means nothing; the per-frame signals
+    (texture, relief) do)."""
+    path = root / "gelsight_ball_press" / "subset.npz"
+    if not path.is_file():
+        return []
+    d = np.load(path)
+    frames, f = _grey([d["f0"], *d["imgs"]], d["f0"].shape[1])
+    return [("ball_press", frames, sensor(*SIZE_WH, REAL_MM_PER_PX["gelsight_ball_press"] * f, False))]
+
+
 def real_sequences(root: Path, *, mini_frames: int = 60) -> list[tuple[str, np.ndarray, dict]]:
     """(name, (T, 120, 160) uint8 grey frames in contact, sensor) of the real marker gels."""
     out = []
@@ -57,14 +69,14 @@ def real_sequences(root: Path, *, mini_frames: int = 60) -> list[tuple[str, np.n
     return out
 
 
-def sim_sequences(gel: str, *, objects, steps: int, markers: bool, seed: int = 0):
-    """(name, Sequence) of one combined-motion grasp per object with the ``gel`` profile
-    (the simulator's default 160x120 one-channel window otherwise)."""
+def sim_sequences(gel: str, *, objects, steps: int, markers: bool, seed: int = 0, **tactile):
+    """(name, Sequence) of one combined-motion grasp per object with the ``gel`` profile in the
+    simulator's default 160x120 one-channel window (``tactile``: other TactileConfig fields)."""
     from eval.sim.catalog import load_catalog
     from eval.sim.config import MotionConfig, preset
     from eval.sim.scene import simulate_sequence
 
-    cfg = preset("small", markers=markers, **({} if gel == "default" else {"gel": gel}))
+    cfg = preset("small", markers=markers, **tactile, **({} if gel == "default" else {"gel": gel}))
     cfg = cfg.model_copy(update={"motion": MotionConfig(steps=steps)})
     cat = load_catalog()
     return [(f"sim_{gel}/{name}", simulate_sequence(spec=cat[name], kind="combined", index=0,
@@ -86,6 +98,8 @@ def signals(kind: str, frames: np.ndarray, sensor_meta: dict, truth: np.ndarray 
         rec["std_theta_deg"] = float(np.rad2deg(np.sqrt(cov[2, 2])))
         if rec.get("markers"):
             rec["inlier_share"] = rec.get("inliers", 0.0) / rec["markers"]
+            t = sensor_meta["tactile"]  # windows differ in size: compare markers per cm^2
+            rec["markers_per_cm2"] = rec["markers"] / (t["height"] * t["width"] * (t["mm_per_px"] / 10) ** 2)
         if truth is not None:
             err = se2.between(se2.between(truth[m.i0], truth[m.i1]), np.asarray(m.mean))
             rec["error_mm"] = float(np.hypot(err[0], err[1]))
@@ -112,22 +126,34 @@ def collect(groups: dict[str, list[tuple[str, np.ndarray, dict, np.ndarray | Non
     return report
 
 
-def compare(report: dict, *, real: str = "real", keys=("texture_snr", "relief_mm", "markers",
-                                                       "inlier_share", "std_x_mm", "std_theta_deg",
-                                                       "health_ok")) -> dict:
-    """For each simulated group, kind and signal: the sim median, the real p10..p90 range and
-    whether the median lies inside it (``inside``) or how many times easier it is (``ratio``)."""
+#: signals compared per real reference: the ball press is a set of frames, not a grasp, so only
+#: its per-frame signals (texture, relief) mean something; its frames carry no markers
+COMPARED = {"real_markers": ("texture_snr", "relief_mm", "markers_per_cm2", "inlier_share",
+                             "std_x_mm", "std_theta_deg", "health_ok"),
+            "real_markerless": ("texture_snr", "relief_mm", "health_ok")}
+
+
+def compare(report: dict) -> dict:
+    """For each simulated group (``sim_*``), kind and signal of ``COMPARED``: the sim median, the
+    real p10 / median / p90, whether the median lies inside p10..p90 (``inside``) and its ratio
+    to the real median. A group with ``_markers`` in its name compares with ``real_markers``
+    (GelSight Mini, camera_slip), the others with ``real_markerless`` (the ball press)."""
     out: dict = {}
     for group, kinds in report.items():
-        if group == real:
+        if not group.startswith("sim"):
             continue
+        ref = "real_markers" if "_markers" in group else "real_markerless"
+        real = report.get(ref, {})
         for kind, table in kinds.items():
-            for k in keys:
-                r, s = report.get(real, {}).get(kind, {}).get(k), table.get(k)
+            if ref == "real_markerless" and kind == "tactile_markers":
+                continue
+            for k in COMPARED[ref]:
+                r, s = real.get(kind, {}).get(k), table.get(k)
                 if r is None or s is None:
                     continue
                 out.setdefault(group, {}).setdefault(kind, {})[k] = {
-                    "sim_median": s["median"], "real_p10": r["p10"], "real_median": r["median"],
-                    "real_p90": r["p90"], "inside": bool(r["p10"] <= s["median"] <= r["p90"]),
+                    "reference": ref, "sim_median": s["median"], "real_p10": r["p10"],
+                    "real_median": r["median"], "real_p90": r["p90"],
+                    "inside": bool(r["p10"] <= s["median"] <= r["p90"]),
                     "ratio": float(s["median"] / r["median"]) if r["median"] else None}
     return out
