@@ -4,16 +4,18 @@ Real-data checks skip without ``../shared/data/real``."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from estimators.depth import sphere_cap
 from eval.cli import main
 from eval.sim import gel, realism
 from eval.sim.catalog import SimError, load_catalog
 from eval.sim.config import MotionConfig, TactileConfig, preset
 from eval.sim.geometry import TactileGeometry
-from eval.sim.scene import _textures, geometries, simulate_sequence
+from eval.sim.scene import _textures, simulate_sequence
 from eval.sim.tactile import make_tactile_renderer
 
 F = realism.REAL_MM_PER_PX["gelsight_ball_press"] / realism.SCALE_MM
@@ -46,7 +48,7 @@ def test_default_renderer_is_an_order_of_magnitude_easier_than_real_gel():
 def test_gel_default_leaves_the_default_renderer_byte_identical():
     _, hgt, _ = _textures(load_catalog()["tape_a"], 0.6, 0.15)
     geo = TactileGeometry(markers=True)
-    render = lambda **kw: make_tactile_renderer(  # noqa: E731
+    render = lambda **kw: make_tactile_renderer(
         "shader", geometry=geo, texture=hgt, rng=np.random.default_rng(3), **kw).render(
         q=np.array([0.5, -0.3, 0.1]), shear_mm=np.array([0.2, 0.1]))
     assert render().tobytes() == render(gel="default").tobytes()
@@ -84,7 +86,7 @@ def test_fit_recovers_a_known_gain_and_vignette():
     truth = gel.REAL.replace(gain=0.5, vignette=0.4)
     stats = {k: float(np.median(v)) for k, v in realism.sim_statistics(truth, PRESSES[:1]).items()}
     targets = {k: stats[k] for k in ("contrast_per_slope", "corner_falloff")}
-    fitted, got = gel.fit_profile(targets, PRESSES[:1], rounds=2)
+    fitted, _ = gel.fit_profile(targets, PRESSES[:1], rounds=2)
     assert fitted.gain == pytest.approx(0.5, rel=0.05) and fitted.vignette == pytest.approx(0.4, rel=0.05)
 
 
@@ -99,8 +101,6 @@ def test_statistics_on_synthetic_frames():
     r2 = (((xs - 63.5) / 64) ** 2 + ((ys - 47.5) / 48) ** 2) / 2
     assert realism.vignetting(150 * (1 - 0.3 * r2))["corner_falloff"] == pytest.approx(0.3, abs=0.03)
     dots = np.full((96, 128), 140, np.float32)
-    import cv2
-
     for y in range(6, 96, 12):
         for x in range(6, 128, 12):
             cv2.circle(dots, (x, y), 3, 80.0, -1)
@@ -113,8 +113,7 @@ def test_statistics_on_synthetic_frames():
 def test_ball_press_contrast_per_slope_of_a_linear_shader():
     """I = bg - 20 gx on the cap: the fit returns 20 per unit slope."""
     shape, centre, radius = PRESSES[0]
-    _, gx, gy, inside = __import__("estimators.depth", fromlist=["sphere_cap"]).sphere_cap(
-        shape, centre, radius, ball_radius_mm=2.0, mm_per_px=realism.SCALE_MM)
+    _, gx, _, _ = sphere_cap(shape, centre, radius, ball_radius_mm=2.0, mm_per_px=realism.SCALE_MM)
     bg = np.full(shape, 120.0, np.float32)
     rec = realism.ball_press(bg - 20 * gx.astype(np.float32), bg, centre, radius)
     assert rec["contrast_per_slope"] == pytest.approx(20, rel=0.02) and rec["fit_r2"] > 0.99

@@ -52,7 +52,7 @@ class RendererProfile:
     marker_contrast: float
     marker_blur_px: float
 
-    def replace(self, **changes) -> "RendererProfile":
+    def replace(self, **changes) -> RendererProfile:
         """A copy with ``changes`` (field names of this class)."""
         unknown = set(changes) - {f.name for f in fields(self)}
         if unknown:
@@ -115,7 +115,7 @@ def marker_mask(geometry: TactileGeometry, spacing_mm: float, diameter_mm: float
     for x, y in zip(xs.ravel(), ys.ravel()):
         c = contact[min(int(y), h - 1), min(int(x), w - 1)]
         u, v = (x + c * shift_px[0]) * 2**frac, (y + c * shift_px[1]) * 2**frac
-        cv2.circle(mask, (int(round(u)), int(round(v))), int(round(r * 2**frac)), 1.0, -1,
+        cv2.circle(mask, (round(u), round(v)), round(r * 2**frac), 1.0, -1,
                    lineType=cv2.LINE_AA, shift=frac)
     return cv2.GaussianBlur(mask, (0, 0), blur_px) if blur_px > 0 else mask
 

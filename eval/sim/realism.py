@@ -9,6 +9,8 @@ across sensors of different resolution. Units: grey levels on the 0-255 scale, m
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import cv2
 import numpy as np
 
@@ -23,7 +25,7 @@ def grey_at_scale(img: np.ndarray, mm_per_px: float, scale_mm: float = SCALE_MM)
     f = mm_per_px / scale_mm
     if abs(f - 1.0) < 1e-6:
         return np.ascontiguousarray(g)
-    size = (max(int(round(g.shape[1] * f)), 1), max(int(round(g.shape[0] * f)), 1))
+    size = (max(round(g.shape[1] * f), 1), max(round(g.shape[0] * f), 1))
     return cv2.resize(g, size, interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR)
 
 
@@ -66,7 +68,7 @@ def spatial_noise(grey: np.ndarray, *, smooth_px: float = 1.5, detrend_px: float
 def temporal_noise(greys: list[np.ndarray]) -> dict:
     """Consecutive no-contact frames (each (H, W)): std of a frame-to-frame difference / sqrt 2
     (the noise that changes every frame) and the difference's spectrum slope."""
-    diffs = [np.asarray(b, np.float32) - np.asarray(a, np.float32) for a, b in zip(greys[:-1], greys[1:])]
+    diffs = [np.asarray(b, np.float32) - np.asarray(a, np.float32) for a, b in pairwise(greys)]
     # plain std: a video codec repeats unchanged blocks exactly, which a MAD would call 0
     return {"temporal_std": float(np.median([np.std(d) for d in diffs]) / np.sqrt(2)),
             "temporal_spectrum_slope": float(np.median([spectrum_slope(d) for d in diffs]))}
@@ -129,7 +131,7 @@ def markers(grey: np.ndarray, mm_per_px: float = SCALE_MM, *, k: float = 4.0) ->
     up = hp[hp > 0]  # the gel's own noise: the bright side, which markers (dark) do not reach
     sigma = float(np.median(up)) / 0.6745 if up.size else 0.0
     mask = (hp < -k * max(sigma, 0.3)).astype(np.uint8)
-    n, lab, stats, cent = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    _, lab, stats, cent = cv2.connectedComponentsWithStats(mask, connectivity=8)
     area = stats[1:, cv2.CC_STAT_AREA]
     keep = np.flatnonzero((area >= 2) & (area <= 200)) + 1
     if len(keep) < 3:
