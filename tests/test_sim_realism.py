@@ -125,3 +125,24 @@ def test_real_targets_are_the_medians_measured_on_the_real_samples(real_data):
     assert len(presses) == 8
     for k, want in gel.REAL_TARGETS.items():
         assert realism.summary(stats[k])["sensor_median"] == pytest.approx(want, rel=0.02, abs=0.01), k
+
+
+@pytest.mark.real
+@pytest.mark.slow
+def test_estimator_signals_on_the_real_gel_fall_inside_the_real_range(real_data):
+    """Done-when of issue 16 item 5, on a small sample: the real profile in the real sensors'
+    window against the GelSight Mini and camera_slip contact frames (bench: all of them)."""
+    from eval.sim import realism_signals as sig
+
+    real = [(n, f, m, None) for n, f, m in sig.real_sequences(real_data, mini_frames=20)]
+    sims = sig.sim_sequences("real", objects=["tape_a", "box_a", "can_b"], steps=12, markers=True,
+                             height=120, width=160, mm_per_px=0.16)
+    report = sig.collect({"real_markers": real,
+                          "sim_real_markers": [(n, s.tactile, s.meta["sensor"], s.ground_truth) for n, s in sims]})
+    vs = sig.compare(report)["sim_real_markers"]
+    for kind, key in (("tactile_icp", "relief_mm"), ("tactile_markers", "markers_per_cm2"),
+                      ("tactile_markers", "std_x_mm"), ("tactile_markers", "inlier_share")):
+        assert vs[kind][key]["inside"], (kind, key, vs[kind][key])
+    assert 0.7 < vs["tactile_slip"]["texture_snr"]["ratio"] < 1.4  # not an order of magnitude off
+    for kind in ("tactile_slip", "tactile_icp", "tactile_markers"):
+        assert vs[kind]["health_ok"]["inside"], kind
