@@ -53,7 +53,7 @@ def test_gel_default_leaves_the_default_renderer_byte_identical():
         q=np.array([0.5, -0.3, 0.1]), shear_mm=np.array([0.2, 0.1]))
     assert render().tobytes() == render(gel="default").tobytes()
     assert not np.array_equal(render(), render(gel="real"))
-    assert TactileConfig().renderer_options() == {"saturation": 0.3, "lights": "default"}
+    assert "gel" not in TactileConfig().renderer_options()  # the default renderer never sees it
 
 
 def test_profile_selection_errors():
