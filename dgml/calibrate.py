@@ -119,7 +119,7 @@ def calibrate(run: Path | str, data: Path | str, *, split: str = "eval_known",
               max_sequences: int | None = None, kind: str = "auto", target: str = "coverage",
               progress: bool = True) -> dict[str, Any]:
     """Fit the gate covariance model of ``run`` (a .pt or a run directory: best.pt, else
-    last.pt) on ``split`` and write the calibrated checkpoint to ``out``; returns the report.
+    last.pt, :func:`dgml.checkpoint.resolve_checkpoint` with ``calibrated=False``) on ``split`` and write the calibrated checkpoint to ``out``; returns the report.
 
     ``target``: ``"nees"`` keeps the fit's inflation (mean NEES 3 on ``split``); ``"coverage"``
     (default) rescales it so that 95 % of the ``split`` rows fall inside their 95 % ellipse
@@ -127,13 +127,13 @@ def calibrate(run: Path | str, data: Path | str, *, split: str = "eval_known",
     scale wins):
     DGML's residuals are heavier-tailed than Gaussian, so mean NEES 3 leaves the ellipses
     covering only ~85-90 %, while the coverage target keeps the mean NEES near 3 as well."""
-    from dgml.checkpoint import load_checkpoint, save_checkpoint
+    from dgml.checkpoint import load_checkpoint, resolve_checkpoint, save_checkpoint
     from fusion.gate_covariance import GateCovarianceModel
 
     if "unknown" in split:
         raise DGMLError(f"--split {split!r}: calibrate on known objects; the unknown objects are "
                         "the NEES test set")
-    src = _source(run)
+    src = resolve_checkpoint(run, calibrated=False)
     rows = _rows_for(src, data, split, max_sequences, progress)
     total = rows["alpha"] + rows["beta"]  # the image share the model reads (nogate: 0.5)
     share = np.where(total > 0, rows["alpha"] / np.where(total > 0, total, 1.0), 0.5)
@@ -168,17 +168,6 @@ def calibrate(run: Path | str, data: Path | str, *, split: str = "eval_known",
     save_checkpoint(dest, {k: v for k, v in ckpt.items() if k not in ("format", "version")})
     report["out"] = str(dest)
     return report
-
-
-def _source(run: Path | str) -> Path:
-    run = Path(run)
-    if run.is_file():
-        return run
-    for name in ("best.pt", "last.pt"):
-        if (run / name).is_file():
-            return run / name
-    raise DGMLError(f"{run}: no checkpoint (expected a .pt file or a run directory with best.pt "
-                    "or last.pt)")
 
 
 def _default_out(src: Path) -> Path:

@@ -8,14 +8,16 @@ preset, variant, mode, window, gate_norm), ``state_dict`` (weights, BN statistic
 normalisation buffers), ``normalisation`` (the same values as plain floats, for readers without
 torch), ``optimizer``, ``epoch`` (epochs completed), ``rng`` (torch, numpy global, python, and
 the sampler's numpy Generator state), ``config`` (resolved training config), ``history``.
+
+:func:`resolve_checkpoint` is the one place that turns "a .pt file or a training run
+directory" into a file; every command (``track``, ``eval``, ``demo``, ``calibrate``,
+``export-onnx``, the pretrained build) uses it, so one run directory means one file everywhere.
 """
 
 from __future__ import annotations
 
 import io
-import os
 import random
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +30,27 @@ from dgml.model import DGMLNet, build_model
 
 FORMAT = "inhand-dgml-checkpoint"
 VERSION = 1
+#: a run directory's checkpoints, most preferred first: the calibrated copy (``inhand
+#: calibrate``), the best validation epoch, the last epoch (``dgml.train``)
+RUN_CHECKPOINTS = ("calibrated.pt", "best.pt", "last.pt")
+
+
+def resolve_checkpoint(path: Path | str, *, calibrated: bool = True) -> Path:
+    """The checkpoint file that ``path`` names: a file is itself; a run directory gives its
+    first of :data:`RUN_CHECKPOINTS` that exists (``calibrated=False`` skips
+    ``calibrated.pt``: the trained weights, as calibration reads them). Anything else raises
+    one :class:`DGMLError` naming the folder and the files looked for."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    if not path.is_dir():
+        raise DGMLError(f"{path}: no such checkpoint file or run directory")
+    names = RUN_CHECKPOINTS if calibrated else RUN_CHECKPOINTS[1:]
+    for name in names:
+        if (path / name).is_file():
+            return path / name
+    raise DGMLError(f"{path}: no checkpoint (expected a .pt file or a run directory holding "
+                    f"one of {', '.join(names)})")
 
 
 def plain(obj: Any) -> Any:

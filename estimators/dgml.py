@@ -51,20 +51,6 @@ from fusion.types import Measurement
 DEFAULT_VARIANCES = (0.25, 0.25, float(np.radians(0.5)) ** 2)
 BAD_STEP_INFLATION = 10.0
 EMITS = ("window", "partial")
-CHECKPOINT_NAMES = ("calibrated.pt", "best.pt", "last.pt")
-
-
-def checkpoint_file(path: Path | str) -> Path:
-    """``path`` itself (a .pt file) or a run directory's ``calibrated.pt``, else ``best.pt``,
-    else ``last.pt``."""
-    path = Path(path)
-    if path.is_file():
-        return path
-    for name in CHECKPOINT_NAMES:
-        if (path / name).is_file():
-            return path / name
-    raise EstimatorError(f"{path}: no checkpoint (expected a .pt file or a run directory "
-                         f"holding one of {list(CHECKPOINT_NAMES)})")
 
 
 def default_gate_model(history: list[dict[str, Any]] | None = None, window: int = 20
@@ -134,10 +120,11 @@ class DGMLEstimator:
 
     @classmethod
     def from_checkpoint(cls, path: Path | str, **kwargs: Any) -> "DGMLEstimator":
-        """Load a checkpoint (a .pt file or a run directory, see :func:`checkpoint_file`)."""
-        from dgml.checkpoint import load_checkpoint, model_from_checkpoint
+        """Load a checkpoint (a .pt file or a run directory, see
+        :func:`dgml.checkpoint.resolve_checkpoint`: calibrated.pt, else best.pt, else last.pt)."""
+        from dgml.checkpoint import load_checkpoint, model_from_checkpoint, resolve_checkpoint
 
-        file = checkpoint_file(path)
+        file = resolve_checkpoint(path)
         ckpt = load_checkpoint(file, map_location=kwargs.get("device", "cpu"))
         model = model_from_checkpoint(ckpt, where=str(file))
         gate = ckpt.get("gate_covariance")

@@ -77,7 +77,7 @@ def test_eval_cli_bad_input_is_one_line(tmp_path, capsys):
     (tmp_path / "r").mkdir()
     assert main(["eval", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
                  "--checkpoints", str(tmp_path / "r")]) == 2
-    assert "none of" in capsys.readouterr().err
+    assert "no checkpoint" in capsys.readouterr().err
     assert main(["eval", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
                  "--scenario", "x=camera:blur"]) == 2
     assert "unknown kind 'blur'" in capsys.readouterr().err

@@ -33,7 +33,8 @@ from typing import Any
 
 import torch
 
-from dgml.checkpoint import atomic_write_bytes, load_checkpoint, model_from_checkpoint
+from dgml.checkpoint import (atomic_write_bytes, load_checkpoint, model_from_checkpoint,
+                             resolve_checkpoint)
 from dgml.errors import DGMLError
 from dgml.pretrained import ROOT, VARIANTS
 
@@ -182,10 +183,11 @@ def _train_data(ckpt: dict[str, Any]) -> Path | None:
 
 
 def _source(run: Path) -> Path | None:
-    for name in ("calibrated.pt", "best.pt", "last.pt"):
-        if (run / name).is_file():
-            return run / name
-    return None
+    """The run directory's checkpoint (:func:`dgml.checkpoint.resolve_checkpoint`), or None."""
+    try:
+        return resolve_checkpoint(run)
+    except DGMLError:
+        return None
 
 
 def _dest(out: Path, name: str) -> Path:

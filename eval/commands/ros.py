@@ -42,15 +42,13 @@ def import_bag(
 
 
 def _checkpoint_file(path: Path | None) -> Path | None:
-    """A checkpoint file, or a training run directory's ``best.pt`` (else ``last.pt``)."""
-    if path is None or path.is_file():
-        return path
-    for name in ("best.pt", "last.pt"):
-        if (path / name).is_file():
-            return path / name
-    from eval.offline import TrackError
+    """A checkpoint file, or a training run directory's checkpoint (the one resolver,
+    :func:`dgml.checkpoint.resolve_checkpoint`: calibrated.pt, else best.pt, else last.pt)."""
+    if path is None:
+        return None
+    from dgml.checkpoint import resolve_checkpoint
 
-    raise TrackError(f"{path}: no checkpoint (expected a .pt file or a run directory with best.pt or last.pt)")
+    return resolve_checkpoint(path)
 
 
 def _estimator_factory(name: str, checkpoint: Path | None):

@@ -109,16 +109,16 @@ def calibrate(
 
 
 def export_onnx(
-    run: Path = typer.Argument(..., help="Run directory (best.pt, else last.pt) or a .pt file."),
+    run: Path = typer.Argument(..., help="Run directory (calibrated.pt, else best.pt, else "
+                               "last.pt) or a .pt file."),
     out: Optional[Path] = Opt(None, help="ONNX file (default: beside the checkpoint, step.onnx)."),
     check: bool = Opt(True, help="Check parity with torch when onnxruntime is installed."),
 ) -> None:
     """Export the streaming step (CNNs + gate + one LSTM step, explicit state) to ONNX."""
+    from dgml.checkpoint import resolve_checkpoint
     from dgml.onnx_export import export_step, parity
 
-    from dgml.calibrate import _source
-
-    src = _source(run)
+    src = resolve_checkpoint(run)
     dest = out or src.with_name(src.stem + "-step.onnx")
     export_step(src, dest)
     typer.echo(f"{dest}: ONNX streaming step of {src}")

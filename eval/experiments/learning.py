@@ -8,26 +8,12 @@ from pathlib import Path
 
 from eval.errors import EvalError
 
-#: as ``estimators.dgml.checkpoint_file``: a calibrated copy first
-CHECKPOINT_NAMES = ("calibrated.pt", "best.pt", "last.pt", "final.pt", "model.pt")
-
-
 def find_checkpoint(run: Path | str) -> Path:
-    """A run directory's checkpoint (the first of :data:`CHECKPOINT_NAMES`, or the only ``*.pt``),
-    or ``run`` itself when it is a file."""
-    run = Path(run)
-    if run.is_file():
-        return run
-    if not run.is_dir():
-        raise EvalError(f"{run}: no such checkpoint file or run directory")
-    for name in CHECKPOINT_NAMES:
-        if (run / name).is_file():
-            return run / name
-    pts = sorted(run.glob("*.pt"))
-    if len(pts) == 1:
-        return pts[0]
-    raise EvalError(f"{run}: run directory holds {len(pts)} *.pt files and none of "
-                    f"{list(CHECKPOINT_NAMES)}; pass the checkpoint file itself")
+    """``run`` itself when it is a file, else the run directory's checkpoint: the one
+    resolver, :func:`dgml.checkpoint.resolve_checkpoint` (calibrated.pt, best.pt, last.pt)."""
+    from dgml.checkpoint import resolve_checkpoint
+
+    return resolve_checkpoint(run)
 
 
 def read_curves(run: Path | str) -> dict[str, list[float]] | None:
