@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dgml.calibrate import _sequences
+from eval.pipelines.calibrate import sequences as _sequences
 from estimators.dgml import DGMLEstimator
 from fusion import se2
 from fusion.protocols import Frame

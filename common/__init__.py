@@ -5,5 +5,6 @@
 """
 
 from common.atomic import atomic_write_bytes, atomic_write_text
+from common.errors import InputError
 
-__all__ = ["atomic_write_bytes", "atomic_write_text"]
+__all__ = ["InputError", "atomic_write_bytes", "atomic_write_text"]

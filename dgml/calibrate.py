@@ -1,39 +1,39 @@
-"""Calibrate DGML's gate -> covariance map on held-out sequences and store it in a checkpoint.
+"""Calibrate DGML's gate -> covariance map on held-out rows and store it in a checkpoint.
 
-``calibrate(run, data, split="eval_known")`` streams every sequence of ``split`` through
-:class:`estimators.dgml.DGMLEstimator` (exactly the run-time path, ``emit="partial"`` so that
-every span 1 .. W-1 of every window gives a row), collects per emitted measurement the mean
-alpha and beta over its steps, its span and its tangent residual ``log(inv(measured) . true)``,
-fits :class:`fusion.gate_covariance.GateCovarianceModel` (``kind="auto"``), and writes a copy of
-the checkpoint with the field ``gate_covariance`` (``GateCovarianceModel.to_dict()``) and
-``calibration`` (split, sequence count, NEES / coverage) to ``out`` (default
-``RUN/calibrated.pt``) through a temp file + rename: the source checkpoint is never modified.
+The math on arrays and iterables; :func:`eval.pipelines.calibrate.calibrate` (``inhand
+calibrate``) reads the sequences and streams them through the run-time estimator.
+:func:`collect` streams sequences through an estimator (exactly the run-time path,
+``emit="partial"`` so that every span 1 .. W-1 of every window gives a row) and collects per
+emitted measurement the mean alpha and beta over its steps, its span and its tangent residual
+``log(inv(measured) . true)``; :func:`fit_rows` fits
+:class:`fusion.gate_covariance.GateCovarianceModel` (``kind="auto"``) and applies the target;
+:func:`save_calibrated` writes a copy of the checkpoint with the field ``gate_covariance``
+(``GateCovarianceModel.to_dict()``) and ``calibration`` (split, sequence count, NEES / coverage)
+to ``out`` (default ``RUN/calibrated.pt``) through a temp file + rename: the source checkpoint
+is never modified.
 
 The default split is the known objects' evaluation split; the unknown objects (``eval_unknown``)
-are what the evaluation tests NEES on, so they are never used for fitting, only reported
-(``report_splits``). NEES / coverage are reported for all rows and for the window-end rows (the
-estimator's default emission).
-
-This module imports ``estimators`` and ``fusion`` lazily (they import torch-side ``dgml``
-only through ``estimators.dgml``), so ``import dgml`` stays light.
+are what the evaluation tests NEES on, so they are never used for fitting, only reported.
+NEES / coverage are reported for all rows and for the window-end rows (the estimator's default
+emission).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from dgml.data import evenly_spaced
 from dgml.errors import DGMLError
 
 CHI2_3_95 = 7.814727903251178  # chi-square(3) 95 % quantile: the 95 % ellipse
 
 
-def collect(estimator: Any, sequences: list[Any], *, progress: Callable[[int], None] | None = None
-            ) -> dict[str, np.ndarray]:
-    """Stream ``sequences`` (``eval.sequence.Sequence``) through ``estimator`` (emit partial);
+def collect(estimator: Any, sequences: Iterable[Any], *,
+            progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+    """Stream ``sequences`` (objects with ``ground_truth`` (T, 3), ``stamps`` (T,), ``camera``,
+    ``tactile``; e.g. ``eval.sequence.Sequence``) through ``estimator`` (emit partial);
     rows: alpha (N,), beta (N,), spans (N,), residuals (N, 3) tangent mm/mm/rad,
     window_end (N,) bool (the span that ``emit="window"`` would emit)."""
     from fusion import se2
@@ -92,83 +92,48 @@ def coverage_factor(model: Any, rows: dict[str, np.ndarray], level: float = 0.95
     return float(np.quantile(nees, level) / stats.chi2.ppf(level, 3))
 
 
-def _sequences(data: Path | str, split: str, max_sequences: int | None) -> list[Any]:
-    from eval.store import Dataset
-
-    ds = Dataset.open(data)
-    names = ds.split(split)
-    if not names:
-        raise DGMLError(f"{data}: split {split!r} is empty or missing")
-    return [ds.load(n) for n in evenly_spaced(names, max_sequences)]
-
-
-def _rows_for(checkpoint: Path, data: Path | str, split: str, max_sequences: int | None,
-              progress: bool) -> dict[str, np.ndarray]:
-    from tqdm import tqdm
-
-    from estimators.dgml import DGMLEstimator
-
-    est = DGMLEstimator.from_checkpoint(checkpoint, emit="partial")
-    seqs = _sequences(data, split, max_sequences)
-    with tqdm(total=len(seqs), desc=f"calibrate {split}", disable=not progress) as bar:
-        return collect(est, seqs, progress=bar.update)
-
-
-def calibrate(run: Path | str, data: Path | str, *, split: str = "eval_known",
-              report_splits: tuple[str, ...] = ("eval_unknown",), out: Path | str | None = None,
-              max_sequences: int | None = None, kind: str = "auto", target: str = "coverage",
-              progress: bool = True) -> dict[str, Any]:
-    """Fit the gate covariance model of ``run`` (a .pt or a run directory: best.pt, else
-    last.pt, :func:`dgml.checkpoint.resolve_checkpoint` with ``calibrated=False``) on ``split`` and write the calibrated checkpoint to ``out``; returns the report.
-
-    ``target``: ``"nees"`` keeps the fit's inflation (mean NEES 3 on ``split``); ``"coverage"``
-    (default) rescales it so that 95 % of the ``split`` rows fall inside their 95 % ellipse
-    (all rows and, separately, the window-end rows that ``emit="window"`` produces; the larger
-    scale wins):
-    DGML's residuals are heavier-tailed than Gaussian, so mean NEES 3 leaves the ellipses
-    covering only ~85-90 %, while the coverage target keeps the mean NEES near 3 as well."""
-    from dgml.checkpoint import load_checkpoint, resolve_checkpoint, save_checkpoint
+def fit_rows(rows: dict[str, np.ndarray], *, kind: str = "auto", target: str = "coverage"
+             ) -> tuple[Any, dict[str, Any]]:
+    """The gate covariance model fitted on ``rows`` (:func:`collect`) and the consistency
+    before ``target`` is applied. ``target``: ``"nees"`` keeps the fit's inflation (mean NEES 3
+    on the rows); ``"coverage"`` (default) rescales it so that 95 % of the rows fall inside their
+    95 % ellipse (all rows and, separately, the window-end rows that ``emit="window"``
+    produces; the larger scale wins): DGML's residuals are heavier-tailed than Gaussian, so
+    mean NEES 3 leaves the ellipses covering only ~85-90 %, while the coverage target keeps
+    the mean NEES near 3 as well."""
     from fusion.gate_covariance import GateCovarianceModel
 
-    if "unknown" in split:
-        raise DGMLError(f"--split {split!r}: calibrate on known objects; the unknown objects are "
-                        "the NEES test set")
-    src = resolve_checkpoint(run, calibrated=False)
-    rows = _rows_for(src, data, split, max_sequences, progress)
+    if target not in ("nees", "coverage"):
+        raise DGMLError(f"--target {target!r}: expected nees or coverage")
     total = rows["alpha"] + rows["beta"]  # the image share the model reads (nogate: 0.5)
     share = np.where(total > 0, rows["alpha"] / np.where(total > 0, total, 1.0), 0.5)
     model = GateCovarianceModel.fit(alpha=np.clip(share, 0.0, 1.0),
                                     residuals=rows["residuals"], spans=rows["spans"], kind=kind)
-    fit_stats = consistency(model, rows)
-    if target not in ("nees", "coverage"):
-        raise DGMLError(f"--target {target!r}: expected nees or coverage")
+    before = consistency(model, rows)
     if target == "coverage":  # both the all-span rows and the window-end rows reach 95 %
         ends = {k: v[rows["window_end"]] for k, v in rows.items()}
         factors = [coverage_factor(model, rows)] + (
             [coverage_factor(model, ends)] if rows["window_end"].sum() >= 20 else [])
         model = model.inflated(max(factors))
-    report: dict[str, Any] = {"checkpoint": str(src), "data": str(data), "split": split,
-                              "kind": model.kind, "heldout_loglik": dict(model.heldout_loglik),
-                              "target": target, "inflation": model.inflation,
-                              "before_target": fit_stats,
-                              "splits": {split: consistency(model, rows)}}
-    for other in report_splits:
-        try:
-            other_rows = _rows_for(src, data, other, max_sequences, progress)
-        except DGMLError as exc:
-            report["splits"][other] = {"skipped": str(exc)}
-            continue
-        report["splits"][other] = consistency(model, other_rows)
+    return model, before
+
+
+def save_calibrated(src: Path | str, model: Any, report: dict[str, Any],
+                    out: Path | str | None = None) -> Path:
+    """Write ``src`` with ``gate_covariance`` = ``model`` and ``calibration`` = ``report`` to
+    ``out`` (default ``calibrated.pt`` beside ``src``); never over ``src`` itself."""
+    from dgml.checkpoint import load_checkpoint, save_checkpoint
+
+    src = Path(src)
+    dest = Path(out) if out is not None else default_out(src)
+    if dest.resolve() == src.resolve():
+        raise DGMLError(f"{dest}: refusing to overwrite the source checkpoint; pass another --out")
     ckpt = load_checkpoint(src)
     ckpt["gate_covariance"] = model.to_dict()
     ckpt["calibration"] = report
-    dest = Path(out) if out is not None else _default_out(src)
-    if dest.resolve() == src.resolve():
-        raise DGMLError(f"{dest}: refusing to overwrite the source checkpoint; pass another --out")
     save_checkpoint(dest, {k: v for k, v in ckpt.items() if k not in ("format", "version")})
-    report["out"] = str(dest)
-    return report
+    return dest
 
 
-def _default_out(src: Path) -> Path:
+def default_out(src: Path) -> Path:
     return src.parent / "calibrated.pt"

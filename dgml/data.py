@@ -1,8 +1,8 @@
 """Training data for DGML: a uint8 in-memory frame cache of one split and a window sampler.
 
-This is the one dgml module that reads datasets: it imports ``eval.store.Dataset`` (and the
-shared ``estimators.preprocess`` resize / grayscale) lazily inside :func:`load_split`, so the
-rest of ``dgml`` depends on torch and numpy only, and ``eval`` never imports torch.
+``dgml`` reads no datasets: :func:`eval.pipelines.train_data.load_split` fills a
+:class:`FrameCache` from the sequence store through :func:`prepare_frames` (the shared
+``common.preprocess`` resize / grayscale), and everything here works on those arrays.
 
 Frames are cached as uint8 at the preset's input size (resized at load time when the stored
 frames are larger), so sampling a batch is array indexing and data loading is never the
@@ -12,12 +12,11 @@ bottleneck: a paper-size training split is ~1-2 GB, a half-size one a quarter of
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
+from common.preprocess import resize, to_gray
 from dgml.errors import DGMLError
-from dgml.presets import Preset
 from fusion import se2
 
 
@@ -43,8 +42,6 @@ class FrameCache:
 def prepare_frames(frames: np.ndarray, hw: tuple[int, int], where: str) -> np.ndarray:
     """Stored frames (T, H, W[, C]) uint8 -> (T, *hw) uint8 gray at the network's input size
     (the training loader and every inference path use this, so inputs match)."""
-    from estimators.preprocess import resize, to_gray
-
     frames = to_gray(np.asarray(frames))  # (T, H, W[, C]) -> (T, H, W); paper: one channel
     if frames.ndim == 4:
         frames = frames.mean(axis=-1).astype(np.uint8)
@@ -53,49 +50,12 @@ def prepare_frames(frames: np.ndarray, hw: tuple[int, int], where: str) -> np.nd
     return np.ascontiguousarray(resize(frames, hw))
 
 
-_prepare = prepare_frames  # older name, used by eval.experiments.dgml_predictor
-
-
 def evenly_spaced(names: list[str], limit: int | None) -> list[str]:
     """At most ``limit`` of ``names``, evenly spaced and in order (deterministic); all if None."""
     if limit is None or len(names) <= limit:
         return list(names)
     keep = np.linspace(0, len(names) - 1, limit).round().astype(int)
     return [names[i] for i in sorted(set(keep))]
-
-
-def default_val_split(root: Path | str) -> str:
-    """``eval_known`` where the dataset's manifest has that split (the simulator's presets),
-    else ``eval``: validation picks the best epoch, so it stays off the unknown objects."""
-    from eval.store import Dataset
-
-    return "eval_known" if Dataset.open(root).manifest.get("splits", {}).get("eval_known") \
-        else "eval"
-
-
-def load_split(root: Path | str, split: str, preset: Preset, *,
-               max_sequences: int | None = None) -> FrameCache:
-    """Read ``split`` of the dataset at ``root`` into a :class:`FrameCache` at the preset's size.
-
-    ``max_sequences`` keeps that many, evenly spaced over the split (deterministic)."""
-    from eval.store import Dataset
-
-    ds = Dataset.open(root)
-    names = ds.split(split)
-    if not names:
-        raise DGMLError(f"{root}: split {split!r} is empty")
-    names = evenly_spaced(names, max_sequences)
-    cams, tacs, gts = [], [], []
-    for name in names:
-        w = ds.window(name, 0, ds.length(name), ("camera", "tactile", "ground_truth"))
-        missing = {"camera", "tactile", "ground_truth"} - set(w)
-        if missing:
-            raise DGMLError(f"{root}/{name}: sequence lacks {sorted(missing)} "
-                            "(DGML needs camera, tactile and ground truth)")
-        cams.append(prepare_frames(w["camera"], preset.camera_hw, f"{root}/{name}/camera"))
-        tacs.append(prepare_frames(w["tactile"], preset.tactile_hw, f"{root}/{name}/tactile"))
-        gts.append(np.asarray(w["ground_truth"], dtype=np.float64))
-    return FrameCache(tuple(names), tuple(cams), tuple(tacs), tuple(gts))
 
 
 def fit_input_norm(cache: FrameCache) -> tuple[tuple[float, float], tuple[float, float]]:

@@ -12,8 +12,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from dgml.chain import chain_window, overlapping_windows
 from dgml.data import FrameCache, targets
 from dgml.model import DGMLNet
+from fusion import se2
 
 
 def huber_loss(out: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
@@ -43,6 +45,43 @@ def predict_sequence(model: DGMLNet, camera: np.ndarray, tactile: np.ndarray,
         outs.append(out[0].cpu().numpy())
         alphas.append(alpha[0].cpu().numpy())
     return np.concatenate(outs).astype(np.float64), np.concatenate(alphas)
+
+
+def _slice(x: torch.Tensor | None, s: int, e: int) -> torch.Tensor | None:
+    """(T, H, W) -> (1, e - s, H, W); None stays None."""
+    return None if x is None else x[s:e][None]
+
+
+@torch.no_grad()
+def predict_changes(model: DGMLNet, *, camera: np.ndarray | None, tactile: np.ndarray | None,
+                    length: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pose change since step 0 (T, 3) mm/mm/rad, alpha (T,) and beta (T,) of one sequence of
+    ``length`` steps; ``camera`` / ``tactile`` (T, H, W) uint8 at the preset's sizes (None for a
+    modality the model does not read). ``paper`` mode carries the state through chunks of
+    ``window`` steps (bounded memory); ``windowed`` mode chains windows that overlap by one
+    step (:mod:`dgml.chain`). The angle is wrapped to (-pi, pi]."""
+    model.eval()
+    cam = None if camera is None else torch.from_numpy(np.ascontiguousarray(camera))
+    tac = None if tactile is None else torch.from_numpy(np.ascontiguousarray(tactile))
+    w = model.config.window
+    if model.config.mode == "paper":
+        state, outs, alphas, betas = None, [], [], []
+        for s in range(0, length, w):
+            out, a, b, state = model(_slice(cam, s, s + w), _slice(tac, s, s + w), state)
+            outs.append(out[0].double().numpy())
+            alphas.append(a[0].double().numpy())
+            betas.append(b[0].double().numpy())
+        changes = np.concatenate(outs)
+        alpha, beta = np.concatenate(alphas), np.concatenate(betas)
+    else:
+        changes, alpha, beta = np.zeros((length, 3)), np.zeros(length), np.zeros(length)
+        for s, e in overlapping_windows(length, w):
+            out, a, b, _ = model(_slice(cam, s, e), _slice(tac, s, e))
+            chain_window(changes, s, out[0].double().numpy())
+            alpha[s:e], beta[s:e] = a[0].double().numpy(), b[0].double().numpy()
+    changes = changes.copy()
+    changes[:, 2] = se2.wrap_angle(changes[:, 2])
+    return changes, alpha, beta
 
 
 def expected_outputs(gt: np.ndarray, *, mode: str, window: int) -> np.ndarray:

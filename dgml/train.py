@@ -1,6 +1,8 @@
 """Training loop of DGML (Sec. IV-B): Huber loss (Eq. 5), Adam, windows of the training split.
 
-``train(config)`` is the whole run: load and cache the splits, fit normalisation, build the
+``fit(config, train_cache=..., val_cache=...)`` is the whole run on in-memory splits
+(:class:`dgml.data.FrameCache`; :func:`eval.pipelines.train_data.train` reads them from a
+dataset and calls :func:`resolve_run` and :func:`fit`): fit normalisation, build the
 model, train epoch by epoch (time-bounded as well as epoch-bounded), validate on the held-out
 split after every epoch, write ``curves.csv/png``, ``metrics.json``, ``config.json`` and an
 atomic checkpoint ``last.pt`` (plus ``best.pt``, lowest validation loss) into the run directory.
@@ -23,8 +25,7 @@ from dgml.checkpoint import (atomic_write_bytes, load_checkpoint, restore_rng_st
                              save_checkpoint)
 from dgml import distributed
 from dgml.curves import write_curves
-from dgml.data import (FrameCache, default_val_split, fit_input_norm, fit_target_scale, load_split,
-                       sample_batch)
+from dgml.data import FrameCache, fit_input_norm, fit_target_scale, sample_batch
 from dgml.errors import DGMLError
 from dgml.evaluate import evaluate, huber_loss
 from dgml.model import DGMLNet, ModelConfig, build_model
@@ -219,23 +220,32 @@ def _write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=1) + "\n").encode())
 
 
-def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True) -> dict[str, Any]:
-    """Run (or resume) a training run; returns the metrics written to ``metrics.json``."""
+def resolve_run(cfg: TrainConfig, *, resume: bool = False
+                ) -> tuple[TrainConfig, dict[str, Any] | None]:
+    """The configuration to train with and the checkpoint to resume from (None: a fresh run).
+    ``resume`` continues ``RUN/last.pt`` with its stored configuration; a fresh run refuses a
+    run directory that already holds a checkpoint."""
     run = Path(cfg.out)
     if resume:
         if not (run / "last.pt").is_file():
             raise DGMLError(f"{run / 'last.pt'}: nothing to resume (no checkpoint)")
-        cfg, ckpt = _resumed(cfg, run)
-    elif (run / "last.pt").exists():
+        return _resumed(cfg, run)
+    if (run / "last.pt").exists():
         raise DGMLError(f"{run}: already holds a checkpoint; pass --resume or another --out")
+    return cfg, None
+
+
+def fit(cfg: TrainConfig, *, train_cache: FrameCache, val_cache: FrameCache,
+        ckpt: dict[str, Any] | None = None, progress: bool = True) -> dict[str, Any]:
+    """Train (or, with ``ckpt`` from :func:`resolve_run`, resume) a run on the in-memory
+    splits; returns the metrics written to ``metrics.json``. ``cfg.val_split`` must be
+    resolved (not ``"auto"``): it is recorded as the split ``val_cache`` holds."""
     if cfg.val_split == "auto":
-        cfg = cfg.model_copy(update={"val_split": default_val_split(cfg.data)})
+        raise DGMLError("val_split 'auto': resolve it to the split val_cache holds")
+    run, resume = Path(cfg.out), ckpt is not None
     torch.set_num_threads(cfg.threads)
     dist, device = distributed.init(_device(cfg.device))
     rng = _seed_everything(cfg.seed)
-    preset = get_preset(cfg.preset)
-    train_cache = load_split(cfg.data, cfg.train_split, preset)
-    val_cache = load_split(cfg.data, cfg.val_split, preset, max_sequences=cfg.val_max_sequences)
     model = _new_model(cfg, train_cache)
     if cfg.init_from and not resume:
         _initialise(model, cfg.init_from)

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from estimators.errors import EstimatorError
-from estimators.preprocess import resize, to_gray
+from common.preprocess import resize, to_gray
 from fusion import se2
 from fusion.gate_covariance import GateCovarianceModel
 from fusion.protocols import Frame

@@ -6,6 +6,7 @@ import sys
 
 import typer
 
+from common.errors import InputError
 from dgml.errors import DGMLError
 from estimators.errors import EstimatorError
 from eval.commands import data
@@ -17,7 +18,7 @@ from eval.commands import train as train_cmd
 from eval.errors import EvalError
 from fusion.errors import FusionError
 
-KNOWN_ERRORS = (EvalError, DGMLError, EstimatorError, FusionError)
+KNOWN_ERRORS = (EvalError, DGMLError, EstimatorError, FusionError, InputError)
 
 app = typer.Typer(
     name="inhand",

@@ -14,8 +14,10 @@ from dgml import pretrained  # noqa: E402
 from dgml.checkpoint import load_checkpoint  # noqa: E402
 from dgml.errors import DGMLError  # noqa: E402
 from dgml.pretrained.build import (COMMON, FINETUNE_PREFIX, FINETUNES, finetune_recipe,  # noqa: E402
-                                   main, recipe)
-from dgml.train import TrainConfig, train  # noqa: E402
+                                   recipe)
+from eval.pipelines.pretrained import main  # noqa: E402
+from dgml.train import TrainConfig  # noqa: E402
+from eval.pipelines.train_data import train  # noqa: E402
 from estimators.dgml import DGMLEstimator  # noqa: E402
 from tests.test_dgml_train import synthetic_dataset  # noqa: E402
 
@@ -62,7 +64,7 @@ def test_pack_half_precision_calibrated_and_loadable(runs, capsys):
     assert est.calibrated and est.model.lstm.weight_ih_l0.dtype == torch.float32
     assert not (runs / "runs" / "dgml" / "calibrated.pt").exists()  # runs are never written
     # without --data: calibrated on the run's own training data (its config's "data")
-    from dgml.pretrained.build import pack
+    from eval.pipelines.pretrained import pack
 
     again = pack(runs / "runs", runs / "again", names=("image",), progress=False)
     assert again["models"]["image"]["calibrated"] and "eval_known" in again["models"]["image"]["calibration"]
@@ -120,7 +122,7 @@ def _matches(run: Path, want: dict, defaults: dict) -> int:
 
 
 def test_make_trains_calibrates_and_packs(runs, tmp_path):
-    from dgml.pretrained.build import make
+    from eval.pipelines.pretrained import make
 
     tiny = dict(preset="tiny", window=5, epochs=1, windows_per_epoch=8, max_minutes=None)
     res = make(tmp_path / "work", out=tmp_path / "shipped", data=runs / "data", names=("tactile",),

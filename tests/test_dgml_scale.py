@@ -97,7 +97,8 @@ def test_ddp_two_cpu_ranks_identical_and_loss_falls(dataset, tmp_path):
 
 
 def test_bf16_channels_last_training_runs_and_learns(dataset, tmp_path):
-    from dgml.train import TrainConfig, train
+    from dgml.train import TrainConfig
+    from eval.pipelines.train_data import train
 
     torch.set_num_threads(1)
     cfg = TrainConfig(data=str(dataset), out=str(tmp_path / "bf16"), preset="tiny", window=5,

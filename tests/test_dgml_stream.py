@@ -13,7 +13,8 @@ torch = pytest.importorskip("torch")
 
 from dgml.checkpoint import load_checkpoint, load_model  # noqa: E402
 from dgml.errors import DGMLError  # noqa: E402
-from dgml.train import TrainConfig, train  # noqa: E402
+from dgml.train import TrainConfig  # noqa: E402
+from eval.pipelines.train_data import train  # noqa: E402
 from estimators.dgml import DGMLEstimator  # noqa: E402
 from eval.cli import main  # noqa: E402
 from eval.store import Dataset  # noqa: E402
@@ -161,7 +162,7 @@ def test_calibrate_writes_a_gate_model_the_estimator_uses(dataset, run, capsys):
     assert main(["calibrate", str(run), "--data", str(dataset), "--split", "eval_unknown"]) == 2
     assert "unknown" in capsys.readouterr().err
     with pytest.raises(DGMLError, match="overwrite"):
-        from dgml.calibrate import calibrate
+        from eval.pipelines.calibrate import calibrate
 
         calibrate(run / "best.pt", dataset, out=run / "best.pt", progress=False)
 

@@ -11,11 +11,12 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from dgml.checkpoint import load_checkpoint, load_model, save_checkpoint  # noqa: E402
-from dgml.data import fit_input_norm, load_split, sample_batch  # noqa: E402
+from dgml.data import fit_input_norm, sample_batch  # noqa: E402
+from eval.pipelines.train_data import load_split, train  # noqa: E402
 from dgml.errors import DGMLError  # noqa: E402
 from dgml.evaluate import expected_outputs  # noqa: E402
 from dgml.presets import get_preset  # noqa: E402
-from dgml.train import TrainConfig, train  # noqa: E402
+from dgml.train import TrainConfig  # noqa: E402
 from eval.cli import main  # noqa: E402
 from eval.sequence import Sequence  # noqa: E402
 from eval.store import Dataset  # noqa: E402

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from estimators.errors import EstimatorError
-from estimators.preprocess import resample_indices, resize, to_gray
+from common.errors import InputError
+from common.preprocess import resample_indices, resize, to_gray
 
 
 def test_30hz_to_15hz_keeps_every_second_frame():
@@ -30,9 +30,9 @@ def test_resampled_frames_are_nearest_and_monotone(gaps, rate):
 
 
 def test_resample_rejects_bad_stamps():
-    with pytest.raises(EstimatorError, match="strictly increasing"):
+    with pytest.raises(InputError, match="strictly increasing"):
         resample_indices(np.array([0.0, 0.1, 0.1]), 15.0)
-    with pytest.raises(EstimatorError, match="positive"):
+    with pytest.raises(InputError, match="positive"):
         resample_indices(np.array([0.0, 0.1]), 0.0)
 
 
@@ -42,7 +42,7 @@ def test_gray_and_resize():
     gray = to_gray(rgb)
     assert gray.shape == (2, 8, 6) and gray.dtype == np.uint8 and int(gray[0, 0, 0]) == round(0.587 * 200)
     assert to_gray(gray) is gray
-    with pytest.raises(EstimatorError, match="uint8"):
+    with pytest.raises(InputError, match="uint8"):
         to_gray(rgb.astype(np.float32))
     small = resize(np.full((3, 160, 120), 7, np.uint8), (80, 60))
     assert small.shape == (3, 80, 60) and np.all(small == 7)

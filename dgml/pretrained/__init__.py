@@ -2,11 +2,12 @@
 
 The files ``dgml/pretrained/{dgml,image,tactile,nogate}.pt`` are the four variants of the paper
 (quarter preset, simulated paper data), calibrated (field ``gate_covariance``) and packed to
-half-precision weights by ``python -m dgml.pretrained pack``; the extensions (modality dropout,
+half-precision weights by ``python -m eval.pipelines.pretrained pack``; the extensions (modality dropout,
 paper sequence mode) live in ``dgml/pretrained/extensions/`` so that tools that glob the shipped
 ``*.pt`` see one checkpoint per variant. ``MANIFEST.json`` records source run, epochs, sizes and
-the packing error. ``python -m dgml.pretrained make`` regenerates everything (see
-:mod:`dgml.pretrained.build`).
+the packing error. ``python -m eval.pipelines.pretrained make`` regenerates everything (see
+:mod:`eval.pipelines.pretrained`; recipes and packing: :mod:`dgml.pretrained.build`). A
+streaming estimator over a shipped model: ``DGMLEstimator.from_checkpoint(path(variant))``.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ def path(variant: str = "dgml") -> Path:
         raise DGMLError(f"pretrained variant {variant!r}: expected one of {VARIANTS + EXTENSIONS}")
     if not p.is_file():
         raise DGMLError(f"{p}: not shipped in this build (regenerate with "
-                        "`python -m dgml.pretrained make` or `... pack`)")
+                        "`python -m eval.pipelines.pretrained make` or `... pack`)")
     return p
 
 
@@ -40,10 +41,3 @@ def load(variant: str = "dgml", **kwargs: Any):
     from dgml.checkpoint import load_model
 
     return load_model(path(variant), **kwargs)
-
-
-def estimator(variant: str = "dgml", **kwargs: Any):
-    """A streaming :class:`estimators.dgml.DGMLEstimator` over the shipped ``variant``."""
-    from estimators.dgml import DGMLEstimator
-
-    return DGMLEstimator.from_checkpoint(path(variant), **kwargs)

@@ -1,10 +1,13 @@
-"""Regenerate and pack the shipped DGML checkpoints.
+"""Recipes of the shipped DGML checkpoints and the packing of one checkpoint.
 
-``python -m dgml.pretrained pack --runs runs --out dgml/pretrained [--data DIR]``: for every
+The pipeline that reads data (simulate, train, calibrate, pack) is
+:mod:`eval.pipelines.pretrained`; this module holds what it runs on checkpoints alone.
+
+``python -m eval.pipelines.pretrained pack --runs runs --out dgml/pretrained [--data DIR]``: for every
 recipe name with a run directory ``RUNS/NAME``, take ``calibrated.pt`` (else ``best.pt``, else
 ``last.pt``); when it has no gate covariance model, calibrate it first on ``--data`` (default:
 the dataset the run trained on; ``--no-calibrate`` skips this) with
-:func:`dgml.calibrate.calibrate` on ``eval_known`` into a temp folder (the run is not touched);
+:func:`eval.pipelines.calibrate.calibrate` on ``eval_known`` into a temp folder (the run is not touched);
 then write a packed copy: floating tensors of >= 256 elements in float16, the optimiser and RNG
 states dropped (a packed file cannot resume training), everything else (model config,
 normalisation, history, training config, gate covariance, calibration report) kept. The packed
@@ -12,7 +15,7 @@ file is re-loaded with ``weights_only=True`` and its outputs compared with the s
 few streamed steps (``max_abs_output_error`` in ``MANIFEST.json``); a file over ``--max-mb``
 (default 5) is an error.
 
-``python -m dgml.pretrained make --work DIR`` is the whole pipeline: simulate the paper data
+``python -m eval.pipelines.pretrained make --work DIR`` is the whole pipeline: simulate the paper data
 (``inhand simulate --preset paper --seed 0 --workers 2``) unless ``--data`` is given, train every
 recipe with the settings of the shipped runs (:data:`RECIPES`, first stage ``runs/m-NAME``,
 time-bounded like the shipped runs), then for the shipped four and ``dgml-md`` the fine-tuning stage
@@ -23,11 +26,8 @@ time-bounded like the shipped runs), then for the shipped four and ``dgml-md`` t
 
 from __future__ import annotations
 
-import argparse
 import io
 import json
-import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
@@ -149,7 +149,6 @@ def pack_checkpoint(src: Path | str, dest: Path | str, *, max_mb: float = 5.0) -
     if size_mb > max_mb:
         raise DGMLError(f"{dest}: packed checkpoint is {size_mb:.2f} MB, over --max-mb {max_mb}")
     atomic_write_bytes(dest, buf.getvalue())
-    Path(dest).chmod(0o644)  # shipped package data: world-readable (mkstemp makes 0600)
     err = _output_error(model_from_checkpoint(ckpt, where=str(src)),
                         model_from_checkpoint(load_checkpoint(dest), where=str(dest)))
     hist = ckpt.get("history") or []
@@ -194,143 +193,8 @@ def _dest(out: Path, name: str) -> Path:
     return out / f"{name}.pt" if name in VARIANTS else out / "extensions" / f"{name}.pt"
 
 
-def pack(runs: Path | str, out: Path | str = ROOT, *, data: Path | str | None = None,
-         names: tuple[str, ...] | None = None, max_sequences: int | None = None,
-         max_mb: float = 5.0, progress: bool = True, calibrate_missing: bool = True,
-         prefix: str = f"{FINETUNE_PREFIX},{SETS['motion'][0]}") -> dict[str, Any]:
-    """Pack every recipe found under ``runs`` into ``out``; writes ``out/MANIFEST.json``.
-    An uncalibrated checkpoint is calibrated on ``data``, else on the dataset it was trained
-    on (its config's ``data``, when that folder exists), unless ``calibrate_missing`` is off."""
-    from dgml.calibrate import calibrate
-
-    runs, out = Path(runs), Path(out)
-    manifest: dict[str, Any] = {"packed_at": time.strftime("%Y-%m-%d %H:%M:%S"), "runs": str(runs),
-                                "calibration_data": None if data is None else str(data),
-                                "models": {}}
-    dirs = {n: run_dir(runs, n, prefix) for n in (names or tuple(RECIPES))}
-    found = [n for n, d in dirs.items() if d.is_dir() and _source(d)]
-    if not found:
-        raise DGMLError(f"{runs}: no run directory with a checkpoint among {list(names or RECIPES)}")
-    with tempfile.TemporaryDirectory(prefix="inhand-pack-") as tmp:
-        for name in found:
-            src = _source(dirs[name])
-            note = None
-            ckpt = load_checkpoint(src)
-            cal_data = data if data is not None else _train_data(ckpt) if calibrate_missing else None
-            if "gate_covariance" not in ckpt and cal_data is not None:
-                rep = calibrate(src, cal_data, out=Path(tmp) / f"{name}.pt",
-                                max_sequences=max_sequences, progress=progress)
-                src, note = Path(rep["out"]), rep
-            entry = pack_checkpoint(src, _dest(out, name), max_mb=max_mb)
-            entry["source"] = str(dirs[name]) if note else entry["source"]
-            if note is not None:
-                entry["calibration"] = note["splits"]
-            manifest["models"][name] = entry
-    atomic_write_bytes(out / "MANIFEST.json", (json.dumps(manifest, indent=1) + "\n").encode())
-    (out / "MANIFEST.json").chmod(0o644)
-    return manifest
-
-
-def make(work: Path | str, *, out: Path | str = ROOT, data: Path | str | None = None,
-         names: tuple[str, ...] = tuple(RECIPES), exact: bool = False, progress: bool = True,
-         recipe_set: str = "motion", overrides: dict[str, Any] | None = None,
-         finetune: bool = True) -> dict[str, Any]:
-    """Simulate (unless ``data``), train every recipe into ``work/runs`` (then, for the shipped
-    four, the fine-tuning stage), calibrate, pack. ``overrides`` replace recipe options of both
-    stages (tests use a tiny preset and one epoch); ``--exact`` trains the shipped epochs of the
-    second stage without its time bound (the first stage keeps its own)."""
-    from eval.cli import main as cli
-
-    work = Path(work)
-    if data is None:
-        data = work / "data" / "paper"
-        if not (data / "manifest.json").exists():
-            if cli(["simulate", "--preset", "paper", "--seed", "0", "--workers", "2",
-                    "--out", str(data)]) != 0:
-                raise DGMLError(f"{data}: simulation failed")
-    shipped = _shipped_epochs(Path(out)) if exact else {}
-    runs, prefix = work / "runs", SETS[recipe_set][0]
-    staged = finetune and recipe_set == "motion"
-    for name in names:
-        if staged and name in FINETUNES:
-            _ensure(runs, f"{FINETUNE_PREFIX}{name}", data, shipped, overrides, progress)
-        else:
-            _ensure(runs, f"{prefix}{name}", data, shipped, overrides, progress, recipe_set)
-    prefix = f"{FINETUNE_PREFIX},{prefix}" if staged else prefix
-    return pack(runs, out, data=data, names=names, progress=progress, prefix=prefix)
-
-
-def _ensure(runs: Path, run: str, data: Path | str, shipped: dict[str, int],
-            overrides: dict[str, Any] | None, progress: bool, recipe_set: str = "motion") -> None:
-    """Train ``runs/RUN`` unless it has a checkpoint: a first-stage run (``m-NAME``, time-bound
-    like the shipped ones) or a fine-tuning run (``ft-NAME``, after the runs it starts from)."""
-    from dgml.train import TrainConfig, train
-
-    out = runs / run
-    if (out / "last.pt").exists():
-        return
-    if run.startswith(FINETUNE_PREFIX):
-        name = run[len(FINETUNE_PREFIX):]
-        for source, _ in FINETUNES[name]:
-            _ensure(runs, source, data, shipped, overrides, progress)
-        opts = finetune_recipe(name, runs)
-        if name in shipped:  # epoch-bound already (the cosine spans its epochs): no time bound
-            opts.update(max_minutes=None)
-    else:
-        name = run[len(SETS[recipe_set][0]):]
-        opts = recipe(name, recipe_set)
-        if name in shipped and name not in FINETUNES:
-            opts.update(epochs=shipped[name], max_minutes=None)
-    opts.update({k: v for k, v in (overrides or {}).items() if k != "init_from"})
-    train(TrainConfig(data=str(data), out=str(out), **opts), progress=progress)
-
-
 def _shipped_epochs(out: Path) -> dict[str, int]:
     f = out / "MANIFEST.json"
     if not f.is_file():
         raise DGMLError(f"{f}: --exact needs the shipped MANIFEST.json (epochs per model)")
     return {k: int(v["epochs"]) for k, v in json.loads(f.read_text())["models"].items()}
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dgml.pretrained", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("pack", help="pack finished runs into half-precision shipped checkpoints")
-    p.add_argument("--runs", type=Path, default=Path("runs"))
-    p.add_argument("--out", type=Path, default=ROOT)
-    p.add_argument("--data", type=Path, default=None,
-                   help="calibrate uncalibrated runs on it (default: each run's training data)")
-    p.add_argument("--no-calibrate", action="store_true", help="pack uncalibrated runs as they are")
-    p.add_argument("--prefix", default=f"{FINETUNE_PREFIX},{SETS['motion'][0]}",
-                   help="run directories: the first RUNS/PREFIXNAME of these comma-separated "
-                   "prefixes, else RUNS/NAME; default ft-,m- (fine-tuned, else first stage)")
-    p.add_argument("--names", default=",".join(RECIPES))
-    p.add_argument("--max-sequences", type=int, default=None,
-                   help="per calibration split (default all: ~75 s a run here; 32: ~25 s)")
-    p.add_argument("--max-mb", type=float, default=5.0)
-    m = sub.add_parser("make", help="simulate, train, calibrate and pack everything")
-    m.add_argument("--work", type=Path, required=True)
-    m.add_argument("--out", type=Path, default=ROOT)
-    m.add_argument("--data", type=Path, default=None)
-    m.add_argument("--names", default=",".join(RECIPES))
-    m.add_argument("--exact", action="store_true", help="train the shipped runs' epoch counts")
-    m.add_argument("--set", dest="recipe_set", default="motion", choices=sorted(SETS))
-    m.add_argument("--no-finetune", action="store_true", help="stop after the first stage")
-    args = ap.parse_args(argv)
-    torch.set_num_threads(1)
-    names = tuple(n for n in args.names.split(",") if n)
-    try:
-        if args.cmd == "pack":
-            res = pack(args.runs, args.out, data=args.data, names=names,
-                       max_sequences=args.max_sequences, max_mb=args.max_mb,
-                       calibrate_missing=not args.no_calibrate, prefix=args.prefix)
-        else:
-            res = make(args.work, out=args.out, data=args.data, names=names, exact=args.exact,
-                       recipe_set=args.recipe_set, finetune=not args.no_finetune)
-    except DGMLError as exc:
-        print(f"python -m dgml.pretrained: error: {exc}")
-        return 2
-    for name, e in res["models"].items():
-        print(f"{name}: {e['file']} {e['size_mb']} MB, {e['epochs']} epochs, calibrated "
-              f"{e['calibrated']}, max output error {e['max_abs_output_error']:.2e}")
-    return 0

@@ -17,11 +17,10 @@ DEMO_LONG_STEPS = 1500
 
 
 def _set_threads(n: int) -> None:
-    """torch intra-op threads for DGML inference. 1 by default: on a loaded 2-core machine two
-    OpenMP threads made a tiny model's sequence 60x slower (24.6 s vs 0.40 s, measured)."""
-    import torch
+    """torch threads for DGML inference (:func:`dgml.runtime.set_threads`)."""
+    from dgml.runtime import set_threads
 
-    torch.set_num_threads(max(1, int(n)))
+    set_threads(n)
 
 
 def _split_paths(values: list[Path]) -> list[Path]:

@@ -46,7 +46,7 @@ def train(
 
     from dgml.errors import DGMLError
     from dgml.train import TrainConfig
-    from dgml.train import train as run_training
+    from eval.pipelines.train_data import train as run_training
 
     options = dict(locals())
     fields = {k: options[k] for k in TrainConfig.model_fields if k in options}
@@ -83,12 +83,11 @@ def calibrate(
     """Fit DGML's gate -> covariance model on held-out sequences; write a calibrated checkpoint."""
     import json
 
-    import torch
+    from common.atomic import atomic_write_text
+    from dgml.runtime import set_threads
+    from eval.pipelines.calibrate import calibrate as run_calibration
 
-    from dgml.calibrate import calibrate as run_calibration
-    from eval.store import atomic_write_text
-
-    torch.set_num_threads(threads)
+    set_threads(threads)
     splits = tuple(s for s in report.split(",") if s)
     rep = run_calibration(run, data, split=split, report_splits=splits, out=out,
                           max_sequences=max_sequences, kind=kind, target=target,

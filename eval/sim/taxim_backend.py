@@ -25,7 +25,7 @@ import numpy as np
 
 from eval.sim.catalog import SimError
 from eval.sim.geometry import TactileGeometry, warp_matrix
-from eval.sim.tactile import draw_markers, marker_grid
+from eval.sim.markers import draw_markers, marker_grid
 from eval.sim.textures import TextureImage
 
 _FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
