@@ -2,10 +2,11 @@
 
 Configuration objects are mapped onto plain constructors here and only here; names resolve
 through the explicit dicts :data:`ESTIMATORS` and :data:`TRACKERS` (no class names from strings).
+Tracker back-ends have exactly three names: ``graph`` (GTSAM iSAM2), ``ekf``, ``dead_reckoning``.
 Example::
 
     cfg = InHandConfig(estimators=[EstimatorConfig(name="tactile_slip")],
-                       tracker=TrackerConfig(backend="isam2", robust="huber"))
+                       tracker=TrackerConfig(backend="graph", robust="huber"))
     tracker = build(cfg, sensor=seq.meta["sensor"])
 """
 
@@ -16,7 +17,7 @@ from typing import Any, Callable, Literal, Mapping
 from pydantic import BaseModel, ConfigDict, Field
 
 from estimators.errors import EstimatorError
-from estimators.runner import build_classical
+from estimators.runner import Classical, build_classical
 from fusion.api import InHandTracker
 from fusion.health import GateMonitor
 from fusion.protocols import Estimator
@@ -32,12 +33,16 @@ class EstimatorConfig(BaseModel):
     params: dict[str, Any] = Field(default_factory=dict)
 
 
+#: the tracker back-end names (the same in the CLI, the API and the experiments)
+Backend = Literal["graph", "ekf", "dead_reckoning"]
+
+
 class TrackerConfig(BaseModel):
     """Back-end settings (see :mod:`fusion.trackers`)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    backend: Literal["isam2", "ekf", "dead_reckoning"] = "isam2"
+    backend: Backend = "graph"
     process_sigma: tuple[float, float, float] = (5.0, 5.0, 0.1)
     gate_chi2: float | None = Field(16.266, gt=0)
     robust: Literal["huber", "cauchy"] | None = None
@@ -70,19 +75,18 @@ class InHandConfig(BaseModel):
 
 
 def _dgml(sensor: Mapping[str, Any], params: Mapping[str, Any]) -> Estimator:
-    """DGML (torch) is imported only when asked for; ``params`` go to its constructor."""
-    try:
-        from estimators.dgml import DGMLEstimator
-    except ImportError as exc:
-        raise EstimatorError(f"estimator 'dgml' is not available in this build ({exc})") from None
+    """DGML (torch) is imported only when asked for; ``params["checkpoint"]`` (a .pt file or a
+    run directory, :func:`dgml.checkpoint.resolve_checkpoint`) loads a checkpoint, the other
+    ``params`` go to the constructor."""
+    from estimators.dgml import DGMLEstimator
+
     params = dict(params)
-    build = getattr(DGMLEstimator, "from_checkpoint", None)
-    if build is not None and "checkpoint" in params:
-        return build(params.pop("checkpoint"), **params)
+    if "checkpoint" in params:
+        return DGMLEstimator.from_checkpoint(params.pop("checkpoint"), **params)
     return DGMLEstimator(**params)
 
 
-def _classical(kind: str) -> Callable[[Mapping[str, Any], Mapping[str, Any]], Estimator]:
+def _classical(kind: Classical) -> Callable[[Mapping[str, Any], Mapping[str, Any]], Estimator]:
     return lambda sensor, params: build_classical(kind, sensor, params)
 
 
@@ -98,18 +102,18 @@ ESTIMATORS: dict[str, Callable[[Mapping[str, Any], Mapping[str, Any]], Estimator
 
 def build_tracker(cfg: TrackerConfig) -> Tracker:
     """The back-end named by ``cfg.backend`` with its settings."""
-    common = dict(process_sigma=cfg.process_sigma)
-    if cfg.backend == "isam2":
-        return FactorGraphTracker(**common, gate_chi2=cfg.gate_chi2, robust=cfg.robust,
+    sigma = cfg.process_sigma
+    if cfg.backend == "graph":
+        return FactorGraphTracker(process_sigma=sigma, gate_chi2=cfg.gate_chi2, robust=cfg.robust,
                                   robust_k=cfg.robust_k, lag=cfg.lag, factorization=cfg.factorization)
     if cfg.backend == "ekf":
-        return EKFTracker(**common, gate_chi2=cfg.gate_chi2, slots=cfg.slots,
+        return EKFTracker(process_sigma=sigma, gate_chi2=cfg.gate_chi2, slots=cfg.slots,
                           backend=cfg.ekf_backend, iterations=cfg.iterations)
-    return DeadReckoning(**common)
+    return DeadReckoning(process_sigma=sigma)
 
 
 TRACKERS: dict[str, Callable[[TrackerConfig], Tracker]] = {
-    "isam2": build_tracker, "ekf": build_tracker, "dead_reckoning": build_tracker}
+    "graph": build_tracker, "ekf": build_tracker, "dead_reckoning": build_tracker}
 
 
 def build(cfg: InHandConfig | Mapping[str, Any], *, sensor: Mapping[str, Any] | None = None,

@@ -11,6 +11,7 @@ against the paper's ground truth (in-hand reference as in :mod:`eval.experiments
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +19,7 @@ from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
 
+from common.atomic import atomic_write_bytes
 from eval.errors import EvalError
 from eval.export import PoseTrack, write_csv, write_tum
 from eval.sequence import Sequence
@@ -156,9 +158,6 @@ def grasp_metrics(track: GraspTrack, refs: Mapping[str, np.ndarray] | None) -> d
 
 def write_grasp(folder: Path, track: GraspTrack, refs: Mapping[str, np.ndarray] | None) -> list[Path]:
     """TUM + CSV per estimate (and TUM of the references), an .npz of the track, and a plot."""
-    import os
-    import tempfile
-
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
     for kind in ("in_hand", "world"):
@@ -167,12 +166,11 @@ def write_grasp(folder: Path, track: GraspTrack, refs: Mapping[str, np.ndarray] 
         paths.append(write_csv(folder / f"{kind}.csv", track.stamps, pose, cov, extras=track.extras))
         if refs is not None:
             paths.append(write_tum(folder / f"{kind}_reference.tum", track.stamps, refs[kind]))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-track-", suffix=".npz", dir=folder)
-    os.close(fd)
-    np.savez(tmp, stamps=track.stamps, in_hand=track.in_hand, in_hand_cov=track.in_hand_cov,
+    buf = io.BytesIO()
+    np.savez(buf, stamps=track.stamps, in_hand=track.in_hand, in_hand_cov=track.in_hand_cov,
              world=track.world, world_cov=track.world_cov,
              **{f"extra_{k}": v for k, v in track.extras.items()})
-    os.replace(tmp, folder / "track.npz")
+    atomic_write_bytes(folder / "track.npz", buf.getvalue())
     paths.append(folder / "track.npz")
     paths.append(plot_grasp(folder / "trajectory.png", track, refs))
     return paths

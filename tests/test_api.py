@@ -173,7 +173,7 @@ def test_bad_construction_is_rejected_clearly():
 def test_factory_builds_from_a_config_dict_with_an_explicit_registry():
     changes = trajectory(8)
     cfg = {"estimators": [{"name": "synthetic", "params": {"alpha": 0.4}}],
-           "tracker": {"backend": "isam2", "robust": "huber", "lag": 20}}
+           "tracker": {"backend": "graph", "robust": "huber", "lag": 20}}
     registry = {"synthetic": lambda sensor, params: Synthetic(changes, **params)}
     tr = build(cfg, registry=registry)
     assert tr.tracker.robust == "huber" and tr.tracker.lag == 20
@@ -184,7 +184,9 @@ def test_factory_builds_from_a_config_dict_with_an_explicit_registry():
         build({"estimators": [{"name": "sonar"}]})
     with pytest.raises(EstimatorError, match="tracker config"):
         build({"estimators": [{"name": "synthetic"}], "tracker": {"backend": "kalman"}}, registry=registry)
-    assert InHandConfig.model_validate(cfg).tracker.backend == "isam2"
+    assert InHandConfig.model_validate(cfg).tracker.backend == "graph"
+    with pytest.raises(EstimatorError, match="tracker config"):  # one name set: no aliases
+        build({"estimators": [{"name": "synthetic"}], "tracker": {"backend": "isam2"}}, registry=registry)
 
 
 def test_bad_gripper_pose_holds_the_last_good_one_and_flags_it():

@@ -94,6 +94,9 @@ class _OracleModel:
 
         self.gt, self.config = gt, SimpleNamespace(mode=mode, window=window, variant="dgml")
 
+    def eval(self):
+        return self
+
     def __call__(self, cam, tac, state=None):
         idx = cam[0, :, 0, 0].long().numpy()
         base = 0 if self.config.mode == "paper" else idx[0]
@@ -113,7 +116,7 @@ def test_dgml_predictor_chains_windows_exactly(mode, window, n):
     seq = Sequence(name="s", stamps=np.arange(n) / 15.0, camera=frames, tactile=frames, ground_truth=gt)
     pred = DGMLPredictor.__new__(DGMLPredictor)
     pred.model = _OracleModel(gt, mode, window)
-    pred._inputs = lambda s: (torch.from_numpy(s.camera), torch.from_numpy(s.tactile))
+    pred.prepare = lambda s: s  # frames already at the network's size
     out = pred(sequence=seq)
     np.testing.assert_allclose(out.changes, gt, atol=1e-9)
     np.testing.assert_allclose(out.alpha, np.arange(n) / 100.0)

@@ -64,10 +64,17 @@ def test_make_track_fn_streams_and_composes_the_prior():
     assert np.all(np.diff(track.covariances[:, 0, 0]) >= -1e-12)
 
 
-def test_available_trackers_reports_what_is_missing():
+def test_available_trackers_are_the_factory_backends():
+    from fusion.trackers import DeadReckoning, EKFTracker, FactorGraphTracker
+
     found, notes = available_trackers()
-    assert len(found) + len(notes) == 3
-    assert all("not available yet" in n for n in notes)
+    assert set(found) == {"dead_reckoning", "ekf", "factor_graph"} and notes == []
+    from eval.experiments.tracker_adapters import TRACKERS
+    from estimators.factory import TrackerConfig, build_tracker
+
+    kinds = {k: type(build_tracker(TrackerConfig(backend=b))) for k, b in TRACKERS.items()}
+    assert kinds == {"dead_reckoning": DeadReckoning, "ekf": EKFTracker,
+                     "factor_graph": FactorGraphTracker}
 
 
 def test_prediction_source_measurements_cache_and_gate_fit(tmp_path):

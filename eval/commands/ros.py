@@ -51,39 +51,24 @@ def _checkpoint_file(path: Path | None) -> Path | None:
     return resolve_checkpoint(path)
 
 
-def _estimator_factory(name: str, checkpoint: Path | None):
-    """``seq -> Estimator`` for ``dgml`` or a classical estimator (``estimators.runner``)."""
-    import importlib
-
-    from estimators.runner import CLASSICAL, build_classical
-    from eval.offline import TrackError
-
-    if name == "dgml":
-        if checkpoint is None:
-            raise TrackError("--estimators dgml needs --checkpoint (a .pt file or a training run directory)")
-        try:
-            cls = importlib.import_module("estimators.dgml").DGMLEstimator
-        except (ImportError, AttributeError):
-            raise TrackError("estimators.dgml.DGMLEstimator is not available in this build") from None
-        build = getattr(cls, "from_checkpoint", None)
-        return lambda seq: build(checkpoint) if build else cls(checkpoint=checkpoint)
-    if name not in CLASSICAL:
-        raise TrackError(f"--estimators: unknown estimator {name!r} (dgml, {', '.join(CLASSICAL)})")
-    return lambda seq: build_classical(name, dict(seq.meta.get("sensor", {})))
-
-
 def tracker_factory(*, tracker: str, checkpoint: Path | None, estimators: list[str]):
-    """``seq -> fusion.api.InHandTracker`` with fresh estimators per grasp."""
+    """``seq -> fusion.api.InHandTracker`` with fresh estimators per grasp, built by the one
+    factory (:func:`estimators.factory.build`) from a typed :class:`InHandConfig`; names are
+    checked here, before any grasp is read."""
+    from estimators.factory import ESTIMATORS, EstimatorConfig, InHandConfig, TrackerConfig, build
     from eval.offline import TrackError
 
     if tracker not in ("graph", "ekf"):
         raise TrackError(f"--tracker {tracker!r}: expected graph or ekf")
-    makers = [_estimator_factory(n, checkpoint) for n in estimators]
-    try:
-        from fusion.api import InHandTracker
-    except ImportError:
-        raise TrackError("inhand track needs fusion.api.InHandTracker, not available in this build") from None
-    return lambda seq: InHandTracker(estimators=[m(seq) for m in makers], backend=tracker)
+    for name in estimators:
+        if name not in ESTIMATORS:
+            raise TrackError(f"--estimators: unknown estimator {name!r} ({', '.join(ESTIMATORS)})")
+    if "dgml" in estimators and checkpoint is None:
+        raise TrackError("--estimators dgml needs --checkpoint (a .pt file or a training run directory)")
+    cfg = InHandConfig(tracker=TrackerConfig(backend=tracker), estimators=[
+        EstimatorConfig(name=n, params={"checkpoint": str(checkpoint)} if n == "dgml" else {})
+        for n in estimators])
+    return lambda seq: build(cfg, sensor=dict(seq.meta.get("sensor", {})))
 
 
 def _is_bag(path: Path) -> bool:

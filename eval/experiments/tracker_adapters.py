@@ -11,20 +11,15 @@ a planner would have had at that moment, not the smoothed trajectory.
 
 from __future__ import annotations
 
-import importlib
-
 import numpy as np
 
 from eval.experiments.tracking import Track
 from fusion import se2
 from fusion.types import Measurement, PoseEstimate
 
-#: name -> (module, class) of the trackers the comparison runs
-TRACKERS = {
-    "dead_reckoning": ("fusion.trackers.dead_reckoning", "DeadReckoning"),
-    "ekf": ("fusion.trackers.ekf", "EKFTracker"),
-    "factor_graph": ("fusion.trackers.graph", "FactorGraphTracker"),
-}
+#: result label -> back-end name of the one factory (:data:`estimators.factory.Backend`); the
+#: labels are the committed results' row names (``factor_graph`` is the ``graph`` back-end)
+TRACKERS = {"dead_reckoning": "dead_reckoning", "ekf": "ekf", "factor_graph": "graph"}
 
 
 def compose_prior(dp: np.ndarray, dp_cov: np.ndarray, prior: PoseEstimate) -> tuple[np.ndarray, np.ndarray]:
@@ -37,7 +32,8 @@ def compose_prior(dp: np.ndarray, dp_cov: np.ndarray, prior: PoseEstimate) -> tu
 
 
 def make_track_fn(cls):
-    """A ``TrackFn`` that runs a fresh ``cls()`` tracker over one sequence's measurements."""
+    """A ``TrackFn`` that runs a fresh ``cls()`` tracker (a class or any zero-argument
+    factory) over one sequence's measurements."""
     from fusion.trackers.base import exact_start
 
     def track(*, prior: PoseEstimate, measurements: list[Measurement], stamps: np.ndarray) -> Track:
@@ -63,13 +59,12 @@ def make_track_fn(cls):
 
 
 def available_trackers() -> tuple[dict, list[str]]:
-    """``({name: TrackFn}, notes)`` for the trackers whose modules exist."""
-    found, notes = {}, []
-    for name, (module, attr) in TRACKERS.items():
-        try:
-            cls = getattr(importlib.import_module(module), attr)
-        except (ImportError, AttributeError):
-            notes.append(f"tracker {name}: {module}.{attr} not available yet")
-            continue
-        found[name] = make_track_fn(cls)
-    return found, notes
+    """``({label: TrackFn}, notes)`` for the comparison's trackers, each built by
+    :func:`estimators.factory.build_tracker` with its default settings (no notes: every
+    back-end ships with ``fusion``)."""
+    from estimators.factory import TrackerConfig, build_tracker
+
+    def maker(backend: str):
+        return lambda: build_tracker(TrackerConfig(backend=backend))
+
+    return {label: make_track_fn(maker(b)) for label, b in TRACKERS.items()}, []

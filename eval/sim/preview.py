@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
+import io
 from pathlib import Path
 
 import numpy as np
 
+from common.atomic import atomic_write_bytes
 from eval.sequence import Sequence
 
 
@@ -50,16 +50,10 @@ def preview_png(seqs: Sequence | list[Sequence], out: Path | str, *, frames: int
                  fontsize=9)
     fig.tight_layout()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{out.stem}-", suffix=".png", dir=out.parent)
-    os.close(fd)
+    buf = io.BytesIO()
     try:
-        fig.savefig(tmp, dpi=dpi)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        fig.savefig(buf, format="png", dpi=dpi)
     finally:
         plt.close(fig)
+    atomic_write_bytes(out, buf.getvalue())
     return out
