@@ -39,8 +39,8 @@ from typing import Any, FrozenSet
 import numpy as np
 import torch
 
-from estimators.errors import EstimatorError
 from common.preprocess import resize, to_gray
+from estimators.errors import EstimatorError
 from fusion import se2
 from fusion.gate_covariance import GateCovarianceModel
 from fusion.protocols import Frame
@@ -66,7 +66,8 @@ def default_gate_model(history: list[dict[str, Any]] | None = None, window: int 
     m_th = float(np.radians(best["val_acc_rot_deg"]))
     per = max(window / 2.0, 1.0)
     var = (2 * m_xy ** 2 / per, 2 * m_xy ** 2 / per, 2 * m_th ** 2 / per)
-    return GateCovarianceModel.constant(variances=tuple(max(v, 1e-6) for v in var))
+    return GateCovarianceModel.constant(variances=(max(var[0], 1e-6), max(var[1], 1e-6),
+                                                   max(var[2], 1e-6)))
 
 
 class DGMLEstimator:
