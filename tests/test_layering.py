@@ -141,15 +141,11 @@ def test_no_import_cycles_between_modules():
     assert cycles() == []
 
 
-def test_the_walk_sees_lazy_imports():
+def test_the_walk_sees_lazy_imports(tmp_path):
     """The checker is not vacuous: a function-level import and a relative import count."""
-    src = "def f():\n    from eval.store import Dataset\n\nfrom .data import x\n"
-    tmp = ROOT / "dgml" / "__layering_probe__.py"
-    try:
-        tmp.write_text(src)
-        got = imports("dgml.__layering_probe__", tmp)
-    finally:
-        tmp.unlink()
+    probe = tmp_path / "probe.py"
+    probe.write_text("def f():\n    from eval.store import Dataset\n\nfrom .data import x\n")
+    got = imports("dgml.probe", probe)
     assert {"eval.store", "eval.store.Dataset", "dgml.data", "dgml.data.x"} <= set(got)
     assert len(edges()) > 100 and len(modules()) > 50
 
