@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -77,10 +79,9 @@ def test_available_trackers_are_the_factory_backends():
                      "factor_graph": FactorGraphTracker}
 
 
-def test_prediction_source_measurements_cache_and_gate_fit(tmp_path):
-    from eval.experiments.base import Prediction, chain_measurements
-    from eval.experiments.dgml_source import CachedPredictor, fit_gate_model, measurements
-    from fusion.gate_covariance import GateCovarianceModel
+def test_cached_predictor_runs_each_sequence_once(tmp_path):
+    from eval.experiments.base import Prediction
+    from eval.experiments.dgml_source import CachedPredictor
     from test_eval_experiments import make_dataset
 
     ds = make_dataset(tmp_path / "d", per_object=1, t=30)
@@ -88,22 +89,12 @@ def test_prediction_source_measurements_cache_and_gate_fit(tmp_path):
 
     def noisy(*, sequence):
         calls.append(sequence.name)
-        rng = np.random.default_rng(0)
         alpha = np.linspace(0.1, 0.9, sequence.length)
-        noise = rng.normal(0, 1, (sequence.length, 3)) * (0.1 + alpha)[:, None] * [1, 1, 0.01]
-        return Prediction(sequence.ground_truth + noise, alpha, 1 - alpha)
+        return Prediction(sequence.ground_truth, alpha, 1 - alpha)
 
     cached = CachedPredictor(noisy)
     seq = ds.load(ds.names[0])
     first, again = cached(sequence=seq), cached(sequence=seq)
     assert first is again and calls == [seq.name]
-    model = fit_gate_model(cached, ds, ds.names)
-    assert isinstance(model, GateCovarianceModel)
-    ms = measurements(first, seq.stamps, model)
-    assert [(m.i0, m.i1) for m in ms] == [(t - 1, t) for t in range(1, seq.length)]
-    # the fitted covariance follows the gate: noisier steps (larger alpha here) get larger variance
-    assert ms[-1].covariance[0, 0] > ms[0].covariance[0, 0]
-    poses, alpha, _ = chain_measurements(seq.length, ms)
-    rel = se2.between(first.changes[:1], first.changes)  # per-step means re-chain exactly
-    np.testing.assert_allclose(poses, rel, atol=1e-9)
-    assert alpha[5] == pytest.approx(first.alpha[5])
+    cached(sequence=dataclasses.replace(seq, meta={**seq.meta, "corruption": ["noise"]}))
+    assert calls == [seq.name, seq.name]  # another corruption is another input

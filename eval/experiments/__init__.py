@@ -4,7 +4,7 @@
 gate under noise, gate per object, the paper's findings), ``learning`` (learning curves from
 training runs), ``tracking`` (trackers over measurement sources, ATE/RPE/NEES, the null
 tracker), ``tracker_adapters`` (``fusion.trackers`` back-ends as track functions),
-``dgml_predictor`` (checkpoints as predictors), ``dgml_source`` (cached predictions as a
-measurement source), ``components`` (finds checkpoints, estimators and trackers at run time),
+``dgml_predictor`` (checkpoints as predictors), ``dgml_source`` (the memoised
+predictor), ``components`` (finds checkpoints, estimators and trackers at run time),
 ``plots`` (figures) and ``runner`` (``run_evaluation``: everything into one results directory).
 """
