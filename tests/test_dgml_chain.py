@@ -16,7 +16,7 @@ from fusion import se2
 def test_windows_cover_every_step_and_overlap_by_one(length, window):
     spans = overlapping_windows(length, window)
     assert spans[0][0] == 0 and spans[-1][1] == length
-    for (s0, e0), (s1, _) in zip(spans, spans[1:]):
+    for (_, e0), (s1, _) in zip(spans, spans[1:]):
         assert s1 == e0 - 1  # the next window re-reads the previous window's last step
     assert all(e - s <= window for s, e in spans)
 

@@ -36,7 +36,7 @@ import torch
 from dgml.checkpoint import (atomic_write_bytes, load_checkpoint, model_from_checkpoint,
                              resolve_checkpoint)
 from dgml.errors import DGMLError
-from dgml.pretrained import ROOT, VARIANTS
+from dgml.pretrained import VARIANTS
 
 #: Settings of the training runs of 2026-12-13 (read from their runs/*/config.json). The shipped
 #: set is ``motion`` (run directories ``runs/m-NAME``, preset ``quarter-motion``, 46 min each, six
