@@ -1,0 +1,193 @@
+"""Input-quality detectors that work from the frames alone (no oracle, no labels).
+
+Each statistic is scale-free (a correlation, a spectral ratio, a share of blocks, a ratio to the
+reference frame), so the same thresholds hold at 80x120 and at 480x640 and for camera and gel
+alike. A detector never silences an estimator: it names what it saw (the flag constants below go
+into :attr:`fusion.types.Measurement.health`) and the estimator inflates its covariance or, where
+the input carries no information at all, returns its "lost" covariance.
+
+- **noise**: a frame replaced by (or drowned in) sensor noise loses its spatial correlation:
+  the lag-1 autocorrelation of natural and gel images is 0.77-0.99 (measured on the real
+  recordings at 80x120 to 240x320) and the spectral flatness (geometric / arithmetic mean of
+  the power spectrum) 0.005-0.06; white noise gives 0.0 and 0.56. Flag below ``noise_correlation``
+  and above ``noise_flatness``.
+- **blackout**: contrast (standard deviation) collapses against the reference frame, or an
+  image is constant (dead sensor, dropped frame painted one value).
+- **frozen**: a frame identical to its predecessor, bit for bit: real sensors and the simulator
+  both carry pixel noise, so two equal frames mean a stuck driver, not a still scene.
+- **occluded**: a sudden change of a large part, but not all, of an 8x8 grid of blocks against
+  the last clean frame (an object passing in front, a painted box); the block grid, not pixels,
+  sets the scale.
+- **contact lost** (tactile): the imprint's strength (contrast of the gel's high-pass) fades
+  against the contact reference; the fade is evidence (of slip or release), reported as
+  ``contact_fade`` in [0, 1].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+NOISE, BLACKOUT, FROZEN, OCCLUDED = "noise", "blackout", "frozen", "occluded"
+CAMERA_NOISE, TACTILE_NOISE = "camera_noise", "tactile_noise"
+CAMERA_BLACKOUT, TACTILE_BLACKOUT = "camera_blackout", "tactile_blackout"
+CAMERA_FROZEN, TACTILE_FROZEN = "camera_frozen", "tactile_frozen"
+CAMERA_OCCLUDED, TACTILE_OCCLUDED = "camera_occluded", "tactile_occluded"
+CONTACT_LOST = "contact_lost"
+FLAT_SURFACE = "flat_surface"
+TOO_FEW_FEATURES = "too_few_features"
+LOST = "lost"  # the alignment itself failed (no quality cause found)
+
+#: flags after which a frame carries no usable information (measurement withheld: lost covariance)
+BLIND = frozenset({CAMERA_NOISE, TACTILE_NOISE, CAMERA_BLACKOUT, TACTILE_BLACKOUT})
+
+
+def flag(modality: str, kind: str) -> str:
+    """``"camera_noise"`` etc.: the modality-qualified name of a frame-quality flag."""
+    return f"{modality}_{kind}"
+
+
+def gray(img: np.ndarray) -> np.ndarray:
+    """(H, W) float64 of an (H, W[, C]) image; NaN and inf become 0."""
+    g = np.nan_to_num(np.asarray(img, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    return g.mean(axis=2) if g.ndim == 3 else g
+
+
+def lag1_correlation(g: np.ndarray) -> float:
+    """Mean of the horizontal and vertical lag-1 autocorrelation of an (H, W) image; 0 for a
+    constant image (no structure to correlate)."""
+    a = g - g.mean()
+    var = float(np.mean(a * a))
+    if var < 1e-9 or min(a.shape) < 2:
+        return 0.0
+    return 0.5 * float(np.mean(a[:, 1:] * a[:, :-1]) + np.mean(a[1:] * a[:-1])) / var
+
+
+def spectral_flatness(g: np.ndarray) -> float:
+    """Geometric / arithmetic mean of the power spectrum (DC left out), in (0, 1]: about 0.56
+    for white noise (the periodogram is exponentially distributed), near 0 for images."""
+    p = np.abs(np.fft.rfft2(g - g.mean())) ** 2
+    p = p.ravel()[1:]
+    mean = float(p.mean()) if p.size else 0.0
+    if mean <= 1e-12:
+        return 0.0
+    return float(np.exp(np.mean(np.log(p + 1e-12 * mean))) / mean)
+
+
+def block_stats(g: np.ndarray, blocks: int) -> tuple[np.ndarray, np.ndarray]:
+    """(blocks, blocks) means and standard deviations of an (H, W) image on a regular grid."""
+    h, w = g.shape
+    vs = np.linspace(0, h, blocks + 1).astype(int)
+    us = np.linspace(0, w, blocks + 1).astype(int)
+    mean = np.zeros((blocks, blocks))
+    std = np.zeros((blocks, blocks))
+    for i in range(blocks):
+        for j in range(blocks):
+            b = g[vs[i]:max(vs[i + 1], vs[i] + 1), us[j]:max(us[j + 1], us[j] + 1)]
+            mean[i, j], std[i, j] = b.mean(), b.std()
+    return mean, std
+
+
+@dataclass(frozen=True)
+class QualityConfig:
+    """Thresholds of :class:`FrameQuality` (all ratios or normalised statistics)."""
+
+    noise_correlation: float = 0.3  # lag-1 correlation below this ... (images 0.77-0.99)
+    noise_flatness: float = 0.25  # ... and spectral flatness above it (white noise 0.56)
+    blackout_contrast: float = 0.1  # std below this share of the reference frame's std
+    blank_std: float = 1.0  # grey levels: a constant frame (uint8 quantisation) is blank anyway
+    blocks: int = 8  # occlusion grid (blocks per side)
+    occlusion_change: float = 0.25  # block mean change, share of the reference's p2-p98 range
+    occlusion_share: float = 0.06  # at least this share of blocks changed ...
+    occlusion_global: float = 0.9  # ... and at most this (all of it: blackout or light, not an occluder)
+    occlusion_max_steps: int = 60  # an "occluder" that stays longer is the new scene
+    contact_lost_fade: float = 0.6  # imprint strength below 1 - this of the contact reference
+
+
+@dataclass(frozen=True)
+class QualityReport:
+    """What :meth:`FrameQuality.check` found: named flags and the statistics behind them."""
+
+    flags: tuple[str, ...] = ()
+    signals: dict = field(default_factory=dict)
+
+    @property
+    def blind(self) -> bool:
+        """Whether the frame carries no information at all (noise or blackout)."""
+        return bool(BLIND.intersection(self.flags))
+
+
+class FrameQuality:
+    """Per-stream detector with a little state: the reference (first) frame, the previous
+    frame, the last clean frame's block statistics. ``modality``: ``"camera"`` or ``"tactile"``."""
+
+    def __init__(self, *, modality: str, config: QualityConfig | None = None):
+        self.modality = modality
+        self.config = config or QualityConfig()
+
+    def reset(self, *, first: np.ndarray) -> QualityReport:
+        g = gray(first)
+        self._ref_std = float(g.std())
+        lo, hi = np.percentile(g, [2, 98])
+        self._range = max(float(hi - lo), 8.0)
+        self._prev = np.asarray(first).copy()
+        self._clean = block_stats(g, self.config.blocks)[0]
+        self._occluded_for = 0
+        return self.check(first, update=False)
+
+    def check(self, img: np.ndarray, *, update: bool = True) -> QualityReport:
+        """Flags and signals of one frame (and, with ``update``, remember it)."""
+        cfg, raw = self.config, np.asarray(img)
+        g = gray(raw)
+        std = float(g.std())
+        corr, flat = lag1_correlation(g), spectral_flatness(g)
+        signals = {"correlation": corr, "flatness": flat,
+                   "contrast_ratio": std / max(self._ref_std, 1e-6)}
+        flags: list[str] = []
+        if std < cfg.blank_std or (self._ref_std >= cfg.blank_std
+                                   and std < cfg.blackout_contrast * self._ref_std):
+            flags.append(flag(self.modality, BLACKOUT))
+        elif corr < cfg.noise_correlation and flat > cfg.noise_flatness:
+            flags.append(flag(self.modality, NOISE))
+        elif update and raw.shape == self._prev.shape and np.array_equal(raw, self._prev):
+            flags.append(flag(self.modality, FROZEN))
+        if not flags:
+            share = self._occlusion(g, update=update)
+            signals["changed_share"] = share
+            if self._occluded_for:
+                flags.append(flag(self.modality, OCCLUDED))
+        if update:
+            self._prev = raw.copy()
+        return QualityReport(flags=tuple(flags), signals=signals)
+
+    def _occlusion(self, g: np.ndarray, *, update: bool) -> float:
+        """Share of blocks changed against the last clean frame; tracks the occluded state."""
+        cfg = self.config
+        mean, _ = block_stats(g, cfg.blocks)
+        changed = np.abs(mean - self._clean) > cfg.occlusion_change * self._range
+        share = float(changed.mean())
+        occluded = cfg.occlusion_share <= share <= cfg.occlusion_global
+        if not update:
+            return share
+        if occluded and self._occluded_for < cfg.occlusion_max_steps:
+            self._occluded_for += 1
+        else:
+            self._occluded_for = 0
+            self._clean = mean  # clean (or a lasting change): the new baseline
+        return share
+
+
+def imprint_strength(imprint: np.ndarray, noise: float) -> float:
+    """Contrast of a gel's imprint above its pixel noise: ``sqrt(max(var - noise^2, 0))`` of an
+    (H, W) high-pass image (grey levels)."""
+    var = float(np.var(imprint))
+    return float(np.sqrt(max(var - float(noise) ** 2, 0.0)))
+
+
+def contact_fade(strength: float, reference: float) -> float:
+    """How far an imprint has faded against the contact reference: ``1 - strength / reference``
+    clipped to [0, 1] (0: as in contact, 1: gone)."""
+    if reference <= 1e-9:
+        return 0.0
+    return float(np.clip(1.0 - strength / reference, 0.0, 1.0))
