@@ -22,7 +22,9 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from estimators import calibration as cal
 from estimators import geometry as geo
+from estimators import quality as ql
 from estimators.keyframe import Observation, Reference, ReferenceChain
 from fusion.protocols import Frame
 from fusion.types import Measurement
@@ -56,6 +58,11 @@ class OpticalFlowConfig(BaseModel):
                                "fit beyond which the motion counts as leaving the image plane")
     lost_std: tuple[float, float, float] = (20.0, 20.0, 0.5)
     max_std: tuple[float, float, float] = (50.0, 50.0, 1.0)
+    auto_occluders: bool = Field(True, description="mask static features (fingers) found while the "
+                                 "scene moves; off when finger_rects are given")
+    static_px: float = Field(0.3, gt=0, description="a feature moving less is static ...")
+    moving_px: float = Field(1.5, gt=0, description="... while the others' median motion exceeds this")
+    occluder_cell: float = Field(0.05, gt=0, lt=1, description="mask cell side, share of the image width")
 
 
 class OpticalFlowEstimator:
@@ -64,7 +71,8 @@ class OpticalFlowEstimator:
     name = "optical_flow"
     inputs: FrozenSet[str] = frozenset({"camera"})
 
-    def __init__(self, *, camera: dict, config: OpticalFlowConfig | None = None):
+    def __init__(self, *, camera: dict, config: OpticalFlowConfig | None = None,
+                 calibration="default"):
         self.config = cfg = config or OpticalFlowConfig()
         self.affine = geo.affine_2x3("sensor.camera.hand_from_image",
                                      geo.sensor_field(camera, "hand_from_image", "sensor.camera"))
@@ -73,6 +81,14 @@ class OpticalFlowEstimator:
         self.scale = geo.mm_per_px(self.affine)
         self.background_gray = camera.get("background_gray")
         self.finger_mask = _rect_mask(self.shape, camera.get("finger_rects", []), cfg.finger_margin_px)
+        self.auto_occluders = cfg.auto_occluders and not camera.get("finger_rects")
+        self.quality = ql.FrameQuality(modality="camera")
+        self.cov_model = cal.resolve(cal.default_for(camera) if calibration == "default" else calibration,
+                                     self.name)
+        radius = 0.5 * float(np.hypot(*self.shape)) * self.scale
+        self.floor = cal.Floor.from_sensor(mm_per_px=self.scale, radius_mm=radius,
+                                           floor_px=self.cov_model.floor_px)
+        self.floor_mm = self.floor.std[0]
         self.chain = ReferenceChain(source=self.name, reference=cfg.reference,
                                     min_overlap=cfg.min_overlap, lost_std=cfg.lost_std,
                                     max_rotation=cfg.max_rotation)
@@ -82,6 +98,8 @@ class OpticalFlowEstimator:
     # -- protocol ---------------------------------------------------------------------
     def reset(self, *, first_frame: Frame) -> None:
         img = self._image(first_frame)
+        self.quality.reset(first=img)
+        self.static_mask = np.zeros(self.shape, bool)
         self.bg = self._background(img)
         self.chain.reset(index=first_frame.index, stamp=first_frame.stamp)
         self._prev = img
@@ -89,14 +107,21 @@ class OpticalFlowEstimator:
 
     def update(self, *, frame: Frame) -> Measurement | None:
         img = self._image(frame)
+        q = self.quality.check(img)
+        if q.blind or ql.CAMERA_FROZEN in q.flags:  # no information: keep the keyframe
+            meas = self.chain.measurement(_lost(len(self.ref_pts), 0), index=frame.index,
+                                          stamp=frame.stamp, health=q.flags, hold=True)
+            return cal.calibrate(_with(meas, q), self.cov_model, self.floor, healthy=False)
         obs = self.chain.observe(img, observe=self._observe, set_reference=self._set_reference,
                                  previous=self._prev)
         self._prev = img
-        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp)
+        health = q.flags + (() if obs.ok else (ql.TOO_FEW_FEATURES if obs.extras["features"]
+                                               < self.config.min_inliers else ql.LOST,))
+        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp, health=health)
         self._last_motion = np.zeros(3) if self.chain.renewed else obs.motion
         if self.chain.renewed:
             self._set_reference(img)
-        return meas
+        return cal.calibrate(_with(meas, q), self.cov_model, self.floor, healthy=obs.ok)
 
     # -- pieces -----------------------------------------------------------------------
     def _image(self, frame: Frame) -> np.ndarray:
@@ -129,7 +154,7 @@ class OpticalFlowEstimator:
         # round objects (tapes, cans) the outline does not move when the object turns
         k = 2 * cfg.silhouette_margin_px + 1
         fg = cv2.erode(fg.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-        return fg & ~self.finger_mask
+        return fg & ~self.finger_mask & ~self.static_mask
 
     def _set_reference(self, img: np.ndarray) -> None:
         cfg = self.config
@@ -150,7 +175,7 @@ class OpticalFlowEstimator:
         tracked = self._track(img)
         if tracked is None:
             return _lost(n_ref, 0)
-        p_px, q_px = tracked
+        p_px, q_px = self._drop_static(*tracked)
         p, q = geo.to_hand(self.affine, p_px), geo.to_hand(self.affine, q_px)
         stretch, nonrigid = out_of_plane(p, q)
         fit = geo.ransac_rigid(p, q, threshold=cfg.ransac_threshold_px * self.scale)
@@ -191,6 +216,22 @@ class OpticalFlowEstimator:
             return None
         return self.ref_pts[good][keep].astype(np.float64), q[good][keep].astype(np.float64)
 
+    def _drop_static(self, p_px: np.ndarray, q_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Static occluders (the fingers, seen from a camera on the gripper): while enough
+        features move clearly, those that stay put belong to something that does not move with
+        the scene; drop them and mask their cells from then on. A still scene masks nothing."""
+        if not self.auto_occluders:
+            return p_px, q_px
+        cfg = self.config
+        d = np.linalg.norm(q_px - p_px, axis=1)
+        static, moving = d < cfg.static_px, d > cfg.moving_px
+        if moving.sum() < cfg.min_inliers or not static.any():
+            return p_px, q_px
+        cell = max(int(round(cfg.occluder_cell * self.shape[1])), 2)
+        for u, v in p_px[static].astype(int):
+            self.static_mask[max(v - cell, 0):v + cell + 1, max(u - cell, 0):u + cell + 1] = True
+        return p_px[~static], q_px[~static]
+
     def _predict(self, pts: np.ndarray) -> np.ndarray:
         """Reference pixels moved by the last motion (an initial guess for LK)."""
         lin_inv = np.linalg.inv(self.affine[:, :2])
@@ -210,6 +251,13 @@ def out_of_plane(p: np.ndarray, q: np.ndarray) -> tuple[float, float]:
     sym = vt.T @ np.diag(sv) @ vt  # S of A = R S
     d = (p - p.mean(0)) @ (sym - np.eye(2)).T
     return float(np.max(np.abs(sv - 1.0))), float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+def _with(meas: Measurement, q: ql.QualityReport) -> Measurement:
+    """``meas`` with the frame-quality statistics in its extras."""
+    import dataclasses
+
+    return dataclasses.replace(meas, extras={**meas.extras, **{f"q_{k}": float(v) for k, v in q.signals.items()}})
 
 
 def _lost(n_ref: int, n_inliers: int, stretch: float = 0.0, nonrigid: float = 0.0) -> Observation:

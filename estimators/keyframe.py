@@ -93,10 +93,14 @@ class ReferenceChain:
     def state(self) -> tuple:
         return self.ref_index, self.ref_stamp, self.ref_pose
 
-    def measurement(self, obs: Observation, *, index: int, stamp: float) -> Measurement:
+    def measurement(self, obs: Observation, *, index: int, stamp: float,
+                    health: tuple[str, ...] = (), hold: bool = False) -> Measurement:
         """The measurement from the reference to ``index``; then renew the reference if due.
 
-        Returns ``renew`` through :attr:`renewed` so the estimator re-captures its reference."""
+        ``health``: flags for :attr:`Measurement.health`. ``hold``: a frame without information
+        (noise, blackout, frozen) must not become the reference: the keyframe is kept, so the
+        next good frame is measured against it. Returns ``renew`` through :attr:`renewed` so
+        the estimator re-captures its reference."""
         motion = obs.motion if obs.ok else np.zeros(3)
         cov_left = obs.covariance if obs.ok else self.lost_cov
         mean = se2.compose(se2.compose(se2.inverse(self.ref_pose), motion), self.ref_pose)
@@ -107,7 +111,10 @@ class ReferenceChain:
                       keyframe=float(self.ref_index))
         meas = Measurement(mean=mean, covariance=0.5 * (cov + cov.T), i0=self.ref_index,
                            i1=index, t0=self.ref_stamp, t1=stamp, source=self.source,
-                           extras=extras)
+                           extras=extras, health=tuple(health))
+        if hold:
+            self.renewed = False
+            return meas
         self.pose = se2.compose(self.ref_pose, meas.mean)
         self.prev_index, self.prev_stamp = int(index), float(stamp)
         self.renewed = self.renewal_due(obs)

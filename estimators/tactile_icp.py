@@ -22,8 +22,10 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from estimators import calibration as cal
 from estimators import depth as dep
 from estimators import geometry as geo
+from estimators import quality as ql
 from estimators.keyframe import Observation, Reference, ReferenceChain
 from estimators.tactile_slip import TactileSlipConfig, closing_size, lowpass
 from estimators.errors import EstimatorError
@@ -75,10 +77,13 @@ class TactileICPEstimator:
 
     def __init__(self, *, tactile: dict, config: TactileICPConfig | None = None,
                  photometric: dep.PhotometricModel | None = None,
-                 background: np.ndarray | None = None):
+                 background: np.ndarray | None = None, calibration="default"):
         from kiss_icp.registration import Registration  # compiled extension, loaded on use
 
         self.config = cfg = config or TactileICPConfig()
+        self.quality = ql.FrameQuality(modality="tactile")
+        self.cov_model = cal.resolve(cal.default_for(tactile) if calibration == "default" else calibration,
+                                     self.name)
         if cfg.depth == "photometric" and (photometric is None or background is None):
             raise EstimatorError("TactileICPConfig.depth='photometric' needs a photometric "
                                      "model and a no-contact background image")
@@ -88,6 +93,10 @@ class TactileICPEstimator:
         self.shape = (int(geo.sensor_field(tactile, "height", "sensor.tactile")),
                       int(geo.sensor_field(tactile, "width", "sensor.tactile")))
         self.scale = geo.mm_per_px(self.affine)
+        self.floor = cal.Floor.from_sensor(mm_per_px=self.scale,
+                                           radius_mm=0.5 * float(np.hypot(*self.shape)) * self.scale,
+                                           floor_px=self.cov_model.floor_px)
+        self.floor_mm = self.floor.std[0]
         self.markers = bool(tactile.get("markers", False))
         self._close_px: int | None = None
         self.registration = Registration(max_num_iterations=cfg.max_iterations,
@@ -98,19 +107,38 @@ class TactileICPEstimator:
 
     def reset(self, *, first_frame: Frame) -> None:
         self.chain.reset(index=first_frame.index, stamp=first_frame.stamp)
+        self.quality.reset(first=_raw(first_frame, self.shape))
         self._prev = self.depth(first_frame)
+        self._contact = float(self._prev.std())
         self._set_reference(self._prev)
 
     def update(self, *, frame: Frame) -> Measurement | None:
+        q = self.quality.check(_raw(frame, self.shape))
         z = self.depth(frame)
+        fade = ql.contact_fade(float(z.std()), self._contact)
+        extras = {"contact_fade": fade, **{f"q_{k}": float(v) for k, v in q.signals.items()}}
+        if q.blind or ql.TACTILE_FROZEN in q.flags:  # no information: keep the keyframe
+            meas = self.chain.measurement(_lost(0.0, 0), index=frame.index, stamp=frame.stamp,
+                                          health=q.flags, hold=True)
+            return self._finish(meas, extras, healthy=False)
         obs = self.chain.observe(z, observe=self._observe, set_reference=self._set_reference,
                                  previous=self._prev)
         self._prev = z
-        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp)
+        flags = (ql.CONTACT_LOST,) if fade > ql.QualityConfig().contact_lost_fade else ()
+        if not obs.ok:
+            flat = obs.extras.get("relief_mm", 1e9) < self.config.min_relief_mm
+            flags += (ql.FLAT_SURFACE if flat else ql.LOST,)
+        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp, health=q.flags + flags)
         self._last_motion = obs.motion if obs.ok else self._last_motion
         if self.chain.renewed:
             self._set_reference(z)
-        return meas
+        return self._finish(meas, extras, healthy=obs.ok)
+
+    def _finish(self, meas: Measurement, extras: dict, *, healthy: bool) -> Measurement:
+        import dataclasses
+
+        meas = dataclasses.replace(meas, extras={**meas.extras, **extras})
+        return cal.calibrate(meas, self.cov_model, self.floor, healthy=healthy)
 
     # -- depth and clouds -------------------------------------------------------------
     def depth(self, frame: Frame) -> np.ndarray:
@@ -210,6 +238,10 @@ def _to_4x4(motion: np.ndarray) -> np.ndarray:
 def _planar(t: np.ndarray) -> np.ndarray:
     """(x, y, yaw) of a 4x4 rigid transform (roll and pitch dropped)."""
     return np.array([t[0, 3], t[1, 3], np.arctan2(t[1, 0], t[0, 0])])
+
+
+def _raw(frame: Frame, shape: tuple[int, int]) -> np.ndarray:
+    return np.zeros(shape, np.uint8) if frame.tactile is None else np.asarray(frame.tactile)
 
 
 def _lost(relief: float, points: int) -> Observation:

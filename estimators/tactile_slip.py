@@ -27,7 +27,9 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from estimators import calibration as cal
 from estimators import geometry as geo
+from estimators import quality as ql
 from estimators.keyframe import Observation, Reference, ReferenceChain
 from fusion.protocols import Frame
 from fusion.types import Measurement
@@ -74,9 +76,13 @@ class TactileSlipEstimator:
 
     inputs: FrozenSet[str] = frozenset({"tactile"})
 
-    def __init__(self, *, tactile: dict, config: TactileSlipConfig | None = None):
+    def __init__(self, *, tactile: dict, config: TactileSlipConfig | None = None,
+                 calibration="default"):
         self.config = cfg = config or TactileSlipConfig()
         self.name = "tactile_slip" if cfg.method == "imprint" else "tactile_markers"
+        self.quality = ql.FrameQuality(modality="tactile")
+        self.cov_model = cal.resolve(cal.default_for(tactile) if calibration == "default" else calibration,
+                                     self.name)
         self.affine = geo.affine_2x3("sensor.tactile.hand_from_image",
                                      geo.sensor_field(tactile, "hand_from_image", "sensor.tactile"))
         self.shape = (int(geo.sensor_field(tactile, "height", "sensor.tactile")),
@@ -84,30 +90,72 @@ class TactileSlipEstimator:
         self.markers = bool(tactile.get("markers", False))
         self._close_px: int | None = None
         self.scale = geo.mm_per_px(self.affine)
+        self.radius_mm = 0.5 * float(np.hypot(*self.shape)) * self.scale
+        self.floor = cal.Floor.from_sensor(mm_per_px=self.scale, radius_mm=self.radius_mm,
+                                           floor_px=self.cov_model.floor_px)
         self.chain = ReferenceChain(source=self.name, reference=cfg.reference,
                                     min_overlap=cfg.min_overlap, lost_std=cfg.lost_std,
                                     max_rotation=cfg.max_rotation)
 
+    @property
+    def floor_mm(self) -> float:
+        """Smallest translation std this estimator may claim (mm)."""
+        return self.floor.std[0]
+
     def reset(self, *, first_frame: Frame) -> None:
         self.chain.reset(index=first_frame.index, stamp=first_frame.stamp)
         self._close_px = None
+        self.quality.reset(first=_raw(first_frame, self.shape))
         self._prev = self.prepare(first_frame)
+        self._contact = ql.imprint_strength(self._prev[0], self._prev[2])
         self._anchor = (first_frame.index, first_frame.stamp, self._prev)
         self._set_reference(self._prev)
+        if self.ref_markers is not None and len(self.ref_markers) > 1:  # a marker is known to a share of its pitch
+            self.floor = cal.Floor.from_sensor(mm_per_px=self.scale, radius_mm=self.radius_mm,
+                                               floor_px=self.cov_model.floor_px,
+                                               marker_spacing_mm=self._spacing * self.scale,
+                                               marker_floor=self.cov_model.marker_floor)
 
     def update(self, *, frame: Frame) -> Measurement | None:
+        q = self.quality.check(_raw(frame, self.shape))
         img = self.prepare(frame)
+        fade = ql.contact_fade(ql.imprint_strength(img[0], img[2]), self._contact)
+        extras = {"contact_fade": fade, **{f"q_{k}": float(v) for k, v in q.signals.items()}}
+        if q.blind or ql.TACTILE_FROZEN in q.flags:  # no information: keep the keyframe
+            meas = self.chain.measurement(_lost({}), index=frame.index, stamp=frame.stamp,
+                                          health=q.flags, hold=True)
+            return self._finish(meas, extras, healthy=False)
         obs = self.chain.observe(img, observe=self._observe, set_reference=self._set_reference,
                                  previous=self._prev)
         if (self.config.anchor_correlation < 1 and self.config.method == "imprint"
                 and self.chain.ref_index != self._anchor[0] and self.chain.renewal_due(obs)):
             obs = self._try_anchor(img, obs)
-        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp)
+        health = q.flags + self._obs_flags(obs, fade)
+        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp, health=health)
         self._last_motion = obs.motion if obs.ok else self._last_motion
         if self.chain.renewed:
             self._set_reference(img)
         self._prev = img
-        return meas
+        return self._finish(meas, extras, healthy=obs.ok)
+
+    def _obs_flags(self, obs: Observation, fade: float) -> tuple[str, ...]:
+        """Why an observation is not trusted, by name; a faded imprint is evidence of slip or
+        release (``contact_lost``), whether or not the alignment still succeeded."""
+        cfg, e = self.config, obs.extras
+        flags = (ql.CONTACT_LOST,) if fade > ql.QualityConfig().contact_lost_fade else ()
+        if obs.ok:
+            return flags
+        if "texture_snr" in e and (e["texture_snr"] < cfg.min_texture_snr or e.get("texture", 1e9) < cfg.min_texture):
+            return flags + (ql.FLAT_SURFACE,)
+        if "markers" in e and e["markers"] < cfg.min_inliers:
+            return flags + (ql.TOO_FEW_FEATURES,)
+        return flags + (ql.LOST,)
+
+    def _finish(self, meas: Measurement, extras: dict, *, healthy: bool) -> Measurement:
+        import dataclasses
+
+        meas = dataclasses.replace(meas, extras={**meas.extras, **extras})
+        return cal.calibrate(meas, self.cov_model, self.floor, healthy=healthy)
 
     def _try_anchor(self, img, obs: Observation) -> Observation:
         """Before renewing a keyframe, try the contact frame itself (loop closure: an object
@@ -295,6 +343,11 @@ def _spacing(pts: np.ndarray) -> float:
     d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
     np.fill_diagonal(d, np.inf)
     return float(np.median(d.min(axis=1)))
+
+
+def _raw(frame: Frame, shape: tuple[int, int]) -> np.ndarray:
+    """The frame's tactile image, or a blank one when it is missing."""
+    return np.zeros(shape, np.uint8) if frame.tactile is None else np.asarray(frame.tactile)
 
 
 def _lost(extras: dict) -> Observation:

@@ -121,7 +121,9 @@ def test_blackout_raises_the_health_flag_and_the_covariance():
     _, ms = run(_flow(), stamps=np.arange(8) / 15.0, camera=frames)
     assert [m.extras["health_ok"] for m in ms][:3] == [1.0, 1.0, 1.0]
     assert ms[-1].extras["health_ok"] == 0.0
-    assert np.sqrt(ms[-1].covariance[0, 0]) > 100 * np.sqrt(ms[0].covariance[0, 0])
+    assert [m.health for m in ms][3:] == [("camera_blackout",)] * 4  # named, from the frames
+    # the good steps claim at least the one-pixel floor, the blacked-out ones "cannot tell"
+    assert np.sqrt(ms[-1].covariance[0, 0]) > 50 * np.sqrt(ms[0].covariance[0, 0])
 
 
 def test_build_classical_maps_config_and_rejects_bad_fields():
@@ -177,7 +179,10 @@ def test_foreshortened_object_inflates_the_flow_covariance(frames):
     still = frames["optical_flow"][0]
     est = _flow()
     est.reset(first_frame=Frame(index=0, stamp=0.0, camera=still))
-    flat = est.update(frame=Frame(index=1, stamp=0.1, camera=still))
+    # the same view again, with a grey level of sensor noise (a bit-identical frame is "frozen")
+    again = np.clip(still.astype(int) + np.random.default_rng(0).integers(-1, 2, still.shape), 0, 255)
+    flat = est.update(frame=Frame(index=1, stamp=0.1, camera=again.astype(np.uint8)))
+    assert flat.health == ()
     h, w = still.shape
     warp = np.array([[1.0, 0.0, 0.0], [0.0, 0.85, 0.15 * h / 2]])
     squeezed = cv2.warpAffine(still, warp, (w, h), flags=cv2.INTER_LINEAR,

@@ -1,0 +1,206 @@
+"""Calibrated covariances of the classical estimators: a small model of their quality signals,
+fitted on held-out residuals, on top of a physical floor from the sensor.
+
+Every classical estimator computes a Gauss-Newton covariance ``C`` of its own fit. That is a
+claim, and on real gel it is far too small (a marker tracker claimed 0.01 mm per step). Here
+each axis ``a`` (x, y, theta) gets a scale from the measurement's quality signals ``q_k``
+(inlier share, texture SNR, residual ratio, span, ...):
+
+    log s_a^2 = b_a0 + sum_k b_ak log(q_k)               (log-variance regression)
+    C_cal     = S C S + diag(floor^2),   S = diag(s)
+
+``fit`` estimates ``b`` from normalised residuals ``z_a = e_a^2 / C_aa`` on held-out data:
+``log z_a`` regressed on ``[1, log q]``; since ``E[log chi2_1] = psi(1/2) + log 2 = -1.270``,
+the intercept is shifted by 1.270 so that ``E[z / s^2] = 1``. The floor is physical, not
+fitted: translation ``floor_px x mm_per_px`` (nothing claims sub-pixel certainty: the estimators
+match pixels, JPEG blocks and marker blobs, not sub-pixel edges) and rotation that floor over
+the field's radius; on marker gels also a share of the marker spacing (a marker centroid is
+known to a fraction of its pitch, not better). NEES and 95 % coverage on a held-out split are
+what :func:`consistency` reports. Models serialise to JSON (:meth:`CovarianceModel.to_dict`);
+the shipped defaults live in ``estimators/calibration/*.json`` (package data).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from importlib import resources
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from estimators.errors import EstimatorError
+from fusion.types import Measurement
+
+LOG_CHI2_1 = -1.2703628454614782  # E[log chi2_1] = digamma(1/2) + log 2
+AXES = ("x", "y", "theta")
+CHI2_3_95 = 7.814727903251178
+
+
+@dataclass(frozen=True)
+class CovarianceModel:
+    """Per-axis log-variance scale on quality signals plus a physical floor.
+
+    ``estimator``: the estimator's name. ``signals``: names of ``Measurement.extras`` used as
+    regressors (``log(max(value, 1e-6))``; ``"span"`` is ``i1 - i0``). ``coef``: 3 rows (x, y,
+    theta) of ``1 + len(signals)`` numbers. ``floor_px``: translation floor in pixels of the
+    sensor; ``marker_floor``: share of the marker spacing (0 without markers). ``flag_inflation``:
+    variance factor for a measurement that carries a non-blinding health flag. ``fitted_on``:
+    where the numbers came from (free text, for the record).
+    """
+
+    estimator: str
+    signals: tuple[str, ...] = ()
+    coef: tuple[tuple[float, ...], ...] = ((0.0,), (0.0,), (0.0,))
+    floor_px: float = 1.0
+    marker_floor: float = 0.0
+    flag_inflation: float = 9.0
+    fitted_on: str = "not fitted: the estimator's own covariance"
+
+    def __post_init__(self) -> None:
+        coef = tuple(tuple(float(c) for c in row) for row in self.coef)
+        if len(coef) != 3 or any(len(r) != 1 + len(self.signals) for r in coef):
+            raise EstimatorError(f"CovarianceModel({self.estimator}).coef: expected 3 rows of "
+                                 f"{1 + len(self.signals)} numbers, got {coef}")
+        if not all(math.isfinite(c) for r in coef for c in r):
+            raise EstimatorError(f"CovarianceModel({self.estimator}).coef: values must be finite")
+        if self.floor_px < 0 or self.marker_floor < 0 or self.flag_inflation < 1:
+            raise EstimatorError(f"CovarianceModel({self.estimator}): floor_px and marker_floor "
+                                 f"must be >= 0 and flag_inflation >= 1")
+        object.__setattr__(self, "coef", coef)
+        object.__setattr__(self, "signals", tuple(str(s) for s in self.signals))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["signals"], d["coef"] = list(self.signals), [list(r) for r in self.coef]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "CovarianceModel":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown or "estimator" not in d:
+            raise EstimatorError(f"CovarianceModel: unknown field(s) {unknown} or no 'estimator' "
+                                 f"(expected fields {sorted(names)})")
+        return cls(**{**d, "signals": tuple(d.get("signals", ())),
+                      "coef": tuple(tuple(r) for r in d.get("coef", ((0.0,),) * 3))})
+
+    def scale(self, signals: Mapping[str, float]) -> np.ndarray:
+        """(3,) standard-deviation scales ``s`` for one measurement's signals."""
+        x = regressors([signals], self.signals)[0]
+        return np.exp(0.5 * np.asarray(self.coef) @ x)
+
+
+def regressors(rows: Sequence[Mapping[str, float]], names: Sequence[str]) -> np.ndarray:
+    """(N, 1 + K) design matrix ``[1, log q_1, ...]`` of signal dicts (missing: 1e-6)."""
+    out = np.ones((len(rows), 1 + len(names)))
+    for i, r in enumerate(rows):
+        for k, n in enumerate(names):
+            v = float(r.get(n, 0.0))
+            out[i, 1 + k] = math.log(max(v if math.isfinite(v) else 0.0, 1e-6))
+    return out
+
+
+@dataclass(frozen=True)
+class Floor:
+    """Physical floor of one sensor: (3,) standard deviations (mm, mm, rad)."""
+
+    std: tuple[float, float, float]
+
+    @classmethod
+    def from_sensor(cls, *, mm_per_px: float, radius_mm: float, floor_px: float,
+                    marker_spacing_mm: float = 0.0, marker_floor: float = 0.0) -> "Floor":
+        t = max(floor_px * mm_per_px, marker_floor * marker_spacing_mm)
+        return cls(std=(t, t, t / max(radius_mm, 1e-6)))
+
+
+def calibrate(meas: Measurement, model: CovarianceModel, floor: Floor, *,
+              healthy: bool) -> Measurement:
+    """``meas`` with the calibrated covariance: scaled by the model when ``healthy`` (the lost
+    covariance of an unhealthy step is already "cannot tell"), inflated by ``flag_inflation``
+    when it carries health flags, plus the floor. Extras gain ``floor_mm``."""
+    cov = np.asarray(meas.covariance)
+    if healthy:
+        sig = dict(meas.extras, span=float(meas.i1 - meas.i0))
+        s = model.scale(sig)
+        cov = cov * np.outer(s, s)
+        if meas.health:
+            cov = cov * model.flag_inflation
+    cov = cov + np.diag(np.square(floor.std))
+    extras = dict(meas.extras, floor_mm=float(floor.std[0]))
+    return dataclasses.replace(meas, covariance=0.5 * (cov + cov.T), extras=extras)
+
+
+def fit(residuals: np.ndarray, variances: np.ndarray, signals: Sequence[Mapping[str, float]], *,
+        names: Sequence[str], estimator: str, ridge: float = 1e-3, **fields) -> CovarianceModel:
+    """Fit the log-variance model: ``residuals`` (N, 3) tangent errors, ``variances`` (N, 3)
+    the estimator's own variances (diagonal of its covariance, floor not included), ``signals``
+    N dicts of quality signals. ``fields``: other :class:`CovarianceModel` fields."""
+    e, v = np.asarray(residuals, float), np.asarray(variances, float)
+    if e.shape != v.shape or e.ndim != 2 or e.shape[1] != 3 or len(signals) != len(e):
+        raise EstimatorError(f"fit: residuals {e.shape} and variances {v.shape} must be (N, 3) "
+                             f"with N signal dicts (got {len(signals)})")
+    if len(e) < 2 * (1 + len(names)):
+        raise EstimatorError(f"fit({estimator}): {len(e)} residuals for {1 + len(names)} "
+                             f"coefficients per axis")
+    x = regressors(signals, names)
+    z = np.log(np.maximum(e**2 / np.maximum(v, 1e-18), 1e-12))
+    reg = ridge * np.eye(x.shape[1])
+    reg[0, 0] = 0.0
+    coef = np.linalg.solve(x.T @ x + reg * len(x), x.T @ z).T  # (3, 1 + K)
+    coef[:, 0] -= LOG_CHI2_1
+    return CovarianceModel(estimator=estimator, signals=tuple(names),
+                           coef=tuple(tuple(r) for r in coef), **fields)
+
+
+def consistency(residuals: np.ndarray, covariances: np.ndarray) -> dict[str, float]:
+    """NEES (mean squared Mahalanobis error, 3 expected), its median, and the share inside the
+    95 % chi-square(3) ellipsoid, of (N, 3) errors under (N, 3, 3) covariances."""
+    e, c = np.asarray(residuals, float), np.asarray(covariances, float)
+    d2 = np.einsum("ni,ni->n", e, np.linalg.solve(c, e[..., None])[..., 0])
+    return {"nees": float(d2.mean()), "nees_median": float(np.median(d2)),
+            "coverage95": float(np.mean(d2 <= CHI2_3_95)), "n": int(len(d2))}
+
+
+def load_models(name: str) -> dict[str, CovarianceModel]:
+    """The shipped calibration ``estimators/calibration/<name>.json`` (``"sim"`` or
+    ``"gelsight"``): estimator name -> model."""
+    try:
+        text = (resources.files("estimators") / "calibration" / f"{name}.json").read_text()
+    except (FileNotFoundError, OSError):
+        raise EstimatorError(f"no shipped calibration {name!r} (estimators/calibration/{name}.json)") from None
+    return models_from_json(text, where=f"estimators/calibration/{name}.json")
+
+
+def models_from_json(text: str, *, where: str) -> dict[str, CovarianceModel]:
+    """Parse a calibration file's text: ``{"models": {estimator: model dict}, ...}``."""
+    try:
+        data = json.loads(text)
+        return {k: CovarianceModel.from_dict(v) for k, v in data["models"].items()}
+    except (ValueError, KeyError, TypeError) as exc:
+        raise EstimatorError(f"{where}: expected {{'models': {{estimator: model}}}}: {exc}") from None
+
+
+def models_to_json(models: Mapping[str, CovarianceModel], **record) -> str:
+    """The text of a calibration file (``record``: e.g. the NEES / coverage measured)."""
+    return json.dumps({**record, "models": {k: m.to_dict() for k, m in models.items()}}, indent=1)
+
+
+def resolve(calibration, estimator: str) -> CovarianceModel:
+    """A model for ``estimator`` from ``calibration``: a :class:`CovarianceModel`, a shipped
+    name (``"sim"``, ``"gelsight"``), a dict of models, or None (uncalibrated, floor only)."""
+    if calibration is None:
+        return CovarianceModel(estimator=estimator)
+    if isinstance(calibration, CovarianceModel):
+        return calibration
+    models = load_models(calibration) if isinstance(calibration, str) else calibration
+    return models.get(estimator, CovarianceModel(estimator=estimator))
+
+
+def default_for(section: Mapping[str, Any]) -> str:
+    """The shipped calibration a sensor section asks for: its ``covariance_calibration`` field
+    (``"sim"`` or ``"gelsight"``; importers of real recordings set ``"gelsight"``), else
+    ``"sim"``. Both carry the same physical floor; they differ in the fitted scales."""
+    return str(section.get("covariance_calibration", "sim"))
