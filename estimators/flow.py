@@ -42,7 +42,9 @@ class OpticalFlowConfig(BaseModel):
     corner_quality: float = Field(0.01, gt=0, lt=1)
     min_corner_eig: float = Field(4e-4, ge=0, description="absolute corner strength (cv2.cornerMinEigenVal); "
                                   "grey noise of std 2 gives about 6e-5")
-    corner_distance_px: float = Field(3.0, gt=0)
+    corner_distance: float = Field(0.025, gt=0, lt=1, description="corner spacing, share of the image "
+                                   "width (3 px at 120 px): the same object keeps the same corners "
+                                   "at any resolution")
     lk_window_px: int = Field(15, ge=5)
     lk_levels: int = Field(3, ge=0)
     fb_threshold_px: float = Field(1.0, gt=0)
@@ -160,7 +162,7 @@ class OpticalFlowEstimator:
         cfg = self.config
         mask = self.object_mask(img).astype(np.uint8) * 255
         pts = cv2.goodFeaturesToTrack(img, cfg.max_corners, cfg.corner_quality,
-                                      cfg.corner_distance_px, mask=mask, blockSize=5)
+                                      max(cfg.corner_distance * img.shape[1], 1.0), mask=mask, blockSize=5)
         pts = np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2)
         if len(pts):  # corners of sensor noise are not texture: absolute strength, not relative
             eig = cv2.cornerMinEigenVal(img, 5, 3)

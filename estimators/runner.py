@@ -24,20 +24,22 @@ CLASSICAL: tuple[str, ...] = ("optical_flow", "tactile_slip", "tactile_markers",
 
 
 def build_classical(kind: Classical, sensor: Mapping[str, Any],
-                    overrides: Mapping[str, Any] | None = None) -> Estimator:
-    """A classical estimator for ``meta["sensor"]`` with config fields ``overrides``."""
+                    overrides: Mapping[str, Any] | None = None, *,
+                    calibration: Any = "default") -> Estimator:
+    """A classical estimator for ``meta["sensor"]`` with config fields ``overrides`` and a
+    covariance ``calibration`` (see :func:`estimators.calibration.resolve`; None: uncalibrated)."""
     over = dict(overrides or {})
     try:
         if kind == "optical_flow":
             return OpticalFlowEstimator(camera=dict(_section(sensor, "camera")),
-                                        config=OpticalFlowConfig(**over))
+                                        config=OpticalFlowConfig(**over), calibration=calibration)
         if kind in ("tactile_slip", "tactile_markers"):
             over.setdefault("method", "imprint" if kind == "tactile_slip" else "markers")
             return TactileSlipEstimator(tactile=dict(_section(sensor, "tactile")),
-                                        config=TactileSlipConfig(**over))
+                                        config=TactileSlipConfig(**over), calibration=calibration)
         if kind == "tactile_icp":
             return TactileICPEstimator(tactile=dict(_section(sensor, "tactile")),
-                                       config=TactileICPConfig(**over))
+                                       config=TactileICPConfig(**over), calibration=calibration)
     except ValueError as exc:  # pydantic's ValidationError is a ValueError
         raise EstimatorError(f"{kind} config: {exc}") from None
     raise EstimatorError(f"unknown classical estimator {kind!r}; expected one of {CLASSICAL}")

@@ -1,0 +1,1 @@
+"""Dataset-level pipelines the CLI commands call (reading stores, fitting, writing results)."""

@@ -1,0 +1,128 @@
+"""Fit the classical estimators' covariance models on held-out residuals of a simulated dataset.
+
+For each estimator: run it uncalibrated (its own Gauss-Newton covariance, floor kept apart) over
+the sequences of one split, collect the tangent residuals against ground truth
+(``between(gt[i0], gt[i1])``), the variances it claimed and its quality signals, fit
+:func:`estimators.calibration.fit` on the healthy steps, and measure NEES / 95 % coverage on a
+second split before and after. The result is a calibration file (``models`` plus the record of
+what was measured) that the estimators read with ``calibration=<file's models>``; the shipped
+``estimators/calibration/sim.json`` is this file for ``DATA = inhand simulate --preset paper``.
+
+    python -m eval.pipelines.calibrate_classical DATA --fit-split train --test-split eval_unknown \
+        --sequences 16 --out estimators/calibration/sim.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from estimators import calibration as cal
+
+KINDS = ("optical_flow", "tactile_slip", "tactile_markers", "tactile_icp")
+#: quality signals each estimator's model uses (``Measurement.extras`` names; ``span``: i1 - i0)
+SIGNALS: Mapping[str, tuple[str, ...]] = {
+    "optical_flow": ("inliers", "overlap", "stretch", "span"),
+    "tactile_slip": ("texture_snr", "correlation", "overlap", "span"),
+    "tactile_markers": ("inliers", "overlap", "span"),
+    "tactile_icp": ("residual_ratio", "relief_mm", "overlap", "span"),
+}
+
+
+def collect(sequences: Iterable, kind: str) -> dict[str, np.ndarray | list]:
+    """Run ``kind`` uncalibrated over ``sequences``; healthy steps' residuals (N, 3), claimed
+    variances (N, 3) and covariances (N, 3, 3) without the floor, the one-pixel floor's
+    variances (N, 3) and signal dicts."""
+    from estimators.runner import build_classical, run
+    from fusion import se2
+
+    rows: dict[str, list] = {"residuals": [], "variances": [], "covariances": [], "signals": [],
+                             "floor": []}
+    for seq in sequences:
+        # a one-pixel floor, taken out again below: raw covariance and the unit floor apart
+        est = build_classical(kind, seq.meta["sensor"], calibration=None)
+        _, ms = run(est, stamps=seq.stamps, camera=seq.camera, tactile=seq.tactile)
+        gt = seq.ground_truth
+        for m in ms:
+            if m.extras.get("health_ok", 1.0) <= 0 or m.health:
+                continue
+            e = se2.log(se2.between(se2.between(gt[m.i0], gt[m.i1]), m.mean))
+            floor = np.square(est.floor.std)
+            rows["residuals"].append(e)
+            raw = np.asarray(m.covariance) - np.diag(floor)
+            rows["variances"].append(np.maximum(np.diag(raw), 1e-18))
+            rows["covariances"].append(raw)
+            rows["floor"].append(floor)
+            rows["signals"].append(dict(m.extras, span=float(m.i1 - m.i0)))
+    return {k: (v if k == "signals" else np.asarray(v).reshape((-1, 3, 3) if k == "covariances" else (-1, 3)))
+            for k, v in rows.items()}
+
+
+def calibrated(data: Mapping, model: cal.CovarianceModel | None, floor_px: float) -> np.ndarray:
+    """(N, 3, 3) covariances of collected steps under ``model`` (None: unscaled) with a floor of
+    ``floor_px`` pixels, as the estimators compute them."""
+    floor = np.einsum("ni,ij->nij", np.asarray(data["floor"]).reshape(-1, 3) * floor_px**2, np.eye(3))
+    s = (np.array([model.scale(sig) for sig in data["signals"]]).reshape(-1, 3) if model is not None
+         else np.ones((len(floor), 3)))
+    return data["covariances"] * s[:, :, None] * s[:, None, :] + floor
+
+
+def calibrate_dataset(root: Path, *, kinds: Iterable[str] = KINDS, fit_split: str = "train",
+                      test_split: str = "eval_unknown", sequences: int = 16,
+                      floor_px: float = 1.0, fitted_on: str = "") -> tuple[dict[str, cal.CovarianceModel], dict]:
+    """Models and the consistency record (NEES / coverage before and after, per estimator) for
+    the dataset at ``root`` (at most ``sequences`` evenly spread sequences per split). This is
+    the function ``inhand calibrate`` calls for the classical estimators."""
+    from eval.store import Dataset
+
+    ds = Dataset.open(root)
+    pick = {s: _spread(ds.split(s), sequences) for s in (fit_split, test_split)}
+    models, record = {}, {}
+    for kind in kinds:
+        train = collect((ds.load(n) for n in pick[fit_split]), kind)
+        test = collect((ds.load(n) for n in pick[test_split]), kind)
+        model = cal.fit(train["residuals"], train["variances"], train["signals"], names=SIGNALS[kind],
+                        estimator=kind, floor_px=floor_px, fitted_on=fitted_on or f"{root.name}: {fit_split} "
+                        f"({len(pick[fit_split])} sequences, {len(train['residuals'])} steps)")
+        models[kind] = model
+        record[kind] = {"fit_steps": len(train["residuals"]), "test_steps": len(test["residuals"]),
+                        "uncalibrated": cal.consistency(test["residuals"], calibrated(test, None, 1.0)),
+                        "calibrated": cal.consistency(test["residuals"], calibrated(test, model, floor_px)),
+                        "abs_error_px_median": float(np.median(np.abs(test["residuals"][:, :2])
+                                                               / np.sqrt(test["floor"][:, :2])))}
+    return models, {"fit_split": fit_split, "test_split": test_split,
+                    "sequences": {k: list(v) for k, v in pick.items()}, "consistency": record}
+
+
+def _spread(names: list[str], n: int) -> list[str]:
+    if len(names) <= n:
+        return list(names)
+    return [names[i] for i in np.linspace(0, len(names) - 1, n).round().astype(int)]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("dataset", type=Path)
+    parser.add_argument("--out", type=Path, required=True, help="calibration JSON to write")
+    parser.add_argument("--fit-split", default="train")
+    parser.add_argument("--test-split", default="eval_unknown")
+    parser.add_argument("--sequences", type=int, default=16)
+    parser.add_argument("--estimators", default=",".join(KINDS))
+    parser.add_argument("--floor-px", type=float, default=1.0,
+                        help="translation floor in sensor pixels (sim.json: 0.1, see docs/estimators.md)")
+    args = parser.parse_args()
+    from common.atomic import atomic_write_text
+
+    models, record = calibrate_dataset(args.dataset, kinds=[k for k in args.estimators.split(",") if k],
+                                       fit_split=args.fit_split, test_split=args.test_split,
+                                       sequences=args.sequences, floor_px=args.floor_px)
+    atomic_write_text(args.out, cal.models_to_json(models, **record))
+    print(json.dumps(record["consistency"], indent=1))
+
+
+if __name__ == "__main__":
+    main()
