@@ -40,14 +40,26 @@ def frankot_chellappa(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
     return np.real(np.fft.ifft2(z))[:h, :w]
 
 
-def _features(diff: np.ndarray, uv: np.ndarray) -> np.ndarray:
+def _features(diff: np.ndarray, uv: np.ndarray, degree: int = 2) -> np.ndarray:
     """(N, C) colour differences and (N, 2) positions in [-1, 1] -> (N, F) features:
-    1, d, d_i d_j (i <= j), and d x (u, v) (the lights' falloff varies across the gel)."""
+    1, d, d_i d_j (i <= j), d_i d_j d_k (degree 3) and d x (u, v) (the lights' falloff
+    varies across the gel)."""
     n, c = diff.shape
     d = diff / 64.0
     quad = [d[:, i] * d[:, j] for i in range(c) for j in range(i, c)]
+    cubic = [d[:, i] * d[:, j] * d[:, k] for i in range(c) for j in range(i, c)
+             for k in range(j, c)] if degree >= 3 else []
     pos = [d * uv[:, :1], d * uv[:, 1:]]
-    return np.column_stack([np.ones(n), d] + quad + pos)
+    return np.column_stack([np.ones(n), d] + quad + cubic + pos)
+
+
+def _to_gradient(n: np.ndarray, max_tilt: float = 0.97) -> np.ndarray:
+    """(N, 2) in-plane parts of unit surface normals -> (N, 2) gradients ``n / n_z``; the
+    normal is bounded where the gradient is not (a ball's rim is steep), so it is what the
+    colour encodes nearly linearly; its length is clipped below ``max_tilt``."""
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    n = n * np.minimum(1.0, max_tilt / np.maximum(norm, 1e-12))
+    return n / np.sqrt(1.0 - np.sum(n * n, axis=1, keepdims=True))
 
 
 def _positions(shape, v, u) -> np.ndarray:
@@ -64,12 +76,17 @@ class PhotometricModel:
 
     coef: np.ndarray
     channels: int
+    degree: int = 2
+    target: str = "gradient"  # or "normal": the map predicts the normal's in-plane part
 
     def gradients(self, image: np.ndarray, background: np.ndarray, *, blur_px: float = 1.0
                   ) -> tuple[np.ndarray, np.ndarray]:
         diff = _difference(image, background, self.channels, blur_px)
         v, u = np.mgrid[0:diff.shape[0], 0:diff.shape[1]]
-        g = _features(diff.reshape(-1, self.channels), _positions(diff.shape[:2], v, u)) @ self.coef
+        g = _features(diff.reshape(-1, self.channels), _positions(diff.shape[:2], v, u),
+                      self.degree) @ self.coef
+        if self.target == "normal":
+            g = _to_gradient(g)
         return g[:, 0].reshape(diff.shape[:2]), g[:, 1].reshape(diff.shape[:2])
 
 
@@ -108,11 +125,15 @@ def sphere_cap(shape: tuple[int, int], center_uv, radius_px: float, *, ball_radi
 
 
 def fit_photometric(images, background, centers, radii_px, *, ball_radius_mm: float,
-                    mm_per_px: float, blur_px: float = 1.0, edge: float = 0.9,
-                    stride: int = 3) -> PhotometricModel:
+                    mm_per_px: float, blur_px: float = 1.0, edge: float = 1.0,
+                    outer: float = 1.0, stride: int = 3, degree: int = 2,
+                    target: str = "gradient") -> PhotometricModel:
     """Least-squares colour -> gradient map from ball presses (lists of (H, W[, C]) images,
     (u, v) centres and radii in px). Pixels within ``edge`` x radius teach the cap's gradient,
-    pixels beyond 1.3 x radius teach zero; the rim in between is ambiguous and left out."""
+    pixels beyond ``outer`` x radius teach zero, a rim band in between (``edge < outer``) is
+    left out. Default 1.0 / 1.0: the labelled circle is the contact's boundary (inside the cap,
+    outside zero); leaving out 0.9-1.3 let the untaught rim ramp down by about 0.5 mm and
+    biased the real presses by +0.2 mm (rms 0.30 -> 0.25 mm, docs/estimators.md)."""
     background = np.asarray(background)
     channels = 1 if background.ndim == 2 else background.shape[2]
     feats, targets = [], []
@@ -121,14 +142,15 @@ def fit_photometric(images, background, centers, radii_px, *, ball_radius_mm: fl
         _, gx, gy, _ = sphere_cap(diff.shape[:2], c, r, ball_radius_mm=ball_radius_mm, mm_per_px=mm_per_px)
         v, u = np.mgrid[0:diff.shape[0]:stride, 0:diff.shape[1]:stride]
         rr = np.hypot(u - c[0], v - c[1]) / r
-        sel = (rr < edge) | (rr > 1.3)
-        feats.append(_features(diff[v[sel], u[sel]], _positions(diff.shape[:2], v[sel], u[sel])))
-        targets.append(np.stack([gx[v[sel], u[sel]], gy[v[sel], u[sel]]], axis=1))
+        sel = (rr < edge) | (rr > outer)
+        feats.append(_features(diff[v[sel], u[sel]], _positions(diff.shape[:2], v[sel], u[sel]), degree))
+        g = np.stack([gx[v[sel], u[sel]], gy[v[sel], u[sel]]], axis=1)
+        targets.append(g / np.sqrt(1.0 + np.sum(g * g, axis=1, keepdims=True)) if target == "normal" else g)
     if not feats:
         raise EstimatorError("fit_photometric: no calibration presses given")
     f, t = np.concatenate(feats), np.concatenate(targets)
     coef, *_ = np.linalg.lstsq(f, t, rcond=None)
-    return PhotometricModel(coef=coef, channels=channels)
+    return PhotometricModel(coef=coef, channels=channels, degree=degree, target=target)
 
 
 def photometric_depth(image, background, model: PhotometricModel, *, mm_per_px: float,

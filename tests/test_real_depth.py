@@ -41,7 +41,9 @@ def test_depth_error_inside_the_labelled_circle(real_data):
                          "zero_depth_rmse_mm": float(np.sqrt(np.mean(true[inside] ** 2)))})
     mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "press"}
     (results_dir() / "depth.json").write_text(json.dumps({"mean": mean, "presses": rows}, indent=1))
-    # measured: rmse 0.33 mm (bias +0.24, shape 0.14) on caps 1.0-1.4 mm deep
-    assert mean["rmse_mm"] < 0.6 * mean["zero_depth_rmse_mm"]
-    assert mean["shape_rmse_mm"] < 0.25
+    # measured: rmse 0.25 mm (bias +0.05, shape 0.17) on caps 1.0-1.4 mm deep; the issue's
+    # target is 0.1 mm (not reached: docs/estimators.md has what was tried)
+    assert mean["rmse_mm"] < 0.28 and abs(mean["bias_mm"]) < 0.1
+    assert mean["rmse_mm"] < 0.5 * mean["zero_depth_rmse_mm"]
+    assert mean["shape_rmse_mm"] < 0.2
     assert abs(mean["peak_mm"] - mean["true_peak_mm"]) < 0.35
