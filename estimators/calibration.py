@@ -159,6 +159,8 @@ def consistency(residuals: np.ndarray, covariances: np.ndarray) -> dict[str, flo
     """NEES (mean squared Mahalanobis error, 3 expected), its median, and the share inside the
     95 % chi-square(3) ellipsoid, of (N, 3) errors under (N, 3, 3) covariances."""
     e, c = np.asarray(residuals, float), np.asarray(covariances, float)
+    if len(e) == 0:
+        return {"nees": float("nan"), "nees_median": float("nan"), "coverage95": float("nan"), "n": 0}
     d2 = np.einsum("ni,ni->n", e, np.linalg.solve(c, e[..., None])[..., 0])
     return {"nees": float(d2.mean()), "nees_median": float(np.median(d2)),
             "coverage95": float(np.mean(d2 <= CHI2_3_95)), "n": int(len(d2))}
@@ -184,8 +186,19 @@ def models_from_json(text: str, *, where: str) -> dict[str, CovarianceModel]:
 
 
 def models_to_json(models: Mapping[str, CovarianceModel], **record) -> str:
-    """The text of a calibration file (``record``: e.g. the NEES / coverage measured)."""
-    return json.dumps({**record, "models": {k: m.to_dict() for k, m in models.items()}}, indent=1)
+    """The text of a calibration file (``record``: e.g. the NEES / coverage measured; NaN, as
+    for an estimator with no healthy step, is written as null)."""
+    return json.dumps(_finite({**record, "models": {k: m.to_dict() for k, m in models.items()}}), indent=1)
+
+
+def _finite(value):
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def resolve(calibration, estimator: str) -> CovarianceModel:
@@ -201,6 +214,7 @@ def resolve(calibration, estimator: str) -> CovarianceModel:
 
 def default_for(section: Mapping[str, Any]) -> str:
     """The shipped calibration a sensor section asks for: its ``covariance_calibration`` field
-    (``"sim"`` or ``"gelsight"``; importers of real recordings set ``"gelsight"``), else
-    ``"sim"``. Both carry the same physical floor; they differ in the fitted scales."""
-    return str(section.get("covariance_calibration", "sim"))
+    (``"sim"`` or ``"gelsight"``), else ``"gelsight"``: a sensor nobody declared is treated as
+    a real one, with the one-pixel floor (the simulator's gel is far easier than real gel, and
+    its calibration's 0.01 px floor would make a real sensor claim sub-pixel certainty)."""
+    return str(section.get("covariance_calibration", "gelsight"))

@@ -9,7 +9,11 @@ what was measured) that the estimators read with ``calibration=<file's models>``
 ``estimators/calibration/sim.json`` is this file for ``DATA = inhand simulate --preset paper``.
 
     python -m eval.pipelines.calibrate_classical DATA --fit-split train --test-split eval_unknown \
-        --sequences 16 --out estimators/calibration/sim.json
+        --sequences 12 --floor-px 0.01 --out estimators/calibration/sim.json
+
+Real recordings carry no pose ground truth; grasps known to be stable (in-hand motion zero)
+give an upper bound of the error, and ``--stable-fit`` fits one scale per axis on them
+(:func:`calibrate_stable`, ``estimators/calibration/gelsight.json``).
 """
 
 from __future__ import annotations
@@ -85,8 +89,7 @@ def calibrate_dataset(root: Path, *, kinds: Iterable[str] = KINDS, fit_split: st
     for kind in kinds:
         train = collect((ds.load(n) for n in pick[fit_split]), kind)
         test = collect((ds.load(n) for n in pick[test_split]), kind)
-        model = cal.fit(train["residuals"], train["variances"], train["signals"], names=SIGNALS[kind],
-                        estimator=kind, floor_px=floor_px, fitted_on=fitted_on or f"{root.name}: {fit_split} "
+        model = _fit_or_floor(train, names=SIGNALS[kind], estimator=kind, floor_px=floor_px, fitted_on=fitted_on or f"{root.name}: {fit_split} "
                         f"({len(pick[fit_split])} sequences, {len(train['residuals'])} steps)")
         models[kind] = model
         record[kind] = {"fit_steps": len(train["residuals"]), "test_steps": len(test["residuals"]),
@@ -98,15 +101,75 @@ def calibrate_dataset(root: Path, *, kinds: Iterable[str] = KINDS, fit_split: st
                     "sequences": {k: list(v) for k, v in pick.items()}, "consistency": record}
 
 
+def calibrate_stable(sequences: Mapping[str, object], *, fit: Iterable[str], test: Iterable[str],
+                     kinds: Iterable[str] = KINDS, floor_px: float = 1.0, marker_floor: float = 0.1,
+                     fitted_on: str = "") -> tuple[dict[str, cal.CovarianceModel], dict]:
+    """Scale-only models from real grasps labelled stable, where the object does not move in
+    the hand: every measurement's mean is then its error (an upper bound: the gel's elastic
+    shear under load counts as error too). ``sequences``: name -> Sequence; ``fit`` / ``test``:
+    names of stable grasps to fit on and to measure NEES / coverage on. There is no pose
+    ground truth on such recordings, so no per-signal law is fitted (one scale per axis)."""
+    models, record = {}, {}
+    for kind in kinds:
+        data = {}
+        for split, names in (("fit", list(fit)), ("test", list(test))):
+            data[split] = collect((_at_rest(sequences[n]) for n in names), kind)
+        model = _fit_or_floor(data["fit"], names=(), estimator=kind, floor_px=floor_px, ridge=0.0,
+                              marker_floor=marker_floor if kind == "tactile_markers" else 0.0,
+                              fitted_on=fitted_on or f"stable real grasps {sorted(fit)} (in-hand motion 0)")
+        models[kind] = model
+        test_data = data["test"]
+        record[kind] = {"fit_steps": len(data["fit"]["residuals"]), "test_steps": len(test_data["residuals"]),
+                        "uncalibrated": cal.consistency(test_data["residuals"], calibrated(test_data, None, 1.0)),
+                        "calibrated": cal.consistency(test_data["residuals"],
+                                                      calibrated(test_data, model, floor_px))}
+    return models, {"fit": sorted(fit), "test": sorted(test), "consistency": record}
+
+
+def _fit_or_floor(data: Mapping, *, names, estimator: str, fitted_on: str, **fields) -> cal.CovarianceModel:
+    """:func:`estimators.calibration.fit` on collected steps; with too few healthy steps, the
+    unscaled model (floor only), saying so in ``fitted_on``."""
+    from estimators.errors import EstimatorError
+
+    try:
+        return cal.fit(data["residuals"], data["variances"], data["signals"], names=names,
+                       estimator=estimator, fitted_on=fitted_on, **fields)
+    except EstimatorError:
+        fields.pop("ridge", None)
+        return cal.CovarianceModel(estimator=estimator, fitted_on=f"{fitted_on}: only "
+                                   f"{len(data['residuals'])} healthy steps, not fitted (floor only)", **fields)
+
+
+def _at_rest(seq):
+    """``seq`` with zero in-hand ground truth (a stable grasp)."""
+    import dataclasses
+
+    return dataclasses.replace(seq, ground_truth=np.zeros((seq.length, 3)))
+
+
 def _spread(names: list[str], n: int) -> list[str]:
     if len(names) <= n:
         return list(names)
     return [names[i] for i in np.linspace(0, len(names) - 1, n).round().astype(int)]
 
 
+def load_grasps(root: Path, names: Iterable[str], *, size: tuple[int, int] = (120, 160),
+                camera_prefix: str = "external_img", tactile_prefix: str = "gelsight_img") -> dict:
+    """Image-folder grasps at ``size`` (H, W; the recordings' 4:3 aspect kept), tactile in colour."""
+    from eval.importers.folder import FolderOptions, load_grasp
+
+    opt = FolderOptions(camera_prefix=camera_prefix, tactile_prefix=tactile_prefix,
+                        camera_size=size, tactile_size=size, tactile_channels=3)
+    return {n: load_grasp(root / n, opt) for n in names}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("dataset", type=Path)
+    parser.add_argument("dataset", type=Path, help="a simulated store, or with --stable-fit an "
+                        "image-folder tree of real grasps")
+    parser.add_argument("--stable-fit", default="", help="real grasps known stable to fit on (comma-separated)")
+    parser.add_argument("--stable-test", default="", help="real grasps known stable to measure on")
+    parser.add_argument("--marker-floor", type=float, default=0.1, help="share of the marker spacing")
     parser.add_argument("--out", type=Path, required=True, help="calibration JSON to write")
     parser.add_argument("--fit-split", default="train")
     parser.add_argument("--test-split", default="eval_unknown")
@@ -117,9 +180,16 @@ def main() -> None:
     args = parser.parse_args()
     from common.atomic import atomic_write_text
 
-    models, record = calibrate_dataset(args.dataset, kinds=[k for k in args.estimators.split(",") if k],
-                                       fit_split=args.fit_split, test_split=args.test_split,
-                                       sequences=args.sequences, floor_px=args.floor_px)
+    kinds = [k for k in args.estimators.split(",") if k]
+    if args.stable_fit:
+        fit, test = args.stable_fit.split(","), [n for n in args.stable_test.split(",") if n]
+        seqs = load_grasps(args.dataset, fit + test)
+        models, record = calibrate_stable(seqs, fit=fit, test=test, kinds=kinds, floor_px=args.floor_px,
+                                          marker_floor=args.marker_floor)
+    else:
+        models, record = calibrate_dataset(args.dataset, kinds=kinds, fit_split=args.fit_split,
+                                           test_split=args.test_split, sequences=args.sequences,
+                                           floor_px=args.floor_px)
     atomic_write_text(args.out, cal.models_to_json(models, **record))
     print(json.dumps(record["consistency"], indent=1))
 
