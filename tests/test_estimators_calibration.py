@@ -78,3 +78,31 @@ def test_marker_floor_is_a_share_of_the_spacing():
     f = cal.Floor.from_sensor(mm_per_px=0.03, radius_mm=8.0, floor_px=1.0, marker_spacing_mm=1.0,
                               marker_floor=0.1)
     assert f.std[0] == pytest.approx(0.1) and f.std[2] == pytest.approx(0.1 / 8.0)
+
+
+def test_match_coverage_holds_95_percent_of_heavy_tailed_errors():
+    from eval.pipelines.calibrate_classical import calibrated, match_coverage
+
+    rng = np.random.default_rng(3)
+    n = 2000
+    e = rng.standard_t(3, (n, 3)) * 0.1  # heavy tails
+    data = {"residuals": e, "variances": np.full((n, 3), 0.01),
+            "covariances": np.repeat(np.eye(3)[None] * 0.01, n, axis=0),
+            "floor": np.full((n, 3), 1e-6), "signals": [{}] * n}
+    model = cal.fit(e, data["variances"], data["signals"], names=(), estimator="t")
+    before = cal.consistency(e, calibrated(data, model, 1.0))["coverage95"]
+    after = cal.consistency(e, calibrated(data, match_coverage(model, data, 1.0), 1.0))["coverage95"]
+    assert before < 0.9 and after == pytest.approx(0.95, abs=0.01)
+
+
+@pytest.mark.slow
+def test_calibrate_dataset_on_the_small_simulated_set(small_dataset, tmp_path):
+    from eval.pipelines.calibrate_classical import calibrate_dataset
+
+    models, record = calibrate_dataset(small_dataset, kinds=("tactile_slip",), sequences=1,
+                                       floor_px=0.01, cache=tmp_path)
+    again, _ = calibrate_dataset(small_dataset, kinds=("tactile_slip",), sequences=1,
+                                 floor_px=0.01, cache=tmp_path)  # from the cache
+    assert again == models and record["consistency"]["tactile_slip"]["test_steps"] > 50
+    text = cal.models_to_json(models, **record)
+    assert cal.models_from_json(text, where="x") == models

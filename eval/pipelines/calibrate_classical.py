@@ -77,20 +77,22 @@ def calibrated(data: Mapping, model: cal.CovarianceModel | None, floor_px: float
 
 def calibrate_dataset(root: Path, *, kinds: Iterable[str] = KINDS, fit_split: str = "train",
                       test_split: str = "eval_unknown", sequences: int = 16,
-                      floor_px: float = 1.0, fitted_on: str = "") -> tuple[dict[str, cal.CovarianceModel], dict]:
+                      floor_px: float = 1.0, fitted_on: str = "", cache: Path | None = None
+                      ) -> tuple[dict[str, cal.CovarianceModel], dict]:
     """Models and the consistency record (NEES / coverage before and after, per estimator) for
     the dataset at ``root`` (at most ``sequences`` evenly spread sequences per split). This is
-    the function ``inhand calibrate`` calls for the classical estimators."""
+    the function ``inhand calibrate`` calls for the classical estimators. ``cache``: a folder
+    keeping the collected residuals (``<split>_<estimator>.npz``) so a refit skips the runs."""
     from eval.store import Dataset
 
     ds = Dataset.open(root)
     pick = {s: _spread(ds.split(s), sequences) for s in (fit_split, test_split)}
     models, record = {}, {}
     for kind in kinds:
-        train = collect((ds.load(n) for n in pick[fit_split]), kind)
-        test = collect((ds.load(n) for n in pick[test_split]), kind)
+        train, test = (_collected(ds, pick[split], kind, cache, split) for split in (fit_split, test_split))
         model = _fit_or_floor(train, names=SIGNALS[kind], estimator=kind, floor_px=floor_px, fitted_on=fitted_on or f"{root.name}: {fit_split} "
                         f"({len(pick[fit_split])} sequences, {len(train['residuals'])} steps)")
+        model = match_coverage(model, train, floor_px)
         models[kind] = model
         record[kind] = {"fit_steps": len(train["residuals"]), "test_steps": len(test["residuals"]),
                         "uncalibrated": cal.consistency(test["residuals"], calibrated(test, None, 1.0)),
@@ -99,6 +101,38 @@ def calibrate_dataset(root: Path, *, kinds: Iterable[str] = KINDS, fit_split: st
                                                                / np.sqrt(test["floor"][:, :2])))}
     return models, {"fit_split": fit_split, "test_split": test_split,
                     "sequences": {k: list(v) for k, v in pick.items()}, "consistency": record}
+
+
+def match_coverage(model: cal.CovarianceModel, data: Mapping, floor_px: float,
+                   target: float = 0.95) -> cal.CovarianceModel:
+    """``model`` with one common variance factor so that ``target`` of the fit data fall inside
+    the 95 % ellipsoid: the log-variance law matches the geometric mean of the errors, and
+    their tails are heavier than Gaussian (a 95 % interval must still hold 95 %)."""
+    import dataclasses
+
+    if not model.signals and len(data["residuals"]) == 0:
+        return model
+    e = data["residuals"]
+    for _ in range(3):  # the floor does not scale: iterate
+        d2 = np.einsum("ni,ni->n", e, np.linalg.solve(calibrated(data, model, floor_px), e[..., None])[..., 0])
+        k = max(float(np.quantile(d2, target)) / cal.CHI2_3_95, 1e-6)
+        coef = tuple((r[0] + float(np.log(k)),) + tuple(r[1:]) for r in model.coef)
+        model = dataclasses.replace(model, coef=coef)
+    return model
+
+
+def _collected(ds, names: list[str], kind: str, cache: Path | None, split: str) -> dict:
+    path = None if cache is None else Path(cache) / f"{split}_{kind}.npz"
+    if path is not None and path.exists():
+        z = np.load(path, allow_pickle=False)
+        data = {k: z[k] for k in ("residuals", "variances", "covariances", "floor")}
+        data["signals"] = json.loads(str(z["signals"]))
+        return data
+    data = collect((ds.load(n) for n in names), kind)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, signals=json.dumps(data["signals"]), **{k: v for k, v in data.items() if k != "signals"})
+    return data
 
 
 def calibrate_stable(sequences: Mapping[str, object], *, fit: Iterable[str], test: Iterable[str],
@@ -170,6 +204,7 @@ def main() -> None:
     parser.add_argument("--stable-fit", default="", help="real grasps known stable to fit on (comma-separated)")
     parser.add_argument("--stable-test", default="", help="real grasps known stable to measure on")
     parser.add_argument("--marker-floor", type=float, default=0.1, help="share of the marker spacing")
+    parser.add_argument("--cache", type=Path, default=None, help="folder keeping the collected residuals")
     parser.add_argument("--out", type=Path, required=True, help="calibration JSON to write")
     parser.add_argument("--fit-split", default="train")
     parser.add_argument("--test-split", default="eval_unknown")
@@ -189,7 +224,7 @@ def main() -> None:
     else:
         models, record = calibrate_dataset(args.dataset, kinds=kinds, fit_split=args.fit_split,
                                            test_split=args.test_split, sequences=args.sequences,
-                                           floor_px=args.floor_px)
+                                           floor_px=args.floor_px, cache=args.cache)
     atomic_write_text(args.out, cal.models_to_json(models, **record))
     print(json.dumps(record["consistency"], indent=1))
 
