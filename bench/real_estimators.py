@@ -10,7 +10,8 @@ colour), with the importer's default mm per original pixel, no finger boxes. Lab
   pose), ``max_deg``, ``motion_mm`` (``max_mm`` plus rotation as arc length at
   ``--arm-mm``), ``healthy`` (share of measurements with ``health_ok`` and no health flag),
   ``flags`` (how often each health flag was raised), ``contact_fade`` (largest, tactile),
-  ``min_std_mm`` / ``floor_mm`` (smallest claimed translation std and the estimator's floor);
+  ``min_std_mm`` / ``floor_mm`` (smallest claimed translation std and the estimator's floor,
+  which on marker gels follows the grasp's marker spacing) and ``min_std_over_floor`` (>= 1);
 - ``auc[estimator]``: ROC AUC of ``motion_mm`` for slip (1.0: every slipping grasp above every
   stable one; 0.5: chance).
 
@@ -57,11 +58,13 @@ def measure(seq, kind: str, arm_mm: float) -> dict:
     max_mm = float(np.linalg.norm(poses[:, :2], axis=1).max())
     max_rad = float(np.abs(poses[:, 2]).max())
     std = [float(np.sqrt(min(m.covariance[0, 0], m.covariance[1, 1]))) for m in ms]
+    ratio = [s / m.extras["floor_mm"] for s, m in zip(std, ms)]
     return {"max_mm": max_mm, "max_deg": float(np.rad2deg(max_rad)),
             "motion_mm": max_mm + arm_mm * max_rad, "healthy": float(np.mean(healthy)),
             "flags": dict(flags), "steps": len(ms),
             "contact_fade": max((m.extras.get("contact_fade", 0.0) for m in ms), default=0.0),
-            "min_std_mm": min(std), "floor_mm": float(getattr(est, "floor_mm", float("nan")))}
+            "min_std_mm": min(std), "floor_mm": float(getattr(est, "floor_mm", float("nan"))),
+            "min_std_over_floor": min(ratio)}
 
 
 def auc(scores: list[float], positive: list[int]) -> float:
