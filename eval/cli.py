@@ -1,4 +1,5 @@
-"""The ``inhand`` command line. Known errors become one line on stderr and exit code 2."""
+"""The ``inhand`` command line. Known errors and I/O errors (a full disk, a missing file)
+become one line on stderr and exit code 1; usage errors exit 2 (click)."""
 
 from __future__ import annotations
 
@@ -54,7 +55,14 @@ def main(argv: list[str] | None = None) -> int:
         app(args=argv, prog_name="inhand")
     except KNOWN_ERRORS as exc:
         typer.echo(f"inhand: error: {exc}", err=True)
-        return 2
+        return 1
+    except OSError as exc:  # ENOSPC, EACCES, ... : one line, never a traceback
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        typer.echo(f"inhand: error: {where}{exc.strerror or exc}", err=True)
+        return 1
+    except MemoryError:
+        typer.echo("inhand: error: out of memory (see docs/guarantees.md for the input bounds)", err=True)
+        return 1
     except SystemExit as exc:  # click's own exits: 0 for help, 2 for usage errors
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     return 0

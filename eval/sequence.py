@@ -49,6 +49,8 @@ class Sequence:
             raise DatasetError(f"{self.name}: pregrasp_pose must have shape (3,)")
         if np.asarray(self.pregrasp_cov).shape != (3, 3):
             raise DatasetError(f"{self.name}: pregrasp_cov must have shape (3, 3)")
+        if self.length < 1:
+            raise DatasetError(f"{self.name}: no steps (stamps is empty)")
 
     @property
     def length(self) -> int:
@@ -96,3 +98,41 @@ def _check_values(name: str, arrays: Mapping[str, Any]) -> list[str]:
             bad = int(np.argmax(~np.isfinite(np.asarray(arr)).all(axis=-1)))
             problems.append(f"{name}/{key}: NaN or inf at step {bad}")
     return problems
+
+
+def check_prior_and_sensor(name: str, *, pregrasp_pose: Any, pregrasp_cov: Any,
+                           meta: Mapping[str, Any], shapes: Mapping[str, tuple[int, ...]]
+                           ) -> list[str]:
+    """Problems with the pre-grasp prior (finite pose, symmetric positive definite covariance)
+    and with frame sizes against ``meta["sensor"]`` (``height`` / ``width`` / ``channels``);
+    ``shapes``: array name -> shape. What the store checks on every read and validate reports."""
+    problems = []
+    pose, cov = np.asarray(pregrasp_pose, np.float64), np.asarray(pregrasp_cov, np.float64)
+    if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+        problems.append(f"{name}/pregrasp_pose: expected 3 finite numbers, got {pose.tolist()}")
+    if cov.shape != (3, 3) or not _spd(cov):
+        problems.append(f"{name}/pregrasp_cov: not a symmetric positive definite 3x3 matrix")
+    sensor = meta.get("sensor", {}) if isinstance(meta, Mapping) else {}
+    for key in ("camera", "tactile"):
+        sec, shape = sensor.get(key) if isinstance(sensor, Mapping) else None, shapes.get(key)
+        if not isinstance(sec, Mapping) or shape is None or len(shape) < 3:
+            continue
+        want = (sec.get("height"), sec.get("width"))
+        if None not in want and tuple(shape[1:3]) != tuple(want):
+            problems.append(f"{name}/{key}: frames are {shape[1]}x{shape[2]}, meta.sensor.{key} "
+                            f"says {want[0]}x{want[1]} (height x width)")
+        ch = shape[3] if len(shape) == 4 else 1
+        if key == "tactile" and sec.get("channels") not in (None, ch):
+            problems.append(f"{name}/{key}: frames have {ch} channel(s), meta.sensor.{key} "
+                            f"says {sec.get('channels')}")
+    return problems
+
+
+def _spd(cov: np.ndarray) -> bool:
+    if not np.all(np.isfinite(cov)) or not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12):
+        return False
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        return False
+    return True

@@ -26,7 +26,8 @@ import numpy as np
 from common.atomic import atomic_write_text  # noqa: F401  (re-exported: callers import it from here)
 
 from eval.errors import DatasetError
-from eval.sequence import ARRAY_FIELDS, Sequence
+from eval.paths import PathError, confined, safe_name
+from eval.sequence import ARRAY_FIELDS, Sequence, check_prior_and_sensor
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
@@ -34,12 +35,54 @@ SEQ_DIR = "sequences"
 _CHUNK_T = 16
 
 
-def sha256_file(path: Path) -> str:
+#: sha256 of files already hashed, by (path, size, mtime_ns): a file that changes gets a new key
+_DIGESTS: dict[tuple[str, int, int], str] = {}
+
+
+def sha256_file(path: Path, *, cache: bool = False) -> str:
+    """Streaming sha256 of ``path`` (1 MiB blocks); ``cache``: reuse a digest computed for the
+    same path, size and modification time in this process (what verified reads do)."""
+    st = os.stat(path)
+    key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+    if cache and key in _DIGESTS:
+        return _DIGESTS[key]
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
-    return h.hexdigest()
+    _DIGESTS[key] = h.hexdigest()
+    return _DIGESTS[key]
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    keys = [k for k, _ in pairs]
+    dup = sorted({k for k in keys if keys.count(k) > 1})
+    if dup:
+        raise DatasetError(f"duplicate key(s) {dup[:5]}")
+    return dict(pairs)
+
+
+def check_manifest(root: Path, manifest: dict[str, Any]) -> None:
+    """Refuse unsafe sequence names, ``file`` entries outside ``root/sequences`` and malformed
+    or repeated split entries (one :class:`DatasetError` / :class:`PathError` naming the field)."""
+    where = root / MANIFEST
+    for name, entry in manifest["sequences"].items():
+        safe_name(name, field=f"{where}: sequences key")
+        if not isinstance(entry, dict):
+            raise DatasetError(f"{where}: field 'sequences.{name}' must be an object")
+        rel = entry.get("file")
+        field = f"{where}: field 'sequences.{name}.file'"
+        confined(root, rel, field=field)
+        if not str(rel).startswith(f"{SEQ_DIR}/") or str(rel).count("/") != 1:
+            raise PathError(f"{field}: {rel!r} must name a file in {SEQ_DIR}/")
+    splits = manifest.get("splits", {})
+    if not isinstance(splits, dict):
+        raise DatasetError(f"{where}: field 'splits' must be an object")
+    for split, names in splits.items():
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise DatasetError(f"{where}: field 'splits.{split}' must be a list of names")
+        if len(set(names)) != len(names):
+            raise DatasetError(f"{where}: field 'splits.{split}' lists a sequence twice")
 
 
 def _jsonable(obj: Any) -> Any:
@@ -57,6 +100,7 @@ def _jsonable(obj: Any) -> Any:
 def write_sequence_file(folder: Path, seq: Sequence) -> dict[str, Any]:
     """Write ``seq`` into ``folder`` atomically; return its manifest entry (file, checksum, …)."""
     folder = Path(folder)
+    safe_name(seq.name, field="sequence name")
     folder.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".tmp-{seq.name}-", suffix=".h5", dir=folder)
     os.close(fd)
@@ -114,9 +158,13 @@ class Dataset:
         if not path.is_file():
             raise DatasetError(f"{path}: no manifest.json (not an inhand dataset directory)")
         try:
-            manifest = json.loads(path.read_text())
+            manifest = json.loads(path.read_text(), object_pairs_hook=_no_duplicates)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise DatasetError(f"{path}: manifest is not valid JSON ({exc})") from None
+        except DatasetError as exc:
+            raise DatasetError(f"{path}: {exc}") from None
+        except OSError as exc:
+            raise DatasetError(f"{path}: cannot read manifest ({exc.strerror})") from None
         if not isinstance(manifest, dict) or manifest.get("format") != "inhand-dataset":
             raise DatasetError(f"{path}: field 'format' must be 'inhand-dataset'")
         if manifest.get("schema_version") != SCHEMA_VERSION:
@@ -124,6 +172,7 @@ class Dataset:
                                f"{manifest.get('schema_version')!r}, expected {SCHEMA_VERSION}")
         if not isinstance(manifest.get("sequences"), dict):
             raise DatasetError(f"{path}: field 'sequences' must be an object")
+        check_manifest(root, manifest)
         return cls(root, manifest)
 
     def _save(self) -> None:
@@ -141,7 +190,7 @@ class Dataset:
         self._save()
         for rel in old:  # only after the manifest no longer lists them
             if rel not in {e["file"] for e in entries.values()}:
-                (self.root / rel).unlink(missing_ok=True)
+                confined(self.root, rel, field="old sequence file").unlink(missing_ok=True)
 
     def set_splits(self, splits: Mapping[str, Iterable[str]]) -> None:
         unknown = {n for names in splits.values() for n in names} - set(self.names)
@@ -182,8 +231,25 @@ class Dataset:
     def length(self, name: str) -> int:
         return int(self.entry(name)["length"])
 
-    def _h5(self, name: str) -> h5py.File:
-        path = self.root / self.entry(name)["file"]
+    def path(self, name: str) -> Path:
+        """The sequence file of ``name`` (confined to ``root/sequences``)."""
+        return confined(self.root, self.entry(name).get("file"), field=f"sequences.{name}.file")
+
+    def verify(self, name: str) -> Path:
+        """The sequence file of ``name`` after checking its sha256 against the manifest
+        (streaming; cached per size and mtime, so repeated reads hash once)."""
+        path = self.path(name)
+        try:
+            digest = sha256_file(path, cache=True)
+        except OSError as exc:
+            raise DatasetError(f"{path}: cannot read sequence file ({exc.strerror})") from None
+        if digest != self.entry(name).get("sha256"):
+            raise DatasetError(f"{path}: checksum mismatch (the file changed or is truncated; "
+                               f"run inhand validate {self.root})")
+        return path
+
+    def _h5(self, name: str, *, verify: bool = True) -> h5py.File:
+        path = self.verify(name) if verify else self.path(name)
         try:
             return h5py.File(path, "r")
         except (OSError, FileNotFoundError) as exc:
@@ -194,16 +260,54 @@ class Dataset:
                ) -> dict[str, np.ndarray]:
         """Steps ``i0:i1`` of the named array fields (absent ones are left out)."""
         with self._h5(name) as f:
-            return {k: f[k][i0:i1] for k in fields if k in f}
+            try:
+                out = {k: f[k][i0:i1] for k in fields if k in f}
+            except Exception as exc:  # h5py raises several types for damaged chunks
+                raise DatasetError(f"{f.filename}: unreadable data ({exc})") from None
+        for key in ("stamps", "ground_truth", "gripper_poses"):
+            if key in out and not np.all(np.isfinite(out[key])):
+                raise DatasetError(f"{self.root}: {name}/{key}: NaN or inf in steps {i0}:{i1}")
+        return out
 
-    def load(self, name: str) -> Sequence:
-        with self._h5(name) as f:
-            arrays = {k: f[k][()] for k in ARRAY_FIELDS if k in f}
-            return Sequence(name=name, **arrays, pregrasp_pose=f["pregrasp_pose"][()],
-                            pregrasp_cov=f["pregrasp_cov"][()], meta=json.loads(f.attrs["meta"]))
+    def load(self, name: str, *, verify: bool = True) -> Sequence:
+        """The whole sequence, its checksum and values checked (finite ground truth and stamps,
+        finite pre-grasp pose, SPD covariance, frame sizes as ``meta["sensor"]`` says)."""
+        with self._h5(name, verify=verify) as f:
+            try:
+                arrays = {k: f[k][()] for k in ARRAY_FIELDS if k in f}
+                prior = {"pregrasp_pose": f["pregrasp_pose"][()], "pregrasp_cov": f["pregrasp_cov"][()]}
+                meta = json.loads(f.attrs["meta"])
+            except Exception as exc:  # h5py raises several types for damaged files
+                raise DatasetError(f"{f.filename}: unreadable sequence ({exc})") from None
+        problems = check_prior_and_sensor(name, **prior, meta=meta,
+                                          shapes={k: v.shape for k, v in arrays.items()})
+        if problems:
+            raise DatasetError(f"{self.root}: {problems[0]}")
+        try:
+            return Sequence(name=name, **arrays, **prior, meta=meta)
+        except DatasetError as exc:
+            raise DatasetError(f"{self.root}: {exc}") from None
 
     def __iter__(self):
         return (self.load(n) for n in self.names)
 
     def __len__(self) -> int:
         return len(self.manifest["sequences"])
+
+
+def link_dataset(src: Path | str, dst: Path | str) -> None:
+    """Seed an empty ``dst`` with the dataset at ``src``: its manifest copied, its sequence
+    files hard-linked (copied across file systems). Sequence files are never modified in place
+    (a new version gets a new checksum name), so linking is safe; what a staged update uses."""
+    import shutil
+
+    ds = Dataset.open(src)
+    (Path(dst) / SEQ_DIR).mkdir(parents=True, exist_ok=True)
+    for name in ds.names:
+        path = ds.path(name)
+        target = Path(dst) / ds.entry(name)["file"]
+        try:
+            os.link(path, target)
+        except OSError:
+            shutil.copy2(path, target)
+    atomic_write_text(Path(dst) / MANIFEST, json.dumps(ds.manifest, indent=1))

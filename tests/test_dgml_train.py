@@ -150,7 +150,7 @@ def test_cli_train_smoke(dataset, tmp_path, capsys):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["epochs_completed"] == 1 and metrics["final"]["val_alpha"] == 1.0
     assert json.loads((out / "config.json").read_text())["model"]["variant"] == "image"
-    assert main(args) == 2  # refuses to overwrite a run
+    assert main(args) == 1  # refuses to overwrite a run
     assert "--resume" in capsys.readouterr().err
     warm = ["train", "--data", str(dataset), "--preset", "tiny", "--variant", "dgml",
             "--out", str(tmp_path / "warm"), "--epochs", "2", "--windows-per-epoch", "8",
@@ -162,12 +162,12 @@ def test_cli_train_smoke(dataset, tmp_path, capsys):
     assert cfg["val_split"] == "eval"  # this dataset has no eval_known split
     bad_schedule = ["train", "--data", str(dataset), "--preset", "tiny", "--out",
                     str(tmp_path / "sched"), "--lr-schedule", "step", "--no-progress"]
-    assert main(bad_schedule) == 2
+    assert main(bad_schedule) == 1
     assert "--lr-schedule" in capsys.readouterr().err and not (tmp_path / "sched").exists()
     bad = ["train", "--data", str(dataset), "--variant", "both", "--out", str(tmp_path / "x")]
-    assert main(bad) == 2
+    assert main(bad) == 1
     assert "variant" in capsys.readouterr().err
-    assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "y")]) == 2
+    assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "y")]) == 1
 
 
 def test_cosine_schedule_runs_from_lr_to_lr_min_and_is_recorded(dataset, tmp_path):

@@ -71,15 +71,15 @@ def test_eval_cli_smoke(tiny, tmp_path, capsys):
 
 
 def test_eval_cli_bad_input_is_one_line(tmp_path, capsys):
-    assert main(["eval", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")]) == 2
+    assert main(["eval", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "manifest.json" in err[0]
     (tmp_path / "r").mkdir()
     assert main(["eval", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
-                 "--checkpoints", str(tmp_path / "r")]) == 2
+                 "--checkpoints", str(tmp_path / "r")]) == 1
     assert "none of" in capsys.readouterr().err
     assert main(["eval", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
-                 "--scenario", "x=camera:blur"]) == 2
+                 "--scenario", "x=camera:blur"]) == 1
     assert "unknown kind 'blur'" in capsys.readouterr().err
 
 

@@ -62,10 +62,10 @@ def test_cli_import_folder_smoke(tmp_path, capsys):
     seq = Dataset.open(out).load("g")
     assert seq.camera.shape == (5, 40, 60) and seq.tactile.shape == (5, 160, 120, 3)
     assert main(["validate", str(out)]) == 0
-    assert main(["import-folder", str(tmp_path / "g"), str(out), "--camera-prefix", "external_img"]) == 2
-    assert main(["import-folder", str(tmp_path / "g"), str(tmp_path / "x"), "--camera-prefix", "nope"]) == 2
+    assert main(["import-folder", str(tmp_path / "g"), str(out), "--camera-prefix", "external_img"]) == 1
+    assert main(["import-folder", str(tmp_path / "g"), str(tmp_path / "x"), "--camera-prefix", "nope"]) == 1
     assert main(["import-folder", str(tmp_path / "g"), str(tmp_path / "y"), "--camera-prefix",
-                 "external_img", "--camera-size", "80by120"]) == 2
+                 "external_img", "--camera-size", "80by120"]) == 1
 
 
 def test_sensor_yaml_is_used_and_bad_yaml_is_named(tmp_path):

@@ -206,7 +206,7 @@ def test_cli_import_bag_with_mapping_file(tmp_path, capsys):
     assert main(["import-bag", str(bag), "--out", str(tmp_path / "ds"), "--mapping", str(mapping)]) == 0
     assert "1 grasp(s), 10 steps at 15 Hz, 0 step(s) dropped" in capsys.readouterr().out
     assert Dataset.open(tmp_path / "ds").meta("rec_g000")["object"] == "mug"
-    assert main(["import-bag", str(bag), "--out", str(tmp_path / "ds"), "--mapping", str(mapping)]) == 2
+    assert main(["import-bag", str(bag), "--out", str(tmp_path / "ds"), "--mapping", str(mapping)]) == 1
     assert "output exists" in capsys.readouterr().err
 
 

@@ -179,7 +179,7 @@ def test_cli_error_is_one_line_and_store_untouched(tmp_path, store, capsys):
     code = main(["import-bag", str(bag), "--out", str(store), "--overwrite",
                  "--camera-topic", "/nope", "--tactile-topic", "/t", "--pose-topic", "/p"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1
+    assert code == 1 and len(err) == 1
     assert err[0].startswith("inhand: error:") and "c.bag" in err[0] and "'/nope'" in err[0]
     assert _snapshot(store) == before
     shutil.rmtree(tmp_path / "c.bag", ignore_errors=True)

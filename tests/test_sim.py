@@ -246,7 +246,7 @@ def test_taxim_absent_gives_one_line_error(no_taxim, tmp_path, capsys):
     with pytest.raises(SimError, match=r"inhand\[taxim\].*missing taxim, jax"):
         make_tactile_renderer("taxim", geometry=TAC_G, texture=hgt, rng=np.random.default_rng(0))
     out = tmp_path / "y"
-    assert main(["simulate", "--tactile-renderer", "taxim", "--out", str(out)]) == 2
+    assert main(["simulate", "--tactile-renderer", "taxim", "--out", str(out)]) == 1
     err = capsys.readouterr().err
     assert "inhand[taxim]" in err and len(err.strip().splitlines()) == 1
     assert not out.exists()  # checked before anything is written
@@ -311,9 +311,9 @@ def test_generate_is_deterministic_valid_and_independent_of_workers(tmp_path):
 
 
 def test_cli_simulate_errors_are_one_line(tmp_path, capsys):
-    assert main(["simulate", "--preset", "nope", "--out", str(tmp_path / "x")]) == 2
+    assert main(["simulate", "--preset", "nope", "--out", str(tmp_path / "x")]) == 1
     assert "preset 'nope'" in capsys.readouterr().err
-    assert main(["simulate", "--tactile-renderer", "magic", "--out", str(tmp_path / "y")]) == 2
+    assert main(["simulate", "--tactile-renderer", "magic", "--out", str(tmp_path / "y")]) == 1
     assert "expected shader or taxim" in capsys.readouterr().err
 
 
@@ -336,9 +336,9 @@ def test_cli_sim_preview_writes_png(tmp_path):
     assert main(["sim-preview", "--object", "wood_block", "--object", "box_a", "--motion", "rotation",
                  "--frames", "3", "--tactile-channels", "3", "--out", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert main(["sim-preview", "--object", "nothing", "--out", str(out)]) == 2
-    assert main(["sim-preview", "--tactile-renderer", "magic", "--out", str(out)]) == 2
-    assert main(["sim-preview", "--shader-lights", "sun", "--out", str(out)]) == 2
+    assert main(["sim-preview", "--object", "nothing", "--out", str(out)]) == 1
+    assert main(["sim-preview", "--tactile-renderer", "magic", "--out", str(out)]) == 1
+    assert main(["sim-preview", "--shader-lights", "sun", "--out", str(out)]) == 1
     assert main(["sim-preview", "--object", "cup_a", "--shader-lights", "gelsight", "--frames", "2",
                  "--out", str(out)]) == 0
 

@@ -148,7 +148,7 @@ def test_export_command_from_dataset_and_run(tmp_path, capsys):
     formats = ["tum,csv,bag"] if importlib.util.find_spec("rosbags") else ["tum,csv"]
     assert main(["export", str(tmp_path / "run"), "--out", str(tmp_path / "ex"), "--formats", *formats]) == 0
     assert (tmp_path / "ex" / "a" / "world.csv").read_text().startswith("stamp_s,x_mm,y_mm,theta_rad,var_x_mm2")
-    assert main(["export", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
+    assert main(["export", str(tmp_path), "--out", str(tmp_path / "x")]) == 1
     assert "neither a dataset" in capsys.readouterr().err
 
 
@@ -165,11 +165,11 @@ def test_state_adapter_and_errors(tmp_path, capsys):
     with pytest.raises(TrackError, match="has no world pose and covariance"):
         _estimate(Flat(est.pose, est.covariance), "world")
     ds = _dataset(tmp_path, [grasp("a")])
-    assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "r"), "--tracker", "kalman"]) == 2
+    assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "r"), "--tracker", "kalman"]) == 1
     assert "--tracker 'kalman': expected graph or ekf" in capsys.readouterr().err
-    assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "r"), "--estimators", "sonar"]) == 2
+    assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "r"), "--estimators", "sonar"]) == 1
     assert "unknown estimator 'sonar'" in capsys.readouterr().err
-    assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "r"), "--checkpoint", str(tmp_path)]) == 2
+    assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "r"), "--checkpoint", str(tmp_path)]) == 1
     assert "no checkpoint" in capsys.readouterr().err
     assert isinstance(track_sequence(FrameTracker(), ds.load("a")), GraspTrack)
 

@@ -61,9 +61,15 @@ def evaluate(
             raise EvalError(f"--scenario {item!r}: expected NAME=SPEC, e.g. drop=tactile:dropout(p=0.3)")
         parse(spec)  # fail before any work on a bad spec
         scenarios[name.strip()] = spec
-    cfg = EvalConfig(data=data, out=out, checkpoints=ckpts, long_data=long_data, scenarios=scenarios,
-                     max_sequences=max_sequences, max_long=max_long, seed=seed)
-    run_evaluation(cfg, echo=typer.echo)
+    from common.atomic import staged_dir
+    from eval.store import Dataset, atomic_write_text
+
+    Dataset.open(data)  # a missing dataset is refused before anything is written
+    with staged_dir(out, markers=("config.json", "metrics.json")) as tmp:  # swapped in whole
+        cfg = EvalConfig(data=data, out=tmp, checkpoints=ckpts, long_data=long_data, scenarios=scenarios,
+                         max_sequences=max_sequences, max_long=max_long, seed=seed)
+        run_evaluation(cfg, echo=typer.echo)
+        atomic_write_text(tmp / "config.json", cfg.model_copy(update={"out": out}).model_dump_json(indent=1))
     typer.echo(f"{out}: metrics.json, details.json, report.md, figures/")
 
 
@@ -90,7 +96,6 @@ def simulate_demo(out: Path, *, seed: int, long_steps: int = DEMO_LONG_STEPS) ->
     from tqdm import tqdm
 
     from eval.sim.config import MotionConfig, preset
-    from eval.sim.generate import generate
 
     short, long_ = out / "data" / "heldout", out / "data" / "long"
     base = preset("paper")
@@ -99,10 +104,12 @@ def simulate_demo(out: Path, *, seed: int, long_steps: int = DEMO_LONG_STEPS) ->
     lcfg = preset("long")
     lcfg = lcfg.model_copy(update={"preset": "demo-long", "objects": [DEMO_LONG_OBJECT],
                                    "motion": lcfg.motion.model_copy(update={"steps": long_steps})})
+    from eval.commands.sim import generate_staged
+
     for c, path, what in ((cfg, short, "held-out"), (lcfg, long_, "long grasp")):
         if not (path / "manifest.json").exists():
             with tqdm(desc=f"simulate {what}", unit="seq") as bar:
-                generate(c, path, seed=seed, progress=bar.update)
+                generate_staged(c, path, seed=seed, progress=bar.update)
     return short, long_
 
 

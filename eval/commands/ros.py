@@ -111,19 +111,22 @@ def track(
                            estimators=[e.strip() for e in estimators.split(",") if e.strip()])
     config = {"data": str(data), "checkpoint": None if ckpt is None else str(ckpt), "tracker": tracker,
               "estimators": estimators, "split": split, "bag_format": bag_format}
-    if _is_bag(data):
-        from eval.importers.mapping import load_mapping
-        from eval.importers.rosbag import import_bag as run_import
+    from common.atomic import staged_dir
 
-        cfg = load_mapping(mapping)
-        report = run_import(data, out / "imported", cfg, overwrite=True, progress=True)
-        for line in report.warnings:
-            typer.echo(f"inhand: warning: {line}", err=True)
-        config["mapping"] = cfg.model_dump(mode="json")
-        data = out / "imported"
-    ds = Dataset.open(data)
-    names = ds.split(split) if split else ds.names
-    metrics = run_track(ds, names, make, out, config=config, bag_format=bag_format)
+    with staged_dir(out, markers=("config.json", "metrics.json")) as tmp:  # swapped in whole
+        if _is_bag(data):
+            from eval.importers.mapping import load_mapping
+            from eval.importers.rosbag import import_bag as run_import
+
+            cfg = load_mapping(mapping)
+            report = run_import(data, tmp / "imported", cfg, overwrite=True, progress=True)
+            for line in report.warnings:
+                typer.echo(f"inhand: warning: {line}", err=True)
+            config["mapping"] = cfg.model_dump(mode="json")
+            data = tmp / "imported"
+        ds = Dataset.open(data)
+        names = ds.split(split) if split else ds.names
+        metrics = run_track(ds, names, make, tmp, config=config, bag_format=bag_format)
     pooled = metrics.get("pooled", {}).get("in_hand")
     summary = (f", in-hand ATE {pooled['ate_trans_mm']:.3f} mm / {pooled['ate_rot_deg']:.3f} deg"
                if pooled else "")
@@ -138,8 +141,14 @@ def export(
     bag_format: str = typer.Option("ros2", help="ros1, ros2 or mcap"),
 ) -> None:
     """Export trajectories as TUM files (evo), CSV with covariances and a pose bag."""
-    from eval.offline import export_tracks
+    import json
 
-    written = export_tracks(source, out, formats=[f.strip() for f in formats.split(",") if f.strip()],
-                            bag_format=bag_format)
+    from common.atomic import staged_dir
+    from eval.offline import export_tracks
+    from eval.store import atomic_write_text
+
+    fmts = [f.strip() for f in formats.split(",") if f.strip()]
+    with staged_dir(out, markers=("poses", "poses.bag", "sensors", "sensors.bag", "export.json")) as tmp:
+        written = export_tracks(source, tmp, formats=fmts, bag_format=bag_format)
+        atomic_write_text(tmp / "export.json", json.dumps({"source": str(source), "formats": fmts}))
     typer.echo(f"{out}: {len(written)} file(s) written")

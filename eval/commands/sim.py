@@ -15,6 +15,25 @@ def _check_lights(lights: str) -> None:
         raise SimError(f"--shader-lights {lights!r}: expected default or gelsight")
 
 
+def generate_staged(cfg, out: Path, **kwargs):
+    """``eval.sim.generate.generate`` into a temporary sibling of ``out``, swapped in whole when
+    every sequence is written: a killed run leaves no dataset (and no 0-sequence manifest) at
+    ``out``, only a ``.tmp-*`` folder that the next run removes. ``out`` must not hold a
+    dataset with sequences nor anything else."""
+    from common.atomic import clean_stale, staged_dir
+    from eval.sim.catalog import SimError
+    from eval.sim.generate import generate
+    from eval.store import MANIFEST, Dataset
+
+    out = Path(out)
+    clean_stale(out)
+    if (out / MANIFEST).is_file() and Dataset.open(out).names:
+        raise SimError(f"{out}: a dataset already exists here (manifest.json)")
+    with staged_dir(out, markers=(MANIFEST,)) as tmp:
+        generate(cfg, tmp, **kwargs)
+    return Dataset.open(out)
+
+
 def simulate(
     preset: str = typer.Option("small", help="paper (15 objects, paper's split), small, or long"),
     seed: int = typer.Option(0, help="seed; the same seed gives byte-identical arrays"),
@@ -32,7 +51,7 @@ def simulate(
 
     from eval.sim.catalog import SimError, load_catalog
     from eval.sim.config import preset as make_preset
-    from eval.sim.generate import generate, plan
+    from eval.sim.generate import plan
 
     if tactile_renderer not in ("shader", "taxim"):
         raise SimError(f"--tactile-renderer {tactile_renderer!r}: expected shader or taxim")
@@ -49,7 +68,7 @@ def simulate(
     total = len(plan(cfg, load_catalog(cfg.extra_objects)))
     t0 = time.perf_counter()
     with tqdm(total=total, desc=f"simulate {preset}", unit="seq") as bar:
-        ds = generate(cfg, out, seed=seed, workers=workers, progress=bar.update)
+        ds = generate_staged(cfg, out, seed=seed, workers=workers, progress=bar.update)
     steps = sum(ds.length(n) for n in ds.names)
     sizes = {k: len(v) for k, v in ds.manifest["splits"].items()}
     typer.echo(f"{out}: {len(ds)} sequences, {steps} steps, splits {sizes}, "

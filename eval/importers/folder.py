@@ -178,10 +178,27 @@ def import_folders(root: Path, out: Path, options: FolderOptions, *, overwrite: 
         raise FolderImportError("give at least one of camera_prefix / tactile_prefix")
     folders = grasp_folders(root, [first])
     seqs = [load_grasp(f, options) for f in tqdm(folders, desc="import", disable=not progress)]
-    ds = Dataset.create(out, attrs={"source": "folder", "root": str(root)}, exist_ok=overwrite)
-    for seq in seqs:  # everything read before the first write: a bad folder leaves nothing
-        ds.add(seq)
+    write_staged(out, seqs, attrs={"source": "folder", "root": str(root)}, overwrite=overwrite)
     return [s.name for s in seqs]
+
+
+def write_staged(out: Path, seqs: list, *, attrs: dict[str, Any], overwrite: bool) -> None:
+    """Write ``seqs`` as a dataset at ``out`` built in a temporary sibling and swapped in whole
+    (with ``overwrite``, on top of a linked copy of the existing dataset): a kill or a full
+    disk leaves the previous dataset as it was."""
+    from common.atomic import clean_stale, staged_dir
+    from eval.store import MANIFEST, Dataset, link_dataset
+
+    out = Path(out)
+    clean_stale(out)
+    exists = (out / MANIFEST).is_file()
+    if exists and not overwrite:
+        raise FolderImportError(f"{out}: a dataset already exists here (give --overwrite to add to it)")
+    with staged_dir(out, markers=(MANIFEST,),
+                    keep=(lambda tmp: link_dataset(out, tmp)) if exists else None) as tmp:
+        ds = Dataset.create(tmp, attrs=attrs, exist_ok=True)
+        for seq in seqs:  # everything read before the first write: a bad folder leaves nothing
+            ds.add(seq)
 
 
 def load_sensor_yaml(path: Path) -> dict[str, Any]:

@@ -16,9 +16,6 @@ a failed import leaves the target untouched.
 
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -306,24 +303,13 @@ def import_bag(bag: Path | str, out: Path | str, mapping: BagMapping, *, overwri
 
 
 def _write_store(out: Path, seqs: list[Sequence], *, attrs: dict[str, Any]) -> None:
-    """Build the dataset in a temporary directory beside ``out`` and rename it into place."""
+    """Build the dataset in a temporary directory beside ``out`` and swap it in whole
+    (:func:`common.atomic.staged_dir`; leftovers of a killed run are removed first)."""
+    from common.atomic import staged_dir
     from eval.store import Dataset
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
-    trash = None
-    try:
-        ds = Dataset.create(tmp / "ds", attrs=attrs)
+    with staged_dir(out) as tmp:
+        ds = Dataset.create(tmp, attrs=attrs)
         for seq in seqs:
             ds.add(seq)
         ds.set_splits({"all": [s.name for s in seqs]})
-        if out.exists():
-            trash = tmp / "old"
-            os.replace(out, trash)
-        os.replace(tmp / "ds", out)
-    except BaseException:
-        if trash is not None and trash.exists() and not out.exists():
-            os.replace(trash, out)
-        raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
