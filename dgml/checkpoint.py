@@ -69,7 +69,40 @@ def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") 
     for key in ("model", "state_dict"):
         if key not in ckpt:
             raise DGMLError(f"{path}: checkpoint lacks field {key!r}")
+    validate_checkpoint(ckpt, where=str(path))
     return ckpt
+
+
+def validate_checkpoint(ckpt: dict[str, Any], *, where: str) -> None:
+    """Refuse a checkpoint whose model description is malformed or larger than the bound
+    ``max_model_params`` (``common.bounds``; a preset with ``hidden: 200000`` asks for 640 GB),
+    or whose weights are not all finite tensors (NaN weights once passed ONNX parity as 0.0)."""
+    from common.bounds import exceeded
+    from dgml.model import ModelConfig
+
+    if not isinstance(ckpt["model"], dict) or not isinstance(ckpt["state_dict"], dict):
+        raise DGMLError(f"{where}: fields 'model' and 'state_dict' must be mappings")
+    try:
+        cfg = ModelConfig.from_dict(ckpt["model"])
+        p = cfg.preset
+        dims = [*p.camera_hw, *p.tactile_hw, *p.channels, *p.pools, p.convs_per_block, p.hidden]
+        if not all(isinstance(d, int) and d >= 1 for d in dims):
+            raise DGMLError(f"preset dimensions must be positive integers, got {dims}")
+        n_in = p.features("camera") + p.features("tactile")
+    except DGMLError as exc:
+        raise DGMLError(f"{where}: field 'model': {exc}") from None
+    except (TypeError, ValueError, AttributeError, KeyError) as exc:
+        raise DGMLError(f"{where}: field 'model' is malformed ({exc!r})") from None
+    convs = 2 * 9 * max(p.channels) ** 2 * p.convs_per_block * len(p.channels)
+    params = convs + 4 * p.hidden * (n_in + p.hidden + 2) + 3 * p.hidden + n_in
+    msg = exceeded("max_model_params", float(params), field=f"{where}: preset {p.name!r}")
+    if msg:
+        raise DGMLError(msg)
+    for key, val in ckpt["state_dict"].items():
+        if not torch.is_tensor(val):
+            raise DGMLError(f"{where}: state_dict[{key!r}] is {type(val).__name__}, expected a tensor")
+        if val.is_floating_point() and not bool(torch.isfinite(val).all()):
+            raise DGMLError(f"{where}: state_dict[{key!r}] holds NaN or inf weights")
 
 
 def model_from_checkpoint(ckpt: dict[str, Any], *, where: str = "checkpoint") -> DGMLNet:

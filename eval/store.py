@@ -101,6 +101,11 @@ def write_sequence_file(folder: Path, seq: Sequence) -> dict[str, Any]:
     """Write ``seq`` into ``folder`` atomically; return its manifest entry (file, checksum, …)."""
     folder = Path(folder)
     safe_name(seq.name, field="sequence name")
+    problems = check_prior_and_sensor(seq.name, pregrasp_pose=seq.pregrasp_pose,
+                                      pregrasp_cov=seq.pregrasp_cov, meta=seq.meta,
+                                      shapes={k: v.shape for k, v in seq.arrays().items()})
+    if problems:  # what every read would refuse is never written
+        raise DatasetError(problems[0])
     folder.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".tmp-{seq.name}-", suffix=".h5", dir=folder)
     os.close(fd)

@@ -145,5 +145,9 @@ def test_sigkill_mid_write_leaves_a_valid_dataset(tmp_path, delay):
     time.sleep(delay)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=10)
-    assert validate_dataset(root) == []
+    problems = validate_dataset(root)
+    if len(Dataset.open(root)) == 0:  # killed before the first sequence: a 0-sequence manifest
+        assert problems and "no sequences" in problems[0]  # is reported, never called ok
+        return
+    assert problems == []
     assert main(["validate", str(root)]) == 0

@@ -81,6 +81,9 @@ def read_image(path: Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB (or (H, W) for grey files) of an image file."""
     import cv2
 
+    from eval.bounds import check_image_file
+
+    check_image_file(path)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise FolderImportError(f"{path}: not a readable image")
@@ -173,6 +176,13 @@ def import_folders(root: Path, out: Path, options: FolderOptions, *, overwrite: 
         raise FolderImportError(f"tactile_channels: expected 1 or 3, got {options.tactile_channels}")
     if not options.rate_hz > 0:
         raise FolderImportError(f"rate_hz: must be positive, got {options.rate_hz}")
+    from eval.bounds import check
+
+    check("max_rate_hz", options.rate_hz, field="rate_hz")
+    for field, size in (("camera_size", options.camera_size), ("tactile_size", options.tactile_size)):
+        if min(size) < 1:
+            raise FolderImportError(f"{field}: expected positive HxW, got {size}")
+        check("max_image_side", max(size), field=field)
     first = options.camera_prefix or options.tactile_prefix
     if not first:
         raise FolderImportError("give at least one of camera_prefix / tactile_prefix")
@@ -203,12 +213,9 @@ def write_staged(out: Path, seqs: list, *, attrs: dict[str, Any], overwrite: boo
 
 def load_sensor_yaml(path: Path) -> dict[str, Any]:
     """A YAML file with ``camera`` and/or ``tactile`` sections of the sensor schema."""
-    import yaml
+    from eval.bounds import load_yaml
 
-    try:
-        data = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise FolderImportError(f"{path}: cannot read sensor YAML ({exc})") from None
+    data = load_yaml(path, what="sensor YAML")
     if not isinstance(data, dict) or not set(data) <= {"camera", "tactile"} or not data:
         raise FolderImportError(f"{path}: expected a mapping with 'camera' and/or 'tactile' "
                                 f"sections, got {type(data).__name__}")

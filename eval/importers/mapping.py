@@ -21,7 +21,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from eval.errors import EvalError
@@ -34,7 +33,7 @@ class MappingError(EvalError):
 class BagMapping(BaseModel):
     """Everything ``import-bag`` needs to turn a bag into grasps (see the module docstring)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     camera_topic: str | None = None
     tactile_topic: str | None = None
@@ -83,6 +82,13 @@ class BagMapping(BaseModel):
     def _positive_size(cls, v: tuple[int, int]) -> tuple[int, int]:
         if min(v) < 1:
             raise ValueError(f"expected [height, width] of positive pixels, got {list(v)}")
+        _bounded("max_image_side", max(v), "size")
+        return v
+
+    @field_validator("rate_hz")
+    @classmethod
+    def _bounded_rate(cls, v: float) -> float:
+        _bounded("max_rate_hz", v, "rate")
         return v
 
     @field_validator("pose_frame")
@@ -124,6 +130,14 @@ class BagMapping(BaseModel):
             raise MappingError(f"{where}: camera_topic and tactile_topic are both {self.camera_topic!r}")
 
 
+def _bounded(name: str, value: float, what: str) -> None:
+    from common.bounds import exceeded
+
+    msg = exceeded(name, value, field=what)
+    if msg:
+        raise ValueError(msg)
+
+
 def _describe(exc: ValidationError) -> str:
     err = exc.errors()[0]
     field = ".".join(str(p) for p in err["loc"]) or "(top level)"
@@ -145,12 +159,9 @@ def load_mapping(path: Path | str | None, **overrides: Any) -> BagMapping:
     if path is not None:
         path = Path(path)
         where = str(path)
-        try:
-            loaded = yaml.safe_load(path.read_text())
-        except OSError as exc:
-            raise MappingError(f"{path}: cannot read mapping file ({exc.strerror})") from None
-        except yaml.YAMLError as exc:
-            raise MappingError(f"{path}: not valid YAML ({exc})".replace("\n", " ")) from None
+        from eval.bounds import load_yaml
+
+        loaded = load_yaml(path, what="mapping file")  # size-capped, no aliases
         if loaded is not None and not isinstance(loaded, dict):
             raise MappingError(f"{path}: expected a mapping of field: value, got "
                                f"{type(loaded).__name__}")

@@ -75,7 +75,16 @@ def decode_compressed(msg: Any) -> np.ndarray:
     """``sensor_msgs/CompressedImage`` (jpeg, png) -> (H, W) uint8 or (H, W, 3) RGB uint8."""
     import cv2
 
-    img = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    from eval.bounds import BoundError, image_size
+    from common.bounds import exceeded
+
+    data = np.asarray(msg.data, dtype=np.uint8)
+    size = image_size(data[: 1 << 16].tobytes())
+    too_big = size and exceeded("max_image_pixels", float(size[0]) * size[1],
+                                field=f"compressed image of {size[0]}x{size[1]}")
+    if too_big:
+        raise BoundError(too_big)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise StreamError(f"cannot decode compressed image (format {msg.format!r})")
     img = _to_8bit(img)

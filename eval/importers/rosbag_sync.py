@@ -46,6 +46,18 @@ def interpolate_poses(ns: np.ndarray, poses: np.ndarray, at_ns: np.ndarray, tol_
     return out, ok
 
 
+def check_stamps(rel_s: np.ndarray, rate_hz: float, *, where: str) -> None:
+    """Refuse stamps (T,) s whose gaps or resampled length exceed the named bounds: one header
+    stamp of 1 s among epoch stamps would otherwise make resampling allocate ~1e10 steps."""
+    from eval.bounds import check
+
+    gaps = np.diff(rel_s)
+    if gaps.size:
+        worst = int(np.argmax(gaps))
+        check("max_stamp_gap_s", float(gaps[worst]), field=f"{where}: gap after frame {worst}")
+    check("max_steps", float(rel_s[-1] - rel_s[0]) * rate_hz + 1, field=f"{where}: resampled steps")
+
+
 def synchronise(streams: Any, *, t0_ns: int, t1_ns: int, mapping: Any
                 ) -> tuple[dict[str, np.ndarray] | None, int, list[str]]:
     """Resampled camera steps in ``[t0, t1]`` with their tactile frame and gripper pose.
@@ -57,6 +69,7 @@ def synchronise(streams: Any, *, t0_ns: int, t1_ns: int, mapping: Any
     if idx.size < 2:
         return None, 0, [f"fewer than 2 camera frames in the grasp window; skipped"]
     rel_s = (cam.stamps_ns[idx] - cam.stamps_ns[idx[0]]) * 1e-9
+    check_stamps(rel_s, mapping.rate_hz, where=f"camera stamps of the grasp at {t0_ns * 1e-9:.3f} s")
     pick = preprocess.resample_indices(rel_s, mapping.rate_hz)
     notes = []
     if np.any(np.diff(pick) == 0):

@@ -11,7 +11,6 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from eval.errors import EvalError
@@ -22,7 +21,7 @@ class SimError(EvalError):
 
 
 class _Frozen(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Outline(_Frozen):
@@ -89,10 +88,9 @@ def _builtin_files() -> list[Path]:
 def load_specs(path: Path | str) -> list[ObjectSpec]:
     """Specs from one YAML file (a mapping or a list of mappings); clear errors name file and field."""
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise SimError(f"{path}: cannot read YAML ({exc})") from None
+    from eval.bounds import load_yaml
+
+    data = load_yaml(path, what="object spec")  # size-capped, no aliases
     items = data if isinstance(data, list) else [data]
     specs = []
     for i, item in enumerate(items):

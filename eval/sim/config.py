@@ -4,16 +4,34 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from eval.sim.catalog import SimError
 
 
+def _bounded(name: str, value: float, field: str) -> float:
+    """``value`` when within the named bound (:mod:`common.bounds`), else a validation error."""
+    from common.bounds import exceeded
+
+    msg = exceeded(name, value, field=field)
+    if msg:
+        raise ValueError(msg)
+    return value
+
+
 class _Cfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # NaN / inf never configure anything (``angle_deg: .nan`` once gave all-zero frames)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
-class CameraConfig(_Cfg):
+class _Sized(_Cfg):
+    @field_validator("height", "width", check_fields=False)
+    @classmethod
+    def _side(cls, v: int) -> int:
+        return int(_bounded("max_image_side", v, "size"))
+
+
+class CameraConfig(_Sized):
     height: int = Field(80, ge=8)
     width: int = Field(120, ge=8)
     focal_px: float = Field(64.0, gt=0, description="at 80x120; scaled with the width")
@@ -23,7 +41,7 @@ class CameraConfig(_Cfg):
     texture_res_mm: float = Field(0.6, gt=0)
 
 
-class TactileConfig(_Cfg):
+class TactileConfig(_Sized):
     height: int = Field(160, ge=8)
     width: int = Field(120, ge=8)
     mm_per_px: float = Field(0.15, gt=0, description="at 160x120; scaled with the width")
@@ -50,12 +68,22 @@ class MotionConfig(_Cfg):
     counts: dict[str, int] = {"translation": 10, "rotation": 10, "combined": 12}
     train_counts: dict[str, int] = {"translation": 6, "rotation": 6, "combined": 8}
     steps: int = Field(150, ge=4, description="steps at rate_hz (about; +-3)")
-    rate_hz: float = 15.0
-    generation_hz: float = 30.0
+    rate_hz: float = Field(15.0, gt=0)
+    generation_hz: float = Field(30.0, gt=0)
     max_trans_mm: float = Field(30.0, gt=0)
     max_rot_deg: float = Field(40.0, gt=0)
     contact_margin_mm: float = Field(10.0, ge=0, description="sensor centre stays this far inside")
     long: bool = Field(False, description="long back-and-forth grasps (split 'eval' only)")
+
+    @field_validator("rate_hz", "generation_hz")
+    @classmethod
+    def _rate(cls, v: float) -> float:
+        return _bounded("max_rate_hz", v, "rate")
+
+    @field_validator("steps")
+    @classmethod
+    def _steps(cls, v: int) -> int:
+        return int(_bounded("max_steps", v, "steps"))
 
 
 class SimConfig(_Cfg):

@@ -1,0 +1,95 @@
+"""Bounds: small inputs never ask for huge allocations; each bound is named and overridable."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+from common.bounds import BOUNDS, exceeded, limit, table
+from eval.bounds import BoundError, check_image_file, image_size
+from eval.cli import main
+from eval.importers.mapping import MappingError, mapping_from_dict
+from eval.importers.rosbag_sync import check_stamps
+
+
+def _png_header(w: int, h: int) -> bytes:
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
+    chunk = b"IHDR" + ihdr
+    return (b"\x89PNG\r\n\x1a\n" + struct.pack(">I", len(ihdr)) + chunk
+            + struct.pack(">I", zlib.crc32(chunk)) + b"\x00" * 16)
+
+
+def test_every_bound_documented_and_overridable(monkeypatch):
+    for b in BOUNDS.values():
+        assert b.why and b.unit and b.env.startswith("INHAND_")
+        monkeypatch.setenv(b.env, "7")
+        assert limit(b.name) == 7
+        monkeypatch.delenv(b.env)
+        assert limit(b.name) == b.default
+    assert "max_image_pixels" in table()
+    monkeypatch.setenv("INHAND_MAX_STEPS", "lots")
+    with pytest.raises(ValueError, match="INHAND_MAX_STEPS"):
+        limit("max_steps")
+    assert exceeded("max_rate_hz", float("nan"), field="r")  # NaN never passes
+
+
+def test_decompression_bomb_png_refused_before_decoding(tmp_path, capsys):
+    """A 57-byte PNG header claiming 30000x30000 (the issue's case) is refused from its header."""
+    grasp = tmp_path / "src" / "g"
+    grasp.mkdir(parents=True)
+    for i in range(2):
+        (grasp / f"cam_{i:03d}.png").write_bytes(_png_header(30000, 30000))
+    assert image_size(_png_header(30000, 30000)) == (30000, 30000)
+    with pytest.raises(BoundError, match="max_image_pixels"):
+        check_image_file(grasp / "cam_000.png")
+    assert main(["import-folder", str(tmp_path / "src"), str(tmp_path / "ds"), "--camera-prefix", "cam_"]) == 1
+    assert "max_image_pixels" in capsys.readouterr().err and not (tmp_path / "ds").exists()
+
+
+def test_jpeg_header_size_read():
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.zeros((37, 53, 3), np.uint8))
+    assert ok and image_size(buf.tobytes()) == (53, 37)
+
+
+def test_one_early_stamp_among_epoch_stamps_refused():
+    """One header stamp of 1 s among epoch stamps made resampling try 190 GiB."""
+    stamps = np.r_[1.0, 1.7e9 + np.arange(20) / 30.0]
+    with pytest.raises(BoundError, match="max_stamp_gap_s"):
+        check_stamps(stamps - stamps[0], 15.0, where="camera")
+    with pytest.raises(BoundError, match="max_steps"):
+        check_stamps(np.arange(0, 20000.0, 50.0), 15.0, where="camera")  # 20000 s at 15 Hz
+    check_stamps(np.arange(30) / 30.0, 15.0, where="camera")  # ordinary stamps pass
+
+
+@pytest.mark.parametrize("field, value", [("rate_hz", 1e9), ("camera_size", [100000, 100000]),
+                                          ("tactile_size", [5000, 10]), ("rate_hz", float("nan"))])
+def test_mapping_rates_and_sizes_bounded(field, value):
+    with pytest.raises(MappingError, match=field):
+        mapping_from_dict({field: value}, where="m.yaml")
+
+
+def test_simulator_config_bounded():
+    from pydantic import ValidationError
+
+    from eval.sim.config import CameraConfig, MotionConfig
+
+    for bad in ({"rate_hz": 1e9}, {"steps": 10**9}, {"rate_hz": float("nan")}):
+        with pytest.raises(ValidationError):
+            MotionConfig(**bad)
+    with pytest.raises(ValidationError, match="max_image_side"):
+        CameraConfig(height=100000)
+
+
+def test_folder_import_rate_and_size_bounded(tmp_path, capsys):
+    (tmp_path / "g").mkdir()
+    assert main(["import-folder", str(tmp_path / "g"), str(tmp_path / "ds"), "--camera-prefix", "c",
+                 "--rate-hz", "1e9"]) == 1
+    assert "max_rate_hz" in capsys.readouterr().err
+    assert main(["import-folder", str(tmp_path / "g"), str(tmp_path / "ds"), "--camera-prefix", "c",
+                 "--camera-size", "100000x100000"]) == 1
+    assert "max_image_side" in capsys.readouterr().err
