@@ -54,11 +54,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         app(args=argv, prog_name="inhand")
     except KNOWN_ERRORS as exc:
-        typer.echo(f"inhand: error: {exc}", err=True)
+        typer.echo(f"inhand: error: {' '.join(str(exc).split())}", err=True)  # one line
         return 1
     except OSError as exc:  # ENOSPC, EACCES, ... : one line, never a traceback
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-        typer.echo(f"inhand: error: {where}{exc.strerror or exc}", err=True)
+        typer.echo(f"inhand: error: {where}{' '.join(str(exc.strerror or exc).split())}", err=True)
         return 1
     except MemoryError:
         typer.echo("inhand: error: out of memory (see docs/guarantees.md for the input bounds)", err=True)

@@ -14,16 +14,16 @@ moment leaves the old manifest with its old files, or the new one, never a liste
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import h5py
 import numpy as np
 
-from common.atomic import atomic_write_text  # noqa: F401  (re-exported: callers import it from here)
+from common.atomic import atomic_write_bytes, atomic_write_text  # noqa: F401  (re-exported)
 
 from eval.errors import DatasetError
 from eval.paths import PathError, confined, safe_name
@@ -97,6 +97,24 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+def _h5_image(seq: Sequence) -> bytes:
+    """The bytes of ``seq``'s HDF5 file (chunked, gzip for frames), built in memory."""
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        for key, arr in seq.arrays().items():
+            arr = np.ascontiguousarray(arr)
+            chunks = (min(_CHUNK_T, arr.shape[0]),) + arr.shape[1:] if arr.ndim > 1 else None
+            f.create_dataset(key, data=arr, chunks=chunks,
+                             compression="gzip" if arr.ndim > 2 else None,
+                             compression_opts=3 if arr.ndim > 2 else None)
+        f.create_dataset("pregrasp_pose", data=np.asarray(seq.pregrasp_pose, np.float64))
+        f.create_dataset("pregrasp_cov", data=np.asarray(seq.pregrasp_cov, np.float64))
+        f.attrs["name"] = seq.name
+        f.attrs["meta"] = json.dumps(_jsonable(seq.meta))
+        f.attrs["schema_version"] = SCHEMA_VERSION
+    return buf.getvalue()
+
+
 def write_sequence_file(folder: Path, seq: Sequence) -> dict[str, Any]:
     """Write ``seq`` into ``folder`` atomically; return its manifest entry (file, checksum, …)."""
     folder = Path(folder)
@@ -106,30 +124,13 @@ def write_sequence_file(folder: Path, seq: Sequence) -> dict[str, Any]:
                                       shapes={k: v.shape for k, v in seq.arrays().items()})
     if problems:  # what every read would refuse is never written
         raise DatasetError(problems[0])
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{seq.name}-", suffix=".h5", dir=folder)
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as f:
-            for key, arr in seq.arrays().items():
-                arr = np.ascontiguousarray(arr)
-                chunks = (min(_CHUNK_T, arr.shape[0]),) + arr.shape[1:] if arr.ndim > 1 else None
-                f.create_dataset(key, data=arr, chunks=chunks,
-                                 compression="gzip" if arr.ndim > 2 else None,
-                                 compression_opts=3 if arr.ndim > 2 else None)
-            f.create_dataset("pregrasp_pose", data=np.asarray(seq.pregrasp_pose, np.float64))
-            f.create_dataset("pregrasp_cov", data=np.asarray(seq.pregrasp_cov, np.float64))
-            f.attrs["name"] = seq.name
-            f.attrs["meta"] = json.dumps(_jsonable(seq.meta))
-            f.attrs["schema_version"] = SCHEMA_VERSION
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        digest = sha256_file(Path(tmp))
-        final = folder / f"{seq.name}.{digest[:12]}.h5"
-        os.replace(tmp, final)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    image = _h5_image(seq)
+    digest = hashlib.sha256(image).hexdigest()
+    final = folder / f"{seq.name}.{digest[:12]}.h5"
+    # the file is built in memory and written by plain Python I/O: a full disk is then one
+    # OSError (ENOSPC / EFBIG), never an HDF5 library failure that crashes the interpreter
+    # when the half-written file's handles are freed (rc 139 seen before)
+    atomic_write_bytes(final, image)
     arrays = {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in seq.arrays().items()}
     return {"file": f"{SEQ_DIR}/{final.name}", "sha256": digest, "length": seq.length,
             "arrays": arrays, "meta": _jsonable(seq.meta)}
