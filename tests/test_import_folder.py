@@ -33,13 +33,13 @@ def test_imports_each_grasp_folder_with_schema_and_stamps(tmp_path):
     assert names == ["grasp_a", "grasp_b"]
     ds = Dataset.open(tmp_path / "ds")
     seq = ds.load("grasp_b")
-    assert seq.camera.shape == (5, 80, 120) and seq.tactile.shape == (5, 160, 120)
+    assert seq.camera.shape == (5, 48, 64) and seq.tactile.shape == (5, 60, 40)  # fitted, not enlarged
     assert np.allclose(seq.stamps, np.arange(5) / 30.0)
     sensor = seq.meta["sensor"]
-    assert sensor["camera"]["height"] == 80 and len(sensor["tactile"]["hand_from_image"]) == 2
+    assert sensor["camera"]["height"] == 48 and len(sensor["tactile"]["hand_from_image"]) == 2
     # centred geometry: the image centre maps to the hand origin
     a = np.asarray(sensor["tactile"]["hand_from_image"])
-    assert np.allclose(a @ [59.5, 79.5, 1.0], 0.0)
+    assert np.allclose(a @ [19.5, 29.5, 1.0], 0.0)
     assert seq.meta["source"] == "folder" and seq.meta["generator"]["first_frame"] == 7
 
 
@@ -60,7 +60,7 @@ def test_cli_import_folder_smoke(tmp_path, capsys):
                "--tactile-prefix", "gelsight_lab_img", "--tactile-channels", "3", "--camera-size", "40x60"])
     assert rc == 0 and "imported 1 sequence" in capsys.readouterr().out
     seq = Dataset.open(out).load("g")
-    assert seq.camera.shape == (5, 40, 60) and seq.tactile.shape == (5, 160, 120, 3)
+    assert seq.camera.shape == (5, 40, 53) and seq.tactile.shape == (5, 60, 40, 3)  # aspect kept
     assert main(["validate", str(out)]) == 0
     assert main(["import-folder", str(tmp_path / "g"), str(out), "--camera-prefix", "external_img"]) == 1
     assert main(["import-folder", str(tmp_path / "g"), str(tmp_path / "x"), "--camera-prefix", "nope"]) == 1
@@ -82,3 +82,56 @@ def test_sensor_yaml_is_used_and_bad_yaml_is_named(tmp_path):
     with pytest.raises(FolderImportError, match=r"bad.yaml: field camera.hand_from_image missing"):
         from eval.importers.folder import load_sensor_yaml
         load_sensor_yaml(bad)
+
+
+def test_tree_walk_names_from_relative_paths_and_clashes(tmp_path):
+    """A tree of objects and grasps, one command; equal leaf names under different objects and
+    paths that sanitise to the same name still give distinct, safe sequence names."""
+    for rel in ("obj_a/g1", "obj_b/g1", "obj_b/deeper/g2", "x y/g", "x_y/g", ".hidden/g"):
+        _write_grasp(tmp_path / "src" / rel)
+    names = import_folders(tmp_path / "src", tmp_path / "ds", OPTS, progress=False)
+    assert names[:3] == ["obj_a__g1", "obj_b__deeper__g2", "obj_b__g1"]
+    assert len(names) == 5 and len(set(names)) == 5  # .hidden is skipped
+    clash = [n for n in names if n.startswith("x_y__g")]
+    assert len(clash) == 2 and all(len(n) == len("x_y__g-") + 8 for n in clash)
+    assert Dataset.open(tmp_path / "ds").names == names
+
+
+def test_aspect_kept_and_mm_per_px_per_axis(tmp_path):
+    _write_grasp(tmp_path / "g", n=3)
+    opts = FolderOptions(camera_prefix="external_img", tactile_prefix="gelsight_img",
+                         camera_size=(80, 120), tactile_size=(160, 120), tactile_mm_per_px=0.03)
+    import_folders(tmp_path / "g", tmp_path / "ds", opts, progress=False)
+    seq = Dataset.open(tmp_path / "ds").load("g")
+    assert seq.camera.shape[1:] == (48, 64)  # 48x64 fits 80x120 already: unchanged
+    assert seq.tactile.shape[1:] == (60, 40)
+    sx, sy = seq.meta["sensor"]["tactile"]["mm_per_px_xy"]
+    assert sx == pytest.approx(0.03) and sy == pytest.approx(0.03)
+    squashed = FolderOptions(camera_prefix="external_img", camera_size=(24, 48), fit=False)
+    import_folders(tmp_path / "g", tmp_path / "ds2", squashed, progress=False)
+    cam = Dataset.open(tmp_path / "ds2").load("g").meta["sensor"]["camera"]
+    assert cam["mm_per_px_xy"] == pytest.approx([0.25 * 64 / 48, 0.25 * 48 / 24])
+
+
+def test_health_pass_printed_after_import(tmp_path, capsys):
+    _write_grasp(tmp_path / "src" / "g", n=6)
+    assert main(["import-folder", str(tmp_path / "src"), str(tmp_path / "ds"), "--camera-prefix",
+                 "external_img", "--tactile-prefix", "gelsight_img"]) == 0
+    cap = capsys.readouterr()
+    line = next(ln for ln in (cap.out + cap.err).splitlines() if ln.startswith("inhand: g: 6 frames"))
+    assert "optical_flow" in line and "tactile_slip" in line
+    # random frames: the imprint estimator cannot be healthy on most steps, and says so
+    assert "warning: g:" in cap.err
+
+
+@pytest.mark.real
+def test_real_camera_slip_tree_one_command(real_data, tmp_path):
+    root = real_data / "gelsight_camera_slip"
+    if not root.is_dir():
+        pytest.skip("gelsight_camera_slip absent")
+    opts = FolderOptions(camera_prefix="external_img", tactile_prefix="gelsight_img")
+    names = import_folders(root, tmp_path / "ds", opts, progress=False)
+    assert len(names) == 9 and len(set(names)) == 9 and "object002_065_50" in names
+    seq = Dataset.open(tmp_path / "ds").load("object002_065_50")
+    assert seq.camera.shape[1:] == (240, 320) and seq.tactile.shape[1:] == (240, 320)  # 480x640 / 2
+    assert seq.meta["sensor"]["tactile"]["mm_per_px_xy"] == pytest.approx([0.059, 0.059])

@@ -36,7 +36,9 @@ def _measure(root: str) -> dict:
     out = results_dir() / "camera_slip_dataset"
     names = import_folders(Path(root) / "gelsight_camera_slip", out,
                            FolderOptions(camera_prefix="external_img", tactile_prefix="gelsight_img",
-                                         object="object002"), overwrite=True, progress=False)
+                                         object="object002", camera_size=(80, 120),
+                                         tactile_size=(160, 120), fit=False),  # the sizes measured
+                           overwrite=True, progress=False)
     ds = Dataset.open(out)
     report = {}
     for name in names:

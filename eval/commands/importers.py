@@ -18,19 +18,24 @@ def _size(text: str, option: str) -> tuple[int, int]:
 
 
 def import_folder(
-    source: Path = typer.Argument(..., help="A grasp folder of numbered frames, or a folder of such folders."),
+    source: Path = typer.Argument(..., help="A grasp folder of numbered frames, or a tree with such folders below."),
     out: Path = typer.Argument(..., help="Dataset directory to create (manifest.json + sequences/)."),
     camera_prefix: str = typer.Option(None, help="Start of the camera files' names, e.g. external_img."),
     tactile_prefix: str = typer.Option(None, help="Start of the tactile files' names, e.g. gelsight_img."),
     rate_hz: float = typer.Option(30.0, help="Recording rate: stamp = (frame number - first) / rate."),
-    camera_size: str = typer.Option("80x120", help="Camera HxW after resizing."),
-    tactile_size: str = typer.Option("160x120", help="Tactile HxW after resizing."),
+    camera_size: str = typer.Option("240x320", help="Camera HxW box: frames are fitted inside it "
+                                    "(source aspect kept; default: half VGA, see eval/importers/folder.py)."),
+    tactile_size: str = typer.Option("240x320", help="Tactile HxW box, fitted like --camera-size."),
+    fit: bool = typer.Option(True, "--fit/--exact", help="Keep the source aspect inside the box "
+                             "(default) or resize to the box exactly."),
     tactile_channels: int = typer.Option(1, help="1 (grey) or 3 (RGB) tactile channels."),
     camera_mm_per_px: float = typer.Option(0.25, help="Without --sensor: mm per original camera pixel."),
     tactile_mm_per_px: float = typer.Option(0.0295, help="Without --sensor: mm per original tactile pixel."),
     sensor: Path = typer.Option(None, help="YAML with camera/tactile sections of meta['sensor']."),
     object_name: str = typer.Option("unknown", "--object", help="Object name for meta['object']."),
     overwrite: bool = typer.Option(False, help="Add to / replace sequences of an existing dataset."),
+    health: bool = typer.Option(True, help="After the import, run each classical estimator once "
+                                "per grasp and report its healthy share of steps."),
 ) -> None:
     """Import numbered image frames (one folder per grasp) into a dataset."""
     from eval.importers.folder import FolderOptions, import_folders, load_sensor_yaml
@@ -38,8 +43,16 @@ def import_folder(
     options = FolderOptions(
         camera_prefix=camera_prefix, tactile_prefix=tactile_prefix, rate_hz=rate_hz,
         camera_size=_size(camera_size, "--camera-size"),
-        tactile_size=_size(tactile_size, "--tactile-size"), tactile_channels=tactile_channels,
+        tactile_size=_size(tactile_size, "--tactile-size"), tactile_channels=tactile_channels, fit=fit,
         camera_mm_per_px=camera_mm_per_px, tactile_mm_per_px=tactile_mm_per_px,
         object=object_name, sensor=load_sensor_yaml(sensor) if sensor else None)
     names = import_folders(source, out, options, overwrite=overwrite)
     typer.echo(f"{out}: imported {len(names)} sequence(s): {', '.join(names)}")
+    if health:
+        from eval.importers.health import grasp_health
+        from eval.store import Dataset
+
+        ds = Dataset.open(out)
+        for name in names:
+            for line in grasp_health(ds.load(name)).lines():
+                typer.echo(f"inhand: {line}", err=line.startswith("warning"))

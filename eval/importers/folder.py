@@ -1,13 +1,30 @@
 """Import "numbered frames in folders" recordings into the sequence store.
 
-Layout: one folder per grasp (or a parent folder of such folders), each holding image files
+Layout: one folder per grasp anywhere below the given root (a tree of objects and grasps is
+walked; hidden folders and symbolic links are not followed), each holding image files
 ``<stream prefix><frame number>.<png|jpg|jpeg|bmp|tif|tiff>``; the frame number is shared by
 the streams (e.g. ``external_img..._00003285.jpg`` and ``gelsight_img..._00003285.jpg``). A
 stream is chosen by the start of its prefix (``camera_prefix``, ``tactile_prefix``). Frames are
-sorted by number; stamps are ``(number - first) / rate_hz``. Camera frames become grey and are
-resized to the camera size, tactile frames to the tactile size (one or three channels). The
-sensor geometry (``meta["sensor"]``) comes from a YAML file of the working schema or, without
-one, from ``mm_per_px`` values per *original* pixel, centred on the image.
+sorted by number; stamps are ``(number - first) / rate_hz``. Camera frames become grey, tactile
+frames keep one or three channels.
+
+Names: a grasp folder's path relative to the root, its parts joined by ``__`` and made safe
+(``obj/grasp 1`` -> ``obj__grasp_1``; the root itself keeps its own name); where two paths
+would give the same name, each gets the first 8 hex digits of the sha1 of its relative path,
+so names never clash.
+
+Sizes: ``camera_size`` / ``tactile_size`` are boxes (H, W). With ``fit`` (the default) the
+frame is resized to the largest size of the *source's* aspect ratio inside the box (a 480x640
+gel image in a 240x320 box becomes 240x320; in a 160x120 box 90x120), never squashed and never
+enlarged; ``fit=False`` resizes to the box exactly. Defaults: 240x320 for both streams, half a
+VGA frame: at the paper's 80x120 the real box of ``gelsight_camera_slip`` left the camera
+estimator 1-5 corners (below its minimum, "lost" on every step) and the gel image was squashed
+3x / 5.3x per axis; 240x320 keeps 2x2 source pixels per pixel and the gel's markers several
+pixels wide. The DGML estimator resizes to its own preset's input size itself.
+
+The sensor geometry (``meta["sensor"]``) comes from a YAML file of the working schema or,
+without one, from ``mm_per_px`` values per *original* pixel, centred on the image, with the
+scale per axis (``mm_per_px_xy``; equal up to rounding when fitted).
 """
 
 from __future__ import annotations
@@ -35,8 +52,9 @@ class FolderOptions:
     camera_prefix: str | None = None
     tactile_prefix: str | None = None
     rate_hz: float = 30.0
-    camera_size: tuple[int, int] = (80, 120)
-    tactile_size: tuple[int, int] = (160, 120)
+    camera_size: tuple[int, int] = (240, 320)
+    tactile_size: tuple[int, int] = (240, 320)
+    fit: bool = True
     tactile_channels: int = 1
     camera_mm_per_px: float = 0.25
     tactile_mm_per_px: float = 0.0295
@@ -60,21 +78,53 @@ def scan(folder: Path, prefix: str) -> dict[int, Path]:
 
 
 def grasp_folders(root: Path, prefixes: list[str]) -> list[Path]:
-    """``root`` itself when it holds frames of the first stream, else its sub-folders that do."""
+    """Every folder at or below ``root`` that holds frames of the first stream, sorted by
+    relative path (hidden folders and symbolic links are skipped: nothing outside is read)."""
+    import os
+
     root = Path(root)
     if not root.is_dir():
         raise FolderImportError(f"{root}: not a directory")
 
-    def holds(folder: Path) -> bool:
-        return any(_FRAME.match(p.name) and p.name.startswith(prefixes[0]) for p in folder.iterdir())
+    def holds(folder: Path, files: list[str]) -> bool:
+        return any(_FRAME.match(f) and f.startswith(prefixes[0]) for f in files)
 
-    if holds(root):
-        return [root]
-    subs = [d for d in sorted(root.iterdir()) if d.is_dir() and holds(d)]
-    if not subs:
-        raise FolderImportError(f"{root}: neither it nor a sub-folder holds files starting with "
+    found = []
+    for here, dirs, files in os.walk(root, followlinks=False):
+        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and not os.path.islink(os.path.join(here, d)))
+        if holds(Path(here), files):
+            found.append(Path(here))
+    if not found:
+        raise FolderImportError(f"{root}: neither it nor a folder below holds files starting with "
                                 f"{prefixes[0]!r}")
-    return subs
+    return sorted(found, key=lambda p: p.relative_to(root).parts)
+
+
+def grasp_names(root: Path, folders: list[Path]) -> list[str]:
+    """Unique safe sequence names from the folders' paths relative to ``root`` (see module)."""
+    import hashlib
+    from collections import Counter
+
+    from eval.paths import sanitise
+
+    rels = [f.relative_to(root).parts or (Path(root).resolve().name,) for f in folders]
+    names = [sanitise("__".join(parts)) for parts in rels]
+    counts = Counter(names)
+    names = [f"{n[:119]}-{hashlib.sha1('/'.join(parts).encode()).hexdigest()[:8]}" if counts[n] > 1 else n
+             for n, parts in zip(names, rels)]
+    if len(set(names)) != len(names):  # two relative paths with the same sha1 prefix
+        raise FolderImportError(f"{root}: grasp folders give clashing names {names}")
+    return names
+
+
+def fitted_size(src_hw: tuple[int, int], box_hw: tuple[int, int], *, fit: bool = True) -> tuple[int, int]:
+    """(H, W) of a ``src_hw`` frame resized into ``box_hw``: the largest size of the source's
+    aspect ratio inside the box with ``fit`` (never larger than the source), the box itself without."""
+    if not fit:
+        return int(box_hw[0]), int(box_hw[1])
+    # never enlarged: upsampling adds memory, not detail
+    scale = min(1.0, box_hw[0] / src_hw[0], box_hw[1] / src_hw[1])
+    return max(1, int(round(src_hw[0] * scale))), max(1, int(round(src_hw[1] * scale)))
 
 
 def read_image(path: Path) -> np.ndarray:
@@ -100,39 +150,66 @@ def centred_affine(size_hw: tuple[int, int], mm_per_px: float) -> list[list[floa
     return [[mm_per_px, 0.0, -mm_per_px * (w - 1) / 2], [0.0, mm_per_px, -mm_per_px * (h - 1) / 2]]
 
 
+def centred_affine_xy(size_hw: tuple[int, int], sx: float, sy: float) -> list[list[float]]:
+    """:func:`centred_affine` with a scale per axis (mm per pixel along u and v)."""
+    h, w = size_hw
+    return [[sx, 0.0, -sx * (w - 1) / 2], [0.0, sy, -sy * (h - 1) / 2]]
+
+
 def sensor_meta(options: FolderOptions, camera_hw: tuple[int, int] | None,
                 tactile_hw: tuple[int, int] | None) -> dict[str, Any]:
     """``meta["sensor"]``: the given YAML dict, else geometry from ``mm_per_px`` per original
-    pixel scaled to the resized images (``*_hw``: original (H, W))."""
+    pixel scaled per axis to the resized images (``*_hw``: original (H, W))."""
     if options.sensor is not None:
         return {k: dict(v) for k, v in options.sensor.items()}
     sensor: dict[str, Any] = {}
     if camera_hw is not None:
-        h, w = options.camera_size
-        s = options.camera_mm_per_px * camera_hw[1] / w
-        sensor["camera"] = {"height": h, "width": w, "fx": float(w), "fy": float(w),
-                            "cx": (w - 1) / 2, "cy": (h - 1) / 2, "plane_distance_mm": float(w * s),
-                            "hand_from_image": centred_affine((h, w), s), "finger_rects": []}
+        h, w = fitted_size(camera_hw, options.camera_size, fit=options.fit)
+        sx, sy = (options.camera_mm_per_px * camera_hw[1] / w, options.camera_mm_per_px * camera_hw[0] / h)
+        sensor["camera"] = {"height": h, "width": w, "fx": float(w), "fy": float(w) * sx / sy,
+                            "cx": (w - 1) / 2, "cy": (h - 1) / 2, "plane_distance_mm": float(w * sx),
+                            "hand_from_image": centred_affine_xy((h, w), sx, sy), "finger_rects": [],
+                            "mm_per_px_xy": [sx, sy]}
     if tactile_hw is not None:
-        h, w = options.tactile_size
-        s = options.tactile_mm_per_px * tactile_hw[1] / w
+        h, w = fitted_size(tactile_hw, options.tactile_size, fit=options.fit)
+        sx, sy = (options.tactile_mm_per_px * tactile_hw[1] / w, options.tactile_mm_per_px * tactile_hw[0] / h)
         sensor["tactile"] = {"height": h, "width": w, "channels": options.tactile_channels,
-                             "mm_per_px": s, "hand_from_image": centred_affine((h, w), s),
-                             "markers": True}
+                             "mm_per_px": sx, "mm_per_px_xy": [sx, sy],
+                             "hand_from_image": centred_affine_xy((h, w), sx, sy), "markers": True}
     return sensor
 
 
+def _out_size(options: FolderOptions, key: str, src_hw: tuple[int, int],
+              box_hw: tuple[int, int]) -> tuple[int, int]:
+    """The size a stream is resized to: a sensor YAML's ``height`` x ``width`` (its calibration
+    is at that resolution), else the source fitted into the box."""
+    sec = (options.sensor or {}).get(key, {})
+    if "height" in sec and "width" in sec:
+        return int(sec["height"]), int(sec["width"])
+    return fitted_size(src_hw, box_hw, fit=options.fit)
+
+
 def _stream(files: list[Path], size_hw: tuple[int, int], channels: int) -> np.ndarray:
+    """(T, H, W[, 3]) frames, each resized as it is read (memory: the output, not the sources)."""
     from estimators.preprocess import resize, to_gray
 
-    frames = np.stack([read_image(p) for p in files])
-    if frames.ndim == 3:
-        frames = np.repeat(frames[..., None], 3, axis=-1)
-    frames = resize(frames, size_hw)
-    return to_gray(frames) if channels == 1 else frames
+    from eval.bounds import check
+
+    check("max_frame_bytes", float(size_hw[0]) * size_hw[1] * 3, field="resized frame")
+    first = read_image(files[0]).shape
+    out = []
+    for path in files:
+        img = read_image(path)
+        if img.shape != first:
+            raise FolderImportError(f"{path}: frame of shape {img.shape}, the stream's first frame "
+                                    f"({files[0].name}) has {first}")
+        img = img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=-1)
+        img = resize(img[None], size_hw)[0]
+        out.append(to_gray(img) if channels == 1 else img)
+    return np.stack(out)
 
 
-def load_grasp(folder: Path, options: FolderOptions):
+def load_grasp(folder: Path, options: FolderOptions, *, name: str | None = None):
     """One grasp folder -> (``Sequence``, original sizes); frames all streams share."""
     from eval.sequence import Sequence
 
@@ -156,13 +233,13 @@ def load_grasp(folder: Path, options: FolderOptions):
         if key in streams:
             files = [streams[key][n] for n in numbers]
             orig[key] = read_image(files[0]).shape[:2]
-            arrays[key] = _stream(files, size, ch)
+            arrays[key] = _stream(files, _out_size(options, key, orig[key], size), ch)
     stamps = (np.asarray(numbers, np.float64) - numbers[0]) / options.rate_hz
     meta = {"object": options.object, "known": False, "motion": "unknown", "source": "folder",
             "generator": {"folder": str(folder), "prefixes": prefixes, "first_frame": numbers[0]},
             "rate_hz": options.rate_hz,
             "sensor": sensor_meta(options, orig.get("camera"), orig.get("tactile"))}
-    return Sequence(name=Path(folder).name, stamps=stamps, meta=meta, **arrays)
+    return Sequence(name=name or Path(folder).name, stamps=stamps, meta=meta, **arrays)
 
 
 def import_folders(root: Path, out: Path, options: FolderOptions, *, overwrite: bool = False,
@@ -187,7 +264,9 @@ def import_folders(root: Path, out: Path, options: FolderOptions, *, overwrite: 
     if not first:
         raise FolderImportError("give at least one of camera_prefix / tactile_prefix")
     folders = grasp_folders(root, [first])
-    seqs = [load_grasp(f, options) for f in tqdm(folders, desc="import", disable=not progress)]
+    names = grasp_names(Path(root), folders)
+    seqs = [load_grasp(f, options, name=n)
+            for f, n in tqdm(list(zip(folders, names)), desc="import", disable=not progress)]
     write_staged(out, seqs, attrs={"source": "folder", "root": str(root)}, overwrite=overwrite)
     return [s.name for s in seqs]
 

@@ -316,6 +316,7 @@ def sensor_meta(mapping: Any, camera_hw: tuple[int, ...], tactile_hw: tuple[int,
     from eval.importers.folder import FolderOptions, sensor_meta as folder_sensor
 
     opts = FolderOptions(camera_size=tuple(mapping.camera_size), tactile_size=tuple(mapping.tactile_size),
+                         fit=False,  # bag frames are resized to the mapping's sizes exactly
                          tactile_channels=mapping.tactile_channels,
                          camera_mm_per_px=mapping.camera_mm_per_px,
                          tactile_mm_per_px=mapping.tactile_mm_per_px)

@@ -37,6 +37,7 @@ def _assert_clean_failure(proc, parent, before):
     assert not [p for p in parent.iterdir() if p.name.startswith(".tmp-")]
 
 
+@pytest.mark.slow
 def test_import_folder_disk_full(tmp_path):
     _frames(tmp_path / "src" / "g1")
     args = ["import-folder", str(tmp_path / "src"), str(tmp_path / "out" / "ds"), "--camera-prefix",
@@ -48,6 +49,7 @@ def test_import_folder_disk_full(tmp_path):
     assert cli(*args, "--overwrite").returncode == 0  # the rerun succeeds
 
 
+@pytest.mark.slow
 def test_track_and_export_disk_full(tmp_path):
     ds = dataset(tmp_path / "ds")
     out = tmp_path / "runs"
@@ -62,7 +64,6 @@ def test_track_and_export_disk_full(tmp_path):
     _assert_clean_failure(cli(*export, preexec=_limit(600)), out, before)
 
 
-@pytest.mark.slow
 def test_simulate_disk_full_never_segfaults(tmp_path):
     proc = cli("simulate", "--preset", "small", "--out", str(tmp_path / "out" / "sim"),
                preexec=_limit(200_000))
