@@ -1,5 +1,15 @@
-"""Sensor bags from sequences: camera and tactile images, gripper poses, gripper state, and
-the pre-grasp pose estimate, as a real rig would record them.
+"""Sensor bags from sequences: camera and tactile images, gripper poses, gripper state, the
+pre-grasp pose estimate and the sensor calibration, as a real rig would record them.
+
+Calibration travels as ``sensor_msgs/CameraInfo`` (one message per grasp, 1 ms before its
+first frame, at the frames' size):
+
+- ``/camera/camera_info``: the camera's pinhole intrinsics ``K`` (fx, fy, cx, cy in pixels).
+- ``/camera/plane_info`` and ``/tactile/camera_info``: the *planar convention* of this project
+  for a sensor that looks at the contact plane: ``K = [[1/sx, 0, cx], [0, 1/sy, cy], [0, 0, 1]]``
+  with ``sx``, ``sy`` the mm per pixel along u and v, so ``u = x / sx + cx``, ``v = y / sy + cy``
+  for a hand-plane point ``(x, y)`` in mm (``hand_from_image`` inverted). ``distortion_model``
+  is ``"planar"``; ``D`` is empty. The camera's contact-plane distance is ``fx * sx``.
 
 Lets a ROS pipeline be exercised with simulated grasps (``inhand export DATA --formats
 sensorbag``) and is what the import tests read back. Built on :class:`eval.export.BagWriter`.
@@ -16,7 +26,54 @@ from eval.export import BagWriter, ExportError, pose_with_covariance
 
 #: default topics of a sensor bag: camera, tactile, gripper pose, gripper closed, pre-grasp pose
 TOPICS = {"camera": "/camera/image_raw", "tactile": "/tactile/image_raw", "pose": "/gripper/pose",
-          "closed": "/gripper/closed", "pregrasp": "/object/pregrasp"}
+          "closed": "/gripper/closed", "pregrasp": "/object/pregrasp",
+          "camera_info": "/camera/camera_info", "camera_plane": "/camera/plane_info",
+          "tactile_info": "/tactile/camera_info"}
+INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+
+
+def planar_k(hand_from_image: Any) -> np.ndarray:
+    """(9,) ``K`` of the planar convention from a 2x3 ``hand_from_image`` affine without
+    rotation (image axes along the hand axes); ExportError for anything else."""
+    a = np.asarray(hand_from_image, np.float64)
+    if a.shape != (2, 3) or abs(a[0, 1]) > 1e-12 or abs(a[1, 0]) > 1e-12 or a[0, 0] <= 0 or a[1, 1] <= 0:
+        raise ExportError(f"hand_from_image {a.tolist()}: only axis-aligned scales travel as CameraInfo")
+    return np.array([1 / a[0, 0], 0, -a[0, 2] / a[0, 0], 0, 1 / a[1, 1], -a[1, 2] / a[1, 1], 0, 0, 1])
+
+
+def camera_info(bag: BagWriter, t_ns: int, *, k: np.ndarray, height: int, width: int,
+                frame_id: str, model: str) -> Any:
+    """A ``sensor_msgs/CameraInfo`` of ``k`` (9,) at ``height`` x ``width`` (ROS 1 or 2 field names)."""
+    p = np.zeros(12)
+    p[[0, 1, 2, 4, 5, 6, 10]] = [k[0], k[1], k[2], k[3], k[4], k[5], 1.0]
+    fields = {"k": np.asarray(k, np.float64), "d": np.zeros(0), "r": np.eye(3).ravel(), "p": p}
+    cls = bag.types[INFO_TYPE]
+    if "K" in getattr(cls, "__dataclass_fields__", {}):
+        fields = {key.upper(): v for key, v in fields.items()}
+    roi = bag.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
+                                                        do_rectify=False)
+    return cls(header=bag.header(t_ns, frame_id), height=int(height), width=int(width),
+               distortion_model=model, binning_x=0, binning_y=0, roi=roi, **fields)
+
+
+def _infos(bag: BagWriter, seq: Any, t_ns: int) -> dict[str, Any]:
+    """The CameraInfo messages of ``seq``'s sensor metadata (those it has)."""
+    sensor = seq.meta.get("sensor", {}) if isinstance(seq.meta, dict) else {}
+    cam, tac = sensor.get("camera", {}), sensor.get("tactile", {})
+    out = {}
+    if {"fx", "fy", "cx", "cy"} <= set(cam) and seq.camera is not None:
+        k = np.array([cam["fx"], 0, cam["cx"], 0, cam["fy"], cam["cy"], 0, 0, 1], np.float64)
+        out["camera_info"] = camera_info(bag, t_ns, k=k, height=seq.camera.shape[1],
+                                         width=seq.camera.shape[2], frame_id="camera", model="plumb_bob")
+    if "hand_from_image" in cam and seq.camera is not None:
+        out["camera_plane"] = camera_info(bag, t_ns, k=planar_k(cam["hand_from_image"]),
+                                          height=seq.camera.shape[1], width=seq.camera.shape[2],
+                                          frame_id="camera", model="planar")
+    if "hand_from_image" in tac and seq.tactile is not None:
+        out["tactile_info"] = camera_info(bag, t_ns, k=planar_k(tac["hand_from_image"]),
+                                          height=seq.tactile.shape[1], width=seq.tactile.shape[2],
+                                          frame_id="tactile", model="planar")
+    return out
 
 
 def image_message(bag: BagWriter, t_ns: int, frame: np.ndarray, *, encoding: str = "mono8",
@@ -61,6 +118,9 @@ def _write_grasp(bag: BagWriter, conns: dict[str, Any], seq: Any, start_ns: int,
     """One grasp's messages from ``start_ns``; returns the stamp (ns) of its last step."""
     t_ns = start_ns + np.round((np.asarray(seq.stamps, np.float64) - float(seq.stamps[0])) * 1e9
                                ).astype(np.int64)
+    for key, msg in _infos(bag, seq, int(t_ns[0]) - 1_000_000).items():
+        if key in conns:
+            bag.write(conns[key], int(t_ns[0]) - 1_000_000, msg)
     if "pregrasp" in conns:  # the vision system's estimate, published just before contact
         t = int(t_ns[0]) - 1_000_000
         bag.write(conns["pregrasp"], t, pose_with_covariance(
@@ -82,11 +142,13 @@ def write_dataset_bag(path: Path | str, sequences: Iterable[Any], *, ros: Litera
                       gap_s: float = 1.0, topics: dict[str, str] | None = None,
                       start_ns: int = 1_700_000_000_000_000_000) -> Path:
     """Several grasps in one sensor bag, ``gap_s`` apart, with the gripper state (Bool, true
-    while grasping, false in the gaps) and the pre-grasp estimate (PoseWithCovarianceStamped)."""
+    while grasping, false in the gaps), the pre-grasp estimate (PoseWithCovarianceStamped) and
+    the calibration (CameraInfo, see the module docstring)."""
     names = {**TOPICS, **(topics or {})}
     image = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
     types = {"camera": image, "tactile": image, "pose": "geometry_msgs/msg/PoseStamped",
-             "closed": "std_msgs/msg/Bool", "pregrasp": "geometry_msgs/msg/PoseWithCovarianceStamped"}
+             "closed": "std_msgs/msg/Bool", "pregrasp": "geometry_msgs/msg/PoseWithCovarianceStamped",
+             "camera_info": INFO_TYPE, "camera_plane": INFO_TYPE, "tactile_info": INFO_TYPE}
     with BagWriter(path, ros=ros, storage=storage) as bag:
         conns = {k: bag.connection(names[k], types[k]) for k in types}
         t = int(start_ns)

@@ -231,7 +231,8 @@ def test_real_jpeg_frames_through_a_bag_match_the_folder_importer(tmp_path, real
             w.write(pose, t, pose_stamped(w, t, np.array([500.0, 0.0, 0.0])))
     rep = import_bag(tmp_path / "real", tmp_path / "ds", load_mapping(None, **TOPICS, rate_hz=30))
     got = Dataset.open(tmp_path / "ds").load(rep.sequences[0])
-    ref = load_grasp(folder, FolderOptions(camera_prefix="external_img", tactile_prefix="gelsight_img"))
+    ref = load_grasp(folder, FolderOptions(camera_prefix="external_img", tactile_prefix="gelsight_img",
+                                           camera_size=(80, 120), tactile_size=(160, 120), fit=False))
     assert got.length == len(numbers) == ref.length
     assert got.meta["generator"]["camera_raw_shape"][:2] == [480, 640]
     # the folder importer resizes RGB then converts to gray, the bag importer the other way round:

@@ -63,16 +63,23 @@ class BagMapping(BaseModel):
     #: pose at contact (the object frame at contact is the hand frame).
     #: the vision system's pre-grasp object pose (PoseWithCovarianceStamped or PoseStamped in
     #: the pose frame): per grasp the latest message at or before its first step
-    pregrasp_topic: str | None = None
+    pregrasp_topic: str | None = "/object/pregrasp"
     pregrasp_pose: tuple[float, float, float] | None = None
     pregrasp_sigma: tuple[float, float, float] = (2.0, 2.0, 0.035)
+    #: Calibration topics at their defaults that a bag lacks are a warning naming the default
+    #: used; a topic given in the mapping must be there. Frame sizes not given here are the
+    #: CameraInfo's (so a sensor bag round-trips), else the defaults above.
     #: ``meta["sensor"]`` sections (``camera``, ``tactile``) at the output resolution; a section
     #: given here is used as is, a missing one gets the folder importer's centred geometry
     #: from the mm-per-pixel values below (per *recorded* pixel).
     sensor: dict[str, Any] = Field(default_factory=dict)
     #: ``sensor_msgs/CameraInfo`` topic: with ``plane_distance_mm`` it gives the camera's
     #: ``hand_from_image`` (pinhole on the contact plane, image axes along the hand axes).
-    camera_info_topic: str | None = None
+    camera_info_topic: str | None = "/camera/camera_info"
+    #: ``sensor_msgs/CameraInfo`` topics in the planar convention (``eval.export_sensors``):
+    #: the camera's contact plane and the tactile sensor, mm per pixel per axis
+    camera_plane_topic: str | None = "/camera/plane_info"
+    tactile_info_topic: str | None = "/tactile/camera_info"
     plane_distance_mm: float | None = Field(None, gt=0)
     camera_mm_per_px: float = Field(0.25, gt=0)
     tactile_mm_per_px: float = Field(0.0295, gt=0)

@@ -56,6 +56,10 @@ class BagStreams:
     camera_k: tuple[np.ndarray, tuple[int, int]] | None = None
     #: pre-grasp estimates from the mapping's pregrasp_topic
     pregrasp: Any = None
+    #: planar-convention calibration ``role -> (K (3, 3), (H, W))`` (camera_plane, tactile_info)
+    planar: dict = field(default_factory=dict)
+    #: the mapping with frame sizes resolved from the bag's CameraInfo
+    mapping: Any = None
 
 
 @dataclass(frozen=True)
@@ -100,6 +104,61 @@ def _connections(reader: Any, bag: Path, topic: str, allowed: tuple[str, ...], r
     return conns
 
 
+INFO_ROLES = {"camera_info": "camera_info_topic", "camera_plane": "camera_plane_topic",
+              "tactile_info": "tactile_info_topic"}
+#: what is used instead of a calibration topic the bag lacks (named in the warning)
+DEFAULTS_USED = {
+    "camera_info_topic": "camera fx = image width, centred (or the mapping's sensor.camera)",
+    "camera_plane_topic": "camera_mm_per_px per recorded pixel, centred (or sensor.camera)",
+    "tactile_info_topic": "tactile_mm_per_px per recorded pixel, centred (or sensor.tactile)",
+    "pregrasp_topic": "the mapping's pregrasp_pose, else the gripper pose at contact"}
+
+
+def _wanted(reader: Any, m: BagMapping, key: str) -> bool:
+    """Whether the optional topic ``key`` is read: it is in the bag, or the mapping named it
+    explicitly (then :func:`_connections` refuses it when absent)."""
+    topic = getattr(m, key)
+    return bool(topic) and (key in m.model_fields_set or any(c.topic == topic for c in reader.connections))
+
+
+def _missing_calibration(reader: Any, bag: Path, m: BagMapping) -> list[str]:
+    """Warnings for calibration topics at their defaults that the bag does not have and the
+    mapping does not replace (never a silent fallback)."""
+    given = {"camera_info_topic": "camera", "camera_plane_topic": "camera", "tactile_info_topic": "tactile"}
+    notes = []
+    for key, what in DEFAULTS_USED.items():
+        replaced = (given.get(key) in m.sensor) or (key == "pregrasp_topic" and m.pregrasp_pose)
+        if getattr(m, key) and not _wanted(reader, m, key) and not replaced:
+            notes.append(f"{bag}: no {getattr(m, key)!r} in the bag ({key}); using {what}")
+    return notes
+
+
+def _read_infos(reader: Any, bag: Path, m: BagMapping, progress: bool) -> dict[str, rs.CameraInfoCollector]:
+    """The CameraInfo topics first (a few messages): they fix the frame sizes."""
+    infos = {role: rs.CameraInfoCollector() for role, key in INFO_ROLES.items() if _wanted(reader, m, key)}
+    conns = {}
+    for role, col in infos.items():
+        topic = getattr(m, INFO_ROLES[role])
+        for c in _connections(reader, bag, topic, ("sensor_msgs/msg/CameraInfo",), role):
+            conns[id(c)] = (f"{role} topic {topic!r}", col)
+    if conns:  # (no connections would mean "every message" to the reader)
+        _read_messages(reader, bag, conns, progress)
+    for role, col in infos.items():
+        if col.k is None:
+            raise BagImportError(f"{bag}: {role} topic {getattr(m, INFO_ROLES[role])!r}: no messages")
+    return infos
+
+
+def _sizes(m: BagMapping, infos: dict) -> BagMapping:
+    """``m`` with camera / tactile sizes from the CameraInfo where the mapping gives none."""
+    update = {}
+    for key, roles in (("camera_size", ("camera_info", "camera_plane")), ("tactile_size", ("tactile_info",))):
+        sizes = [infos[r].size for r in roles if r in infos and min(infos[r].size) > 0]
+        if key not in m.model_fields_set and sizes:
+            update[key] = tuple(sizes[0])
+    return m.model_copy(update=update) if update else m
+
+
 def _collectors(reader: Any, bag: Path, m: BagMapping) -> dict[int, tuple[str, rs.Collector]]:
     """Connection id -> (role, collector) for every stream the mapping names."""
     pose_types = POSE_TYPES if m.tf_frames else POSE_TYPES[:-1]
@@ -111,10 +170,8 @@ def _collectors(reader: Any, bag: Path, m: BagMapping) -> dict[int, tuple[str, r
                            stamp_source=m.stamp_source)),
         ("pose", m.pose_topic, pose_types, rs.PoseCollector(stamp_source=m.stamp_source)),
     ]
-    if m.camera_info_topic:
-        roles.append(("camera_info", m.camera_info_topic, ("sensor_msgs/msg/CameraInfo",),
-                      rs.CameraInfoCollector()))
-    if m.pregrasp_topic:
+    pose_given = m.pregrasp_pose and "pregrasp_topic" not in m.model_fields_set  # the mapping's wins
+    if m.pregrasp_topic and _wanted(reader, m, "pregrasp_topic") and not pose_given:
         roles.append(("pregrasp", m.pregrasp_topic, POSE_TYPES[:2], rs.PregraspCollector()))
     if m.grasp_topic:
         roles.append(("grasp", m.grasp_topic, GRASP_TYPES,
@@ -177,6 +234,9 @@ def read_bag(bag: Path | str, mapping: BagMapping, *, progress: bool = False) ->
         raise BagImportError(f"{bag}: cannot open bag, corrupt or truncated "
                              f"({type(exc).__name__}: {exc})") from None
     try:
+        infos = _read_infos(reader, bag, mapping, progress)
+        mapping = _sizes(mapping, infos)
+        notes = _missing_calibration(reader, bag, mapping)
         collectors = _collectors(reader, bag, mapping)
         start_ns = int(reader.start_time)
         _prepass_grasps(reader, bag, collectors, mapping, start_ns, progress)
@@ -184,7 +244,9 @@ def read_bag(bag: Path | str, mapping: BagMapping, *, progress: bool = False) ->
         _read_messages(reader, bag, rest, progress)
     finally:
         reader.close()
-    return _finish_streams(bag, start_ns, collectors, mapping)
+    streams = _finish_streams(bag, start_ns, collectors, mapping, infos)
+    streams.notes[:0] = notes
+    return streams
 
 
 #: images further than this (bag receive time) from every grasp window are not decoded or kept
@@ -204,7 +266,8 @@ def _prepass_grasps(reader: Any, bag: Path, collectors: dict, m: BagMapping, sta
                 col.keep_only(windows, margin_ns=WINDOW_MARGIN_NS)
 
 
-def _finish_streams(bag: Path, start_ns: int, collectors: dict, m: BagMapping) -> BagStreams:
+def _finish_streams(bag: Path, start_ns: int, collectors: dict, m: BagMapping,
+                    infos: dict | None = None) -> BagStreams:
     by_role = {where.split(" ")[0]: (where, c) for where, c in collectors.values()
                if where != "topic '/tf_static'"}
     notes: list[str] = []
@@ -224,16 +287,18 @@ def _finish_streams(bag: Path, start_ns: int, collectors: dict, m: BagMapping) -
     if len(pose_ns) == 0:
         raise BagImportError(f"{bag}: {where}: no gripper poses")
     grasps = _grasp_windows(bag, start_ns, by_role, m)
-    info = None
-    if "camera_info" in by_role:
-        where, col = by_role["camera_info"]
-        if col.k is None:
-            raise BagImportError(f"{bag}: {where}: no messages")
-        # K belongs to the CameraInfo's own size (the image's when it says 0 x 0)
-        info = (col.k, col.size if min(col.size) > 0 else streams["camera"].raw_shape[:2])
+    infos = infos or {}
+
+    def sized(role: str, stream: str):  # K belongs to the CameraInfo's own size (the image's at 0 x 0)
+        col = infos[role]
+        return col.k, col.size if min(col.size) > 0 else streams[stream].raw_shape[:2]
+
+    info = sized("camera_info", "camera") if "camera_info" in infos else None
+    planar = {r: sized(r, "camera" if r == "camera_plane" else "tactile")
+              for r in ("camera_plane", "tactile_info") if r in infos}
     pregrasp = by_role["pregrasp"][1] if "pregrasp" in by_role else None
     return BagStreams(bag, start_ns, streams["camera"], streams["tactile"], pose_ns, poses,
-                      grasps, notes, camera_k=info, pregrasp=pregrasp)
+                      grasps, notes, camera_k=info, pregrasp=pregrasp, planar=planar, mapping=m)
 
 
 def _grasp_windows(bag: Path, start_ns: int, by_role: dict, m: BagMapping
@@ -258,6 +323,7 @@ def build_sequences(streams: BagStreams, mapping: BagMapping, *, name: str
     Returns the sequences, the number of camera steps dropped for want of a tactile frame or a
     pose within the tolerance, and warnings (one line each).
     """
+    mapping = streams.mapping or mapping  # frame sizes resolved from the bag's CameraInfo
     cam = streams.camera
     windows = streams.grasps_ns or [(int(cam.stamps_ns[0]), int(cam.stamps_ns[-1]))]
     seqs, dropped, notes = [], 0, list(streams.notes)
@@ -293,6 +359,7 @@ def import_bag(bag: Path | str, out: Path | str, mapping: BagMapping, *, overwri
         raise BagImportError(f"{out}: not an inhand dataset and not empty; refusing to replace it")
     streams = read_bag(bag, mapping, progress=progress)
     seqs, dropped, notes = build_sequences(streams, mapping, name=_safe_name(bag))
+    mapping = streams.mapping or mapping
     if not seqs:
         raise BagImportError(f"{bag}: no grasp has two or more synchronised steps "
                              f"({'; '.join(notes[-3:]) or 'no frames'})")

@@ -310,8 +310,18 @@ def camera_from_info(k: np.ndarray, raw_hw: tuple[int, int], out_hw: tuple[int, 
     return cam
 
 
+def planar_section(k: np.ndarray, info_hw: tuple[int, int], out_hw: tuple[int, int]) -> dict[str, Any]:
+    """``hand_from_image`` and mm per pixel per axis at ``out_hw`` from a CameraInfo ``K`` in
+    the planar convention (``eval.export_sensors``: ``u = x / sx + cx``) at ``info_hw``."""
+    fy_s, fx_s = out_hw[0] / info_hw[0], out_hw[1] / info_hw[1]
+    sx, sy = 1.0 / (k[0, 0] * fx_s), 1.0 / (k[1, 1] * fy_s)
+    cx, cy = (k[0, 2] + 0.5) * fx_s - 0.5, (k[1, 2] + 0.5) * fy_s - 0.5
+    return {"hand_from_image": [[sx, 0.0, -sx * cx], [0.0, sy, -sy * cy]], "mm_per_px_xy": [sx, sy]}
+
+
 def sensor_meta(mapping: Any, camera_hw: tuple[int, ...], tactile_hw: tuple[int, ...],
-                camera_k: tuple[np.ndarray, tuple[int, int]] | None = None) -> dict:
+                camera_k: tuple[np.ndarray, tuple[int, int]] | None = None,
+                planar: dict | None = None) -> dict:
     """``meta["sensor"]``: the mapping's sections, else the folder importer's default geometry."""
     from eval.importers.folder import FolderOptions, sensor_meta as folder_sensor
 
@@ -327,6 +337,16 @@ def sensor_meta(mapping: Any, camera_hw: tuple[int, ...], tactile_hw: tuple[int,
                                             mapping.plane_distance_mm)
         sensor["camera"].setdefault("hand_from_image", default["hand_from_image"])
         sensor["camera"].setdefault("plane_distance_mm", default["plane_distance_mm"])
+    planar = planar or {}
+    if "tactile_info" in planar:  # the tactile sensor's own calibration replaces the default
+        k, hw = planar["tactile_info"]
+        sec = planar_section(k, tuple(hw), tuple(mapping.tactile_size))
+        sensor["tactile"].update(sec, mm_per_px=sec["mm_per_px_xy"][0])
+    if "camera_plane" in planar:
+        k, hw = planar["camera_plane"]
+        sensor["camera"].update(planar_section(k, tuple(hw), tuple(mapping.camera_size)))
+        if camera_k is not None and mapping.plane_distance_mm is None:  # Z = fx * (mm per px)
+            sensor["camera"]["plane_distance_mm"] = float(sensor["camera"]["fx"] * sensor["camera"]["mm_per_px_xy"][0])
     sensor.update({k: dict(v) if isinstance(v, dict) else v for k, v in mapping.sensor.items()})
     return sensor
 
@@ -342,7 +362,7 @@ def make_sequence(name: str, steps: dict[str, np.ndarray], streams: Any, mapping
         pregrasp = pregrasp_msg[0]
         pre_cov = pre_cov if pregrasp_msg[1] is None else 0.5 * (pregrasp_msg[1] + pregrasp_msg[1].T)
     sensor = sensor_meta(mapping, streams.camera.raw_shape[:2], streams.tactile.raw_shape[:2],
-                         getattr(streams, "camera_k", None))
+                         getattr(streams, "camera_k", None), getattr(streams, "planar", None))
     meta = {"object": mapping.object, "known": mapping.known, "motion": mapping.motion,
             "source": "bag", "rate_hz": mapping.rate_hz, "sensor": sensor,
             "stamp_offset_ns": int(streams.start_ns),

@@ -1,0 +1,86 @@
+"""Round trip store -> sensor bag (ROS 1, ROS 2 sqlite3, ROS 2 mcap) -> import without a
+mapping's sensor block: the same frames, stamps, calibration and pre-grasp pose."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags")
+
+from eval.export_sensors import write_dataset_bag  # noqa: E402
+from eval.importers.mapping import load_mapping  # noqa: E402
+from eval.importers.rosbag import import_bag  # noqa: E402
+from eval.store import Dataset  # noqa: E402
+
+from tests.faults.util import tiny  # noqa: E402
+
+TOPICS = {"camera_topic": "/camera/image_raw", "tactile_topic": "/tactile/image_raw",
+          "pose_topic": "/gripper/pose", "grasp_topic": "/gripper/closed"}
+CALIBRATION = ("fx", "fy", "cx", "cy", "plane_distance_mm", "hand_from_image")
+
+
+def _grasp(name, seed, hw_cam=(30, 40), hw_tac=(36, 28)):
+    """A grasp with a simulator-like calibration (pinhole camera, tactile 0.15 mm/px) at sizes
+    that are not the importer's defaults, and a non-trivial pre-grasp estimate."""
+    base = tiny(name, length=10, seed=seed)
+    rng = np.random.default_rng(seed)
+    cam = {"height": hw_cam[0], "width": hw_cam[1], "fx": 32.0, "fy": 32.0, "cx": 19.5, "cy": 14.5,
+           "plane_distance_mm": 80.0, "hand_from_image": [[2.5, 0, -48.75], [0, 2.5, -36.25]],
+           "finger_rects": []}
+    tac = {"height": hw_tac[0], "width": hw_tac[1], "channels": 1, "mm_per_px": 0.15,
+           "hand_from_image": [[0.15, 0, -2.025], [0, 0.15, -2.625]], "markers": False}
+    return type(base)(name=name, stamps=base.stamps + 0.25 * seed,
+                      camera=rng.integers(0, 256, (10, *hw_cam), dtype=np.uint8),
+                      tactile=rng.integers(0, 256, (10, *hw_tac), dtype=np.uint8),
+                      gripper_poses=base.gripper_poses, ground_truth=base.ground_truth,
+                      pregrasp_pose=np.array([120.0 + seed, -15.0, 0.3]),
+                      pregrasp_cov=np.array([[4.0, 0.5, 0.0], [0.5, 3.0, 0.01], [0.0, 0.01, 0.02]]),
+                      meta={"sensor": {"camera": cam, "tactile": tac}})
+
+
+@pytest.mark.parametrize("ros, storage", [(1, "sqlite3"), (2, "sqlite3"), (2, "mcap")])
+def test_sensor_bag_round_trip_keeps_everything(tmp_path, ros, storage):
+    seqs = [_grasp("a", 0), _grasp("b", 1)]
+    bag = write_dataset_bag(tmp_path / ("s.bag" if ros == 1 else "s"), seqs, ros=ros, storage=storage)
+    rep = import_bag(bag, tmp_path / "ds", load_mapping(None, **TOPICS, rate_hz=15))
+    assert not [w for w in rep.warnings if "no '" in w], rep.warnings  # every calibration topic found
+    ds = Dataset.open(tmp_path / "ds")
+    assert len(rep.sequences) == 2
+    for seq, name in zip(seqs, rep.sequences):
+        got = ds.load(name)
+        np.testing.assert_array_equal(got.camera, seq.camera)
+        np.testing.assert_array_equal(got.tactile, seq.tactile)
+        np.testing.assert_allclose(got.stamps - got.stamps[0], seq.stamps - seq.stamps[0], atol=1e-9)
+        np.testing.assert_allclose(got.gripper_poses, seq.gripper_poses, atol=1e-6)
+        np.testing.assert_allclose(got.pregrasp_pose, seq.pregrasp_pose, atol=1e-6)
+        np.testing.assert_allclose(got.pregrasp_cov, seq.pregrasp_cov, atol=1e-6)
+        cam, tac = got.meta["sensor"]["camera"], got.meta["sensor"]["tactile"]
+        for key in CALIBRATION:
+            np.testing.assert_allclose(cam[key], seq.meta["sensor"]["camera"][key], atol=1e-9, err_msg=key)
+        np.testing.assert_allclose(tac["hand_from_image"], seq.meta["sensor"]["tactile"]["hand_from_image"], atol=1e-12)
+        assert tac["mm_per_px"] == pytest.approx(0.15)
+
+
+def test_missing_calibration_is_a_warning_naming_the_default(tmp_path):
+    from eval.export_sensors import write_sequence_bag
+
+    bag = write_sequence_bag(tmp_path / "plain.bag", _grasp("a", 0), ros=1)
+    rep = import_bag(bag, tmp_path / "ds", load_mapping(None, **{k: v for k, v in TOPICS.items()
+                                                                  if k != "grasp_topic"}))
+    text = " ".join(rep.warnings)
+    for topic in ("/camera/camera_info", "/tactile/camera_info", "/object/pregrasp"):
+        assert f"no '{topic}' in the bag" in text
+    assert "tactile_mm_per_px" in text and "gripper pose at contact" in text
+
+
+def test_mapping_entries_override_the_bag(tmp_path):
+    seq = _grasp("a", 0)
+    bag = write_dataset_bag(tmp_path / "s", [seq])
+    tac = {"height": 36, "width": 28, "channels": 1, "mm_per_px": 0.5,
+           "hand_from_image": [[0.5, 0, 0], [0, 0.5, 0]]}
+    m = load_mapping(None, **TOPICS, sensor={"tactile": tac}, pregrasp_pose=(1.0, 2.0, 0.0))
+    rep = import_bag(bag, tmp_path / "ds", m)
+    got = Dataset.open(tmp_path / "ds").load(rep.sequences[0])
+    assert got.meta["sensor"]["tactile"]["mm_per_px"] == 0.5
+    np.testing.assert_allclose(got.pregrasp_pose, [1.0, 2.0, 0.0])
