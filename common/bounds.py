@@ -30,12 +30,15 @@ BOUNDS: dict[str, Bound] = {b.name: b for b in (
     Bound("max_image_side", 4096, "pixels",
           "height or width of a configured frame (camera_size, tactile_size, simulator sizes)"),
     Bound("max_frame_bytes", 64 * 2**20, "bytes", "one resized frame of a sequence"),
+    Bound("max_stream_bytes", 2**30, "bytes",
+          "all frames of one stream of an import at the output size (tiny frames upscaled add up)"),
     Bound("max_yaml_bytes", 2**20, "bytes", "a user YAML file (mapping, sensor, object spec)"),
     Bound("max_rate_hz", 1000.0, "Hz", "a recording or resampling rate (rate_hz)"),
     Bound("max_steps", 200_000, "steps", "steps of one grasp after resampling (3.7 h at 15 Hz)"),
     Bound("max_stamp_gap_s", 60.0, "s", "largest gap between consecutive frames inside a grasp"),
     Bound("max_model_params", 100_000_000, "parameters",
-          "DGML preset size (400 MB of float32 weights); the paper preset has about 2.5 M"),
+          "DGML preset size, estimated before building (400 MB of float32 weights); the paper "
+          "preset has 2.50 M"),
 )}
 
 
@@ -67,5 +70,5 @@ def exceeded(name: str, value: float, *, field: str) -> str | None:
 def table() -> str:
     """Markdown table of every bound: name, default, unit, override, reason."""
     rows = ["| bound | default | unit | override | why |", "|---|---|---|---|---|"]
-    rows += [f"| `{b.name}` | {b.default:g} | {b.unit} | `{b.env}` | {b.why} |" for b in BOUNDS.values()]
+    rows += [f"| `{b.name}` | {b.default:,.0f} | {b.unit} | `{b.env}` | {b.why} |" for b in BOUNDS.values()]
     return "\n".join(rows)

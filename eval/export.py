@@ -132,19 +132,24 @@ def _rb(theta: float) -> np.ndarray:
 def ros_covariance(cov: np.ndarray | None, theta: float = 0.0, *, unobserved: float = 1e-9) -> np.ndarray:
     """A (3, 3) tangent covariance (mm, rad) of a pose with yaw ``theta`` -> ROS 36 floats.
 
-    ROS gives pose covariance along the parent frame's axes (x, y, z, roll, pitch, yaw; m, rad),
-    our covariances live in the pose's tangent (body) frame, so the planar block is rotated:
-    ``Rb(theta) C Rb(theta)^T`` (as ``fusion.api.TrackState.to_ros_pose_with_covariance``).
-    z, roll and pitch are fixed by the planar model; they get the tiny variance ``unobserved``
-    so that the 6x6 stays positive definite for consumers that factor it. None -> zeros.
+    The conversion is the tracker API's one (``fusion.api.TrackState.to_ros_pose_with_covariance``:
+    metres, covariance rotated from the pose tangent to the parent frame's axes,
+    ``Rb(theta) C Rb(theta)^T``); here z, roll and pitch, fixed by the planar model, get the tiny
+    variance ``unobserved`` so that the 6x6 stays positive definite for consumers that factor it.
+    None (or an all-zero reference covariance) -> zeros.
     """
-    out = np.zeros((6, 6))
     if cov is None:
-        return out.ravel()
-    rb = _rb(theta)
-    scale = np.array([1e-3, 1e-3, 1.0])  # mm -> m, rad stays
-    idx = [0, 1, 5]  # x, y, yaw in ROS order
-    out[np.ix_(idx, idx)] = rb @ np.asarray(cov, np.float64) @ rb.T * np.outer(scale, scale)
+        return np.zeros(36)
+    cov = np.asarray(cov, np.float64)
+    if not np.any(cov):
+        out = np.zeros((6, 6))
+    else:
+        from fusion.api import TrackState
+        from fusion.types import PoseEstimate
+
+        est = PoseEstimate(np.array([0.0, 0.0, float(theta)]), cov, 0.0)
+        state = TrackState(index=0, stamp=0.0, change=est, in_hand=est, world=est)
+        out = np.array(state.to_ros_pose_with_covariance(frame="world", unit="m")["covariance"]).reshape(6, 6)
     out[2, 2] = out[3, 3] = out[4, 4] = unobserved
     return out.ravel()
 

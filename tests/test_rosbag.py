@@ -42,7 +42,9 @@ def test_round_trip_frames_and_ground_truth(tmp_path, ros, storage):
     bag = write_sequence_bag(tmp_path / ("rec.bag" if ros == 1 else "rec"), seq, ros=ros,
                              storage=storage)
     report = import_bag(bag, tmp_path / "ds", load_mapping(None, **TOPICS))
-    assert report.sequences == ("rec_g000",) and report.dropped == 0 and report.warnings == ()
+    assert report.sequences == ("rec_g000",) and report.dropped == 0
+    # a bag without calibration topics: one warning per default used, nothing else
+    assert all(" in the bag (" in w and "; using " in w for w in report.warnings), report.warnings
     ds = Dataset.open(tmp_path / "ds")
     got = ds.load("rec_g000")
     # 30 Hz -> 15 Hz keeps every second frame exactly (paper Sec. IV-B)

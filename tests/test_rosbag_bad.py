@@ -255,4 +255,4 @@ def test_bag_time_instead_of_header_stamps(tmp_path):
     with pytest.raises(BagImportError, match="fewer than 2 camera frames|no grasp"):
         import_bag(bag, tmp_path / "a", MAP)  # header stamps all equal: 19 duplicates dropped
     rep = import_bag(bag, tmp_path / "b", MAP.model_copy(update={"stamp_source": "bag"}))
-    assert rep.lengths == (10,) and rep.warnings == ()
+    assert rep.lengths == (10,) and all(" in the bag (" in w for w in rep.warnings)  # calibration defaults only

@@ -196,6 +196,8 @@ def _stream(files: list[Path], size_hw: tuple[int, int], channels: int) -> np.nd
     from eval.bounds import check
 
     check("max_frame_bytes", float(size_hw[0]) * size_hw[1] * 3, field="resized frame")
+    check("max_stream_bytes", float(size_hw[0]) * size_hw[1] * (3 if channels == 3 else 1) * len(files),
+          field=f"{files[0].parent}: {len(files)} frames at {size_hw[0]}x{size_hw[1]}")
     first = read_image(files[0]).shape
     out = []
     for path in files:

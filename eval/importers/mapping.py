@@ -67,8 +67,8 @@ class BagMapping(BaseModel):
     pregrasp_pose: tuple[float, float, float] | None = None
     pregrasp_sigma: tuple[float, float, float] = (2.0, 2.0, 0.035)
     #: Calibration topics at their defaults that a bag lacks are a warning naming the default
-    #: used; a topic given in the mapping must be there. Frame sizes not given here are the
-    #: CameraInfo's (so a sensor bag round-trips), else the defaults above.
+    #: used; a topic given in the mapping must be there. Frame sizes not given here are those of
+    #: the planar CameraInfo topics (so a sensor bag round-trips), else the defaults above.
     #: ``meta["sensor"]`` sections (``camera``, ``tactile``) at the output resolution; a section
     #: given here is used as is, a missing one gets the folder importer's centred geometry
     #: from the mm-per-pixel values below (per *recorded* pixel).

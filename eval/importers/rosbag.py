@@ -118,7 +118,8 @@ def _wanted(reader: Any, m: BagMapping, key: str) -> bool:
     """Whether the optional topic ``key`` is read: it is in the bag, or the mapping named it
     explicitly (then :func:`_connections` refuses it when absent)."""
     topic = getattr(m, key)
-    return bool(topic) and (key in m.model_fields_set or any(c.topic == topic for c in reader.connections))
+    return bool(topic) and (key in m.model_fields_set or
+                            any(c.topic == topic and c.msgcount > 0 for c in reader.connections))
 
 
 def _missing_calibration(reader: Any, bag: Path, m: BagMapping) -> list[str]:
@@ -150,9 +151,11 @@ def _read_infos(reader: Any, bag: Path, m: BagMapping, progress: bool) -> dict[s
 
 
 def _sizes(m: BagMapping, infos: dict) -> BagMapping:
-    """``m`` with camera / tactile sizes from the CameraInfo where the mapping gives none."""
+    """``m`` with camera / tactile sizes from the planar CameraInfo where the mapping gives none."""
     update = {}
-    for key, roles in (("camera_size", ("camera_info", "camera_plane")), ("tactile_size", ("tactile_info",))):
+    # only the planar-convention topics (what this project's sensor bags carry) fix the sizes:
+    # a rig's ordinary CameraInfo keeps the importer's default output size
+    for key, roles in (("camera_size", ("camera_plane",)), ("tactile_size", ("tactile_info",))):
         sizes = [infos[r].size for r in roles if r in infos and min(infos[r].size) > 0]
         if key not in m.model_fields_set and sizes:
             update[key] = tuple(sizes[0])

@@ -146,7 +146,14 @@ class ImageCollector:
             img = preprocess.to_gray(img)
         elif img.ndim == 2:
             img = np.repeat(img[..., None], 3, axis=2)
-        self.frames.append(preprocess.resize(img[None], self.size)[0])
+        frame = preprocess.resize(img[None], self.size)[0]
+        self._bytes = getattr(self, "_bytes", 0) + frame.nbytes
+        from common.bounds import exceeded
+
+        too_much = exceeded("max_stream_bytes", float(self._bytes), field=f"image stream at message {len(self.frames)}")
+        if too_much:
+            raise StreamError(too_much)
+        self.frames.append(frame)
         self.stamps.append(stamp_ns(msg, t_ns, self.stamp_source))
 
     def finish(self) -> tuple[ImageStream, list[str]]:
