@@ -117,3 +117,9 @@ def test_writer_refuses_what_readers_would(tmp_path):
     with pytest.raises(DatasetError, match="pregrasp_cov"):
         Dataset.create(tmp_path / "ds").add(bad)
     assert not list((tmp_path / "ds" / SEQ_DIR).glob("*")) if (tmp_path / "ds" / SEQ_DIR).exists() else True
+
+
+def test_eval_on_a_missing_dataset_writes_nothing(tmp_path, capsys):
+    assert main(["eval", "--data", str(tmp_path / "nonexistent"), "--out", str(tmp_path / "a" / "o")]) == 1
+    assert "manifest.json" in one_error(capsys.readouterr().err)
+    assert list(tmp_path.iterdir()) == []
