@@ -88,7 +88,7 @@ def clean_stale(out: Path | str) -> list[Path]:
 
 @contextmanager
 def staged_dir(out: Path | str, *, keep: Callable[[Path], None] | None = None,
-               markers: tuple[str, ...] = ()) -> Iterator[Path]:
+               markers: tuple[str, ...] = (), inputs: tuple[Path | str, ...] = ()) -> Iterator[Path]:
     """Build a result directory in a temporary sibling and swap it in whole on success.
 
     Yields the temporary directory. ``keep(tmp)`` (optional) runs first, to seed it from the
@@ -97,11 +97,16 @@ def staged_dir(out: Path | str, *, keep: Callable[[Path], None] | None = None,
     repairs a kill between them); on any error, or a kill, ``out`` is left as it was and the
     temporary is removed (now, or by the next run's :func:`clean_stale`). ``markers``: an
     existing non-empty ``out`` is replaced only when it holds one of these files (a previous
-    result), never a directory of something else (``FileExistsError``).
+    result), never a directory of something else (``FileExistsError``). ``inputs``: paths the
+    writer reads; one inside ``out`` is refused (the swap would delete it).
     """
     import shutil
 
     out = Path(out)
+    for src in inputs:
+        if Path(src).resolve().is_relative_to(out.resolve()):
+            raise FileExistsError(f"{out}: holds the input {src}; the result would replace it "
+                                  f"(choose another output directory)")
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out}: exists and is not a directory; refusing to replace it")
     if markers and out.is_dir() and any(out.iterdir()) and not any((out / m).exists() for m in markers):

@@ -30,3 +30,37 @@ def test_failure_leaves_old_file_and_no_temporary(tmp_path):
         atomic_write_bytes(p, "not bytes")  # type: ignore[arg-type]
     assert p.read_text() == "old"
     assert [q.name for q in tmp_path.iterdir()] == ["x.txt"]
+
+
+def test_staged_dir_swaps_whole_and_cleans_leftovers(tmp_path):
+    from common.atomic import clean_stale, staged_dir
+
+    out = tmp_path / "res"
+    with staged_dir(out) as tmp:
+        (tmp / "a.txt").write_text("1")
+    (tmp_path / ".tmp-res-leftover").mkdir()  # a killed run's temporary
+    with pytest.raises(RuntimeError):
+        with staged_dir(out) as tmp:
+            (tmp / "a.txt").write_text("2")
+            raise RuntimeError("killed")
+    assert (out / "a.txt").read_text() == "1"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]
+    with staged_dir(out, markers=("a.txt",)) as tmp:
+        (tmp / "b.txt").write_text("3")
+    assert sorted(p.name for p in out.iterdir()) == ["b.txt"]  # the new result, whole
+    assert clean_stale(out) == []
+
+
+def test_staged_dir_refuses_foreign_directories_and_inputs_inside(tmp_path):
+    from common.atomic import staged_dir
+
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / "thesis.tex").write_text("precious")
+    with pytest.raises(FileExistsError, match="not a previous result"):
+        with staged_dir(home, markers=("metrics.json",)):
+            pass
+    with pytest.raises(FileExistsError, match="holds the input"):
+        with staged_dir(tmp_path, inputs=(home / "thesis.tex",)):
+            pass
+    assert (home / "thesis.tex").read_text() == "precious"

@@ -65,7 +65,8 @@ def evaluate(
     from eval.store import Dataset, atomic_write_text
 
     Dataset.open(data)  # a missing dataset is refused before anything is written
-    with staged_dir(out, markers=("config.json", "metrics.json")) as tmp:  # swapped in whole
+    inputs = (data, *ckpts, *([long_data] if long_data else []))
+    with staged_dir(out, markers=("config.json", "metrics.json"), inputs=inputs) as tmp:  # swapped whole
         cfg = EvalConfig(data=data, out=tmp, checkpoints=ckpts, long_data=long_data, scenarios=scenarios,
                          max_sequences=max_sequences, max_long=max_long, seed=seed)
         run_evaluation(cfg, echo=typer.echo)

@@ -113,7 +113,7 @@ def track(
               "estimators": estimators, "split": split, "bag_format": bag_format}
     from common.atomic import staged_dir
 
-    with staged_dir(out, markers=("config.json", "metrics.json")) as tmp:  # swapped in whole
+    with staged_dir(out, markers=("config.json", "metrics.json"), inputs=(data,)) as tmp:  # swapped whole
         if _is_bag(data):
             from eval.importers.mapping import load_mapping
             from eval.importers.rosbag import import_bag as run_import
@@ -148,7 +148,8 @@ def export(
     from eval.store import atomic_write_text
 
     fmts = [f.strip() for f in formats.split(",") if f.strip()]
-    with staged_dir(out, markers=("poses", "poses.bag", "sensors", "sensors.bag", "export.json")) as tmp:
+    with staged_dir(out, markers=("poses", "poses.bag", "sensors", "sensors.bag", "export.json"),
+                    inputs=(source,)) as tmp:
         written = export_tracks(source, tmp, formats=fmts, bag_format=bag_format)
         atomic_write_text(tmp / "export.json", json.dumps({"source": str(source), "formats": fmts}))
     typer.echo(f"{out}: {len(written)} file(s) written")
