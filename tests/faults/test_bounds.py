@@ -93,3 +93,30 @@ def test_folder_import_rate_and_size_bounded(tmp_path, capsys):
     assert main(["import-folder", str(tmp_path / "g"), str(tmp_path / "ds"), "--camera-prefix", "c",
                  "--camera-size", "100000x100000"]) == 1
     assert "max_image_side" in capsys.readouterr().err
+
+
+def test_bag_with_one_early_stamp_is_one_line(tmp_path, capsys):
+    """The issue's case end to end: resampling would have allocated ~190 GiB."""
+    from eval.export_sensors import write_sequence_bag
+    from tests.faults.util import tiny
+
+    seq = tiny("g", length=8)
+    odd = type(seq)(**{**seq.__dict__, "stamps": np.r_[0.0, 1.7e9 + np.arange(7) / 15.0]})
+    bag = write_sequence_bag(tmp_path / "odd.bag", odd, ros=1, start_ns=1_000_000_000)  # 1 s, then epoch
+    assert main(["import-bag", str(bag), "--out", str(tmp_path / "ds"), "--camera-topic", "/camera/image_raw",
+                 "--tactile-topic", "/tactile/image_raw", "--pose-topic", "/gripper/pose"]) == 1
+    assert "max_stamp_gap_s" in capsys.readouterr().err and not (tmp_path / "ds").exists()
+
+
+def test_upscaled_tiny_frames_bounded(tmp_path, monkeypatch):
+    from eval.importers.folder import FolderOptions, import_folders
+
+    import cv2
+
+    (tmp_path / "g").mkdir()
+    for i in range(4):
+        cv2.imwrite(str(tmp_path / "g" / f"c_{i}.png"), np.full((2, 2), i, np.uint8))
+    monkeypatch.setenv("INHAND_MAX_STREAM_BYTES", "10000")
+    opts = FolderOptions(camera_prefix="c_", camera_size=(100, 100), fit=False)
+    with pytest.raises(BoundError, match="max_stream_bytes"):
+        import_folders(tmp_path / "g", tmp_path / "ds", opts, progress=False)
