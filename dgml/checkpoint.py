@@ -82,6 +82,9 @@ def validate_checkpoint(ckpt: dict[str, Any], *, where: str) -> None:
 
     if not isinstance(ckpt["model"], dict) or not isinstance(ckpt["state_dict"], dict):
         raise DGMLError(f"{where}: fields 'model' and 'state_dict' must be mappings")
+    _finite_tensors(ckpt["state_dict"], where)
+    if ckpt["model"].get("preset") is None:  # weights only (e.g. --init-from): nothing to build
+        return
     try:
         cfg = ModelConfig.from_dict(ckpt["model"])
         p = cfg.preset
@@ -98,7 +101,10 @@ def validate_checkpoint(ckpt: dict[str, Any], *, where: str) -> None:
     msg = exceeded("max_model_params", float(params), field=f"{where}: preset {p.name!r}")
     if msg:
         raise DGMLError(msg)
-    for key, val in ckpt["state_dict"].items():
+
+
+def _finite_tensors(state: dict[str, Any], where: str) -> None:
+    for key, val in state.items():
         if not torch.is_tensor(val):
             raise DGMLError(f"{where}: state_dict[{key!r}] is {type(val).__name__}, expected a tensor")
         if val.is_floating_point() and not bool(torch.isfinite(val).all()):

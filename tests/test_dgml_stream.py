@@ -158,7 +158,7 @@ def test_calibrate_writes_a_gate_model_the_estimator_uses(dataset, run, capsys):
     m = _stream(est, _frames(seq))[0]
     np.testing.assert_allclose(m.covariance, gate.covariance(
         alpha=m.extras["alpha"], beta=m.extras["beta"], span=W - 1), rtol=1e-9)
-    assert main(["calibrate", str(run), "--data", str(dataset), "--split", "eval_unknown"]) == 2
+    assert main(["calibrate", str(run), "--data", str(dataset), "--split", "eval_unknown"]) == 1
     assert "unknown" in capsys.readouterr().err
     with pytest.raises(DGMLError, match="overwrite"):
         from dgml.calibrate import calibrate
