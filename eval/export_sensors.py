@@ -10,6 +10,9 @@ first frame, at the frames' size):
   with ``sx``, ``sy`` the mm per pixel along u and v, so ``u = x / sx + cx``, ``v = y / sy + cy``
   for a hand-plane point ``(x, y)`` in mm (``hand_from_image`` inverted). ``distortion_model``
   is ``"planar"``; ``D`` is empty. The camera's contact-plane distance is ``fx * sx``.
+- ``/camera/finger_rects``: one ``sensor_msgs/RegionOfInterest`` per static finger box of the
+  camera (``x_offset, y_offset, width, height`` in pixels of the frames).
+- ``/tactile/markers``: ``std_msgs/Bool``, whether the gel carries markers.
 
 Lets a ROS pipeline be exercised with simulated grasps (``inhand export DATA --formats
 sensorbag``) and is what the import tests read back. Built on :class:`eval.export.BagWriter`.
@@ -28,7 +31,8 @@ from eval.export import BagWriter, ExportError, pose_with_covariance
 TOPICS = {"camera": "/camera/image_raw", "tactile": "/tactile/image_raw", "pose": "/gripper/pose",
           "closed": "/gripper/closed", "pregrasp": "/object/pregrasp",
           "camera_info": "/camera/camera_info", "camera_plane": "/camera/plane_info",
-          "tactile_info": "/tactile/camera_info"}
+          "tactile_info": "/tactile/camera_info", "finger_rects": "/camera/finger_rects",
+          "markers": "/tactile/markers"}
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 
 
@@ -69,6 +73,11 @@ def _infos(bag: BagWriter, seq: Any, t_ns: int) -> dict[str, Any]:
         out["camera_plane"] = camera_info(bag, t_ns, k=planar_k(cam["hand_from_image"]),
                                           height=seq.camera.shape[1], width=seq.camera.shape[2],
                                           frame_id="camera", model="planar")
+    out["finger_rects"] = [bag.types["sensor_msgs/msg/RegionOfInterest"](
+        x_offset=int(u0), y_offset=int(v0), width=int(u1 - u0), height=int(v1 - v0), do_rectify=False)
+        for u0, v0, u1, v1 in cam.get("finger_rects", [])]
+    if "markers" in tac:
+        out["markers"] = bag.types["std_msgs/msg/Bool"](data=bool(tac["markers"]))
     if "hand_from_image" in tac and seq.tactile is not None:
         out["tactile_info"] = camera_info(bag, t_ns, k=planar_k(tac["hand_from_image"]),
                                           height=seq.tactile.shape[1], width=seq.tactile.shape[2],
@@ -119,8 +128,9 @@ def _write_grasp(bag: BagWriter, conns: dict[str, Any], seq: Any, start_ns: int,
     t_ns = start_ns + np.round((np.asarray(seq.stamps, np.float64) - float(seq.stamps[0])) * 1e9
                                ).astype(np.int64)
     for key, msg in _infos(bag, seq, int(t_ns[0]) - 1_000_000).items():
-        if key in conns:
-            bag.write(conns[key], int(t_ns[0]) - 1_000_000, msg)
+        for j, m in enumerate(msg if isinstance(msg, list) else [msg]):
+            if key in conns:  # a list (finger boxes) shares the stamp, 1 ns apart
+                bag.write(conns[key], int(t_ns[0]) - 1_000_000 + j, m)
     if "pregrasp" in conns:  # the vision system's estimate, published just before contact
         t = int(t_ns[0]) - 1_000_000
         bag.write(conns["pregrasp"], t, pose_with_covariance(
@@ -148,7 +158,8 @@ def write_dataset_bag(path: Path | str, sequences: Iterable[Any], *, ros: Litera
     image = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
     types = {"camera": image, "tactile": image, "pose": "geometry_msgs/msg/PoseStamped",
              "closed": "std_msgs/msg/Bool", "pregrasp": "geometry_msgs/msg/PoseWithCovarianceStamped",
-             "camera_info": INFO_TYPE, "camera_plane": INFO_TYPE, "tactile_info": INFO_TYPE}
+             "camera_info": INFO_TYPE, "camera_plane": INFO_TYPE, "tactile_info": INFO_TYPE,
+             "finger_rects": "sensor_msgs/msg/RegionOfInterest", "markers": "std_msgs/msg/Bool"}
     with BagWriter(path, ros=ros, storage=storage) as bag:
         conns = {k: bag.connection(names[k], types[k]) for k in types}
         t = int(start_ns)

@@ -17,7 +17,7 @@ from tests.faults.util import tiny  # noqa: E402
 
 TOPICS = {"camera_topic": "/camera/image_raw", "tactile_topic": "/tactile/image_raw",
           "pose_topic": "/gripper/pose", "grasp_topic": "/gripper/closed"}
-CALIBRATION = ("fx", "fy", "cx", "cy", "plane_distance_mm", "hand_from_image")
+CALIBRATION = ("fx", "fy", "cx", "cy", "plane_distance_mm", "hand_from_image", "finger_rects")
 
 
 def _grasp(name, seed, hw_cam=(30, 40), hw_tac=(36, 28)):
@@ -27,7 +27,7 @@ def _grasp(name, seed, hw_cam=(30, 40), hw_tac=(36, 28)):
     rng = np.random.default_rng(seed)
     cam = {"height": hw_cam[0], "width": hw_cam[1], "fx": 32.0, "fy": 32.0, "cx": 19.5, "cy": 14.5,
            "plane_distance_mm": 80.0, "hand_from_image": [[2.5, 0, -48.75], [0, 2.5, -36.25]],
-           "finger_rects": []}
+           "finger_rects": [[5, 0, 35, 4], [5, 26, 35, 30]]}
     tac = {"height": hw_tac[0], "width": hw_tac[1], "channels": 1, "mm_per_px": 0.15,
            "hand_from_image": [[0.15, 0, -2.025], [0, 0.15, -2.625]], "markers": False}
     return type(base)(name=name, stamps=base.stamps + 0.25 * seed,
@@ -59,7 +59,7 @@ def test_sensor_bag_round_trip_keeps_everything(tmp_path, ros, storage):
         for key in CALIBRATION:
             np.testing.assert_allclose(cam[key], seq.meta["sensor"]["camera"][key], atol=1e-9, err_msg=key)
         np.testing.assert_allclose(tac["hand_from_image"], seq.meta["sensor"]["tactile"]["hand_from_image"], atol=1e-12)
-        assert tac["mm_per_px"] == pytest.approx(0.15)
+        assert tac["mm_per_px"] == pytest.approx(0.15) and tac["markers"] is False
 
 
 def test_missing_calibration_is_a_warning_naming_the_default(tmp_path):
@@ -84,3 +84,32 @@ def test_mapping_entries_override_the_bag(tmp_path):
     got = Dataset.open(tmp_path / "ds").load(rep.sequences[0])
     assert got.meta["sensor"]["tactile"]["mm_per_px"] == 0.5
     np.testing.assert_allclose(got.pregrasp_pose, [1.0, 2.0, 0.0])
+
+
+def test_tracked_back_without_sensor_block_gives_the_store_track(tmp_path, capsys):
+    """``export --formats sensorbag`` then ``track --data BAG`` with a mapping of topics only:
+    the in-hand track equals the store's (calibration, finger boxes and pre-grasp travel)."""
+    import importlib.util
+
+    import yaml
+
+    from eval.cli import main
+
+    if importlib.util.find_spec("fusion.api") is None:
+        pytest.skip("fusion.api not available")
+    ds = Dataset.create(tmp_path / "ds")
+    for k, s in enumerate([_grasp("a", 0), _grasp("b", 1)]):
+        ds.add(s)
+    assert main(["export", str(ds.root), "--out", str(tmp_path / "x"), "--formats", "sensorbag",
+                 "--bag-format", "mcap"]) == 0
+    (tmp_path / "m.yaml").write_text(yaml.safe_dump(TOPICS))
+    args = ["--tracker", "ekf", "--estimators", "optical_flow,tactile_slip", "--bag-format", "none"]
+    assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "direct"), *args]) == 0
+    assert main(["track", "--data", str(tmp_path / "x" / "sensors"), "--mapping", str(tmp_path / "m.yaml"),
+                 "--out", str(tmp_path / "bag"), *args]) == 0, capsys.readouterr().err
+    imported = Dataset.open(tmp_path / "bag" / "imported")
+    for name, got in zip(ds.names, imported.names):
+        a = np.load(tmp_path / "direct" / "grasps" / name / "track.npz")
+        b = np.load(tmp_path / "bag" / "grasps" / got / "track.npz")
+        for key in ("in_hand", "in_hand_cov", "world"):
+            np.testing.assert_allclose(b[key], a[key], atol=1e-6, err_msg=key)

@@ -80,6 +80,10 @@ class BagMapping(BaseModel):
     #: the camera's contact plane and the tactile sensor, mm per pixel per axis
     camera_plane_topic: str | None = "/camera/plane_info"
     tactile_info_topic: str | None = "/tactile/camera_info"
+    #: the camera's static finger boxes (``sensor_msgs/RegionOfInterest``) and whether the gel
+    #: carries markers (``std_msgs/Bool``), as ``eval.export_sensors`` writes them
+    finger_rects_topic: str | None = "/camera/finger_rects"
+    markers_topic: str | None = "/tactile/markers"
     plane_distance_mm: float | None = Field(None, gt=0)
     camera_mm_per_px: float = Field(0.25, gt=0)
     tactile_mm_per_px: float = Field(0.0295, gt=0)

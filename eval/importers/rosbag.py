@@ -111,7 +111,11 @@ DEFAULTS_USED = {
     "camera_info_topic": "camera fx = image width, centred (or the mapping's sensor.camera)",
     "camera_plane_topic": "camera_mm_per_px per recorded pixel, centred (or sensor.camera)",
     "tactile_info_topic": "tactile_mm_per_px per recorded pixel, centred (or sensor.tactile)",
-    "pregrasp_topic": "the mapping's pregrasp_pose, else the gripper pose at contact"}
+    "pregrasp_topic": "the mapping's pregrasp_pose, else the gripper pose at contact",
+    "finger_rects_topic": "no finger boxes (or sensor.camera.finger_rects)",
+    "markers_topic": "markers: true (or sensor.tactile.markers)"}
+EXTRA_ROLES = {"finger_rects": ("finger_rects_topic", "sensor_msgs/msg/RegionOfInterest"),
+               "markers": ("markers_topic", "std_msgs/msg/Bool")}
 
 
 def _wanted(reader: Any, m: BagMapping, key: str) -> bool:
@@ -125,7 +129,8 @@ def _wanted(reader: Any, m: BagMapping, key: str) -> bool:
 def _missing_calibration(reader: Any, bag: Path, m: BagMapping) -> list[str]:
     """Warnings for calibration topics at their defaults that the bag does not have and the
     mapping does not replace (never a silent fallback)."""
-    given = {"camera_info_topic": "camera", "camera_plane_topic": "camera", "tactile_info_topic": "tactile"}
+    given = {"camera_info_topic": "camera", "camera_plane_topic": "camera", "tactile_info_topic": "tactile",
+             "finger_rects_topic": "camera", "markers_topic": "tactile"}
     notes = []
     for key, what in DEFAULTS_USED.items():
         replaced = (given.get(key) in m.sensor) or (key == "pregrasp_topic" and m.pregrasp_pose)
@@ -142,10 +147,15 @@ def _read_infos(reader: Any, bag: Path, m: BagMapping, progress: bool) -> dict[s
         topic = getattr(m, INFO_ROLES[role])
         for c in _connections(reader, bag, topic, ("sensor_msgs/msg/CameraInfo",), role):
             conns[id(c)] = (f"{role} topic {topic!r}", col)
+    for role, (key, typ) in EXTRA_ROLES.items():
+        if _wanted(reader, m, key):
+            infos[role] = rs.ListCollector()
+            for c in _connections(reader, bag, getattr(m, key), (typ,), role):
+                conns[id(c)] = (f"{role} topic {getattr(m, key)!r}", infos[role])
     if conns:  # (no connections would mean "every message" to the reader)
         _read_messages(reader, bag, conns, progress)
     for role, col in infos.items():
-        if col.k is None:
+        if role not in EXTRA_ROLES and col.k is None:
             raise BagImportError(f"{bag}: {role} topic {getattr(m, INFO_ROLES[role])!r}: no messages")
     return infos
 
@@ -299,6 +309,11 @@ def _finish_streams(bag: Path, start_ns: int, collectors: dict, m: BagMapping,
     info = sized("camera_info", "camera") if "camera_info" in infos else None
     planar = {r: sized(r, "camera" if r == "camera_plane" else "tactile")
               for r in ("camera_plane", "tactile_info") if r in infos}
+    if "finger_rects" in infos:  # boxes of the first grasp, at the recorded frame size
+        planar["finger_rects"] = ([[r.x_offset, r.y_offset, r.x_offset + r.width, r.y_offset + r.height]
+                                   for r in infos["finger_rects"].first()], streams["camera"].raw_shape[:2])
+    if "markers" in infos and infos["markers"].first():
+        planar["markers"] = bool(infos["markers"].first()[0].data)
     pregrasp = by_role["pregrasp"][1] if "pregrasp" in by_role else None
     return BagStreams(bag, start_ns, streams["camera"], streams["tactile"], pose_ns, poses,
                       grasps, notes, camera_k=info, pregrasp=pregrasp, planar=planar, mapping=m)

@@ -282,6 +282,23 @@ class PregraspCollector:
         return pose, cov
 
 
+class ListCollector:
+    """Messages of a small topic; :meth:`first` gives those stamped like the first one (within
+    1 us: a list written at one moment, e.g. one grasp's finger boxes)."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[int, Any]] = []
+
+    def add(self, msg: Any, msgtype: str, t_ns: int) -> None:
+        self.items.append((int(t_ns), msg))
+
+    def first(self) -> list[Any]:
+        if not self.items:
+            return []
+        t0 = min(t for t, _ in self.items)
+        return [m for t, m in self.items if t - t0 < 1000]
+
+
 class CameraInfoCollector:
     """Keeps the intrinsic matrix ``K`` (3, 3) of the first ``sensor_msgs/CameraInfo``."""
 
@@ -354,6 +371,12 @@ def sensor_meta(mapping: Any, camera_hw: tuple[int, ...], tactile_hw: tuple[int,
         sensor["camera"].update(planar_section(k, tuple(hw), tuple(mapping.camera_size)))
         if camera_k is not None and mapping.plane_distance_mm is None:  # Z = fx * (mm per px)
             sensor["camera"]["plane_distance_mm"] = float(sensor["camera"]["fx"] * sensor["camera"]["mm_per_px_xy"][0])
+    if "finger_rects" in planar:
+        rects, (hi, wi) = planar["finger_rects"]
+        sv, su = mapping.camera_size[0] / hi, mapping.camera_size[1] / wi
+        sensor["camera"]["finger_rects"] = [[r[0] * su, r[1] * sv, r[2] * su, r[3] * sv] for r in rects]
+    if "markers" in planar:
+        sensor["tactile"]["markers"] = planar["markers"]
     sensor.update({k: dict(v) if isinstance(v, dict) else v for k, v in mapping.sensor.items()})
     return sensor
 
