@@ -22,8 +22,6 @@ class CameraGeometry:
     focal_px: float = 64.0
     plane_distance_mm: float = 80.0
     background_distance_mm: float = 140.0
-    #: shipped estimator covariance calibration for this camera (see TactileGeometry)
-    covariance_calibration: str = "sim"
 
     @property
     def cx(self) -> float:
@@ -49,8 +47,7 @@ class CameraGeometry:
                 "fy": self.focal_px, "cx": self.cx, "cy": self.cy,
                 "plane_distance_mm": self.plane_distance_mm,
                 "hand_from_image": self.hand_from_image()[:2].tolist(),
-                "finger_rects": self.finger_rects(),
-                "covariance_calibration": self.covariance_calibration}
+                "finger_rects": self.finger_rects()}
 
 
 @dataclass(frozen=True)
@@ -62,9 +59,6 @@ class TactileGeometry:
     mm_per_px: float = 0.15
     channels: int = 1
     markers: bool = False
-    #: which shipped estimator covariance calibration fits frames of this sensor
-    #: (:func:`estimators.calibration.default_for`): the default gel is the simulator's own
-    covariance_calibration: str = "sim"
 
     def hand_from_image(self) -> np.ndarray:
         s = self.mm_per_px
@@ -74,7 +68,7 @@ class TactileGeometry:
     def meta(self) -> dict:
         return {"height": self.height, "width": self.width, "channels": self.channels,
                 "mm_per_px": self.mm_per_px, "hand_from_image": self.hand_from_image()[:2].tolist(),
-                "markers": self.markers, "covariance_calibration": self.covariance_calibration}
+                "markers": self.markers}
 
 
 def pose_matrix(pose: np.ndarray) -> np.ndarray:

@@ -34,9 +34,7 @@ def geometries(cfg: SimConfig) -> tuple[CameraGeometry, TactileGeometry]:
     cam = CameraGeometry(height=c.height, width=c.width, focal_px=c.focal_px * c.width / 120,
                          plane_distance_mm=c.plane_distance_mm)
     tac = TactileGeometry(height=t.height, width=t.width, mm_per_px=t.mm_per_px * 120 / t.width,
-                          channels=t.channels, markers=t.markers,
-                          # the real-matched gel is as hard as real gel: the real-sensor calibration
-                          covariance_calibration="gelsight" if t.gel == "real" else "sim")
+                          channels=t.channels, markers=t.markers)
     return cam, tac
 
 
