@@ -36,13 +36,13 @@ import cv2
 import numpy as np
 
 from common.atomic import atomic_write_text
-from eval.sim import gel, realism
+from eval.sim import gel, gel_fit, realism
 from eval.sim import realism_signals as signals
 from eval.sim.catalog import SimError, load_catalog
 from eval.sim.config import preset
 from eval.sim.geometry import TactileGeometry
 from eval.sim.scene import _textures, geometries
-from eval.sim.tactile import make_tactile_renderer
+from eval.sim.renderers import make_tactile_renderer
 from eval.sim.textures import TextureImage
 
 BALL_R_MM, PX_MM = 2.0, 0.0295
@@ -271,7 +271,7 @@ def main(argv: list[str] | None = None) -> dict:
     result["statistics"] = table
     if args.fit:
         targets = {k: v["real_samples"]["sensor_median"] for k, v in table.items() if "real_samples" in v}
-        fitted, got = gel.fit_profile(targets, presses)
+        fitted, got = gel_fit.fit_profile(targets, presses)
         result["fit"] = {"profile": asdict(fitted), "statistics": got, "targets": targets}
     if not args.no_estimators:
         result["estimators"] = _signals(args.real, gels, args)

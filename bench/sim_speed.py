@@ -23,7 +23,7 @@ from eval.sim.catalog import SimError, load_catalog
 from eval.sim.config import preset
 from eval.sim.geometry import warp_matrix
 from eval.sim.scene import _textures, geometries
-from eval.sim.tactile import make_tactile_renderer
+from eval.sim.renderers import make_tactile_renderer
 
 
 def _poses(n: int) -> np.ndarray:

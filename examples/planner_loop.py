@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     from estimators.factory import build
     from fusion.health import ESTIMATOR_FAILED, INCONSISTENT, NO_MEASUREMENTS
 
-    tracker = build({"estimators": estimators, "tracker": {"backend": "isam2"}},
+    tracker = build({"estimators": estimators, "tracker": {"backend": "graph"}},
                     sensor=seq.meta["sensor"])
     state = tracker.start(pre_grasp_pose=seq.pregrasp_pose, covariance=seq.pregrasp_cov,
                           gripper_pose=seq.gripper_poses[0], stamp=seq.stamps[0],

@@ -16,7 +16,8 @@ from eval.sim.generate import generate, plan, splits
 from eval.sim.geometry import warp_matrix
 from eval.sim.motion import long_profile, motion_profile
 from eval.sim.scene import _textures, geometries, simulate_sequence
-from eval.sim.tactile import ShaderTactileRenderer, make_tactile_renderer
+from eval.sim.renderers import make_tactile_renderer
+from eval.sim.tactile import ShaderTactileRenderer
 from eval.store import Dataset
 from eval.validate import validate_dataset
 from fusion import se2
@@ -338,7 +339,7 @@ def test_cli_sim_preview_writes_png(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["sim-preview", "--object", "nothing", "--out", str(out)]) == 1
     assert main(["sim-preview", "--tactile-renderer", "magic", "--out", str(out)]) == 1
-    assert main(["sim-preview", "--shader-lights", "sun", "--out", str(out)]) == 1
+    assert main(["sim-preview", "--shader-lights", "sun", "--out", str(out)]) == 2  # a bad choice: usage
     assert main(["sim-preview", "--object", "cup_a", "--shader-lights", "gelsight", "--frames", "2",
                  "--out", str(out)]) == 0
 

@@ -11,12 +11,12 @@ from pydantic import ValidationError
 
 from estimators.depth import sphere_cap
 from eval.cli import main
-from eval.sim import gel, realism
+from eval.sim import gel, gel_fit, realism
 from eval.sim.catalog import SimError, load_catalog
 from eval.sim.config import MotionConfig, TactileConfig, preset
 from eval.sim.geometry import TactileGeometry
 from eval.sim.scene import _textures, simulate_sequence
-from eval.sim.tactile import make_tactile_renderer
+from eval.sim.renderers import make_tactile_renderer
 
 F = realism.REAL_MM_PER_PX["gelsight_ball_press"] / realism.SCALE_MM
 # three labelled presses of gelsight_ball_press (centre px, radius px at 480x640), at SCALE_MM
@@ -86,7 +86,7 @@ def test_fit_recovers_a_known_gain_and_vignette():
     truth = gel.REAL.replace(gain=0.5, vignette=0.4)
     stats = {k: float(np.median(v)) for k, v in realism.sim_statistics(truth, PRESSES[:1]).items()}
     targets = {k: stats[k] for k in ("contrast_per_slope", "corner_falloff")}
-    fitted, _ = gel.fit_profile(targets, PRESSES[:1], rounds=2)
+    fitted, _ = gel_fit.fit_profile(targets, PRESSES[:1], rounds=2)
     assert fitted.gain == pytest.approx(0.5, rel=0.05) and fitted.vignette == pytest.approx(0.4, rel=0.05)
 
 

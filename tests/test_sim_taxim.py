@@ -14,7 +14,7 @@ from eval.sim.catalog import load_catalog
 from eval.sim.config import MotionConfig, SimConfig, TactileConfig, preset
 from eval.sim.generate import generate
 from eval.sim.scene import _textures, geometries
-from eval.sim.tactile import make_tactile_renderer
+from eval.sim.renderers import make_tactile_renderer
 from eval.validate import validate_dataset
 from fusion import se2
 

@@ -9,19 +9,17 @@ import typer
 
 
 def _check_lights(lights: str) -> None:
-    from eval.sim.catalog import SimError
-
+    # a bad choice is a usage error (exit 2), as click's own choice checks are
     if lights not in ("default", "gelsight"):
-        raise SimError(f"--shader-lights {lights!r}: expected default or gelsight")
+        raise typer.BadParameter(f"{lights!r}: expected default or gelsight", param_hint="--shader-lights")
 
 
 def _check_gel(gel: str, renderer: str) -> None:
-    from eval.sim.catalog import SimError
-
     if gel not in ("default", "real"):
-        raise SimError(f"--gel {gel!r}: expected default or real")
+        raise typer.BadParameter(f"{gel!r}: expected default or real", param_hint="--gel")
     if gel != "default" and renderer != "shader":
-        raise SimError(f"--gel {gel}: gel profiles are for --tactile-renderer shader only")
+        raise typer.BadParameter(f"{gel}: gel profiles are for --tactile-renderer shader only",
+                                 param_hint="--gel")
 
 
 def generate_staged(cfg, out: Path, **kwargs):
@@ -71,12 +69,12 @@ def simulate(
         raise SimError(f"--tactile-renderer {tactile_renderer!r}: expected shader or taxim")
     if tactile_channels not in (1, 3):
         raise SimError(f"--tactile-channels {tactile_channels}: expected 1 or 3")
+    _check_lights(shader_lights)  # usage first (exit 2), then what the machine lacks (exit 1)
+    _check_gel(gel, tactile_renderer)
     if tactile_renderer == "taxim":  # before anything is written
         from eval.sim.taxim_backend import require_taxim
 
         require_taxim()
-    _check_lights(shader_lights)
-    _check_gel(gel, tactile_renderer)
     cfg = make_preset(preset, renderer=tactile_renderer, channels=tactile_channels, markers=markers,
                       shader_lights=shader_lights, **({} if gel == "default" else {"gel": gel}))
     cfg = cfg.model_copy(update={"extra_objects": [str(p) for p in objects_file]})

@@ -176,7 +176,7 @@ def ball_texture(radius_px: float, mm_per_px: float = SCALE_MM):
 
 
 def _renderer(gel, geometry, texture, seed: int, **kwargs):
-    from eval.sim.tactile import make_tactile_renderer
+    from eval.sim.renderers import make_tactile_renderer
 
     extra = {} if gel == "default" else {"gel": gel}
     return make_tactile_renderer("shader", geometry=geometry, texture=texture,

@@ -21,7 +21,7 @@ from eval.sim.catalog import ObjectSpec
 from eval.sim.config import SimConfig
 from eval.sim.geometry import CameraGeometry, TactileGeometry
 from eval.sim.motion import motion_profile
-from eval.sim.tactile import make_tactile_renderer
+from eval.sim.renderers import make_tactile_renderer
 from eval.sim.textures import TextureImage, height_texture, outline_mask, visual_texture
 from fusion import se2
 from fusion.frames import pose_changes

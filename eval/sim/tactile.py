@@ -133,22 +133,3 @@ class ShaderTactileRenderer:
             img = img + self.rng.standard_normal(img.shape, dtype=np.float32) * self.noise_std
         out = np.clip(img, 0, 255).astype(np.uint8)
         return out[..., 0] if self.g.channels == 1 else out
-
-
-def make_tactile_renderer(name: str, *, geometry: TactileGeometry, texture: TextureImage,
-                          rng: np.random.Generator, **kwargs) -> TactileRenderer:
-    """The tactile backend called ``name`` ('shader' or 'taxim')."""
-    if name == "shader":
-        gel = kwargs.pop("gel", "default")
-        if gel != "default":  # a fitted gel profile (eval.sim.gel); the default path is unchanged
-            from eval.sim.gel import ProfiledShaderRenderer
-
-            return ProfiledShaderRenderer(geometry=geometry, texture=texture, rng=rng, gel=gel, **kwargs)
-        return ShaderTactileRenderer(geometry=geometry, texture=texture, rng=rng, **kwargs)
-    if kwargs.get("gel", "default") != "default":
-        raise SimError(f"gel profile {kwargs['gel']!r}: only the shader renderer has gel profiles")
-    if name == "taxim":  # imported here: JAX and the calibration load only when asked for
-        from eval.sim.taxim_backend import TaximTactileRenderer
-
-        return TaximTactileRenderer(geometry=geometry, texture=texture, rng=rng, **kwargs)
-    raise SimError(f"tactile renderer {name!r}: expected 'shader' or 'taxim'")
