@@ -19,6 +19,7 @@ raises ``estimator_failed:<name>`` after a streak (``strict=True`` re-raises ins
 from __future__ import annotations
 
 import json
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -26,8 +27,10 @@ import numpy as np
 
 from fusion import se2
 from fusion.errors import FusionError
-from fusion.health import BAD_GRIPPER_POSE, GateMonitor, HealthCounters
+from fusion import slip as slip_model
+from fusion.health import BAD_GRIPPER_POSE, DISAGREEMENT, GateMonitor, HealthCounters
 from fusion.protocols import Estimator, Frame
+from fusion.slip import SlipState
 from fusion.trackers.base import Tracker, exact_start
 from fusion.types import Measurement, PoseEstimate, check_covariance
 
@@ -35,8 +38,7 @@ from fusion.types import Measurement, PoseEstimate, check_covariance
 def _backends() -> dict[str, type]:
     from fusion.trackers import DeadReckoning, EKFTracker, FactorGraphTracker
 
-    return {"graph": FactorGraphTracker, "isam2": FactorGraphTracker,
-            "factor_graph": FactorGraphTracker, "ekf": EKFTracker, "dead_reckoning": DeadReckoning}
+    return {"graph": FactorGraphTracker, "ekf": EKFTracker, "dead_reckoning": DeadReckoning}
 
 
 def _yaw_quaternion(theta: float) -> dict[str, float]:
@@ -50,7 +52,9 @@ class TrackState:
     ``change``: in-hand pose change ``dp_t`` since contact; ``in_hand``: object pose in the
     gripper frame; ``world``: object pose in the robot frame (all mm/mm/rad, covariances in the
     pose's tangent space). ``alpha`` / ``beta``: gate values of this step's DGML measurement
-    (None without one). ``health``: named flags (:mod:`fusion.health`). ``counters``: totals.
+    (None without one). ``health``: named flags (:mod:`fusion.health`, then the input-quality
+    flags the step's measurements carried, ``Measurement.health``). ``counters``: totals.
+    ``slip``: slip probability, flag and evidence (:mod:`fusion.slip`).
     """
 
     index: int
@@ -62,6 +66,7 @@ class TrackState:
     beta: float | None = None
     health: tuple[str, ...] = ()
     counters: HealthCounters = field(default_factory=HealthCounters)
+    slip: SlipState = field(default_factory=SlipState)
 
     def to_dict(self) -> dict[str, Any]:
         def est(e: PoseEstimate) -> dict[str, Any]:
@@ -69,7 +74,8 @@ class TrackState:
 
         return {"index": self.index, "stamp": self.stamp, "change": est(self.change),
                 "in_hand": est(self.in_hand), "world": est(self.world), "alpha": self.alpha,
-                "beta": self.beta, "health": list(self.health), "counters": self.counters.to_dict()}
+                "beta": self.beta, "health": list(self.health), "counters": self.counters.to_dict(),
+                "slip": self.slip.to_dict()}
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict())
@@ -84,26 +90,33 @@ class TrackState:
         """
         if frame not in ("world", "in_hand"):
             raise FusionError(f"frame: expected 'world' or 'in_hand', got {frame!r}")
-        if unit not in ("m", "mm"):
-            raise FusionError(f"unit: expected 'm' or 'mm', got {unit!r}")
-        e = getattr(self, frame)
-        s = 1e-3 if unit == "m" else 1.0
-        c, sn = np.cos(e.pose[2]), np.sin(e.pose[2])
-        rb = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
-        cov3 = rb @ e.covariance @ rb.T * np.outer([s, s, 1.0], [s, s, 1.0])
-        cov6 = np.zeros((6, 6))
-        planar = [0, 1, 5]
-        cov6[np.ix_(planar, planar)] = cov3
-        return {"pose": {"position": {"x": float(e.pose[0] * s), "y": float(e.pose[1] * s), "z": 0.0},
-                         "orientation": _yaw_quaternion(float(e.pose[2]))},
-                "covariance": [float(v) for v in cov6.ravel()]}
+        return ros_pose_with_covariance(getattr(self, frame), unit=unit)
+
+
+def ros_pose_with_covariance(estimate: PoseEstimate, *, unit: str = "m") -> dict[str, Any]:
+    """The one planar pose -> ``geometry_msgs/PoseWithCovariance`` conversion (see
+    :meth:`TrackState.to_ros_pose_with_covariance`): metres (``"m"``) or millimetres
+    (``"mm"``), yaw quaternion, covariance rotated from the pose tangent to the parent axes."""
+    if unit not in ("m", "mm"):
+        raise FusionError(f"unit: expected 'm' or 'mm', got {unit!r}")
+    e = estimate
+    s = 1e-3 if unit == "m" else 1.0
+    c, sn = np.cos(e.pose[2]), np.sin(e.pose[2])
+    rb = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+    cov3 = rb @ e.covariance @ rb.T * np.outer([s, s, 1.0], [s, s, 1.0])
+    cov6 = np.zeros((6, 6))
+    planar = [0, 1, 5]
+    cov6[np.ix_(planar, planar)] = cov3
+    return {"pose": {"position": {"x": float(e.pose[0] * s), "y": float(e.pose[1] * s), "z": 0.0},
+                     "orientation": _yaw_quaternion(float(e.pose[2]))},
+            "covariance": [float(v) for v in cov6.ravel()]}
 
 
 class InHandTracker:
     """Step-by-step in-hand pose tracking for a planner.
 
     ``estimators``: objects with the Estimator protocol. ``backend``: a started-never
-    :class:`~fusion.trackers.base.Tracker` instance, or a name ("graph"/"isam2", "ekf",
+    :class:`~fusion.trackers.base.Tracker` instance, or a name ("graph", "ekf",
     "dead_reckoning") built with defaults. ``strict``: re-raise estimator exceptions.
     """
 
@@ -139,6 +152,7 @@ class InHandTracker:
         self._q0 = se2.between(self._g0, prior.pose)
         self._ad = se2.adjoint(se2.inverse(self._q0))
         self._index = 0
+        self._history: deque[tuple[float, np.ndarray]] = deque()   # (stamp, dp) for the slip rate
         self.monitor.reset()
         self.tracker.start(prior=exact_start(stamp), index=0)
         first = Frame(index=0, stamp=float(stamp), camera=camera, tactile=tactile)
@@ -166,6 +180,23 @@ class InHandTracker:
             raise FusionError(f"InHandTracker.step: index {self._index} is not after {self.tracker.index}")
         self.tracker.advance(index=self._index, stamp=stamp)
         frame = Frame(index=self._index, stamp=float(stamp), camera=camera, tactile=tactile)
+        gate, ms = self._run_estimators(frame)
+        # Every measurement goes in, in estimator order: the tracker resolves the step's
+        # measurements together (robust fusion, fusion.trackers.robust_step), so the order
+        # does not matter and none is judged against a belief another one of them shaped.
+        for m in ms:
+            self.tracker.add(measurement=m)
+        self.monitor.gate(None if gate is None else gate[0])
+        g = self._g0 if gripper_pose is None else np.asarray(gripper_pose, np.float64)
+        extra: tuple[str, ...] = ()
+        if g.shape != (3,) or not np.all(np.isfinite(g)):
+            g, extra = self._g_last, (BAD_GRIPPER_POSE,)  # hold the last good kinematics reading
+        self._g_last = g
+        return self._state(g, gate, extra, ms)
+
+    def _run_estimators(self, frame: Frame) -> tuple[tuple[float, float] | None, list[Measurement]]:
+        """Every estimator on one frame (skipped when one of its inputs is missing): the DGML
+        gate values of the step (or None) and the measurements, in estimator order."""
         gate, ms = None, []
         for e in self.estimators:
             if any(getattr(frame, k) is None for k in e.inputs):
@@ -176,17 +207,7 @@ class InHandTracker:
             if isinstance(m, Measurement):
                 gate = gate or self._gate(m)
                 ms.append(m)
-        # Most precise first: the Mahalanobis gate of later ones then tests them against it (a
-        # vague or overconfident-but-worse sensor arriving first would otherwise define the step).
-        for m in sorted(ms, key=lambda m: float(np.linalg.slogdet(m.covariance)[1])):
-            self.tracker.add(measurement=m)
-        self.monitor.gate(None if gate is None else gate[0])
-        g = self._g0 if gripper_pose is None else np.asarray(gripper_pose, np.float64)
-        extra: tuple[str, ...] = ()
-        if g.shape != (3,) or not np.all(np.isfinite(g)):
-            g, extra = self._g_last, (BAD_GRIPPER_POSE,)  # hold the last good kinematics reading
-        self._g_last = g
-        return self._state(g, gate, extra)
+        return gate, ms
 
     @staticmethod
     def _gate(m: Measurement) -> tuple[float, float] | None:
@@ -196,8 +217,15 @@ class InHandTracker:
         return a, float(m.extras.get("beta", 1.0 - a))
 
     def _state(self, g: np.ndarray, gate: tuple[float, float] | None,
-               extra: tuple[str, ...] = ()) -> TrackState:
+               extra: tuple[str, ...] = (), ms: Sequence[Measurement] = ()) -> TrackState:
         change = self.tracker.estimate()
+        flags = self.tracker.health.flags()
+        self._history.append((change.stamp, change.pose))
+        while len(self._history) > 2 and self._history[-1][0] - self._history[1][0] >= slip_model.RATE_WINDOW_S:
+            self._history.popleft()
+        slip = slip_model.assess(change=change.pose, history=self._history, measurements=ms,
+                                 disagreement=DISAGREEMENT in flags)
+        passed = tuple(dict.fromkeys(h for m in ms for h in m.health))
         cov = self._ad @ change.covariance @ self._ad.T + self._prior.covariance
         in_hand = se2.compose(change.pose, self._q0)
         stamp = change.stamp
@@ -206,8 +234,8 @@ class InHandTracker:
             in_hand=PoseEstimate(pose=in_hand, covariance=0.5 * (cov + cov.T), stamp=stamp),
             world=PoseEstimate(pose=se2.compose(g, in_hand), covariance=0.5 * (cov + cov.T), stamp=stamp),
             alpha=None if gate is None else gate[0], beta=None if gate is None else gate[1],
-            health=self.tracker.health.flags() + self.monitor.flags() + extra,
-            counters=self.tracker.health.counters())
+            health=tuple(dict.fromkeys(flags + self.monitor.flags() + extra + passed)),
+            counters=self.tracker.health.counters(), slip=slip)
 
     def smooth(self) -> tuple[np.ndarray, np.ndarray]:
         """Offline: smoothed in-hand pose changes (T, 3) and covariances (T, 3, 3)."""

@@ -24,8 +24,12 @@ MISSING_FRAMES = "missing_frames"                  # steps skipped recently (cov
 SOLVER_FAILURE = "solver_failure"                  # the back-end refused an update (dropped)
 NO_MEASUREMENTS = "no_measurements"                # nothing accepted for several steps
 BAD_GRIPPER_POSE = "bad_gripper_pose"              # non-finite / malformed kinematics this step
+DISAGREEMENT = "disagreement"                      # estimators disagreed with no majority: covariance widened
+DOWNWEIGHTED = "downweighted"                      # a measurement's covariance was inflated recently (DCS)
+FUTURE_MEASUREMENT = "future_measurement"          # a measurement ending after the current step was refused
+NONINCREASING_STAMP = "nonincreasing_stamp"        # a step's stamp was not after the previous one (held)
 
-REJECT_REASONS = ("nonfinite", "outlier", "stale", "solver")
+REJECT_REASONS = ("nonfinite", "outlier", "stale", "solver", "future")
 
 
 @dataclass(frozen=True)
@@ -37,8 +41,12 @@ class HealthCounters:
     rejected_outlier: int = 0
     rejected_stale: int = 0
     rejected_solver: int = 0        # back-end failures survived (graph: smoother restarted)
+    rejected_future: int = 0        # measurements ending after the current step (refused)
     missing_steps: int = 0
     estimator_errors: int = 0
+    downweighted: int = 0           # accepted with an inflated covariance (DCS, minority)
+    disagreements: int = 0          # steps whose estimators disagreed with no majority
+    stamp_faults: int = 0           # non-increasing stamps (held at the previous one)
 
     def to_dict(self) -> dict[str, int]:
         return {k: int(v) for k, v in self.__dict__.items()}
@@ -57,9 +65,12 @@ class TrackerHealth:
         self.reset()
 
     def reset(self) -> None:
-        self._counts = {"accepted": 0, "missing_steps": 0, "estimator_errors": 0,
+        self._counts = {"accepted": 0, "missing_steps": 0, "estimator_errors": 0, "downweighted": 0,
+                        "disagreements": 0, "stamp_faults": 0,
                         **{f"rejected_{r}": 0 for r in REJECT_REASONS}}
-        self._last = {"outlier": -10**9, "missing": -10**9, "solver": -10**9, "accepted": 0}
+        never = -10**9
+        self._last = {"outlier": never, "missing": never, "solver": never, "accepted": 0,
+                      "future": never, "disagreement": never, "downweighted": never, "stamp": never}
         self._nis.clear()
         self.step = 0
 
@@ -73,8 +84,14 @@ class TrackerHealth:
         if reason not in REJECT_REASONS:
             raise ValueError(f"reject reason: expected one of {REJECT_REASONS}, got {reason!r}")
         self._counts[f"rejected_{reason}"] += 1
-        if reason in ("outlier", "solver"):
+        if reason in ("outlier", "solver", "future"):
             self._last[reason] = self.step
+
+    def event(self, kind: str) -> None:
+        """Count a robust-fusion or stamp event: "downweighted", "disagreement" or "stamp"."""
+        key = {"downweighted": "downweighted", "disagreement": "disagreements", "stamp": "stamp_faults"}[kind]
+        self._counts[key] += 1
+        self._last[kind] = self.step
 
     def missing(self, n: int) -> None:
         if n > 0:
@@ -97,6 +114,10 @@ class TrackerHealth:
             out.append(MISSING_FRAMES)
         if self.step - self._last["accepted"] >= self.recent:
             out.append(NO_MEASUREMENTS)
+        for key, flag in (("disagreement", DISAGREEMENT), ("downweighted", DOWNWEIGHTED),
+                          ("future", FUTURE_MEASUREMENT), ("stamp", NONINCREASING_STAMP)):
+            if self.step - self._last[key] < self.recent:
+                out.append(flag)
         if len(self._nis) >= 5 and float(np.mean(self._nis)) > self.nis_limit:
             out.append(INCONSISTENT)
         return tuple(out)

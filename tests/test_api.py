@@ -16,7 +16,7 @@ from fusion.frames import in_hand_poses, world_poses
 from fusion.health import (ESTIMATOR_FAILED, GATE_SATURATED_IMAGE, MISSING_FRAMES,
                            NO_MEASUREMENTS)
 from fusion.protocols import Frame
-from fusion.trackers import EKFTracker
+from fusion.trackers import EKFTracker, FactorGraphTracker
 from fusion.types import Measurement
 
 COV = np.diag([0.01, 0.01, 1e-4])
@@ -173,7 +173,7 @@ def test_bad_construction_is_rejected_clearly():
 def test_factory_builds_from_a_config_dict_with_an_explicit_registry():
     changes = trajectory(8)
     cfg = {"estimators": [{"name": "synthetic", "params": {"alpha": 0.4}}],
-           "tracker": {"backend": "isam2", "robust": "huber", "lag": 20}}
+           "tracker": {"robust": "huber", "lag": 20}}   # the factory's default back-end (the graph)
     registry = {"synthetic": lambda sensor, params: Synthetic(changes, **params)}
     tr = build(cfg, registry=registry)
     assert tr.tracker.robust == "huber" and tr.tracker.lag == 20
@@ -184,7 +184,8 @@ def test_factory_builds_from_a_config_dict_with_an_explicit_registry():
         build({"estimators": [{"name": "sonar"}]})
     with pytest.raises(EstimatorError, match="tracker config"):
         build({"estimators": [{"name": "synthetic"}], "tracker": {"backend": "kalman"}}, registry=registry)
-    assert InHandConfig.model_validate(cfg).tracker.backend == "isam2"
+    assert isinstance(tr.tracker, FactorGraphTracker)
+    assert InHandConfig.model_validate(cfg).tracker.lag == 20
 
 
 def test_bad_gripper_pose_holds_the_last_good_one_and_flags_it():
@@ -199,19 +200,77 @@ def test_bad_gripper_pose_holds_the_last_good_one_and_flags_it():
 
 
 class Biased(Synthetic):
-    """Claims 1 mm sd but is 20 mm off: inconsistent with a precise estimator."""
+    """Claims 0.5 mm sd but is 5 mm off per step: inconsistent with a precise estimator."""
 
     def update(self, *, frame):
         m = super().update(frame=frame)
-        return Measurement(mean=m.mean + [20.0, 0.0, 0.0], covariance=np.diag([1.0, 1.0, 1e-2]),
-                           i0=m.i0, i1=m.i1, t0=m.t0, t1=m.t1, source=self.name)
+        b = Measurement(mean=m.mean + [5.0, 0.0, 0.0], covariance=np.diag([0.25, 0.25, 1e-4]),
+                        i0=m.i0, i1=m.i1, t0=m.t0, t1=m.t1, source=self.name)
+        self.chain = se2.compose(getattr(self, "chain", np.zeros(3)), b.mean)
+        return b
 
 
 @pytest.mark.parametrize("backend", ["graph", "ekf"])
-def test_measurements_are_added_most_precise_first_so_the_gate_catches_the_bad_one(backend):
+def test_two_disagreeing_estimators_are_never_resolved_by_picking_the_confident_one(backend):
     changes = trajectory(12)
-    ests = [Biased(changes, name="biased", seed=4), Synthetic(changes, name="precise")]  # bad one first
-    last = run(InHandTracker(estimators=ests, backend=backend), changes)[-1]
-    assert last.counters.rejected_outlier == 11 and last.counters.accepted == 11
-    err = se2.log(se2.between(last.change.pose, changes[-1]))
-    assert err @ np.linalg.solve(last.change.covariance, err) < 16.0   # within 4 sigma of the truth
+    biased = Biased(changes, name="biased", seed=4)
+    states = run(InHandTracker(estimators=[biased, Synthetic(changes, name="precise")], backend=backend), changes)
+    last = states[-1]
+    assert last.counters.rejected_outlier == 0 and last.counters.accepted == 22
+    assert last.counters.disagreements == 11 and "disagreement" in last.health
+    assert last.slip.disagreement
+    # neither is picked: the fused pose lies between the two chains, both inside its covariance
+    for target in (changes[-1], biased.chain):
+        err = se2.log(se2.between(last.change.pose, target))
+        assert err @ np.linalg.solve(last.change.covariance, err) < 16.0
+    gap = np.linalg.norm(biased.chain[:2] - changes[-1][:2])
+    assert 0.1 * gap < np.linalg.norm(last.change.pose[:2] - changes[-1][:2]) < 0.9 * gap
+
+
+def test_backend_names_are_graph_ekf_dead_reckoning_only():
+    for old in ("isam2", "factor_graph"):
+        with pytest.raises(FusionError, match="backend"):
+            InHandTracker(estimators=[], backend=old)
+    assert InHandTracker(estimators=[], backend="graph").tracker.name == "graph"
+
+
+class Flagged(Synthetic):
+    """Raises an input-quality flag and reports imprint fading (contact-loss evidence)."""
+
+    def update(self, *, frame):
+        m = super().update(frame=frame)
+        return Measurement(mean=m.mean, covariance=m.covariance, i0=m.i0, i1=m.i1, t0=m.t0, t1=m.t1,
+                           source=self.name, extras={"contact_fade": 0.95}, health=("camera_noise",))
+
+
+def test_measurement_health_flags_pass_through_to_the_track_state():
+    changes = trajectory(5)
+    last = run(InHandTracker(estimators=[Flagged(changes)], backend="ekf"), changes)[-1]
+    assert "camera_noise" in last.health
+    assert last.slip.contact_fade == pytest.approx(0.95) and last.slip.flag
+    assert json.loads(last.to_json())["slip"]["contact_fade"] == pytest.approx(0.95)
+
+
+class Ahead(Synthetic):
+    """Returns a measurement ending two steps after the current frame (a broken estimator)."""
+
+    def update(self, *, frame):
+        m = super().update(frame=frame)
+        return Measurement(mean=m.mean, covariance=m.covariance, i0=m.i0, i1=m.i1 + 2, t0=m.t0,
+                           t1=m.t1 + 2.0, source=self.name)
+
+
+def test_future_measurements_are_refused_and_stamps_never_go_back():
+    changes = trajectory(40)
+    tr = InHandTracker(estimators=[Ahead(changes, name="ahead"), Synthetic(changes)], backend="graph")
+    tac = np.zeros((4, 4), np.uint8)
+    tr.start(pre_grasp_pose=np.zeros(3), covariance=np.eye(3), tactile=tac)
+    stamps = [0.1, 0.2, 0.2, 0.15, 0.3]   # a repeated and a backwards stamp
+    out = [tr.step(tactile=tac, stamp=s) for s in stamps]
+    assert [s.index for s in out] == [1, 2, 3, 4, 5]
+    assert all(b.stamp >= a.stamp for a, b in zip(out, out[1:]))
+    assert "nonincreasing_stamp" in out[3].health and out[-1].counters.stamp_faults == 2
+    # the test doubles cannot build a measurement over the backwards stamp (t1 < t0): 2 errors
+    assert out[-1].counters.estimator_errors == 2
+    assert out[-1].counters.rejected_future == 4 and "future_measurement" in out[-1].health
+    assert tr.tracker.index == 5   # never jumped ahead

@@ -56,6 +56,12 @@ def closed_form(ms, T: int, prior_cov: np.ndarray):
     return (cov @ eta).reshape(T + 1, 2), np.stack([cov[2 * i:2 * i + 2, 2 * i:2 * i + 2] for i in range(T + 1)])
 
 
+def put(tracker, m):
+    """Declare the step a measurement ends at, then offer it (trackers refuse future ones)."""
+    tracker.advance(index=m.i1, stamp=m.t1)
+    return tracker.add(measurement=m)
+
+
 def feed(tracker, ms, prior=None):
     tracker.start(prior=prior or exact_start())
     for m in ms:
@@ -170,7 +176,7 @@ def test_ekf_and_graph_agree_on_a_nonlinear_chain_and_beat_dead_reckoning():
     d = DeadReckoning(source="odo")
     d.start(prior=exact_start())
     for m in ms:
-        d.add(measurement=m)
+        put(d, m)
     ge, ee, de = g.estimate(), e.estimate(), d.estimate()
     diff = se2.log(se2.between(ge.pose, ee.pose))     # linearisation differences: << 1 sigma
     assert diff @ np.linalg.solve(ge.covariance, diff) < 0.1
@@ -183,7 +189,7 @@ def test_dead_reckoning_is_plain_composition():
     ms, _ = nonlinear_problem(15, seed=4)
     d = DeadReckoning()
     d.start(prior=exact_start())
-    accepted = [m for m in ms if d.add(measurement=m)]
+    accepted = [m for m in ms if put(d, m)]
     assert [m.source for m in accepted] == ["odo"] * 15
     expect = se2.cumulative_compose(np.stack([m.mean for m in accepted]))
     poses, covs = d.smooth()
@@ -197,13 +203,13 @@ def test_dead_reckoning_composes_from_a_keyframe():
     d = DeadReckoning()
     d.start(prior=exact_start())
     for t in range(1, 5):   # a keyframe estimator: every measurement from step 0, then from 4
-        assert d.add(measurement=meas([0.2 * t, 0, 0], cov, 0, t, "kf"))
+        assert put(d, meas([0.2 * t, 0, 0], cov, 0, t, "kf"))
     for t in range(5, 8):
-        assert d.add(measurement=meas([0.2 * (t - 4), 0, 0], cov, 4, t, "kf"))
+        assert put(d, meas([0.2 * (t - 4), 0, 0], cov, 4, t, "kf"))
     e = d.estimate()
     np.testing.assert_allclose(e.pose, [1.4, 0, 0], atol=1e-12)
     np.testing.assert_allclose(np.diag(e.covariance)[0], 0.02 + 1e-6, rtol=1e-6)   # two links
-    assert not d.add(measurement=meas([0.2, 0, 0], cov, 5, 6, "kf"))   # ends inside the chain
+    assert not put(d, meas([0.2, 0, 0], cov, 5, 6, "kf"))   # ends inside the chain
 
 
 @pytest.mark.parametrize("make", [FactorGraphTracker, EKFTracker, DeadReckoning])
@@ -211,7 +217,7 @@ def test_missing_frames_grow_covariance_and_raise_the_flag(make):
     tr = make()
     tr.start(prior=exact_start())
     cov = np.diag([0.01, 0.01, 1e-4])
-    tr.add(measurement=meas([0.2, 0, 0], cov, 0, 1))
+    put(tr, meas([0.2, 0, 0], cov, 0, 1))
     before = tr.estimate().covariance
     tr.advance(index=6, stamp=6.0)
     after = tr.estimate().covariance
@@ -227,12 +233,13 @@ def test_outliers_are_gated_counted_and_flagged(make):
     tr.start(prior=exact_start())
     cov = np.diag([0.01, 0.01, 1e-4])
     for t in range(1, 6):
-        assert tr.add(measurement=meas([0.2, 0, 0], cov, t - 1, t))
-    assert tr.add(measurement=meas([0.2, 0, 0], cov, 5, 6))
+        assert put(tr, meas([0.2, 0, 0], cov, t - 1, t))
+    assert put(tr, meas([0.2, 0, 0], cov, 5, 6))
     before = tr.estimate().pose
-    assert not tr.add(measurement=meas([100.0, 0, 0], cov, 0, 6, "kf"))
-    np.testing.assert_allclose(tr.estimate().pose, before)
+    assert put(tr, meas([100.0, 0, 0], cov, 0, 6, "kf"))   # taken into the step, then resolved:
+    np.testing.assert_allclose(tr.estimate().pose, before)  # ~1e5 sigma off: refused
     assert tr.health.counters().rejected_outlier == 1 and OUTLIERS in tr.health.flags()
+    assert tr.health.counters().accepted == 6
 
 
 def test_robust_kernel_limits_an_outlier_the_gate_let_through():
@@ -244,16 +251,19 @@ def test_robust_kernel_limits_an_outlier_the_gate_let_through():
     assert abs(cauchy[0] - 2.0) < abs(huber[0] - 2.0) < abs(plain[0] - 2.0)
 
 
-def test_fixed_lag_counts_measurements_beyond_the_window_as_stale():
+def test_fixed_lag_reanchors_measurements_from_beyond_the_window():
     tr = FactorGraphTracker(lag=5)
     cov = np.diag([0.01, 0.01, 1e-4])
     feed(tr, [meas([0.2, 0, 0], cov, t - 1, t) for t in range(1, 21)])
-    assert not tr.add(measurement=meas([0.2 * 15, 0, 0], cov, 3, 20, "kf"))
-    assert tr.health.counters().rejected_stale == 1
+    before = tr.estimate()
+    assert put(tr, meas([0.2 * 17 + 0.5, 0, 0], cov, 3, 20, "kf"))   # step 3: out of the window
+    after = tr.estimate()
+    assert tr.health.counters().rejected_stale == 0 and tr.health.counters().accepted == 21
+    assert before.pose[0] < after.pose[0] < 4.5 and after.covariance[0, 0] < before.covariance[0, 0]
     e = tr.estimate(index=2)   # marginalised: its last in-window value
     np.testing.assert_allclose(e.pose[0], 0.4, atol=1e-3)   # shrunk by R / (R + Q) ~ 4e-4
     poses, _ = tr.smooth()
-    np.testing.assert_allclose(poses[:, 0], 0.2 * np.arange(21), rtol=1e-3)
+    np.testing.assert_allclose(poses[:20, 0], 0.2 * np.arange(20), atol=0.3)
 
 
 def test_ekf_keeps_a_referenced_keyframe_beyond_the_window():
@@ -261,11 +271,12 @@ def test_ekf_keeps_a_referenced_keyframe_beyond_the_window():
     tr.start(prior=exact_start())
     cov = np.diag([0.01, 0.01, 1e-4])
     for t in range(1, 12):
-        tr.add(measurement=meas([0.2, 0, 0], cov, t - 1, t))
+        put(tr, meas([0.2, 0, 0], cov, t - 1, t))
         if t >= 2:
-            assert tr.add(measurement=meas([0.2 * (t - 1), 0, 0], cov, 1, t, "kf"))
-    assert not tr.add(measurement=meas([2.0, 0, 0], cov, 0, 11, "kf"))   # step 0 evicted: stale
-    assert tr.health.counters().rejected_stale >= 1
+            assert put(tr, meas([0.2 * (t - 1), 0, 0], cov, 1, t, "kf"))
+    assert put(tr, meas([2.0, 0, 0], cov, 0, 11, "kf"))   # the first step is kept (loop closure)
+    assert not put(tr, meas([1.8, 0, 0], cov, 2, 11, "kf"))   # step 2: nobody's anchor, evicted
+    assert tr.health.counters().rejected_stale == 1 and tr.slots <= 8
 
 
 def test_bad_use_raises_clear_errors():
@@ -329,11 +340,11 @@ def test_solver_failure_is_survived_counted_and_flagged(monkeypatch):
 
     monkeypatch.setattr(tr, "_update", flaky)
     tr.advance(index=6, stamp=6.0)
-    assert tr.add(measurement=meas([0.2, 0, 0], cov, 5, 6))
+    assert put(tr, meas([0.2, 0, 0], cov, 5, 6))
     e = tr.estimate()   # the failing update: restarted from the pending belief (5 -> 6 composed)
     assert tr.health.counters().rejected_solver == 1 and SOLVER_FAILURE in tr.health.flags()
     assert np.isfinite(e.pose).all() and e.pose[0] == pytest.approx(1.2, abs=1e-2)
-    assert tr.add(measurement=meas([0.2, 0, 0], cov, 6, 7))
+    assert put(tr, meas([0.2, 0, 0], cov, 6, 7))
     assert tr.estimate().pose[0] == pytest.approx(1.4, abs=1e-2)
     assert tr.estimate(index=3).pose[0] == pytest.approx(0.6, abs=1e-2)   # before the restart
 
@@ -350,5 +361,5 @@ def test_ekf_default_slots_cover_a_dgml_window_span():
         ekf.advance(index=t, stamp=t / 15.0)
     m = Measurement(mean=[3.0, -1.0, 0.05], covariance=np.diag([0.01, 0.01, 1e-5]), i0=0, i1=19,
                     t0=0.0, t1=19 / 15.0, source="dgml")
-    assert ekf.add(measurement=m)
+    assert put(ekf, m)
     assert np.allclose(ekf.estimate(index=19).pose, [3.0, -1.0, 0.05], atol=0.05)

@@ -13,13 +13,17 @@ frame is missing (the covariance then grows by Q per step) and is weak next to r
 
 from __future__ import annotations
 
-import math
+import dataclasses
 from abc import ABC, abstractmethod
 
 import numpy as np
 
 from fusion.errors import FusionError
 from fusion.health import TrackerHealth
+# single-pose SE(2) helpers, re-exported for the back-ends
+from fusion.pose1 import adjoint_inv1, between1, between_covariance, compose1, log1, wrap1  # noqa: F401
+from fusion.robust import project
+from fusion.trackers.robust_step import RobustStep
 from fusion.types import Measurement, PoseEstimate
 
 DEFAULT_PROCESS_SIGMA = (5.0, 5.0, 0.1)   # mm, mm, rad per step
@@ -31,62 +35,12 @@ def exact_start(stamp: float = 0.0) -> PoseEstimate:
     return PoseEstimate(pose=np.zeros(3), covariance=np.diag([1e-6, 1e-6, 1e-10]), stamp=stamp)
 
 
-# Single-pose SE(2) on Python floats: the per-step hot path (fusion.se2 is batched numpy and
-# costs ~10 us per call on one pose). Cross-checked against fusion.se2 in tests/test_trackers.py.
-def wrap1(t: float) -> float:
-    return (t + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def compose1(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, at = a.tolist()
-    bx, by, bt = b.tolist()
-    c, s = math.cos(at), math.sin(at)
-    return np.array([ax + c * bx - s * by, ay + s * bx + c * by, wrap1(at + bt)])
-
-
-def between1(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, at = a.tolist()
-    bx, by, bt = b.tolist()
-    c, s = math.cos(at), math.sin(at)
-    dx, dy = bx - ax, by - ay
-    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap1(bt - at)])
-
-
-def log1(p: np.ndarray) -> np.ndarray:
-    x, y, t = p.tolist()
-    t = wrap1(t)
-    if abs(t) < 1e-5:
-        a, b = 1.0 - t * t / 6.0, t / 2.0 - t ** 3 / 24.0
-    else:
-        a, b = math.sin(t) / t, (1.0 - math.cos(t)) / t
-    det = a * a + b * b
-    return np.array([(a * x + b * y) / det, (-b * x + a * y) / det, t])
-
-
-def adjoint_inv1(p: np.ndarray) -> np.ndarray:
-    """``Ad(inv(p))`` (3, 3), gtsam tangent order."""
-    x, y, t = p.tolist()
-    c, s = math.cos(t), math.sin(t)
-    ix, iy = -(c * x + s * y), s * x - c * y   # inv(p) translation; its angle is -t
-    return np.array([[c, s, iy], [-s, c, -ix], [0.0, 0.0, 1.0]])
-
-
-def between_covariance(mean: np.ndarray, cov0: np.ndarray, cov1: np.ndarray) -> np.ndarray:
-    """Covariance of ``h = inv(p0) . p1`` (tangent of h) from marginals, cross terms ignored.
-
-    ``p0 . exp(a)`` moves h by ``-Ad(inv(h)) a``; ``p1 . exp(b)`` by ``b``. Ignoring the
-    (usually positive) cross-covariance overestimates the spread: a conservative gate.
-    """
-    ad = adjoint_inv1(mean)
-    return ad @ cov0 @ ad.T + cov1
-
-
 class Tracker(ABC):
     """Streaming estimator of in-hand pose changes; all arguments keyword-only.
 
     ``start`` sets the state at ``index`` from ``prior``; ``advance`` declares the steps up to
     ``index`` (stamp in seconds); ``add`` offers a measurement and returns whether it was
-    accepted; ``estimate`` returns the pose at ``index`` (None = newest step); ``smooth`` returns
+    taken; ``estimate`` returns the pose at ``index`` (None = newest step); ``smooth`` returns
     offline estimates ``(T, 3)`` poses and ``(T, 3, 3)`` covariances for steps start..newest.
     """
 
@@ -118,12 +72,21 @@ class Tracker(ABC):
 
 
 class BaseTracker(Tracker):
-    """Shared logic: argument checks, step bookkeeping, Mahalanobis gate, health counters.
+    """Shared logic: argument checks, step and stamp guards, robust fusion, health counters.
 
-    Back-ends implement ``_start``, ``_advance_one(i, stamp)``, ``_has(i)``,
-    ``_predict(i) -> (pose, cov)`` (cheap current belief at step i) and ``_add(m)``.
-    ``gate_chi2``: reject a measurement whose innovation squared Mahalanobis distance exceeds it
-    (None disables the gate).
+    Back-ends implement ``_start``, ``_advance_one(i, stamp)``, ``_has(i)``, ``_predict(i) ->
+    (pose, cov)`` (cheap current belief at step i), ``_add(m)``, ``_current(index)`` and
+    ``_smooth()``; ``_relative(i, j)`` (belief of j relative to i) has a generic default.
+
+    ``gate_chi2``: the chi-square(3) threshold of every robust test (None: no robust fusion,
+    every measurement fused as it comes). With a gate, ``add`` buffers the measurement and the
+    step's measurements are resolved together (:mod:`fusion.robust`, :mod:`fusion.trackers.robust_step`)
+    at the next ``advance``, ``current``, ``estimate`` or ``smooth``: cross-estimator
+    disagreement over the common span, consensus or widened mixture, per-source reliability,
+    then dynamic covariance scaling against the track (a measurement beyond ~31 sigma is
+    refused as ``outlier``; anything less is down-weighted, never dropped).
+    Guards: a measurement ending after the newest step is refused (``future``); a stamp that is
+    not after the previous one is held at the previous one (``nonincreasing_stamp``).
     """
 
     def __init__(self, *, process_sigma: tuple[float, float, float] = DEFAULT_PROCESS_SIGMA,
@@ -139,6 +102,7 @@ class BaseTracker(Tracker):
         self._index = -1
         self._first = 0
         self._stamps: dict[int, float] = {}
+        self._pending: list[Measurement] = []
 
     @property
     def index(self) -> int:
@@ -152,6 +116,9 @@ class BaseTracker(Tracker):
         self.health.reset()
         self._index = self._first = int(index)
         self._stamps = {self._index: prior.stamp}
+        self._pending = []
+        self._anchors: dict[str, tuple[int, int, bool]] = {}   # source -> (i0, i1, sliding)
+        self.fusion = RobustStep(self)
         self._start(prior)
 
     def _require_started(self) -> None:
@@ -159,8 +126,10 @@ class BaseTracker(Tracker):
             raise FusionError(f"{self.name}: call start(prior=...) first")
 
     def advance(self, *, index: int, stamp: float) -> None:
-        """Create steps ``newest+1 .. index``; skipped steps count as missing frames."""
+        """Create steps ``newest+1 .. index``; skipped steps count as missing frames. A stamp not
+        after the newest one is held there (counted, flagged): output stamps never go back."""
         self._require_started()
+        self._resolve()
         index = int(index)
         if index <= self._index:
             return
@@ -168,6 +137,9 @@ class BaseTracker(Tracker):
         stamp = float(stamp) if np.isfinite(stamp) else last_stamp
         n = index - self._index
         self.health.step = index
+        if not stamp > last_stamp and np.isfinite(stamp):
+            self.health.event("stamp")
+            stamp = last_stamp
         self.health.missing(n - 1)
         for k in range(1, n + 1):
             i = self._index + 1
@@ -177,26 +149,96 @@ class BaseTracker(Tracker):
         self.health.step = index
 
     def add(self, *, measurement: Measurement) -> bool:
-        """Offer one measurement; returns True when it became part of the estimate."""
+        """Offer one measurement; True when it was taken into the step's fusion (the robust
+        resolution may still down-weight it: see ``health.counters()``)."""
         self._require_started()
         m = measurement
         if not np.isfinite(float(m.mean.sum()) + float(m.covariance.sum())):
             self.health.reject("nonfinite")
             return False
-        if m.i1 > self._index:
-            self.advance(index=m.i1, stamp=m.t1)
-        if m.i0 < self._first or not (self._has(m.i0) and self._has(m.i1)):
+        if m.i1 > self._index:   # ends after the current step: refused, never a jump ahead
+            self.health.reject("future")
+            return False
+        if m.i0 < self._first or not self._has(m.i1):
             self.health.reject("stale")
             return False
-        nis = self._innovation(m)
-        if self.gate_chi2 is not None and not nis <= self.gate_chi2:
-            self.health.reject("outlier")
-            return False
-        if not self._add(m):
-            self.health.reject("solver")
-            return False
-        self.health.accept(nis=nis)
+        self._note_anchor(m)
+        if not self._has(m.i0):
+            c = self._reanchor_to(m.i0)
+            if c is None:
+                self.health.reject("stale")
+                return False
+            m = self._reanchor(m, c)
+        if self.gate_chi2 is None:
+            self._commit(m, [m], None)
+        else:
+            self._pending.append(m)
         return True
+
+    def _note_anchor(self, m: Measurement) -> None:
+        """Remember each source's newest anchor and whether it slides with the steps (a window
+        estimator) or stays (a keyframe): the back-ends keep those steps (see ``_protected``)."""
+        prev = self._anchors.get(m.source)
+        sliding = prev is not None and m.i1 - m.i0 > 1 and m.i0 - prev[0] == m.i1 - prev[1] > 0
+        self._anchors[m.source] = (m.i0, m.i1, sliding)
+
+    def _reanchor_to(self, i: int) -> int | None:
+        """A step to re-anchor a measurement from the no longer held step ``i`` onto (None:
+        stale). Back-ends with a window override it."""
+        return None
+
+    def _reanchor(self, m: Measurement, c: int) -> Measurement:
+        """``m`` (``i0 -> i1``) seen from step ``c`` through the belief of ``c`` relative to ``i0``."""
+        rel, rel_cov = self._relative(m.i0, c)
+        z, cov = project(rel, rel_cov, m.mean, m.covariance)
+        return dataclasses.replace(m, mean=z, covariance=0.5 * (cov + cov.T), i0=c,
+                                   t0=min(self._stamp(c), m.t1))
+
+    def _protected(self) -> set[int]:
+        """Steps an estimator will refer to again: the first step (loop closures), each source's
+        newest anchor, and for sliding windows every step after it."""
+        keep = {self._first}
+        for a, _, sliding in self._anchors.values():
+            keep.update(range(a + 1, self._index + 1) if sliding else (a,))
+            keep.add(a)
+        return keep
+
+    def _commit(self, m: Measurement, originals: list[Measurement], nis: float | None) -> None:
+        if self._add(m):
+            for _ in originals:
+                self.health.accept(nis=nis)
+        else:
+            for _ in originals:
+                self.health.reject("solver")
+
+    def _resolve(self) -> None:
+        """Fuse the buffered measurements, one group per end step (robust_step)."""
+        if not self._pending:
+            return
+        pending, self._pending = self._pending, []
+        for i1 in sorted({m.i1 for m in pending}):
+            self.fusion.fuse([m for m in pending if m.i1 == i1])
+
+    def _relative(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Belief of step ``j`` relative to step ``i`` (pose, tangent covariance). Generic: the
+        marginals' difference ``C_j - Ad C_i Ad^T`` (exact for a Markov chain), clipped PSD."""
+        p0, c0 = self._predict(i)
+        p1, c1 = self._predict(j)
+        rel = between1(p0, p1)
+        ad = adjoint_inv1(rel)
+        d = c1 - ad @ c0 @ ad.T
+        w, v = np.linalg.eigh(0.5 * (d + d.T))
+        return rel, (v * np.maximum(w, 1e-12)) @ v.T
+
+    def current(self, *, index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        self._require_started()
+        self._resolve()
+        return self._current(index)
+
+    def smooth(self) -> tuple[np.ndarray, np.ndarray]:
+        self._require_started()
+        self._resolve()
+        return self._smooth()
 
     def estimate(self, *, index: int | None = None) -> PoseEstimate:
         i = self._check_index(index)
@@ -240,3 +282,9 @@ class BaseTracker(Tracker):
 
     @abstractmethod
     def _add(self, m: Measurement) -> bool: ...
+
+    @abstractmethod
+    def _current(self, index: int | None) -> tuple[np.ndarray, np.ndarray]: ...
+
+    @abstractmethod
+    def _smooth(self) -> tuple[np.ndarray, np.ndarray]: ...

@@ -51,10 +51,8 @@ class DeadReckoning(BaseTracker):
 
     def add(self, *, measurement: Measurement) -> bool:
         m = measurement
-        if self._index >= 0 and (m.i1 <= self._end or m.i0 < self._first
-                                 or (self._locked or m.source) != m.source):
-            if m.i1 > self._index:
-                self.advance(index=m.i1, stamp=m.t1)
+        if self._index >= 0 and m.i1 <= self._index and (
+                m.i1 <= self._end or m.i0 < self._first or (self._locked or m.source) != m.source):
             self.health.reject("stale")
             return False
         return super().add(measurement=m)
@@ -69,10 +67,10 @@ class DeadReckoning(BaseTracker):
         self._keys.append(m.i1)
         return True
 
-    def current(self, *, index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def _current(self, index: int | None) -> tuple[np.ndarray, np.ndarray]:
         return self._predict(self._check_index(index))
 
-    def smooth(self) -> tuple[np.ndarray, np.ndarray]:
+    def _smooth(self) -> tuple[np.ndarray, np.ndarray]:
         """Dead reckoning has no smoother: the per-step chain values."""
         idx = range(self._first, self._index + 1)
         preds = [self._predict(i) for i in idx]

@@ -10,10 +10,12 @@ chosen point: a fresh clone sits at ``x_i0``, where ``dh/dtheta_i0`` (the lever 
 a plain EKF would lose the translation-rotation correlation that dead reckoning has (NEES 12 instead
 of 3 in a 60-step test); the first measurement into a clone is therefore linearised at
 ``x_i0 . z``, the point a second Gauss-Newton iteration would reach (``iterations`` adds more). The angle residual is wrapped. Slots are recycled oldest
-step first, except each source's newest keyframe (the ``i0`` of its latest measurement spanning
-more than one step), so a keyframe estimator keeps its reference; measurements reaching an
-evicted step are counted as stale (use ``slots`` > the longest span; the default 24 covers
-DGML's windowed measurements, which span ``window - 1`` = 19 steps).
+step first, except the steps the estimators will refer to again (``BaseTracker._protected``:
+each source's newest anchor -- a keyframe however old --, every step of a sliding window such as
+DGML's, and the first step); when all slots are so referenced the state grows by ``GROW`` slots
+(up to ``max_slots``), so that clone slots follow the estimators' keyframe spans and no
+measurement is dropped as stale. ``slots`` is the starting size (24 covers DGML's windowed
+measurements, which span ``window - 1`` = 19 steps).
 
 Covariances enter and leave in the tangent space (gtsam convention): a pose perturbation
 ``p . exp(xi)`` is the vector perturbation ``Rb(theta) xi`` to first order, so
@@ -33,6 +35,7 @@ from fusion.trackers.base import CHI2_3_999, DEFAULT_PROCESS_SIGMA, BaseTracker,
 from fusion.types import Measurement, PoseEstimate
 
 BACKENDS = ("numpy", "filterpy")
+GROW = 4   # slots added at a time when every clone is still referenced
 
 
 def _rb(theta: float) -> np.ndarray:
@@ -76,7 +79,7 @@ class EKFTracker(BaseTracker):
 
     def __init__(self, *, process_sigma: tuple[float, float, float] = DEFAULT_PROCESS_SIGMA,
                  gate_chi2: float | None = CHI2_3_999, slots: int = 24, backend: str = "numpy",
-                 iterations: int = 1) -> None:
+                 iterations: int = 1, max_slots: int = 256) -> None:
         super().__init__(process_sigma=process_sigma, gate_chi2=gate_chi2)
         if backend not in BACKENDS:
             raise FusionError(f"backend: expected one of {BACKENDS}, got {backend!r}")
@@ -85,14 +88,16 @@ class EKFTracker(BaseTracker):
         if int(iterations) < 1:
             raise FusionError(f"iterations: expected >= 1, got {iterations}")
         self.slots, self.backend, self.iterations = int(slots), backend, int(iterations)
+        self.max_slots = max(int(max_slots), self.slots)
+        self._slots0 = self.slots
 
     # ------------------------------------------------------------------ state
     def _start(self, prior: PoseEstimate) -> None:
+        self.slots = self._slots0
         n = 3 * self.slots
         self._x, self._p = np.zeros(n), np.zeros((n, n))
         self._slot_of: dict[int, int] = {}
         self._index_of: dict[int, int] = {}
-        self._keyframe: dict[str, int] = {}   # source -> newest i0 of a multi-step measurement
         self._cols = [np.arange(3 * s, 3 * s + 3) for s in range(self.slots)]
         self._lin: tuple | None = None   # linearisation cached between the gate and the update
         self._fresh: set[int] = set()    # clones that no measurement has updated yet
@@ -126,10 +131,14 @@ class EKFTracker(BaseTracker):
         cur = self._slot_of[i - 1]
         new = next((s for s in range(self.slots) if s not in self._index_of), None)
         if new is None:
-            keep = set(self._keyframe.values())
-            old = [j for j in self._slot_of if j != i - 1 and j not in keep] or \
-                [j for j in self._slot_of if j != i - 1]
-            new = self._slot_of[min(old)]
+            keep = self._protected()
+            old = [j for j in self._slot_of if j != i - 1 and j not in keep]
+            if old:
+                new = self._slot_of[min(old)]
+            elif len(self._slot_of) < self.max_slots:
+                new = self._grow()
+            else:   # every slot referenced and at the ceiling: recycle the oldest anyway
+                new = self._slot_of[min(j for j in self._slot_of if j != i - 1)]
         self._bind(i, new)
         self._fresh.add(i)
         src, dst = slice(3 * cur, 3 * cur + 3), slice(3 * new, 3 * new + 3)
@@ -152,8 +161,31 @@ class EKFTracker(BaseTracker):
             self._p[:, dst] = self._p[:, src]
             self._p[dst, dst] += q
 
+    def _grow(self) -> int:
+        """Add ``GROW`` slots (zero blocks) and return the first new one: the clones follow the
+        estimators' keyframe spans instead of dropping their measurements as stale."""
+        old, add = self.slots, min(GROW, self.max_slots - self.slots)
+        n = 3 * (old + add)
+        x, p = np.zeros(n), np.zeros((n, n))
+        x[:3 * old], p[:3 * old, :3 * old] = self._x, self._p
+        self._x, self._p, self.slots = x, p, old + add
+        self._cols = [np.arange(3 * s, 3 * s + 3) for s in range(self.slots)]
+        if self.backend == "filterpy":
+            self._kf = ExtendedKalmanFilter(dim_x=n, dim_z=3)
+        return old
+
     def _has(self, i: int) -> bool:
         return i in self._slot_of
+
+    def _relative(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Exact belief of step ``j`` relative to ``i`` from the joint covariance of their clones."""
+        a, b = self._slot_of[i], self._slot_of[j]
+        idx = np.concatenate([self._cols[a], self._cols[b]])
+        h, ha, hb = between_jacobians(self._x[3 * a:3 * a + 3], self._x[3 * b:3 * b + 3])
+        jac = np.hstack([ha, hb])
+        rb = _rb(float(h[2]))
+        cov = rb.T @ (jac @ self._p[np.ix_(idx, idx)] @ jac.T) @ rb
+        return h, 0.5 * (cov + cov.T) + np.diag([1e-12, 1e-12, 1e-15])
 
     def _predict(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         return self._read(self._slot_of[i])
@@ -211,8 +243,6 @@ class EKFTracker(BaseTracker):
         t = self._x[2::3]
         self._x[2::3] = (t + math.pi) % (2.0 * math.pi) - math.pi
         self._fresh.discard(m.i1)
-        if m.i1 - m.i0 > 1:
-            self._keyframe[m.source] = m.i0
         return True
 
     def _update_numpy(self, idx, h6, y, r, pht, sinv) -> None:
@@ -242,13 +272,13 @@ class EKFTracker(BaseTracker):
         self._x, self._p = kf.x.ravel().copy(), 0.5 * (kf.P + kf.P.T)
 
     # ------------------------------------------------------------------ output
-    def current(self, *, index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def _current(self, index: int | None) -> tuple[np.ndarray, np.ndarray]:
         """Estimate at ``index``: from its slot (fixed-lag smoothed by later measurements) or,
         once evicted, the last value it had."""
         i = self._check_index(index)
         return self._read(self._slot_of[i]) if i in self._slot_of else self._tangent(*self._hist[i])
 
-    def smooth(self) -> tuple[np.ndarray, np.ndarray]:
+    def _smooth(self) -> tuple[np.ndarray, np.ndarray]:
         """A filter has no full smoother: the latest value per step (clones are smoothed)."""
-        est = [self.current(index=i) for i in range(self._first, self._index + 1)]
+        est = [self._current(i) for i in range(self._first, self._index + 1)]
         return np.stack([p for p, _ in est]), np.stack([c for _, c in est])

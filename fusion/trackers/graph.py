@@ -24,8 +24,11 @@ from fusion.trackers.base import (CHI2_3_999, DEFAULT_PROCESS_SIGMA, BaseTracker
 from fusion.types import Measurement, PoseEstimate
 
 ROBUST_KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber,
-                  "cauchy": gtsam.noiseModel.mEstimator.Cauchy}
+                  "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
+                  "dcs": gtsam.noiseModel.mEstimator.DCS,
+                  "gemanmcclure": gtsam.noiseModel.mEstimator.GemanMcClure}
 _MIN_VAR = np.array([1e-6, 1e-6, 1e-10])  # eigenvalue floor: keeps iSAM2's systems well-posed
+REGULARISE_SIGMA = (1e4, 1e4, 1e2)        # mm, mm, rad: smooth()'s fallback priors, far weaker than any input
 
 
 def _pose2(p: np.ndarray) -> gtsam.Pose2:
@@ -44,10 +47,13 @@ def _floored(cov: np.ndarray) -> np.ndarray:
 
 
 class FactorGraphTracker(BaseTracker):
-    """iSAM2 tracker. ``robust``: None, "huber" or "cauchy" (threshold ``robust_k`` in sigmas);
-    ``lag``: None (full iSAM2) or a window in steps (fixed-lag smoother)."""
+    """iSAM2 tracker. ``robust``: None or a GTSAM m-estimator on every measurement factor,
+    "huber", "cauchy", "dcs" or "gemanmcclure" (parameter ``robust_k``; the estimator-level
+    robust fusion of :mod:`fusion.trackers.robust_step` runs either way while ``gate_chi2`` is
+    set); ``lag``: None (full iSAM2) or a window in steps (fixed-lag smoother; measurements
+    from older keyframes are re-anchored into the window, see ``_reanchor_to``)."""
 
-    name = "isam2"
+    name = "graph"
 
     def __init__(self, *, process_sigma: tuple[float, float, float] = DEFAULT_PROCESS_SIGMA,
                  gate_chi2: float | None = CHI2_3_999, robust: str | None = None,
@@ -120,6 +126,7 @@ class FactorGraphTracker(BaseTracker):
 
     def advance(self, *, index: int, stamp: float) -> None:
         if self._index >= 0 and int(index) > self._index:
+            self._resolve()   # this step's measurements first, then one iSAM2 update
             self._flush()  # one iSAM2 update per step: send the previous step's factors
         super().advance(index=index, stamp=stamp)
 
@@ -127,6 +134,16 @@ class FactorGraphTracker(BaseTracker):
         if not self._restart <= i <= self._index:
             return False
         return self.lag is None or i > self._index - self.lag
+
+    def _reanchor_to(self, i: int) -> int | None:
+        """Fixed lag that never drops a keyframe's measurement: a step marginalised out of the
+        window (or lost to a restart) whose belief is kept is re-anchored onto the oldest step
+        still in the window (keeping old nodes inside iSAM2's fixed-lag smoother breaks its
+        leaf marginalisation, found by the property test)."""
+        if i not in self._belief:
+            return None
+        oldest = self._restart if self.lag is None else max(self._restart, self._index - self.lag + 1)
+        return oldest if i < oldest < self._index else None
 
     def _predict(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         return self._belief[i]
@@ -196,7 +213,7 @@ class FactorGraphTracker(BaseTracker):
         self._belief[i] = (pose, 0.5 * (cov + cov.T))
         return self._belief[i]
 
-    def current(self, *, index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def _current(self, index: int | None) -> tuple[np.ndarray, np.ndarray]:
         """Current (filtered, or fixed-lag smoothed) estimate at ``index`` (None = newest)."""
         i = self._check_index(index)
         if i in self._belief and not self._has(i):
@@ -205,24 +222,45 @@ class FactorGraphTracker(BaseTracker):
             return self._belief[i]
         return self._refresh(i)
 
-    def smooth(self) -> tuple[np.ndarray, np.ndarray]:
+    def _smooth(self) -> tuple[np.ndarray, np.ndarray]:
         """Batch re-solve of every factor added since ``start`` (needs ``keep_history``).
 
-        Returns poses (T, 3) and marginal covariances (T, 3, 3) for steps start..newest.
+        Returns poses (T, 3) and marginal covariances (T, 3, 3) for steps start..newest. Never
+        fails on long stretches linked only by the motion model: Levenberg-Marquardt with a QR
+        linear solver, marginals from a QR iSAM2 (GTSAM's ``Marginals`` is Cholesky only and
+        raised "Indeterminate linear system" there); if that still fails, weak priors
+        (``REGULARISE_SIGMA`` at the streaming estimate) regularise it; last resort the streaming
+        beliefs, counted as ``rejected_solver``.
         """
-        self._require_started()
         if not self.keep_history:
             raise FusionError("smooth: the tracker was built with keep_history=False")
         self._flush()
         keys = sorted(self._belief)
-        init = gtsam.Values()
+        for regularise in (False, True):
+            try:
+                return self._batch(keys, regularise)
+            except (RuntimeError, ValueError):
+                continue
+        self.health.reject("solver")
+        return (np.stack([self._belief[k][0] for k in keys]),
+                np.stack([self._belief[k][1] for k in keys]))
+
+    def _batch(self, keys: list[int], regularise: bool) -> tuple[np.ndarray, np.ndarray]:
+        init, graph = gtsam.Values(), gtsam.NonlinearFactorGraph(self._all)
+        weak = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(REGULARISE_SIGMA))
         for k in keys:
             init.insert(k, _pose2(self._belief[k][0]))
-        try:
-            result = gtsam.LevenbergMarquardtOptimizer(self._all, init).optimize()
-            marginals = gtsam.Marginals(self._all, result)
-        except RuntimeError as exc:
-            raise FusionError(f"smooth: the batch solve failed ({str(exc).strip().splitlines()[0]})") from None
+            if regularise:
+                graph.add(gtsam.PriorFactorPose2(k, _pose2(self._belief[k][0]), weak))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setLinearSolverType("MULTIFRONTAL_QR")
+        result = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
+        isam_params = gtsam.ISAM2Params()
+        isam_params.setFactorization("QR")
+        isam = gtsam.ISAM2(isam_params)
+        isam.update(graph, result)
         poses = np.stack([_vec(result.atPose2(k)) for k in keys])
-        covs = np.stack([np.asarray(marginals.marginalCovariance(k)) for k in keys])
+        covs = np.stack([np.asarray(isam.marginalCovariance(k)) for k in keys])
+        if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(covs))):
+            raise RuntimeError("non-finite batch solution")
         return poses, 0.5 * (covs + np.swapaxes(covs, 1, 2))

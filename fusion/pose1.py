@@ -1,0 +1,60 @@
+"""Single-pose SE(2) on Python floats: the per-step hot path of the trackers.
+
+:mod:`fusion.se2` is batched numpy and costs ~10 us per call on one pose; these take (3,) float64
+poses (mm, mm, rad) and are cross-checked against :mod:`fusion.se2` in tests/test_trackers.py.
+Covariances are (3, 3) in the tangent of the pose (gtsam order).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def wrap1(t: float) -> float:
+    return (t + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def compose1(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ax, ay, at = a.tolist()
+    bx, by, bt = b.tolist()
+    c, s = math.cos(at), math.sin(at)
+    return np.array([ax + c * bx - s * by, ay + s * bx + c * by, wrap1(at + bt)])
+
+
+def between1(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ax, ay, at = a.tolist()
+    bx, by, bt = b.tolist()
+    c, s = math.cos(at), math.sin(at)
+    dx, dy = bx - ax, by - ay
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap1(bt - at)])
+
+
+def log1(p: np.ndarray) -> np.ndarray:
+    x, y, t = p.tolist()
+    t = wrap1(t)
+    if abs(t) < 1e-5:
+        a, b = 1.0 - t * t / 6.0, t / 2.0 - t ** 3 / 24.0
+    else:
+        a, b = math.sin(t) / t, (1.0 - math.cos(t)) / t
+    det = a * a + b * b
+    return np.array([(a * x + b * y) / det, (-b * x + a * y) / det, t])
+
+
+def adjoint_inv1(p: np.ndarray) -> np.ndarray:
+    """``Ad(inv(p))`` (3, 3), gtsam tangent order."""
+    x, y, t = p.tolist()
+    c, s = math.cos(t), math.sin(t)
+    ix, iy = -(c * x + s * y), s * x - c * y   # inv(p) translation; its angle is -t
+    return np.array([[c, s, iy], [-s, c, -ix], [0.0, 0.0, 1.0]])
+
+
+def between_covariance(mean: np.ndarray, cov0: np.ndarray, cov1: np.ndarray) -> np.ndarray:
+    """Covariance of ``h = inv(p0) . p1`` (tangent of h) from marginals, cross terms ignored.
+
+    ``p0 . exp(a)`` moves h by ``-Ad(inv(h)) a``; ``p1 . exp(b)`` by ``b``. Ignoring the
+    (usually positive) cross-covariance overestimates the spread: a conservative gate.
+    """
+    ad = adjoint_inv1(mean)
+    return ad @ cov0 @ ad.T + cov1

@@ -1,0 +1,108 @@
+"""One step of robust fusion inside a tracker (the policy of :mod:`fusion.robust`, applied).
+
+``RobustStep.fuse(group)`` takes the measurements that end at one step, all tested against the
+belief *before* any of them is fused (so the order estimators run in does not matter and a
+confident input cannot shape the belief an honest one is then judged by):
+
+1. project each onto the common span ``[c, t]`` (``c`` = the latest anchor) through the
+   tracker's ``_relative`` belief; test every pair (chi-square, both covariances);
+2. all agree -> fuse all; strict majority -> the minority's covariance is scaled by DCS
+   (``MINORITY_PHI``) against the majority's information mean and its source's reliability decays; no majority -> one
+   reliability-weighted mixture over ``[c, t]`` replaces the group (``Cover`` keeps each
+   input's chain inside it), ``disagreement`` is counted and flagged;
+3. each resulting measurement's covariance is divided by its source's reliability and scaled
+   by DCS against the track (chi-square of its innovation); beyond ``REJECT_INFLATION`` (~31
+   sigma) it is refused as an ``outlier``, otherwise it is fused (``downweighted`` if scaled).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from fusion import robust
+from fusion.types import Measurement
+
+REJECT_INFLATION = 1e3   # DCS inflation beyond which a measurement carries < 0.1 % of its information
+MINORITY_PHI = 1.0       # DCS parameter for a minority already known inconsistent with the majority
+#                          (Agarwal et al.'s default): chi2 49 -> covariance x625, not x4 as with the gate
+
+
+def _scaled(m: Measurement, factor: float) -> Measurement:
+    return m if factor == 1.0 else dataclasses.replace(m, covariance=m.covariance * factor)
+
+
+class RobustStep:
+    """Per-tracker robust-fusion state (reliabilities, disagreement cover) and the step policy."""
+
+    def __init__(self, tracker) -> None:
+        self.tracker = tracker
+        self.reliability = robust.Reliability()
+        self.cover = robust.Cover(recent=tracker.health.recent)
+
+    def fuse(self, group: list[Measurement]) -> None:
+        tr, phi = self.tracker, self.tracker.gate_chi2
+        c = max(m.i0 for m in group)
+        props = [self._project(m, c) for m in group]
+        chi = robust.pair_matrix(props)
+        if np.all(chi <= phi):
+            plan = self._agreed(group, range(len(group)))
+        else:
+            members = robust.consensus(chi, phi)
+            plan = [(self._merge(group, props, c), group)] if members is None else \
+                self._agreed(group, members) + self._minority(group, props, members)
+        nis = [tr._innovation(m) for m, _ in plan]   # all against the same pre-step belief
+        for (m, originals), x in zip(plan, nis):
+            inflation = robust.dcs_inflation(x, phi)
+            if inflation > REJECT_INFLATION:
+                for o in originals:
+                    tr.health.reject("outlier")
+                    self.reliability.disagree(o.source)
+                continue
+            if inflation > 1.0:
+                tr.health.event("downweighted")
+                for o in originals:
+                    self.reliability.disagree(o.source)
+            tr._commit(_scaled(m, inflation), originals, x)
+
+    def _project(self, m: Measurement, c: int) -> tuple[np.ndarray, np.ndarray]:
+        if m.i0 == c:
+            return m.mean, m.covariance
+        rel, rel_cov = self.tracker._relative(m.i0, c)
+        return robust.project(rel, rel_cov, m.mean, m.covariance)
+
+    def _agreed(self, group, members) -> list:
+        out = []
+        for k in members:
+            m = group[k]
+            self.reliability.agree(m.source)
+            out.append((_scaled(m, 1.0 / self.reliability.weight(m.source)), [m]))
+        return out
+
+    def _minority(self, group, props, members) -> list:
+        z, cov = robust.information_mean([props[k] for k in members])
+        out = []
+        for k, m in enumerate(group):
+            if k in members:
+                continue
+            self.reliability.disagree(m.source)
+            self.tracker.health.event("downweighted")
+            chi2 = robust.pair_chi2(*props[k], z, cov)
+            factor = robust.dcs_inflation(chi2, MINORITY_PHI) / self.reliability.weight(m.source)
+            out.append((_scaled(m, factor), [m]))
+        return out
+
+    def _merge(self, group, props, c: int) -> Measurement:
+        """No majority: never pick one. The reliability-weighted mixture of all over ``[c, t]``."""
+        tr = self.tracker
+        weights = [self.reliability.weight(m.source) for m in group]
+        mean, cov, dev = robust.mixture(props, weights)
+        first = min(range(len(group)), key=lambda k: (group[k].source, k))   # Cover's sign convention
+        theta = float(tr._predict(c)[0][2] + mean[2])
+        cov = self.cover.widen(step=group[0].i1, theta=theta, deviation=dev[first], cov=cov)
+        tr.health.event("disagreement")
+        health = tuple(dict.fromkeys(h for m in group for h in m.health))
+        t1 = max(m.t1 for m in group)
+        return Measurement(mean=mean, covariance=cov, i0=c, i1=group[0].i1, t0=min(tr._stamp(c), t1), t1=t1,
+                           source="+".join(sorted({m.source for m in group})), health=health)
