@@ -58,3 +58,19 @@ def between_covariance(mean: np.ndarray, cov0: np.ndarray, cov1: np.ndarray) -> 
     """
     ad = adjoint_inv1(mean)
     return ad @ cov0 @ ad.T + cov1
+
+
+def mahalanobis3(r: np.ndarray, s: np.ndarray) -> float:
+    """``r^T s^-1 r`` for a (3,) residual and an SPD (3, 3) ``s`` by cofactors (no LAPACK call
+    on the hot path); inf when ``s`` is not positive definite."""
+    (a, b, c), (d, e, f), (g, h, i) = s.tolist()
+    x, y, z = r.tolist()
+    c00, c01, c02 = e * i - f * h, c * h - b * i, b * f - c * e
+    c10, c11, c12 = f * g - d * i, a * i - c * g, c * d - a * f
+    c20, c21, c22 = d * h - e * g, b * g - a * h, a * e - b * d
+    det = a * c00 + b * c10 + c * c20
+    if not det > 0.0:
+        return math.inf
+    q = (x * (c00 * x + c01 * y + c02 * z) + y * (c10 * x + c11 * y + c12 * z)
+         + z * (c20 * x + c21 * y + c22 * z)) / det
+    return q if q >= 0.0 else math.inf

@@ -29,7 +29,7 @@ import math
 import numpy as np
 
 from fusion import se2
-from fusion.pose1 import adjoint_inv1, between1, compose1, log1
+from fusion.pose1 import adjoint_inv1, between1, compose1, log1, mahalanobis3
 
 RELIABILITY_DECAY = 0.5      # per step of disagreement with the consensus (halves the weight)
 RELIABILITY_RECOVER = 1.5    # per agreeing step (from the floor back to 1 in ~17 steps)
@@ -56,11 +56,7 @@ def project(rel: np.ndarray, rel_cov: np.ndarray, z: np.ndarray, r: np.ndarray) 
 
 def pair_chi2(za: np.ndarray, ca: np.ndarray, zb: np.ndarray, cb: np.ndarray) -> float:
     """Chi-square (3 dof) of two estimates of the same relative motion, both covariances."""
-    r = log1(between1(za, zb))
-    try:
-        return float(r @ np.linalg.solve(ca + cb, r))
-    except np.linalg.LinAlgError:
-        return math.inf
+    return mahalanobis3(log1(between1(za, zb)), ca + cb)
 
 
 def pair_matrix(props: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:

@@ -9,7 +9,8 @@ the trackers' ``disagreement`` flag.
 Probability: a noisy-OR of independent pieces of evidence, each a logistic (or a fixed weight):
 
 * motion since contact: ``sigmoid((|t| - MOTION_MM) / (MOTION_MM / 4))`` and the same for the
-  rotation with ``MOTION_DEG`` (the larger of the two);
+  rotation with ``MOTION_DEG`` (the larger of the two); each logistic is rescaled to be 0 at
+  zero evidence (``(s(x) - s(0)) / (1 - s(0))``, 0.49 instead of 0.5 at the centre);
 * rate: ``sigmoid((v - RATE_MM_S) / (RATE_MM_S / 4))`` (and ``RATE_DEG_S``);
 * contact: ``contact_fade`` itself, at least ``CONTACT_LOST_P`` when ``contact_lost`` is raised;
 * disagreement between estimators: ``DISAGREEMENT_P`` (alone it never raises the flag: it says
@@ -70,7 +71,9 @@ def _sigmoid(x: float) -> float:
 
 
 def _logistic(value: float, centre: float) -> float:
-    return _sigmoid((value - centre) / (0.25 * centre))
+    """Logistic in ``value`` (0.5 at ``centre``, width centre / 4), rescaled to 0 at value 0."""
+    base = _sigmoid(-4.0)
+    return max(0.0, (_sigmoid((value - centre) / (0.25 * centre)) - base) / (1.0 - base))
 
 
 def motion(change: np.ndarray) -> tuple[float, float]:

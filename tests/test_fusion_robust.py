@@ -176,3 +176,14 @@ def test_downweighted_flag_and_order_independence():
         out.append(tr.estimate().pose)
         assert DOWNWEIGHTED in tr.health.flags()
     np.testing.assert_allclose(out[0], out[1], atol=1e-4)   # iSAM2 relinearisation order only
+
+
+def test_scalar_mahalanobis_matches_numpy():
+    from fusion.pose1 import mahalanobis3
+
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        a = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-4, 2)
+        s, r = a @ a.T + 1e-9 * np.eye(3), rng.normal(size=3)
+        assert mahalanobis3(r, s) == pytest.approx(float(r @ np.linalg.solve(s, r)), rel=1e-6)
+    assert mahalanobis3(np.ones(3), -np.eye(3)) == float("inf")

@@ -184,7 +184,7 @@ class EKFTracker(BaseTracker):
         h, ha, hb = between_jacobians(self._x[3 * a:3 * a + 3], self._x[3 * b:3 * b + 3])
         jac = np.hstack([ha, hb])
         rb = _rb(float(h[2]))
-        cov = rb.T @ (jac @ self._p[np.ix_(idx, idx)] @ jac.T) @ rb
+        cov = rb.T @ (jac @ self._p[idx][:, idx] @ jac.T) @ rb
         return h, 0.5 * (cov + cov.T) + np.diag([1e-12, 1e-12, 1e-15])
 
     def _predict(self, i: int) -> tuple[np.ndarray, np.ndarray]:
