@@ -26,8 +26,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from fusion import se2
-from fusion.errors import FusionError
 from fusion import slip as slip_model
+from fusion.errors import FusionError
 from fusion.health import BAD_GRIPPER_POSE, DISAGREEMENT, GateMonitor, HealthCounters
 from fusion.protocols import Estimator, Frame
 from fusion.slip import SlipState

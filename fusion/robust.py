@@ -40,9 +40,9 @@ def dcs_inflation(chi2: float, phi: float) -> float:
     """Covariance multiplier of dynamic covariance scaling: ``1 / s^2``, ``s = min(1, 2 phi /
     (phi + chi2))``. The scaled residual ``chi2 s^2 <= phi``: the measurement lies in the gate."""
     if not chi2 > phi:
-        return 1.0 if chi2 == chi2 else math.inf   # NaN: no information
+        return math.inf if math.isnan(chi2) else 1.0   # NaN: no information
     s = 2.0 * phi / (phi + chi2)
-    return 1.0 / (s * s)
+    return 1.0 / (s * s) if s > 1e-150 else math.inf
 
 
 def project(rel: np.ndarray, rel_cov: np.ndarray, z: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -57,7 +57,9 @@ def test_three_inputs_one_biased_follow_the_consensus_of_the_two(name):
     assert mahalanobis(est, truth[-1]) < CHI2_3_999
     assert tr.fusion.reliability.weight("biased") <= 0.01 < tr.fusion.reliability.weight("a") == 1.0
     c = tr.health.counters()
-    assert c.disagreements == 0 and c.downweighted >= T - 1 and c.rejected_outlier == 0
+    assert c.disagreements == 0 and c.downweighted >= T - 1
+    # only the biased input is ever refused (once nothing of it is left: reliability at the floor)
+    assert c.accepted + c.rejected_outlier == 3 * T and c.accepted >= 2 * T
 
 
 @pytest.mark.parametrize("name", TRACKERS)
@@ -137,6 +139,11 @@ def test_dcs_keeps_the_scaled_residual_inside_the_gate(chi2, phi):
     k = robust.dcs_inflation(chi2, phi)
     assert k >= 1.0 and chi2 / k <= phi * (1 + 1e-9)
     assert (k == 1.0) == (chi2 <= phi)
+
+
+def test_dcs_of_an_unusable_residual_is_infinite():
+    assert robust.dcs_inflation(float("inf"), 16.0) == float("inf")
+    assert robust.dcs_inflation(float("nan"), 16.0) == float("inf")
 
 
 @settings(max_examples=40, deadline=None)

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fusion import se2, slip
+from fusion import slip
 from fusion.api import InHandTracker
 from fusion.protocols import Frame
 from fusion.types import Measurement

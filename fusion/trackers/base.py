@@ -20,8 +20,16 @@ import numpy as np
 
 from fusion.errors import FusionError
 from fusion.health import TrackerHealth
+
 # single-pose SE(2) helpers, re-exported for the back-ends
-from fusion.pose1 import adjoint_inv1, between1, between_covariance, compose1, log1, wrap1  # noqa: F401
+from fusion.pose1 import (  # noqa: F401
+    adjoint_inv1,
+    between1,
+    between_covariance,
+    compose1,
+    log1,
+    wrap1,
+)
 from fusion.robust import project
 from fusion.trackers.robust_step import RobustStep
 from fusion.types import Measurement, PoseEstimate

@@ -15,7 +15,12 @@ from bisect import bisect_right
 
 import numpy as np
 
-from fusion.trackers.base import DEFAULT_PROCESS_SIGMA, BaseTracker, adjoint_inv1, compose1
+from fusion.trackers.base import (
+    DEFAULT_PROCESS_SIGMA,
+    BaseTracker,
+    adjoint_inv1,
+    compose1,
+)
 from fusion.types import Measurement, PoseEstimate
 
 

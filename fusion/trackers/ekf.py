@@ -31,7 +31,12 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from fusion.errors import FusionError
 from fusion.se2 import wrap_angle
-from fusion.trackers.base import CHI2_3_999, DEFAULT_PROCESS_SIGMA, BaseTracker, compose1
+from fusion.trackers.base import (
+    CHI2_3_999,
+    DEFAULT_PROCESS_SIGMA,
+    BaseTracker,
+    compose1,
+)
 from fusion.types import Measurement, PoseEstimate
 
 BACKENDS = ("numpy", "filterpy")

@@ -8,9 +8,12 @@ robust kernel (``gtsam.noiseModel.Robust``). Factors are buffered and sent to iS
 (at the next ``advance`` or ``estimate``). ``factorization="QR"`` (default) survives measurement covariances spanning many orders of
 magnitude, where CHOLESKY (faster) raises "indeterminate system" (found by the property test).
 ``lag`` (steps) switches to ``gtsam.IncrementalFixedLagSmoother``, which marginalises variables older than the lag so that the
-cost per step stays flat over 10 000-step grasps; measurements reaching further back are counted
-as stale. ``smooth()`` re-solves every factor ever added in one batch (Levenberg-Marquardt) and
-returns the smoothed poses with their marginal covariances.
+cost per step stays flat over 10 000-step grasps; a measurement reaching further back (a
+keyframe older than the lag) is re-anchored onto the oldest step in the window through the kept
+belief of its anchor, never dropped. The estimator-level robust fusion runs before any factor is
+added (:mod:`fusion.trackers.robust_step`). ``smooth()`` re-solves every factor ever added in
+one batch (Levenberg-Marquardt, QR) and returns the smoothed poses with their marginal
+covariances; it never raises on stretches linked only by the motion model.
 """
 
 from __future__ import annotations
@@ -19,8 +22,15 @@ import gtsam
 import numpy as np
 
 from fusion.errors import FusionError
-from fusion.trackers.base import (CHI2_3_999, DEFAULT_PROCESS_SIGMA, BaseTracker, adjoint_inv1,
-                                  between1, compose1, log1)
+from fusion.trackers.base import (
+    CHI2_3_999,
+    DEFAULT_PROCESS_SIGMA,
+    BaseTracker,
+    adjoint_inv1,
+    between1,
+    compose1,
+    log1,
+)
 from fusion.types import Measurement, PoseEstimate
 
 ROBUST_KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber,

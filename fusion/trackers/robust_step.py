@@ -7,7 +7,8 @@ confident input cannot shape the belief an honest one is then judged by):
 1. project each onto the common span ``[c, t]`` (``c`` = the latest anchor) through the
    tracker's ``_relative`` belief; test every pair (chi-square, both covariances);
 2. all agree -> fuse all; strict majority -> the minority's covariance is scaled by DCS
-   (``MINORITY_PHI``) against the majority's information mean and its source's reliability decays; no majority -> one
+   (``MINORITY_PHI``) against the majority's information mean and its source's reliability decays
+   (refused as an ``outlier`` once the scaling exceeds ``REJECT_INFLATION / RELIABILITY_FLOOR``); no majority -> one
    reliability-weighted mixture over ``[c, t]`` replaces the group (``Cover`` keeps each
    input's chain inside it), ``disagreement`` is counted and flagged;
 3. each resulting measurement's covariance is divided by its source's reliability and scaled
@@ -22,6 +23,7 @@ import dataclasses
 import numpy as np
 
 from fusion import robust
+from fusion.robust import RELIABILITY_FLOOR
 from fusion.types import Measurement
 
 REJECT_INFLATION = 1e3   # DCS inflation beyond which a measurement carries < 0.1 % of its information
@@ -90,6 +92,9 @@ class RobustStep:
             self.tracker.health.event("downweighted")
             chi2 = robust.pair_chi2(*props[k], z, cov)
             factor = robust.dcs_inflation(chi2, MINORITY_PHI) / self.reliability.weight(m.source)
+            if factor > REJECT_INFLATION / RELIABILITY_FLOOR:   # nothing left of it: refused
+                self.tracker.health.reject("outlier")
+                continue
             out.append((_scaled(m, factor), [m]))
         return out
 
