@@ -155,6 +155,23 @@ class FactorGraphTracker(BaseTracker):
         oldest = self._restart if self.lag is None else max(self._restart, self._index - self.lag + 1)
         return oldest if i < oldest < self._index else None
 
+    def _relative(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Belief of step ``j`` relative to ``i`` from iSAM2's joint marginal when both are in
+        the smoother (``[-Ad(inv(rel)), I] Sigma_ij [..]^T``), else the generic marginal
+        difference (a fixed-lag smoother's marginals are smoothed, not a Markov chain's)."""
+        if i in self._values.keys() or j in self._values.keys() or not (self._has(i) and self._has(j)):
+            return super()._relative(i, j)
+        try:
+            isam = self._sm if self.lag is None else self._sm.getISAM2()
+            joint = isam.jointMarginalCovariance(gtsam.KeyVector([i, j])).fullMatrix()
+        except (RuntimeError, ValueError, IndexError):
+            return super()._relative(i, j)
+        rel = between1(self._belief[i][0], self._belief[j][0])
+        jac = np.hstack([-adjoint_inv1(rel), np.eye(3)])
+        cov = jac @ joint @ jac.T
+        w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+        return rel, (v * np.maximum(w, 1e-12)) @ v.T
+
     def _predict(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         return self._belief[i]
 
