@@ -131,6 +131,7 @@ def main() -> None:
     ap.add_argument("--baseline-steps", type=int, default=None, help="default: all steps")
     ap.add_argument("--stream", choices=("simple", "keyframes"), default="simple")
     ap.add_argument("--keyframe-life", default="50,200", help="min,max steps a keyframe lives")
+    ap.add_argument("--trackers", default=None, help="comma-separated subset (default: all)")
     args = ap.parse_args()
     life = tuple(int(v) for v in args.keyframe_life.split(","))
     data = grasp(args.steps, args.span) if args.stream == "simple" else keyframe_grasp(args.steps, life)
@@ -145,17 +146,21 @@ def main() -> None:
         "graph_lag_plain": FactorGraphTracker(lag=args.lag, keep_history=False, gate_chi2=None),
         "ekf_plain": EKFTracker(backend="numpy", slots=slots, gate_chi2=None),
     }
+    if args.trackers:
+        trackers = {k: trackers[k] for k in args.trackers.split(",")}
     limits = {k: args.steps for k in trackers}
     limits["graph_full"] = args.baseline_steps or args.steps
     res = run(trackers, data, limits)
     res["speedup"] = {f"{a}_vs_{b}_{clock}_{q}": res[b][f"{clock}_ms"][q] / res[a][f"{clock}_ms"][q]
                       for a, b in (("graph_lag", "graph_full"), ("ekf", "ekf_filterpy"),
                                    ("graph_lag", "graph_lag_plain"), ("ekf", "ekf_plain"))
+                      if a in res and b in res
                       for clock in ("wall", "cpu") for q in ("median", "p99")}
     res["goals"] = {f"{name}_{clock}_p99<={goal}ms": res[name][f"{clock}_ms"]["p99"] <= goal
-                    for name, goal in (("graph_lag", 2.0), ("ekf", 0.1)) for clock in ("wall", "cpu")}
+                    for name, goal in (("graph_lag", 2.0), ("ekf", 0.1)) if name in res
+                    for clock in ("wall", "cpu")}
     res["goals"].update({f"{name}_stale==0": res[name]["rejected_stale"] == 0
-                         for name in ("graph_lag", "ekf")})
+                         for name in ("graph_lag", "ekf") if name in res})
     res["config"] = {**vars(args), "python": platform.python_version(), "machine": platform.machine()}
     print(json.dumps(res, indent=2))
 

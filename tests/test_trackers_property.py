@@ -44,6 +44,7 @@ def run(tracker, stream, every: int = 1) -> None:
             tracker.add(measurement=m)
         if k % every == 0:
             check_spd(tracker.current()[1])
+    tracker.current()   # resolves the last step's buffered measurements (robust fusion)
     c = tracker.health.counters()
     assert c.accepted + c.rejected_outlier + c.rejected_stale == sum(len(ms) for _, ms in stream)
     assert c.rejected_solver == 0

@@ -99,6 +99,7 @@ class EKFTracker(BaseTracker):
     # ------------------------------------------------------------------ state
     def _start(self, prior: PoseEstimate) -> None:
         self.slots = self._slots0
+        self._recent = 1   # newest steps kept (see _advance_one)
         n = 3 * self.slots
         self._x, self._p = np.zeros(n), np.zeros((n, n))
         self._slot_of: dict[int, int] = {}
@@ -136,7 +137,9 @@ class EKFTracker(BaseTracker):
         cur = self._slot_of[i - 1]
         new = next((s for s in range(self.slots) if s not in self._index_of), None)
         if new is None:
-            keep = self._protected()
+            # also the newest steps over the longest span seen that fits the starting slots: a
+            # keyframe estimator's next anchor may be any of them before its pattern is known
+            keep = self._protected() | set(range(i - self._recent, i))
             old = [j for j in self._slot_of if j != i - 1 and j not in keep]
             if old:
                 new = self._slot_of[min(old)]
@@ -248,6 +251,8 @@ class EKFTracker(BaseTracker):
         t = self._x[2::3]
         self._x[2::3] = (t + math.pi) % (2.0 * math.pi) - math.pi
         self._fresh.discard(m.i1)
+        if m.i1 - m.i0 < self._slots0:
+            self._recent = max(self._recent, m.i1 - m.i0)
         return True
 
     def _update_numpy(self, idx, h6, y, r, pht, sinv) -> None:
