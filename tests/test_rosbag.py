@@ -42,7 +42,9 @@ def test_round_trip_frames_and_ground_truth(tmp_path, ros, storage):
     bag = write_sequence_bag(tmp_path / ("rec.bag" if ros == 1 else "rec"), seq, ros=ros,
                              storage=storage)
     report = import_bag(bag, tmp_path / "ds", load_mapping(None, **TOPICS))
-    assert report.sequences == ("rec_g000",) and report.dropped == 0 and report.warnings == ()
+    assert report.sequences == ("rec_g000",) and report.dropped == 0
+    # a bag without calibration topics: one warning per default used, nothing else
+    assert all(" in the bag (" in w and "; using " in w for w in report.warnings), report.warnings
     ds = Dataset.open(tmp_path / "ds")
     got = ds.load("rec_g000")
     # 30 Hz -> 15 Hz keeps every second frame exactly (paper Sec. IV-B)
@@ -206,7 +208,7 @@ def test_cli_import_bag_with_mapping_file(tmp_path, capsys):
     assert main(["import-bag", str(bag), "--out", str(tmp_path / "ds"), "--mapping", str(mapping)]) == 0
     assert "1 grasp(s), 10 steps at 15 Hz, 0 step(s) dropped" in capsys.readouterr().out
     assert Dataset.open(tmp_path / "ds").meta("rec_g000")["object"] == "mug"
-    assert main(["import-bag", str(bag), "--out", str(tmp_path / "ds"), "--mapping", str(mapping)]) == 2
+    assert main(["import-bag", str(bag), "--out", str(tmp_path / "ds"), "--mapping", str(mapping)]) == 1
     assert "output exists" in capsys.readouterr().err
 
 
@@ -231,7 +233,8 @@ def test_real_jpeg_frames_through_a_bag_match_the_folder_importer(tmp_path, real
             w.write(pose, t, pose_stamped(w, t, np.array([500.0, 0.0, 0.0])))
     rep = import_bag(tmp_path / "real", tmp_path / "ds", load_mapping(None, **TOPICS, rate_hz=30))
     got = Dataset.open(tmp_path / "ds").load(rep.sequences[0])
-    ref = load_grasp(folder, FolderOptions(camera_prefix="external_img", tactile_prefix="gelsight_img"))
+    ref = load_grasp(folder, FolderOptions(camera_prefix="external_img", tactile_prefix="gelsight_img",
+                                           camera_size=(80, 120), tactile_size=(160, 120), fit=False))
     assert got.length == len(numbers) == ref.length
     assert got.meta["generator"]["camera_raw_shape"][:2] == [480, 640]
     # the folder importer resizes RGB then converts to gray, the bag importer the other way round:

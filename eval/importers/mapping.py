@@ -21,7 +21,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from eval.errors import EvalError
@@ -34,7 +33,7 @@ class MappingError(EvalError):
 class BagMapping(BaseModel):
     """Everything ``import-bag`` needs to turn a bag into grasps (see the module docstring)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     camera_topic: str | None = None
     tactile_topic: str | None = None
@@ -64,16 +63,27 @@ class BagMapping(BaseModel):
     #: pose at contact (the object frame at contact is the hand frame).
     #: the vision system's pre-grasp object pose (PoseWithCovarianceStamped or PoseStamped in
     #: the pose frame): per grasp the latest message at or before its first step
-    pregrasp_topic: str | None = None
+    pregrasp_topic: str | None = "/object/pregrasp"
     pregrasp_pose: tuple[float, float, float] | None = None
     pregrasp_sigma: tuple[float, float, float] = (2.0, 2.0, 0.035)
+    #: Calibration topics at their defaults that a bag lacks are a warning naming the default
+    #: used; a topic given in the mapping must be there. Frame sizes not given here are those of
+    #: the planar CameraInfo topics (so a sensor bag round-trips), else the defaults above.
     #: ``meta["sensor"]`` sections (``camera``, ``tactile``) at the output resolution; a section
     #: given here is used as is, a missing one gets the folder importer's centred geometry
     #: from the mm-per-pixel values below (per *recorded* pixel).
     sensor: dict[str, Any] = Field(default_factory=dict)
     #: ``sensor_msgs/CameraInfo`` topic: with ``plane_distance_mm`` it gives the camera's
     #: ``hand_from_image`` (pinhole on the contact plane, image axes along the hand axes).
-    camera_info_topic: str | None = None
+    camera_info_topic: str | None = "/camera/camera_info"
+    #: ``sensor_msgs/CameraInfo`` topics in the planar convention (``eval.export_sensors``):
+    #: the camera's contact plane and the tactile sensor, mm per pixel per axis
+    camera_plane_topic: str | None = "/camera/plane_info"
+    tactile_info_topic: str | None = "/tactile/camera_info"
+    #: the camera's static finger boxes (``sensor_msgs/RegionOfInterest``) and whether the gel
+    #: carries markers (``std_msgs/Bool``), as ``eval.export_sensors`` writes them
+    finger_rects_topic: str | None = "/camera/finger_rects"
+    markers_topic: str | None = "/tactile/markers"
     plane_distance_mm: float | None = Field(None, gt=0)
     camera_mm_per_px: float = Field(0.25, gt=0)
     tactile_mm_per_px: float = Field(0.0295, gt=0)
@@ -83,6 +93,13 @@ class BagMapping(BaseModel):
     def _positive_size(cls, v: tuple[int, int]) -> tuple[int, int]:
         if min(v) < 1:
             raise ValueError(f"expected [height, width] of positive pixels, got {list(v)}")
+        _bounded("max_image_side", max(v), "size")
+        return v
+
+    @field_validator("rate_hz")
+    @classmethod
+    def _bounded_rate(cls, v: float) -> float:
+        _bounded("max_rate_hz", v, "rate")
         return v
 
     @field_validator("pose_frame")
@@ -124,6 +141,14 @@ class BagMapping(BaseModel):
             raise MappingError(f"{where}: camera_topic and tactile_topic are both {self.camera_topic!r}")
 
 
+def _bounded(name: str, value: float, what: str) -> None:
+    from common.bounds import exceeded
+
+    msg = exceeded(name, value, field=what)
+    if msg:
+        raise ValueError(msg)
+
+
 def _describe(exc: ValidationError) -> str:
     err = exc.errors()[0]
     field = ".".join(str(p) for p in err["loc"]) or "(top level)"
@@ -145,12 +170,9 @@ def load_mapping(path: Path | str | None, **overrides: Any) -> BagMapping:
     if path is not None:
         path = Path(path)
         where = str(path)
-        try:
-            loaded = yaml.safe_load(path.read_text())
-        except OSError as exc:
-            raise MappingError(f"{path}: cannot read mapping file ({exc.strerror})") from None
-        except yaml.YAMLError as exc:
-            raise MappingError(f"{path}: not valid YAML ({exc})".replace("\n", " ")) from None
+        from eval.bounds import load_yaml
+
+        loaded = load_yaml(path, what="mapping file")  # size-capped, no aliases
         if loaded is not None and not isinstance(loaded, dict):
             raise MappingError(f"{path}: expected a mapping of field: value, got "
                                f"{type(loaded).__name__}")
