@@ -4,6 +4,18 @@
 ``fusion``, ``estimators``, ``dgml`` or ``eval``.
 """
 
-from common.atomic import atomic_write_bytes, atomic_write_text
+from __future__ import annotations
 
-__all__ = ["atomic_write_bytes", "atomic_write_text"]
+from common.atomic import atomic_write_bytes, atomic_write_text
+from common.errors import InputError
+from common.lazy import lazy_exports
+
+_LAZY = {
+    "resample_indices": "common.preprocess",
+    "resize": "common.preprocess",
+    "to_gray": "common.preprocess",
+}
+
+__all__ = ["InputError", "atomic_write_bytes", "atomic_write_text", "resample_indices", "resize", "to_gray"]
+
+__getattr__ = lazy_exports(__name__, _LAZY)

@@ -39,8 +39,8 @@ from typing import Any, FrozenSet
 import numpy as np
 import torch
 
+from common.preprocess import resize, to_gray
 from estimators.errors import EstimatorError
-from estimators.preprocess import resize, to_gray
 from fusion import se2
 from fusion.gate_covariance import GateCovarianceModel
 from fusion.protocols import Frame
@@ -51,20 +51,6 @@ from fusion.types import Measurement
 DEFAULT_VARIANCES = (0.25, 0.25, float(np.radians(0.5)) ** 2)
 BAD_STEP_INFLATION = 10.0
 EMITS = ("window", "partial")
-CHECKPOINT_NAMES = ("calibrated.pt", "best.pt", "last.pt")
-
-
-def checkpoint_file(path: Path | str) -> Path:
-    """``path`` itself (a .pt file) or a run directory's ``calibrated.pt``, else ``best.pt``,
-    else ``last.pt``."""
-    path = Path(path)
-    if path.is_file():
-        return path
-    for name in CHECKPOINT_NAMES:
-        if (path / name).is_file():
-            return path / name
-    raise EstimatorError(f"{path}: no checkpoint (expected a .pt file or a run directory "
-                         f"holding one of {list(CHECKPOINT_NAMES)})")
 
 
 def default_gate_model(history: list[dict[str, Any]] | None = None, window: int = 20
@@ -80,7 +66,8 @@ def default_gate_model(history: list[dict[str, Any]] | None = None, window: int 
     m_th = float(np.radians(best["val_acc_rot_deg"]))
     per = max(window / 2.0, 1.0)
     var = (2 * m_xy ** 2 / per, 2 * m_xy ** 2 / per, 2 * m_th ** 2 / per)
-    return GateCovarianceModel.constant(variances=tuple(max(v, 1e-6) for v in var))
+    return GateCovarianceModel.constant(variances=(max(var[0], 1e-6), max(var[1], 1e-6),
+                                                   max(var[2], 1e-6)))
 
 
 class DGMLEstimator:
@@ -134,10 +121,11 @@ class DGMLEstimator:
 
     @classmethod
     def from_checkpoint(cls, path: Path | str, **kwargs: Any) -> "DGMLEstimator":
-        """Load a checkpoint (a .pt file or a run directory, see :func:`checkpoint_file`)."""
-        from dgml.checkpoint import load_checkpoint, model_from_checkpoint
+        """Load a checkpoint (a .pt file or a run directory, see
+        :func:`dgml.checkpoint.resolve_checkpoint`: calibrated.pt, else best.pt, else last.pt)."""
+        from dgml.checkpoint import load_checkpoint, model_from_checkpoint, resolve_checkpoint
 
-        file = checkpoint_file(path)
+        file = resolve_checkpoint(path)
         ckpt = load_checkpoint(file, map_location=kwargs.get("device", "cpu"))
         model = model_from_checkpoint(ckpt, where=str(file))
         gate = ckpt.get("gate_covariance")

@@ -1,4 +1,5 @@
-"""The ``inhand`` command line. Known errors become one line on stderr and exit code 2."""
+"""The ``inhand`` command line. Known errors and I/O errors (a full disk, a missing file)
+become one line on stderr and exit code 1; usage errors exit 2 (click)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import sys
 
 import typer
 
+from common.errors import InputError
 from dgml.errors import DGMLError
 from estimators.errors import EstimatorError
 from eval.commands import data
@@ -17,20 +19,47 @@ from eval.commands import train as train_cmd
 from eval.errors import EvalError
 from fusion.errors import FusionError
 
-KNOWN_ERRORS = (EvalError, DGMLError, EstimatorError, FusionError)
+KNOWN_ERRORS = (EvalError, DGMLError, EstimatorError, FusionError, InputError)
 
 app = typer.Typer(
     name="inhand",
-    help="In-hand object pose estimation: simulate, train DGML, estimate, track, evaluate.",
+    help="In-hand object pose estimation: simulate, train DGML, estimate, track, evaluate.\n\n"
+         "Example: inhand demo --out inhand-demo",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
 
 
+def version() -> str:
+    """The installed distribution's version, else the one in the source tree's
+    ``pyproject.toml`` (a checkout run as ``python -m eval.cli`` without ``pip install``)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("inhand")
+    except metadata.PackageNotFoundError:
+        import re
+        from pathlib import Path
+
+        pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
+        text = pyproject.read_text() if pyproject.is_file() else ""
+        found = re.search(r'^version\s*=\s*"([^"]+)"', text, re.MULTILINE)
+        return found.group(1) if found else "unknown"
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"inhand {version()}")
+        raise typer.Exit()
+
 
 @app.callback()
-def _root() -> None:
+def _root(
+    show_version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                      help="Print the version and exit."),
+) -> None:
     """In-hand object pose estimation: simulate, train DGML, estimate, track, evaluate."""
 
 
@@ -53,8 +82,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         app(args=argv, prog_name="inhand")
     except KNOWN_ERRORS as exc:
-        typer.echo(f"inhand: error: {exc}", err=True)
-        return 2
+        typer.echo(f"inhand: error: {' '.join(str(exc).split())}", err=True)  # one line
+        return 1
+    except OSError as exc:  # ENOSPC, EACCES, ... : one line, never a traceback
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        typer.echo(f"inhand: error: {where}{' '.join(str(exc.strerror or exc).split())}", err=True)
+        return 1
+    except MemoryError:
+        typer.echo("inhand: error: out of memory (see docs/guarantees.md for the input bounds)", err=True)
+        return 1
     except SystemExit as exc:  # click's own exits: 0 for help, 2 for usage errors
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     return 0

@@ -11,11 +11,12 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from dgml.checkpoint import load_checkpoint, load_model, save_checkpoint  # noqa: E402
-from dgml.data import fit_input_norm, load_split, sample_batch  # noqa: E402
+from dgml.data import fit_input_norm, sample_batch  # noqa: E402
+from eval.pipelines.train_data import load_split, train  # noqa: E402
 from dgml.errors import DGMLError  # noqa: E402
 from dgml.evaluate import expected_outputs  # noqa: E402
 from dgml.presets import get_preset  # noqa: E402
-from dgml.train import TrainConfig, train  # noqa: E402
+from dgml.train import TrainConfig  # noqa: E402
 from eval.cli import main  # noqa: E402
 from eval.sequence import Sequence  # noqa: E402
 from eval.store import Dataset  # noqa: E402
@@ -150,7 +151,7 @@ def test_cli_train_smoke(dataset, tmp_path, capsys):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["epochs_completed"] == 1 and metrics["final"]["val_alpha"] == 1.0
     assert json.loads((out / "config.json").read_text())["model"]["variant"] == "image"
-    assert main(args) == 2  # refuses to overwrite a run
+    assert main(args) == 1  # refuses to overwrite a run
     assert "--resume" in capsys.readouterr().err
     warm = ["train", "--data", str(dataset), "--preset", "tiny", "--variant", "dgml",
             "--out", str(tmp_path / "warm"), "--epochs", "2", "--windows-per-epoch", "8",
@@ -162,12 +163,12 @@ def test_cli_train_smoke(dataset, tmp_path, capsys):
     assert cfg["val_split"] == "eval"  # this dataset has no eval_known split
     bad_schedule = ["train", "--data", str(dataset), "--preset", "tiny", "--out",
                     str(tmp_path / "sched"), "--lr-schedule", "step", "--no-progress"]
-    assert main(bad_schedule) == 2
+    assert main(bad_schedule) == 1
     assert "--lr-schedule" in capsys.readouterr().err and not (tmp_path / "sched").exists()
     bad = ["train", "--data", str(dataset), "--variant", "both", "--out", str(tmp_path / "x")]
-    assert main(bad) == 2
+    assert main(bad) == 1
     assert "variant" in capsys.readouterr().err
-    assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "y")]) == 2
+    assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "y")]) == 1
 
 
 def test_cosine_schedule_runs_from_lr_to_lr_min_and_is_recorded(dataset, tmp_path):

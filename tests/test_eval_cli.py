@@ -71,15 +71,15 @@ def test_eval_cli_smoke(tiny, tmp_path, capsys):
 
 
 def test_eval_cli_bad_input_is_one_line(tmp_path, capsys):
-    assert main(["eval", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")]) == 2
+    assert main(["eval", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "manifest.json" in err[0]
     (tmp_path / "r").mkdir()
     assert main(["eval", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
-                 "--checkpoints", str(tmp_path / "r")]) == 2
-    assert "none of" in capsys.readouterr().err
+                 "--checkpoints", str(tmp_path / "r")]) == 1
+    assert "no checkpoint" in capsys.readouterr().err
     assert main(["eval", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
-                 "--scenario", "x=camera:blur"]) == 2
+                 "--scenario", "x=camera:blur"]) == 1
     assert "unknown kind 'blur'" in capsys.readouterr().err
 
 
@@ -93,6 +93,9 @@ class _OracleModel:
         from types import SimpleNamespace
 
         self.gt, self.config = gt, SimpleNamespace(mode=mode, window=window, variant="dgml")
+
+    def eval(self):
+        return self
 
     def __call__(self, cam, tac, state=None):
         idx = cam[0, :, 0, 0].long().numpy()
@@ -113,7 +116,7 @@ def test_dgml_predictor_chains_windows_exactly(mode, window, n):
     seq = Sequence(name="s", stamps=np.arange(n) / 15.0, camera=frames, tactile=frames, ground_truth=gt)
     pred = DGMLPredictor.__new__(DGMLPredictor)
     pred.model = _OracleModel(gt, mode, window)
-    pred._inputs = lambda s: (torch.from_numpy(s.camera), torch.from_numpy(s.tactile))
+    pred.prepare = lambda s: s  # frames already at the network's size
     out = pred(sequence=seq)
     np.testing.assert_allclose(out.changes, gt, atol=1e-9)
     np.testing.assert_allclose(out.alpha, np.arange(n) / 100.0)

@@ -17,11 +17,10 @@ DEMO_LONG_STEPS = 1500
 
 
 def _set_threads(n: int) -> None:
-    """torch intra-op threads for DGML inference. 1 by default: on a loaded 2-core machine two
-    OpenMP threads made a tiny model's sequence 60x slower (24.6 s vs 0.40 s, measured)."""
-    import torch
+    """torch threads for DGML inference (:func:`dgml.runtime.set_threads`)."""
+    from dgml.runtime import set_threads
 
-    torch.set_num_threads(max(1, int(n)))
+    set_threads(n)
 
 
 def _split_paths(values: list[Path]) -> list[Path]:
@@ -44,7 +43,10 @@ def evaluate(
                                                 "'drop=tactile:dropout(p=0.3)' (repeat)"),
     threads: int = typer.Option(1, min=1, help="torch threads for DGML inference"),
 ) -> None:
-    """Paper Tables I/II, gate under noise, gate per object, learning curves, tracking comparison."""
+    """Paper Tables I/II, gate under noise, gate per object, learning curves, tracking comparison.
+
+    Example: inhand eval --data DATA/paper --checkpoints dgml/pretrained/dgml.pt --out OUT
+    """
     from eval.experiments.learning import find_checkpoint
     from eval.experiments.runner import EvalConfig, run_evaluation
 
@@ -61,9 +63,16 @@ def evaluate(
             raise EvalError(f"--scenario {item!r}: expected NAME=SPEC, e.g. drop=tactile:dropout(p=0.3)")
         parse(spec)  # fail before any work on a bad spec
         scenarios[name.strip()] = spec
-    cfg = EvalConfig(data=data, out=out, checkpoints=ckpts, long_data=long_data, scenarios=scenarios,
-                     max_sequences=max_sequences, max_long=max_long, seed=seed)
-    run_evaluation(cfg, echo=typer.echo)
+    from common.atomic import staged_dir
+    from eval.store import Dataset, atomic_write_text
+
+    Dataset.open(data)  # a missing dataset is refused before anything is written
+    inputs = (data, *ckpts, *([long_data] if long_data else []))
+    with staged_dir(out, markers=("config.json", "metrics.json"), inputs=inputs) as tmp:  # swapped whole
+        cfg = EvalConfig(data=data, out=tmp, checkpoints=ckpts, long_data=long_data, scenarios=scenarios,
+                         max_sequences=max_sequences, max_long=max_long, seed=seed)
+        run_evaluation(cfg, echo=typer.echo)
+        atomic_write_text(tmp / "config.json", cfg.model_copy(update={"out": out}).model_dump_json(indent=1))
     typer.echo(f"{out}: metrics.json, details.json, report.md, figures/")
 
 
@@ -90,7 +99,6 @@ def simulate_demo(out: Path, *, seed: int, long_steps: int = DEMO_LONG_STEPS) ->
     from tqdm import tqdm
 
     from eval.sim.config import MotionConfig, preset
-    from eval.sim.generate import generate
 
     short, long_ = out / "data" / "heldout", out / "data" / "long"
     base = preset("paper")
@@ -99,10 +107,12 @@ def simulate_demo(out: Path, *, seed: int, long_steps: int = DEMO_LONG_STEPS) ->
     lcfg = preset("long")
     lcfg = lcfg.model_copy(update={"preset": "demo-long", "objects": [DEMO_LONG_OBJECT],
                                    "motion": lcfg.motion.model_copy(update={"steps": long_steps})})
+    from eval.commands.sim import generate_staged
+
     for c, path, what in ((cfg, short, "held-out"), (lcfg, long_, "long grasp")):
         if not (path / "manifest.json").exists():
             with tqdm(desc=f"simulate {what}", unit="seq") as bar:
-                generate(c, path, seed=seed, progress=bar.update)
+                generate_staged(c, path, seed=seed, progress=bar.update)
     return short, long_
 
 
@@ -114,7 +124,10 @@ def demo(
     max_sequences: Optional[int] = typer.Option(None, min=1, help="at most this many held-out sequences"),
     threads: int = typer.Option(1, min=1, help="torch threads for DGML inference"),
 ) -> None:
-    """The main job: simulate held-out data, load the shipped checkpoints, compare, report."""
+    """The main job: simulate held-out data, load the shipped checkpoints, compare, report.
+
+    Example: inhand demo --out inhand-demo
+    """
     from eval.experiments.learning import find_checkpoint
     from eval.experiments.runner import EvalConfig, run_evaluation
 

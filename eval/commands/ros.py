@@ -26,7 +26,10 @@ def import_bag(
     tolerance: Optional[float] = typer.Option(None, help="sync tolerance in seconds (default 0.02)"),
     overwrite: bool = typer.Option(False, help="replace an existing output directory"),
 ) -> None:
-    """Import a ROS bag: synchronise, resample, split into grasps, write the sequence store."""
+    """Import a ROS bag: synchronise, resample, split into grasps, write the sequence store.
+
+    Example: inhand import-bag recording.bag --out DATA/robot --mapping robot.yaml
+    """
     from eval.importers.mapping import load_mapping, parse_grasps
     from eval.importers.rosbag import import_bag as run_import
 
@@ -42,50 +45,33 @@ def import_bag(
 
 
 def _checkpoint_file(path: Path | None) -> Path | None:
-    """A checkpoint file, or a training run directory's ``best.pt`` (else ``last.pt``)."""
-    if path is None or path.is_file():
-        return path
-    for name in ("best.pt", "last.pt"):
-        if (path / name).is_file():
-            return path / name
-    from eval.offline import TrackError
+    """A checkpoint file, or a training run directory's checkpoint (the one resolver,
+    :func:`dgml.checkpoint.resolve_checkpoint`: calibrated.pt, else best.pt, else last.pt)."""
+    if path is None:
+        return None
+    from dgml.checkpoint import resolve_checkpoint
 
-    raise TrackError(f"{path}: no checkpoint (expected a .pt file or a run directory with best.pt or last.pt)")
-
-
-def _estimator_factory(name: str, checkpoint: Path | None):
-    """``seq -> Estimator`` for ``dgml`` or a classical estimator (``estimators.runner``)."""
-    import importlib
-
-    from estimators.runner import CLASSICAL, build_classical
-    from eval.offline import TrackError
-
-    if name == "dgml":
-        if checkpoint is None:
-            raise TrackError("--estimators dgml needs --checkpoint (a .pt file or a training run directory)")
-        try:
-            cls = importlib.import_module("estimators.dgml").DGMLEstimator
-        except (ImportError, AttributeError):
-            raise TrackError("estimators.dgml.DGMLEstimator is not available in this build") from None
-        build = getattr(cls, "from_checkpoint", None)
-        return lambda seq: build(checkpoint) if build else cls(checkpoint=checkpoint)
-    if name not in CLASSICAL:
-        raise TrackError(f"--estimators: unknown estimator {name!r} (dgml, {', '.join(CLASSICAL)})")
-    return lambda seq: build_classical(name, dict(seq.meta.get("sensor", {})))
+    return resolve_checkpoint(path)
 
 
 def tracker_factory(*, tracker: str, checkpoint: Path | None, estimators: list[str]):
-    """``seq -> fusion.api.InHandTracker`` with fresh estimators per grasp."""
+    """``seq -> fusion.api.InHandTracker`` with fresh estimators per grasp, built by the one
+    factory (:func:`estimators.factory.build`) from a typed :class:`InHandConfig`; names are
+    checked here, before any grasp is read."""
+    from estimators.factory import ESTIMATORS, EstimatorConfig, InHandConfig, TrackerConfig, build
     from eval.offline import TrackError
 
     if tracker not in ("graph", "ekf"):
         raise TrackError(f"--tracker {tracker!r}: expected graph or ekf")
-    makers = [_estimator_factory(n, checkpoint) for n in estimators]
-    try:
-        from fusion.api import InHandTracker
-    except ImportError:
-        raise TrackError("inhand track needs fusion.api.InHandTracker, not available in this build") from None
-    return lambda seq: InHandTracker(estimators=[m(seq) for m in makers], backend=tracker)
+    for name in estimators:
+        if name not in ESTIMATORS:
+            raise TrackError(f"--estimators: unknown estimator {name!r} ({', '.join(ESTIMATORS)})")
+    if "dgml" in estimators and checkpoint is None:
+        raise TrackError("--estimators dgml needs --checkpoint (a .pt file or a training run directory)")
+    cfg = InHandConfig(tracker=TrackerConfig(backend=tracker), estimators=[
+        EstimatorConfig(name=n, params={"checkpoint": str(checkpoint)} if n == "dgml" else {})
+        for n in estimators])
+    return lambda seq: build(cfg, sensor=dict(seq.meta.get("sensor", {})))
 
 
 def _is_bag(path: Path) -> bool:
@@ -102,7 +88,10 @@ def track(
     mapping: Optional[Path] = typer.Option(None, help="bag mapping file (when --data is a bag)"),
     bag_format: str = typer.Option("ros2", help="pose bag: ros1, ros2, mcap or none"),
 ) -> None:
-    """Track recorded grasps offline: TUM/CSV/bag exports, a plot per grasp, config and metrics."""
+    """Track recorded grasps offline: TUM/CSV/bag exports, a plot per grasp, config and metrics.
+
+    Example: inhand track --data DATA/robot --out OUT --estimators tactile_slip --tracker graph
+    """
     from eval.offline import run_track
     from eval.store import Dataset
 
@@ -111,19 +100,22 @@ def track(
                            estimators=[e.strip() for e in estimators.split(",") if e.strip()])
     config = {"data": str(data), "checkpoint": None if ckpt is None else str(ckpt), "tracker": tracker,
               "estimators": estimators, "split": split, "bag_format": bag_format}
-    if _is_bag(data):
-        from eval.importers.mapping import load_mapping
-        from eval.importers.rosbag import import_bag as run_import
+    from common.atomic import staged_dir
 
-        cfg = load_mapping(mapping)
-        report = run_import(data, out / "imported", cfg, overwrite=True, progress=True)
-        for line in report.warnings:
-            typer.echo(f"inhand: warning: {line}", err=True)
-        config["mapping"] = cfg.model_dump(mode="json")
-        data = out / "imported"
-    ds = Dataset.open(data)
-    names = ds.split(split) if split else ds.names
-    metrics = run_track(ds, names, make, out, config=config, bag_format=bag_format)
+    with staged_dir(out, markers=("config.json", "metrics.json"), inputs=(data,)) as tmp:  # swapped whole
+        if _is_bag(data):
+            from eval.importers.mapping import load_mapping
+            from eval.importers.rosbag import import_bag as run_import
+
+            cfg = load_mapping(mapping)
+            report = run_import(data, tmp / "imported", cfg, overwrite=True, progress=True)
+            for line in report.warnings:
+                typer.echo(f"inhand: warning: {line}", err=True)
+            config["mapping"] = cfg.model_dump(mode="json")
+            data = tmp / "imported"
+        ds = Dataset.open(data)
+        names = ds.split(split) if split else ds.names
+        metrics = run_track(ds, names, make, tmp, config=config, bag_format=bag_format)
     pooled = metrics.get("pooled", {}).get("in_hand")
     summary = (f", in-hand ATE {pooled['ate_trans_mm']:.3f} mm / {pooled['ate_rot_deg']:.3f} deg"
                if pooled else "")
@@ -137,9 +129,19 @@ def export(
                                 "sensorbag (a dataset's frames, gripper poses and state as a bag)"),
     bag_format: str = typer.Option("ros2", help="ros1, ros2 or mcap"),
 ) -> None:
-    """Export trajectories as TUM files (evo), CSV with covariances and a pose bag."""
-    from eval.offline import export_tracks
+    """Export trajectories as TUM files (evo), CSV with covariances and a pose bag.
 
-    written = export_tracks(source, out, formats=[f.strip() for f in formats.split(",") if f.strip()],
-                            bag_format=bag_format)
+    Example: inhand export OUT --out OUT/exports --formats tum,csv
+    """
+    import json
+
+    from common.atomic import staged_dir
+    from eval.offline import export_tracks
+    from eval.store import atomic_write_text
+
+    fmts = [f.strip() for f in formats.split(",") if f.strip()]
+    with staged_dir(out, markers=("poses", "poses.bag", "sensors", "sensors.bag", "export.json"),
+                    inputs=(source,)) as tmp:
+        written = export_tracks(source, tmp, formats=fmts, bag_format=bag_format)
+        atomic_write_text(tmp / "export.json", json.dumps({"source": str(source), "formats": fmts}))
     typer.echo(f"{out}: {len(written)} file(s) written")

@@ -15,6 +15,34 @@ def _check_lights(lights: str) -> None:
         raise SimError(f"--shader-lights {lights!r}: expected default or gelsight")
 
 
+def _check_gel(gel: str, renderer: str) -> None:
+    from eval.sim.catalog import SimError
+
+    if gel not in ("default", "real"):
+        raise SimError(f"--gel {gel!r}: expected default or real")
+    if gel != "default" and renderer != "shader":
+        raise SimError(f"--gel {gel}: gel profiles are for --tactile-renderer shader only")
+
+
+def generate_staged(cfg, out: Path, **kwargs):
+    """``eval.sim.generate.generate`` into a temporary sibling of ``out``, swapped in whole when
+    every sequence is written: a killed run leaves no dataset (and no 0-sequence manifest) at
+    ``out``, only a ``.tmp-*`` folder that the next run removes. ``out`` must not hold a
+    dataset with sequences nor anything else."""
+    from common.atomic import clean_stale, staged_dir
+    from eval.sim.catalog import SimError
+    from eval.sim.generate import generate
+    from eval.store import MANIFEST, Dataset
+
+    out = Path(out)
+    clean_stale(out)
+    if (out / MANIFEST).is_file() and Dataset.open(out).names:
+        raise SimError(f"{out}: a dataset already exists here (manifest.json)")
+    with staged_dir(out, markers=(MANIFEST,)) as tmp:
+        generate(cfg, tmp, **kwargs)
+    return Dataset.open(out)
+
+
 def simulate(
     preset: str = typer.Option("small", help="paper (15 objects, paper's split), small, or long"),
     seed: int = typer.Option(0, help="seed; the same seed gives byte-identical arrays"),
@@ -26,13 +54,18 @@ def simulate(
     markers: bool = typer.Option(False, help="print markers on the gel"),
     shader_lights: str = typer.Option("default", help="shader lighting: default, or gelsight "
                                       "(fitted on a real sensor's ball presses)"),
+    gel: str = typer.Option("default", help="shader gel profile: default, or real (fitted on real "
+                            "GelSight frames; docs/sim_realism.md)"),
 ) -> None:
-    """Simulate a visuo-tactile grasp dataset (camera + GelSight, ground truth, splits)."""
+    """Simulate a visuo-tactile grasp dataset (camera + GelSight, ground truth, splits).
+
+    Example: inhand simulate --preset small --seed 0 --out DATA/small
+    """
     from tqdm import tqdm
 
     from eval.sim.catalog import SimError, load_catalog
     from eval.sim.config import preset as make_preset
-    from eval.sim.generate import generate, plan
+    from eval.sim.generate import plan
 
     if tactile_renderer not in ("shader", "taxim"):
         raise SimError(f"--tactile-renderer {tactile_renderer!r}: expected shader or taxim")
@@ -43,13 +76,14 @@ def simulate(
 
         require_taxim()
     _check_lights(shader_lights)
+    _check_gel(gel, tactile_renderer)
     cfg = make_preset(preset, renderer=tactile_renderer, channels=tactile_channels, markers=markers,
-                      shader_lights=shader_lights)
+                      shader_lights=shader_lights, **({} if gel == "default" else {"gel": gel}))
     cfg = cfg.model_copy(update={"extra_objects": [str(p) for p in objects_file]})
     total = len(plan(cfg, load_catalog(cfg.extra_objects)))
     t0 = time.perf_counter()
     with tqdm(total=total, desc=f"simulate {preset}", unit="seq") as bar:
-        ds = generate(cfg, out, seed=seed, workers=workers, progress=bar.update)
+        ds = generate_staged(cfg, out, seed=seed, workers=workers, progress=bar.update)
     steps = sum(ds.length(n) for n in ds.names)
     sizes = {k: len(v) for k, v in ds.manifest["splits"].items()}
     typer.echo(f"{out}: {len(ds)} sequences, {steps} steps, splits {sizes}, "
@@ -70,7 +104,10 @@ def sim_preview(
     markers: bool = typer.Option(False, help="print markers on the gel"),
     shader_lights: str = typer.Option("default", help="shader lighting: default or gelsight"),
 ) -> None:
-    """Write a PNG strip of camera and tactile frames with their ground truth."""
+    """Write a PNG strip of camera and tactile frames with their ground truth.
+
+    Example: inhand sim-preview --object tape_a --object box_a --out preview.png
+    """
     import numpy as np
 
     from eval.sim.catalog import SimError, load_catalog

@@ -41,12 +41,15 @@ def train(
     val_max_sequences: int = Opt(16, help="Validate on at most this many sequences."),
     no_progress: bool = Opt(False, "--no-progress", help="Hide the progress bars."),
 ) -> None:
-    """Train DGML (or a comparison variant) with Huber loss and Adam; validate every epoch."""
+    """Train DGML (or a comparison variant) with Huber loss and Adam; validate every epoch.
+
+    Example: inhand train --data DATA/small --preset tiny --variant dgml --out RUN --epochs 2
+    """
     from pydantic import ValidationError
 
     from dgml.errors import DGMLError
     from dgml.train import TrainConfig
-    from dgml.train import train as run_training
+    from eval.pipelines.train_data import train as run_training
 
     options = dict(locals())
     fields = {k: options[k] for k in TrainConfig.model_fields if k in options}
@@ -80,15 +83,17 @@ def calibrate(
     threads: int = Opt(1, help="torch CPU threads."),
     no_progress: bool = Opt(False, "--no-progress", help="Hide the progress bars."),
 ) -> None:
-    """Fit DGML's gate -> covariance model on held-out sequences; write a calibrated checkpoint."""
+    """Fit DGML's gate -> covariance model on held-out sequences; write a calibrated checkpoint.
+
+    Example: inhand calibrate RUN --data DATA/paper
+    """
     import json
 
-    import torch
+    from common.atomic import atomic_write_text
+    from dgml.runtime import set_threads
+    from eval.pipelines.calibrate import calibrate as run_calibration
 
-    from dgml.calibrate import calibrate as run_calibration
-    from eval.store import atomic_write_text
-
-    torch.set_num_threads(threads)
+    set_threads(threads)
     splits = tuple(s for s in report.split(",") if s)
     rep = run_calibration(run, data, split=split, report_splits=splits, out=out,
                           max_sequences=max_sequences, kind=kind, target=target,
@@ -109,16 +114,19 @@ def calibrate(
 
 
 def export_onnx(
-    run: Path = typer.Argument(..., help="Run directory (best.pt, else last.pt) or a .pt file."),
+    run: Path = typer.Argument(..., help="Run directory (calibrated.pt, else best.pt, else "
+                               "last.pt) or a .pt file."),
     out: Optional[Path] = Opt(None, help="ONNX file (default: beside the checkpoint, step.onnx)."),
     check: bool = Opt(True, help="Check parity with torch when onnxruntime is installed."),
 ) -> None:
-    """Export the streaming step (CNNs + gate + one LSTM step, explicit state) to ONNX."""
+    """Export the streaming step (CNNs + gate + one LSTM step, explicit state) to ONNX.
+
+    Example: inhand export-onnx RUN --out RUN/step.onnx
+    """
+    from dgml.checkpoint import resolve_checkpoint
     from dgml.onnx_export import export_step, parity
 
-    from dgml.calibrate import _source
-
-    src = _source(run)
+    src = resolve_checkpoint(run)
     dest = out or src.with_name(src.stem + "-step.onnx")
     export_step(src, dest)
     typer.echo(f"{dest}: ONNX streaming step of {src}")

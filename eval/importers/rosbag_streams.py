@@ -75,7 +75,16 @@ def decode_compressed(msg: Any) -> np.ndarray:
     """``sensor_msgs/CompressedImage`` (jpeg, png) -> (H, W) uint8 or (H, W, 3) RGB uint8."""
     import cv2
 
-    img = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    from eval.bounds import BoundError, image_size
+    from common.bounds import exceeded
+
+    data = np.asarray(msg.data, dtype=np.uint8)
+    size = image_size(data[: 1 << 16].tobytes())
+    too_big = size and exceeded("max_image_pixels", float(size[0]) * size[1],
+                                field=f"compressed image of {size[0]}x{size[1]}")
+    if too_big:
+        raise BoundError(too_big)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise StreamError(f"cannot decode compressed image (format {msg.format!r})")
     img = _to_8bit(img)
@@ -137,7 +146,14 @@ class ImageCollector:
             img = preprocess.to_gray(img)
         elif img.ndim == 2:
             img = np.repeat(img[..., None], 3, axis=2)
-        self.frames.append(preprocess.resize(img[None], self.size)[0])
+        frame = preprocess.resize(img[None], self.size)[0]
+        self._bytes = getattr(self, "_bytes", 0) + frame.nbytes
+        from common.bounds import exceeded
+
+        too_much = exceeded("max_stream_bytes", float(self._bytes), field=f"image stream at message {len(self.frames)}")
+        if too_much:
+            raise StreamError(too_much)
+        self.frames.append(frame)
         self.stamps.append(stamp_ns(msg, t_ns, self.stamp_source))
 
     def finish(self) -> tuple[ImageStream, list[str]]:
@@ -266,6 +282,23 @@ class PregraspCollector:
         return pose, cov
 
 
+class ListCollector:
+    """Messages of a small topic; :meth:`first` gives those stamped like the first one (within
+    1 us: a list written at one moment, e.g. one grasp's finger boxes)."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[int, Any]] = []
+
+    def add(self, msg: Any, msgtype: str, t_ns: int) -> None:
+        self.items.append((int(t_ns), msg))
+
+    def first(self) -> list[Any]:
+        if not self.items:
+            return []
+        t0 = min(t for t, _ in self.items)
+        return [m for t, m in self.items if t - t0 < 1000]
+
+
 class CameraInfoCollector:
     """Keeps the intrinsic matrix ``K`` (3, 3) of the first ``sensor_msgs/CameraInfo``."""
 
@@ -301,12 +334,23 @@ def camera_from_info(k: np.ndarray, raw_hw: tuple[int, int], out_hw: tuple[int, 
     return cam
 
 
+def planar_section(k: np.ndarray, info_hw: tuple[int, int], out_hw: tuple[int, int]) -> dict[str, Any]:
+    """``hand_from_image`` and mm per pixel per axis at ``out_hw`` from a CameraInfo ``K`` in
+    the planar convention (``eval.export_sensors``: ``u = x / sx + cx``) at ``info_hw``."""
+    fy_s, fx_s = out_hw[0] / info_hw[0], out_hw[1] / info_hw[1]
+    sx, sy = 1.0 / (k[0, 0] * fx_s), 1.0 / (k[1, 1] * fy_s)
+    cx, cy = (k[0, 2] + 0.5) * fx_s - 0.5, (k[1, 2] + 0.5) * fy_s - 0.5
+    return {"hand_from_image": [[sx, 0.0, -sx * cx], [0.0, sy, -sy * cy]], "mm_per_px_xy": [sx, sy]}
+
+
 def sensor_meta(mapping: Any, camera_hw: tuple[int, ...], tactile_hw: tuple[int, ...],
-                camera_k: tuple[np.ndarray, tuple[int, int]] | None = None) -> dict:
+                camera_k: tuple[np.ndarray, tuple[int, int]] | None = None,
+                planar: dict | None = None) -> dict:
     """``meta["sensor"]``: the mapping's sections, else the folder importer's default geometry."""
     from eval.importers.folder import FolderOptions, sensor_meta as folder_sensor
 
     opts = FolderOptions(camera_size=tuple(mapping.camera_size), tactile_size=tuple(mapping.tactile_size),
+                         fit=False,  # bag frames are resized to the mapping's sizes exactly
                          tactile_channels=mapping.tactile_channels,
                          camera_mm_per_px=mapping.camera_mm_per_px,
                          tactile_mm_per_px=mapping.tactile_mm_per_px)
@@ -317,6 +361,22 @@ def sensor_meta(mapping: Any, camera_hw: tuple[int, ...], tactile_hw: tuple[int,
                                             mapping.plane_distance_mm)
         sensor["camera"].setdefault("hand_from_image", default["hand_from_image"])
         sensor["camera"].setdefault("plane_distance_mm", default["plane_distance_mm"])
+    planar = planar or {}
+    if "tactile_info" in planar:  # the tactile sensor's own calibration replaces the default
+        k, hw = planar["tactile_info"]
+        sec = planar_section(k, tuple(hw), tuple(mapping.tactile_size))
+        sensor["tactile"].update(sec, mm_per_px=sec["mm_per_px_xy"][0])
+    if "camera_plane" in planar:
+        k, hw = planar["camera_plane"]
+        sensor["camera"].update(planar_section(k, tuple(hw), tuple(mapping.camera_size)))
+        if camera_k is not None and mapping.plane_distance_mm is None:  # Z = fx * (mm per px)
+            sensor["camera"]["plane_distance_mm"] = float(sensor["camera"]["fx"] * sensor["camera"]["mm_per_px_xy"][0])
+    if "finger_rects" in planar:
+        rects, (hi, wi) = planar["finger_rects"]
+        sv, su = mapping.camera_size[0] / hi, mapping.camera_size[1] / wi
+        sensor["camera"]["finger_rects"] = [[r[0] * su, r[1] * sv, r[2] * su, r[3] * sv] for r in rects]
+    if "markers" in planar:
+        sensor["tactile"]["markers"] = planar["markers"]
     sensor.update({k: dict(v) if isinstance(v, dict) else v for k, v in mapping.sensor.items()})
     return sensor
 
@@ -332,7 +392,7 @@ def make_sequence(name: str, steps: dict[str, np.ndarray], streams: Any, mapping
         pregrasp = pregrasp_msg[0]
         pre_cov = pre_cov if pregrasp_msg[1] is None else 0.5 * (pregrasp_msg[1] + pregrasp_msg[1].T)
     sensor = sensor_meta(mapping, streams.camera.raw_shape[:2], streams.tactile.raw_shape[:2],
-                         getattr(streams, "camera_k", None))
+                         getattr(streams, "camera_k", None), getattr(streams, "planar", None))
     meta = {"object": mapping.object, "known": mapping.known, "motion": mapping.motion,
             "source": "bag", "rate_hz": mapping.rate_hz, "sensor": sensor,
             "stamp_offset_ns": int(streams.start_ns),
