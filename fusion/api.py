@@ -27,6 +27,7 @@ import numpy as np
 from fusion import se2
 from fusion.errors import FusionError
 from fusion.health import BAD_GRIPPER_POSE, GateMonitor, HealthCounters
+from fusion.parallel import EstimatorPool
 from fusion.protocols import Estimator, Frame
 from fusion.trackers.base import Tracker, exact_start
 from fusion.types import Measurement, PoseEstimate, check_covariance
@@ -105,10 +106,13 @@ class InHandTracker:
     ``estimators``: objects with the Estimator protocol. ``backend``: a started-never
     :class:`~fusion.trackers.base.Tracker` instance, or a name ("graph"/"isam2", "ekf",
     "dead_reckoning") built with defaults. ``strict``: re-raise estimator exceptions.
+    ``parallel``: run each estimator in its own worker thread (:mod:`fusion.parallel`; same
+    output as sequential unless ``deadline_s`` lets a late measurement arrive one step later).
     """
 
     def __init__(self, *, estimators: Sequence[Estimator], backend: Tracker | str = "graph",
-                 monitor: GateMonitor | None = None, strict: bool = False) -> None:
+                 monitor: GateMonitor | None = None, strict: bool = False,
+                 parallel: bool = False, deadline_s: float | None = None) -> None:
         for e in estimators:
             if not isinstance(e, Estimator):
                 raise FusionError(f"estimators: {type(e).__name__} does not implement the Estimator "
@@ -124,6 +128,7 @@ class InHandTracker:
         self.monitor = monitor or GateMonitor()
         self.strict = strict
         self._index = -1
+        self._pool = EstimatorPool(self.estimators, deadline_s=deadline_s) if parallel else None
 
     def start(self, *, pre_grasp_pose: Any, covariance: Any, gripper_pose: Any = None,
               stamp: float = 0.0, camera: np.ndarray | None = None,
@@ -142,6 +147,8 @@ class InHandTracker:
         self.monitor.reset()
         self.tracker.start(prior=exact_start(stamp), index=0)
         first = Frame(index=0, stamp=float(stamp), camera=camera, tactile=tactile)
+        if self._pool is not None:
+            self._pool.wait()  # late outcomes of the previous grasp belong to it: dropped
         for e in self.estimators:
             self._guard(e, lambda e=e: e.reset(first_frame=first))
         return self._state(self._g0, None)
@@ -167,11 +174,7 @@ class InHandTracker:
         self.tracker.advance(index=self._index, stamp=stamp)
         frame = Frame(index=self._index, stamp=float(stamp), camera=camera, tactile=tactile)
         gate, ms = None, []
-        for e in self.estimators:
-            if any(getattr(frame, k) is None for k in e.inputs):
-                self.monitor.estimator(e.name, ok=False)
-                continue
-            ok, m = self._guard(e, lambda e=e: e.update(frame=frame))
+        for e, ok, m in self._updates(frame):
             self.monitor.estimator(e.name, ok=ok and m is not None)
             if isinstance(m, Measurement):
                 gate = gate or self._gate(m)
@@ -187,6 +190,18 @@ class InHandTracker:
             g, extra = self._g_last, (BAD_GRIPPER_POSE,)  # hold the last good kinematics reading
         self._g_last = g
         return self._state(g, gate, extra)
+
+    def _updates(self, frame: Frame):
+        """(estimator, ok, result) for this step in estimator order; an estimator whose inputs
+        are missing is (e, False, None); in parallel, late outcomes of earlier steps come first."""
+        run = [all(getattr(frame, k) is not None for k in e.inputs) for e in self.estimators]
+        if self._pool is None:
+            return [(e, *self._guard(e, lambda e=e: e.update(frame=frame))) if r else (e, False, None)
+                    for e, r in zip(self.estimators, run)]
+        out = [(e, False, None) for e, r in zip(self.estimators, run) if not r]
+        for o in self._pool.step(frame, run=run):
+            out.append((o.estimator, *self._guard(o.estimator, lambda o=o: _result(o))))
+        return out
 
     @staticmethod
     def _gate(m: Measurement) -> tuple[float, float] | None:
@@ -212,3 +227,10 @@ class InHandTracker:
     def smooth(self) -> tuple[np.ndarray, np.ndarray]:
         """Offline: smoothed in-hand pose changes (T, 3) and covariances (T, 3, 3)."""
         return self.tracker.smooth()
+
+
+def _result(outcome: Any) -> Any:
+    """A worker's outcome as if the call had happened here (its exception re-raised)."""
+    if outcome.error is not None:
+        raise outcome.error
+    return outcome.result
