@@ -67,6 +67,9 @@ class InHandConfig(BaseModel):
     tracker: TrackerConfig = TrackerConfig()
     health: HealthConfig = HealthConfig()
     strict: bool = False
+    # estimators in worker threads (fusion.parallel); deadline_s None = same output as sequential
+    parallel: bool = False
+    deadline_s: float | None = Field(None, ge=0)
 
 
 def _dgml(sensor: Mapping[str, Any], params: Mapping[str, Any]) -> Estimator:
@@ -131,4 +134,5 @@ def build(cfg: InHandConfig | Mapping[str, Any], *, sensor: Mapping[str, Any] | 
     monitor = GateMonitor(low=h.saturation_low, high=h.saturation_high, steps=h.saturation_steps,
                           failure_steps=h.failure_steps)
     return InHandTracker(estimators=ests, backend=TRACKERS[cfg.tracker.backend](cfg.tracker),
-                         monitor=monitor, strict=cfg.strict)
+                         monitor=monitor, strict=cfg.strict, parallel=cfg.parallel,
+                         deadline_s=cfg.deadline_s)

@@ -144,3 +144,17 @@ def test_parallel_tracker_with_a_deadline_fuses_the_late_measurement():
     c = states[-1].counters
     assert c.accepted == 20 and c.rejected_stale == 0 and c.estimator_errors == 0  # every measurement, the late one included
     assert states[5].counters.accepted < 5  # at step 5 the measurement was not there yet
+
+
+def test_factory_config_field_turns_it_on():
+    from estimators.errors import EstimatorError
+    from estimators.factory import build
+
+    changes = trajectory(10)
+    reg = {"synthetic": lambda sensor, params: Synthetic(changes)}
+    cfg = {"estimators": [{"name": "synthetic"}], "parallel": True}
+    seq = run(build({**cfg, "parallel": False}, registry=reg), changes)
+    par = run(build(cfg, registry=reg), changes)
+    assert [s.to_json() for s in seq] == [p.to_json() for p in par]
+    with pytest.raises(EstimatorError, match="deadline_s"):
+        build({**cfg, "deadline_s": -1.0}, registry=reg)
