@@ -10,6 +10,9 @@ in float32 up to rounding (``max_abs_error`` in the bench); bfloat16 changes out
 
 from __future__ import annotations
 
+import functools
+import os
+
 import torch
 from torch import nn
 
@@ -138,3 +141,36 @@ def fast_step(model: DGMLNet, *, jit: bool = True, channels_last: bool = False,
         return pose.float(), alpha.float(), beta.float(), (h.float(), c.float())
 
     return step
+
+
+#: glibc mallopt parameters (malloc.h) and the values set by :func:`tune_allocator`
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD_BYTES = 32 << 20
+TRIM_THRESHOLD_BYTES = 128 << 20
+
+
+@functools.lru_cache(maxsize=1)
+def tune_allocator() -> bool:
+    """Keep DGML's activation buffers on the heap instead of fresh ``mmap``s every step.
+
+    glibc serves blocks above ``M_MMAP_THRESHOLD`` (128 KiB at start, raised only when such a
+    block is freed) with ``mmap`` and gives them back with ``munmap``; a streaming step that
+    allocates and frees its activations (1-2.5 MB at the paper preset) then pays page faults on
+    every step (measured ~2000 minor faults per step with torch; ``bench/pipeline_speed.py``
+    reports ``minflt_per_step``). Fixed thresholds (mmap above 32 MiB, trim above 128 MiB: the
+    process keeps up to that much freed memory) stop it. Process-wide and idempotent; does
+    nothing off glibc or when the user set ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_``
+    (glibc's own environment tunables win). Returns True when the thresholds were set."""
+    if any(k in os.environ for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")):
+        return False
+    import ctypes
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    return bool(libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)
+                and libc.mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES))

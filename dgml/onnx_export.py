@@ -97,12 +97,14 @@ def onnx_step(model: DGMLNet, *, threads: int | None = None):
     """A ``DGMLNet.step``-compatible callable running the step graph in onnxruntime (CPU):
     ``(camera (B, H, W) u8 | None, tactile | None, (h, c), prev_camera=None, prev_tactile=None)
     -> (pose (B, 3), alpha (B,), beta (B,), (h, c))`` as torch tensors; a missing previous
-    frame means zero difference. ``threads``: intra-op threads (default torch's). Raises
+    frame means zero difference. ``threads``: intra-op threads (default torch's;
+    :class:`estimators.dgml.DGMLEstimator` asks for 1, one core per stream). Raises
     ImportError without onnxruntime (the ``onnx`` extra)."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = int(threads or torch.get_num_threads())
+    opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     sess = ort.InferenceSession(_graph_bytes(model.eval()), opts,
                                 providers=["CPUExecutionProvider"])

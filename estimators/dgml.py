@@ -83,19 +83,50 @@ def default_gate_model(history: list[dict[str, Any]] | None = None, window: int 
     return GateCovarianceModel.constant(variances=tuple(max(v, 1e-6) for v in var))
 
 
+def _inference_step(model: Any, fast: bool | str | None, device: str):
+    """The streaming step callable for ``fast`` (see :class:`DGMLEstimator`)."""
+    cpu = torch.device(device).type == "cpu"
+    if cpu:
+        from dgml.fast import tune_allocator
+
+        tune_allocator()
+    if fast is None and cpu:  # default: onnxruntime where installed, else the fused TorchScript
+        try:
+            import onnxruntime  # noqa: F401
+        except ImportError:
+            fast = True
+        else:
+            fast = "onnx"
+    if fast == "onnx":  # onnxruntime (the ``onnx`` extra)
+        from dgml.onnx_export import onnx_step
+
+        try:
+            return onnx_step(model, threads=1)
+        except ImportError:
+            raise EstimatorError("fast='onnx' needs onnxruntime: pip install "
+                                 "'inhand[onnx]'") from None
+    if fast:
+        from dgml.fast import fast_step
+
+        return fast_step(model, bf16=fast == "bf16", channels_last=fast == "bf16")
+    return model.step
+
+
 class DGMLEstimator:
     """Streams frames through a DGML model; see the module docstring.
 
     ``model``: a :class:`dgml.model.DGMLNet` (eval mode is set here); ``gate_model``: the
     calibrated :class:`GateCovarianceModel` or None (residual-based default, ``history`` feeds
     it); ``emit``: ``"window"`` | ``"partial"``; ``step_fn``: optional replacement of
-    ``model.step`` with the same signature; ``fast=True`` (default on CPU; False = eager
-    ``model.step``) uses :func:`dgml.fast.fast_step` (BN folded, TorchScript; same outputs to
-    float rounding), ``fast="bf16"`` the
-    same in bfloat16 autocast (about 3x faster on AVX512-BF16/AMX CPUs, outputs change by
-    ~1e-3 of their scale; see ``bench/dgml_speed.py``), ``fast="onnx"`` the step graph in
-    onnxruntime (the ``onnx`` extra; fastest on this CPU at the paper preset, same outputs to
-    float rounding)."""
+    ``model.step`` with the same signature; ``fast=None`` (default) is ``"onnx"`` on CPU where
+    onnxruntime is installed, else ``True``; ``fast="onnx"``: the step graph in onnxruntime on
+    one intra-op thread (the ``onnx`` extra; fastest on CPU, same outputs to float rounding,
+    see ``bench/pipeline_speed.py``); ``fast=True`` uses :func:`dgml.fast.fast_step` (BN folded,
+    TorchScript; same outputs to float rounding), ``fast="bf16"`` the same in bfloat16 autocast
+    (about 3x faster on AVX512-BF16/AMX CPUs, outputs change by ~1e-3 of their scale; see
+    ``bench/dgml_speed.py``); ``False``: eager ``model.step``. On CPU, construction also sets
+    glibc's allocator thresholds (:func:`dgml.fast.tune_allocator`, process-wide) so that the
+    activation buffers are not mapped and unmapped every step."""
 
     def __init__(self, *, model: Any, gate_model: GateCovarianceModel | None = None,
                  emit: str = "window", name: str = "dgml", device: str = "cpu",
@@ -113,21 +144,7 @@ class DGMLEstimator:
         self.emit, self.name, self.device = emit, name, torch.device(device)
         self.inputs: FrozenSet[str] = frozenset(
             m for m, used in (("camera", model.uses_camera), ("tactile", model.uses_tactile)) if used)
-        if fast is None:  # default: the exact fused step on CPU (about 2x faster, see bench)
-            fast = torch.device(device).type == "cpu"
-        if fast == "onnx" and step_fn is None:  # onnxruntime (the ``onnx`` extra)
-            from dgml.onnx_export import onnx_step
-
-            try:
-                step_fn = onnx_step(model)
-            except ImportError:
-                raise EstimatorError("fast='onnx' needs onnxruntime: pip install "
-                                     "'inhand[onnx]'") from None
-        elif fast and step_fn is None:
-            from dgml.fast import fast_step
-
-            step_fn = fast_step(model, bf16=fast == "bf16", channels_last=fast == "bf16")
-        self._step = step_fn or model.step
+        self._step = step_fn or _inference_step(model, fast, device)
         self._means = (float(model.input_mean[0]), float(model.input_mean[1]))
         self.health: dict[str, int] = {"bad_frames": 0, "bad_outputs": 0}
         self._state = None
