@@ -1,0 +1,268 @@
+"""The whole streaming step as a planner pays for it: DGML + optical flow + tactile slip + tactile
+ICP through ``fusion.api.InHandTracker.step`` (built by ``estimators.factory.build``, graph
+back-end), per component and in total, against the sequential pipeline of before in the same run.
+
+    python bench/pipeline_speed.py --data DATA --long-data LONG [--presets shipped,paper] \
+        [--long-steps 3000] [--out results/speed/pipeline_speed.json]
+
+``DATA``: a dataset of ~150-step grasps (``inhand simulate --preset paper``); ``LONG``: long grasps
+(``inhand simulate --preset long``). One textured (``--textured``, default tape_a) and one flat
+object (``--flat``, default box_a) from each. Presets: ``shipped`` (``dgml/pretrained/dgml.pt``)
+and ``paper`` (the paper's network with **random weights**, seed 0: its cost does not depend on
+the weights; no paper-preset model is shipped).
+
+Pipelines, each grasp run in a fresh process (glibc allocator settings are process-wide):
+
+* ``baseline``: the sequential loop with DGML on the fused TorchScript step (``fast=True``) and
+  glibc's default allocator: the pipeline as it was before this bench (DGML's old default);
+* ``new``: the estimators in worker threads (``InHandConfig.parallel``, no deadline: the same
+  output as sequential), DGML on onnxruntime with one intra-op thread and the allocator tuned
+  (``dgml.fast.tune_allocator``), i.e. the current defaults plus ``parallel=True``.
+
+Both run with one core per stream: OpenCV and torch on one thread. Clocks: ``cpu_ms`` of the
+whole step is ``time.process_time`` (every thread of the process, workers included); of a
+component it is ``time.thread_time`` in the thread that ran it (the worker's, in parallel);
+``wall_ms`` beside them (on a shared machine wall time includes the queue: the load average is
+recorded). ``minflt_per_step``: minor page faults (``getrusage``) per step. ``ratio``: baseline /
+new of the median and p99. ``flat``: median step CPU over the last 150 steps / the first 150.
+Prints JSON; ``--out FILE`` also writes it (atomically).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+PIPELINES = ("baseline", "new")
+PRESETS = ("shipped", "paper")
+COMPONENTS = ("dgml", "optical_flow", "tactile_slip", "tactile_icp", "tracker")
+GOALS = {"total_cpu_median_ms": 8.0, "total_cpu_p99_ms": 15.0, "speedup": 2.0,
+         "paper_dgml_cpu_median_ms": 4.0}
+
+
+# -- one grasp in one process --------------------------------------------------------------------
+def _dgml_params(preset: str, pipeline: str) -> tuple[dict, dict | None]:
+    """(estimator params, registry override) for DGML at ``preset`` in ``pipeline``."""
+    params = {"fast": True} if pipeline == "baseline" else {}
+    if preset == "shipped":
+        from dgml import pretrained
+
+        return {"checkpoint": str(pretrained.path("dgml")), **params}, None
+    import torch
+
+    from dgml.model import ModelConfig, build_model
+    from dgml.presets import get_preset
+    from estimators.dgml import DGMLEstimator
+
+    torch.manual_seed(0)  # random weights: the cost of a step does not depend on them
+    model = build_model(ModelConfig(preset=get_preset(preset)))
+    return params, {"dgml": lambda sensor, p: DGMLEstimator(model=model, **p)}
+
+
+def build_pipeline(preset: str, pipeline: str, sensor: dict):
+    """The factory's InHandTracker with all four estimators for ``pipeline``."""
+    from estimators.factory import build
+
+    params, registry = _dgml_params(preset, pipeline)
+    cfg = {"estimators": [{"name": "dgml", "params": params}, {"name": "optical_flow"},
+                          {"name": "tactile_slip"}, {"name": "tactile_icp"}],
+           "parallel": pipeline == "new"}
+    return build(cfg, sensor=sensor, registry=registry)
+
+
+class _Timed:
+    """Per-call thread CPU and wall seconds of ``fn``, appended to ``log`` (``[cpu], [wall]``);
+    ``depth`` (shared by the timers of one log) keeps nested calls from counting twice."""
+
+    def __init__(self, fn, log, depth):
+        self.fn, self.log, self.depth = fn, log, depth
+
+    def __call__(self, *args, **kwargs):
+        self.depth[0] += 1
+        c, w = time.thread_time(), time.perf_counter()
+        try:
+            return self.fn(*args, **kwargs)
+        finally:
+            self.depth[0] -= 1
+            if self.depth[0] == 0:
+                self.log[0].append(time.thread_time() - c)
+                self.log[1].append(time.perf_counter() - w)
+
+
+def instrument(tracker) -> dict[str, tuple[list, list]]:
+    """Wrap each estimator's ``update`` and the back-end's calls with timers (per component)."""
+    logs = {}
+    for e in tracker.estimators:
+        logs[e.name] = ([], [])
+        e.update = _Timed(e.update, logs[e.name], [0])
+    logs["tracker"], depth = ([], []), [0]
+    for attr in ("advance", "add", "estimate"):
+        setattr(tracker.tracker, attr, _Timed(getattr(tracker.tracker, attr), logs["tracker"], depth))
+    return logs
+
+
+def run_grasp(spec: dict) -> dict:
+    """Stream one grasp (``spec``: data, name, steps, preset, pipeline); raw per-step seconds."""
+    import cv2
+    import torch
+
+    from eval.store import Dataset
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+    seq = Dataset.open(spec["data"]).load(spec["name"])
+    n = min(len(seq.stamps), spec["steps"] + 1)
+    tr = build_pipeline(spec["preset"], spec["pipeline"], dict(seq.meta["sensor"]))
+    logs = instrument(tr)
+    tr.start(pre_grasp_pose=seq.pregrasp_pose, covariance=seq.pregrasp_cov,
+             camera=seq.camera[0], tactile=seq.tactile[0], stamp=float(seq.stamps[0]))
+    for v in logs.values():  # reset() is not a step
+        v[0].clear(), v[1].clear()
+    cpu, wall, tracker_cpu = [], [], []
+    flt0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for t in range(1, n):
+        k = len(logs["tracker"][0])
+        c, w = time.process_time(), time.perf_counter()
+        state = tr.step(camera=seq.camera[t], tactile=seq.tactile[t], stamp=float(seq.stamps[t]),
+                        gripper_pose=seq.gripper_poses[t])
+        cpu.append(time.process_time() - c)
+        wall.append(time.perf_counter() - w)
+        tracker_cpu.append([sum(x[k:]) for x in logs["tracker"]])
+    flt = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - flt0
+    comp = {k: v for k, v in logs.items() if k != "tracker"}
+    comp["tracker"] = tuple(list(x) for x in zip(*tracker_cpu))  # per step, not per call
+    return {"cpu": cpu, "wall": wall, "components": comp, "minflt": flt,
+            "counters": state.counters.to_dict(), "final_pose": state.change.pose.tolist()}
+
+
+# -- statistics and the driver ---------------------------------------------------------------------
+def stats(seconds) -> dict:
+    ms = np.asarray(seconds, np.float64) * 1e3
+    return {"median": float(np.median(ms)), "p90": float(np.percentile(ms, 90)),
+            "p99": float(np.percentile(ms, 99)), "max": float(np.max(ms))}
+
+
+def summarise(raw: dict) -> dict:
+    cpu = np.asarray(raw["cpu"])
+    k = min(150, len(cpu))
+    return {"steps": len(cpu),
+            "total": {"cpu_ms": stats(cpu), "wall_ms": stats(raw["wall"])},
+            "components": {name: {"cpu_ms": stats(c), "wall_ms": stats(w)}
+                           for name, (c, w) in raw["components"].items()},
+            "minflt_per_step": raw["minflt"] / max(len(cpu), 1),
+            "flat_last_vs_first_150": float(np.median(cpu[-k:]) / np.median(cpu[:k])),
+            "counters": raw["counters"], "final_pose": raw["final_pose"]}
+
+
+def in_child(spec: dict) -> dict:
+    """:func:`run_grasp` in a fresh interpreter with this one's import path."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+    out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker",
+                          json.dumps(spec)], capture_output=True, text=True, env=env, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"pipeline_speed worker {spec} failed:\n{out.stderr[-4000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def pick(data: Path, obj: str) -> str:
+    """The first grasp of ``obj`` in ``data`` (a combined motion where there is one)."""
+    from eval.store import Dataset
+
+    names = [n for n in Dataset.open(data).names if n.startswith(f"{obj}_")]
+    if not names:
+        raise SystemExit(f"{data}: no grasp of object {obj!r}")
+    return next((n for n in names if "combined" in n), names[0])
+
+
+def ratios(base: dict, new: dict) -> dict:
+    out = {f"total_{c}_{q}": base["total"][f"{c}_ms"][q] / new["total"][f"{c}_ms"][q]
+           for c in ("cpu", "wall") for q in ("median", "p99")}
+    for name in base["components"]:
+        b, n = base["components"][name]["cpu_ms"], new["components"][name]["cpu_ms"]
+        out[f"{name}_cpu_median"] = b["median"] / n["median"]
+    return out
+
+
+def cases(args) -> list[tuple[str, dict]]:
+    out = []
+    for preset in args.presets:
+        for length, data, steps in (("short", args.data, args.short_steps),
+                                    ("long", args.long_data, args.long_steps)):
+            if data is None:
+                continue
+            for kind, obj in (("textured", args.textured), ("flat", args.flat)):
+                out.append((f"{preset}/{length}/{kind}", {"data": str(data), "name": pick(data, obj),
+                                                          "steps": steps, "preset": preset}))
+    return out
+
+
+def goals(res: dict) -> dict:
+    g = {}
+    for key, case in res.items():
+        new = case["new"]["total"]["cpu_ms"]
+        if key.startswith("shipped/"):
+            g[f"{key}: cpu median <= {GOALS['total_cpu_median_ms']} ms"] = new["median"] <= GOALS["total_cpu_median_ms"]
+            g[f"{key}: cpu p99 <= {GOALS['total_cpu_p99_ms']} ms"] = new["p99"] <= GOALS["total_cpu_p99_ms"]
+            g[f"{key}: cpu median >= {GOALS['speedup']}x baseline"] = case["ratio"]["total_cpu_median"] >= GOALS["speedup"]
+        if key.startswith("paper/"):
+            d = case["new"]["components"]["dgml"]["cpu_ms"]["median"]
+            g[f"{key}: dgml cpu median <= {GOALS['paper_dgml_cpu_median_ms']} ms"] = d <= GOALS["paper_dgml_cpu_median_ms"]
+    return g
+
+
+def parse(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=Path("/work/data/paper"), help="short grasps")
+    ap.add_argument("--long-data", type=Path, default=None, help="long grasps (none: skipped)")
+    ap.add_argument("--textured", default="tape_a")
+    ap.add_argument("--flat", default="box_a")
+    ap.add_argument("--presets", type=lambda s: s.split(","), default=list(PRESETS))
+    ap.add_argument("--short-steps", type=int, default=150)
+    ap.add_argument("--long-steps", type=int, default=3000)
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    bad = set(args.presets) - set(PRESETS)
+    if bad:
+        ap.error(f"--presets: unknown {sorted(bad)}; expected some of {PRESETS}")
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
+    if args.worker:
+        print(json.dumps(run_grasp(json.loads(args.worker))))
+        return
+    load0, wall0, res = os.getloadavg(), time.perf_counter(), {}
+    for key, spec in cases(args):
+        runs = {p: summarise(in_child({**spec, "pipeline": p})) for p in PIPELINES}
+        res[key] = {"grasp": spec["name"], **runs, "ratio": ratios(runs["baseline"], runs["new"]),
+                    "same_final_pose": bool(np.allclose(runs["baseline"]["final_pose"],
+                                                        runs["new"]["final_pose"], atol=1e-3))}
+    out = {"cases": res, "goals": goals(res),
+           "config": {"argv": sys.argv[1:] if argv is None else list(argv), "data": str(args.data),
+                      "long_data": None if args.long_data is None else str(args.long_data),
+                      "threads": "OpenCV 1, torch 1, onnxruntime 1 intra-op",
+                      "paper_preset_weights": "random (seed 0)",
+                      "load_average_before": list(load0), "load_average_after": list(os.getloadavg()),
+                      "cpus": os.cpu_count(), "python": platform.python_version(),
+                      "wall_s": time.perf_counter() - wall0}}
+    text = json.dumps(out, indent=1)
+    if args.out:
+        from common.atomic import atomic_write_text
+
+        atomic_write_text(args.out, text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
