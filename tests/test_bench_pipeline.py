@@ -1,0 +1,76 @@
+"""Smoke test of bench/pipeline_speed.py on a tiny simulated dataset: every case, both pipelines,
+every component, the same fused result, JSON written atomically."""
+
+from __future__ import annotations
+
+import json
+import runpy
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+
+BENCH = Path(__file__).resolve().parents[1] / "bench" / "pipeline_speed.py"
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    """Two objects (textured tape, flat box), one combined grasp of ~8 steps each."""
+    from eval.sim.config import MotionConfig, SimConfig
+    from eval.sim.generate import generate
+
+    motion = MotionConfig(counts={"combined": 1}, train_counts={}, steps=8)
+    out = tmp_path_factory.mktemp("sim") / "tiny"
+    generate(SimConfig(preset="small", objects=["tape_a", "box_a"], motion=motion), out, seed=0,
+             workers=1)
+    return out
+
+
+def test_one_grasp_in_process_both_pipelines_agree(tiny):
+    import cv2
+    import torch
+
+    bench = runpy.run_path(str(BENCH))
+    threads = torch.get_num_threads(), cv2.getNumThreads()
+    try:
+        runs = {p: bench["summarise"](bench["run_grasp"](
+            {"data": str(tiny), "name": "tape_a_combined_00", "steps": 4, "preset": "shipped",
+             "pipeline": p})) for p in ("baseline", "new")}
+    finally:
+        torch.set_num_threads(threads[0])
+        cv2.setNumThreads(threads[1])
+    assert runs["baseline"]["final_pose"] == pytest.approx(runs["new"]["final_pose"], abs=1e-3)
+    for run in runs.values():
+        assert run["steps"] == 4 and run["counters"]["estimator_errors"] == 0
+        comp = run["components"]
+        assert set(comp) == {"dgml", "optical_flow", "tactile_slip", "tactile_icp", "tracker"}
+        parts = sum(c["cpu_ms"]["median"] for c in comp.values())
+        assert 0 < parts and run["total"]["cpu_ms"]["max"] > 0
+    assert bench["ratios"](runs["baseline"], runs["new"])["total_cpu_median"] > 0
+
+
+@pytest.mark.slow
+def test_pipeline_bench_reports_components_and_ratios(tiny, tmp_path, capsys):
+    bench = runpy.run_path(str(BENCH))
+    out = tmp_path / "speed.json"
+    bench["main"](["--data", str(tiny), "--long-data", str(tiny), "--presets", "shipped",
+                   "--short-steps", "3", "--long-steps", "5", "--out", str(out)])
+    res = json.loads(capsys.readouterr().out)
+    assert json.loads(out.read_text()) == res
+    assert set(res["cases"]) == {f"shipped/{n}/{k}" for n in ("short", "long")
+                                 for k in ("textured", "flat")}
+    for key, case in res["cases"].items():
+        assert case["grasp"].startswith("tape_a" if key.endswith("textured") else "box_a")
+        assert case["same_final_pose"]  # parallel + onnxruntime change no result
+        for p in ("baseline", "new"):
+            run = case[p]
+            assert run["steps"] == (3 if "/short/" in key else 5)
+            assert set(run["components"]) == {"dgml", "optical_flow", "tactile_slip",
+                                              "tactile_icp", "tracker"}
+            t = run["total"]["cpu_ms"]
+            assert 0 < t["median"] <= t["p90"] <= t["p99"] <= t["max"]
+            assert run["minflt_per_step"] >= 0
+        assert case["ratio"]["total_cpu_median"] > 0
+    assert any("cpu median <= 8.0 ms" in g for g in res["goals"])
+    assert res["config"]["load_average_before"]
