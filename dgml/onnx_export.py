@@ -99,7 +99,8 @@ def onnx_step(model: DGMLNet, *, threads: int | None = None):
     -> (pose (B, 3), alpha (B,), beta (B,), (h, c))`` as torch tensors; a missing previous
     frame means zero difference. ``threads``: intra-op threads (default torch's;
     :class:`estimators.dgml.DGMLEstimator` asks for 1, one core per stream). Raises
-    ImportError without onnxruntime (the ``onnx`` extra)."""
+    ImportError without onnx or onnxruntime (the ``onnx`` extra)."""
+    import onnx  # noqa: F401  (the exporter needs it; fail here with an ImportError)
     import onnxruntime as ort
 
     opts = ort.SessionOptions()

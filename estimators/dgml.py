@@ -92,6 +92,7 @@ def _inference_step(model: Any, fast: bool | str | None, device: str):
         tune_allocator()
     if fast is None and cpu:  # default: onnxruntime where installed, else the fused TorchScript
         try:
+            import onnx  # noqa: F401  (the exporter)
             import onnxruntime  # noqa: F401
         except ImportError:
             fast = True
@@ -118,10 +119,10 @@ class DGMLEstimator:
     ``model``: a :class:`dgml.model.DGMLNet` (eval mode is set here); ``gate_model``: the
     calibrated :class:`GateCovarianceModel` or None (residual-based default, ``history`` feeds
     it); ``emit``: ``"window"`` | ``"partial"``; ``step_fn``: optional replacement of
-    ``model.step`` with the same signature; ``fast=None`` (default) is ``"onnx"`` on CPU where
-    onnxruntime is installed, else ``True``; ``fast="onnx"``: the step graph in onnxruntime on
-    one intra-op thread (the ``onnx`` extra; fastest on CPU, same outputs to float rounding,
-    see ``bench/pipeline_speed.py``); ``fast=True`` uses :func:`dgml.fast.fast_step` (BN folded,
+    ``model.step`` with the same signature; ``fast=None`` (default) is ``"onnx"`` on CPU
+    where onnx and onnxruntime are installed, else ``True``; ``fast="onnx"``: the step graph in
+    onnxruntime on one intra-op thread (the ``onnx`` extra; fastest on CPU, same outputs to
+    float rounding, see ``bench/pipeline_speed.py``); ``fast=True`` uses :func:`dgml.fast.fast_step` (BN folded,
     TorchScript; same outputs to float rounding), ``fast="bf16"`` the same in bfloat16 autocast
     (about 3x faster on AVX512-BF16/AMX CPUs, outputs change by ~1e-3 of their scale; see
     ``bench/dgml_speed.py``); ``False``: eager ``model.step``. On CPU, construction also sets

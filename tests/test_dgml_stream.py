@@ -186,6 +186,14 @@ def test_onnx_without_onnxruntime_is_one_clear_error(run, monkeypatch):
         DGMLEstimator.from_checkpoint(run, fast="onnx")
 
 
+def test_default_path_is_onnxruntime_where_installed_else_torchscript(run, monkeypatch):
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    assert "onnx_export" in DGMLEstimator.from_checkpoint(run)._step.__module__
+    monkeypatch.setitem(__import__("sys").modules, "onnx", None)  # no exporter: torch, no error
+    assert DGMLEstimator.from_checkpoint(run)._step.__module__ == "dgml.fast"
+
+
 def test_onnx_step_matches_torch(any_run, tmp_path, capsys):
     run = any_run
     pytest.importorskip("onnxruntime")
