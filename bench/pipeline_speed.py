@@ -219,6 +219,29 @@ def goals(res: dict) -> dict:
     return g
 
 
+def markdown(res: dict) -> str:
+    """Tables of a result (``--markdown FILE``): per case, CPU median / p99 (wall median / p99)
+    per component and in total, baseline vs new, and the median ratio."""
+    lines = []
+    for key, case in res["cases"].items():
+        b, n = case["baseline"], case["new"]
+        lines += [f"**{key}** ({case['grasp']}, {n['steps']} steps; minor faults per step "
+                  f"{b['minflt_per_step']:.0f} -> {n['minflt_per_step']:.0f})", "",
+                  "| part | baseline CPU med / p99 ms | new CPU med / p99 ms | CPU ratio | "
+                  "baseline wall med / p99 ms | new wall med / p99 ms | wall ratio |",
+                  "|---|---|---|---|---|---|---|"]
+        rows = [(c, b["components"][c], n["components"][c]) for c in b["components"]]
+        for name, x, y in rows + [("**total**", b["total"], n["total"])]:
+            cells = []
+            for clock in ("cpu_ms", "wall_ms"):
+                cells += [f"{x[clock]['median']:.2f} / {x[clock]['p99']:.2f}",
+                          f"{y[clock]['median']:.2f} / {y[clock]['p99']:.2f}",
+                          f"{x[clock]['median'] / y[clock]['median']:.2f}x"]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=Path("/work/data/paper"), help="short grasps")
@@ -229,6 +252,7 @@ def parse(argv=None):
     ap.add_argument("--short-steps", type=int, default=150)
     ap.add_argument("--long-steps", type=int, default=3000)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--markdown", type=Path, default=None, help="print tables of a result file")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     bad = set(args.presets) - set(PRESETS)
@@ -239,6 +263,9 @@ def parse(argv=None):
 
 def main(argv=None) -> None:
     args = parse(argv)
+    if args.markdown:
+        print(markdown(json.loads(args.markdown.read_text())))
+        return
     if args.worker:
         print(json.dumps(run_grasp(json.loads(args.worker))))
         return
