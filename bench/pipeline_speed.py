@@ -24,7 +24,8 @@ whole step is ``time.process_time`` (every thread of the process, workers includ
 component it is ``time.thread_time`` in the thread that ran it (the worker's, in parallel);
 ``wall_ms`` beside them (on a shared machine wall time includes the queue: the load average is
 recorded). ``minflt_per_step``: minor page faults (``getrusage``) per step. ``ratio``: baseline /
-new of the median and p99. ``flat``: median step CPU over the last 150 steps / the first 150.
+new of the median and p99. ``--rounds N`` runs each pipeline N times per grasp in alternating
+order (B N, N B, ...) and pools the steps, so that load drift on a shared machine falls on both. ``flat``: median step CPU over the last 150 steps / the first 150.
 Prints JSON; ``--out FILE`` also writes it (atomically).
 """
 
@@ -68,13 +69,14 @@ def _dgml_params(preset: str, pipeline: str) -> tuple[dict, dict | None]:
     return params, {"dgml": lambda sensor, p: DGMLEstimator(model=model, **p)}
 
 
-def build_pipeline(preset: str, pipeline: str, sensor: dict):
-    """The factory's InHandTracker with all four estimators for ``pipeline``."""
+def build_pipeline(preset: str, pipeline: str, sensor: dict, only: list[str] | None = None):
+    """The factory's InHandTracker with all four estimators (or ``only`` these) for ``pipeline``."""
     from estimators.factory import build
 
     params, registry = _dgml_params(preset, pipeline)
-    cfg = {"estimators": [{"name": "dgml", "params": params}, {"name": "optical_flow"},
-                          {"name": "tactile_slip"}, {"name": "tactile_icp"}],
+    ests = [{"name": "dgml", "params": params}, {"name": "optical_flow"},
+            {"name": "tactile_slip"}, {"name": "tactile_icp"}]
+    cfg = {"estimators": [e for e in ests if not only or e["name"] in only],
            "parallel": pipeline == "new"}
     return build(cfg, sensor=sensor, registry=registry)
 
@@ -121,7 +123,7 @@ def run_grasp(spec: dict) -> dict:
     torch.set_num_threads(1)
     seq = Dataset.open(spec["data"]).load(spec["name"])
     n = min(len(seq.stamps), spec["steps"] + 1)
-    tr = build_pipeline(spec["preset"], spec["pipeline"], dict(seq.meta["sensor"]))
+    tr = build_pipeline(spec["preset"], spec["pipeline"], dict(seq.meta["sensor"]), spec.get("only"))
     logs = instrument(tr)
     tr.start(pre_grasp_pose=seq.pregrasp_pose, covariance=seq.pregrasp_cov,
              camera=seq.camera[0], tactile=seq.tactile[0], stamp=float(seq.stamps[0]))
@@ -163,6 +165,20 @@ def summarise(raw: dict) -> dict:
             "counters": raw["counters"], "final_pose": raw["final_pose"]}
 
 
+def pooled(raws: list[dict]) -> dict:
+    """Rounds of one pipeline as one sample (steps concatenated); ``flat`` from round 1."""
+    first = summarise(raws[0])
+    merged = {"cpu": [x for r in raws for x in r["cpu"]], "wall": [x for r in raws for x in r["wall"]],
+              "components": {k: tuple([x for r in raws for x in r["components"][k][i]] for i in (0, 1))
+                             for k in raws[0]["components"]},
+              "minflt": sum(r["minflt"] for r in raws) / len(raws),
+              "counters": raws[-1]["counters"], "final_pose": raws[-1]["final_pose"]}
+    out = summarise(merged)
+    out.update(steps=first["steps"], rounds=len(raws), minflt_per_step=first["minflt_per_step"],
+               flat_last_vs_first_150=first["flat_last_vs_first_150"])
+    return out
+
+
 def in_child(spec: dict) -> dict:
     """:func:`run_grasp` in a fresh interpreter with this one's import path."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
@@ -201,7 +217,8 @@ def cases(args) -> list[tuple[str, dict]]:
                 continue
             for kind, obj in (("textured", args.textured), ("flat", args.flat)):
                 out.append((f"{preset}/{length}/{kind}", {"data": str(data), "name": pick(data, obj),
-                                                          "steps": steps, "preset": preset}))
+                                                          "steps": steps, "preset": preset,
+                                                          "only": args.only}))
     return out
 
 
@@ -209,12 +226,13 @@ def goals(res: dict) -> dict:
     g = {}
     for key, case in res.items():
         new = case["new"]["total"]["cpu_ms"]
-        if key.startswith("shipped/"):
+        whole = len(case["new"]["components"]) == len(COMPONENTS)  # not --only
+        if key.startswith("shipped/") and whole:
             g[f"{key}: cpu median <= {GOALS['total_cpu_median_ms']} ms"] = new["median"] <= GOALS["total_cpu_median_ms"]
             g[f"{key}: cpu p99 <= {GOALS['total_cpu_p99_ms']} ms"] = new["p99"] <= GOALS["total_cpu_p99_ms"]
             g[f"{key}: cpu median >= {GOALS['speedup']}x baseline"] = case["ratio"]["total_cpu_median"] >= GOALS["speedup"]
         if key.startswith("paper/"):
-            d = case["new"]["components"]["dgml"]["cpu_ms"]["median"]
+            d = case["new"]["components"].get("dgml", {}).get("cpu_ms", {}).get("median", np.inf)
             g[f"{key}: dgml cpu median <= {GOALS['paper_dgml_cpu_median_ms']} ms"] = d <= GOALS["paper_dgml_cpu_median_ms"]
     return g
 
@@ -251,6 +269,10 @@ def parse(argv=None):
     ap.add_argument("--presets", type=lambda s: s.split(","), default=list(PRESETS))
     ap.add_argument("--short-steps", type=int, default=150)
     ap.add_argument("--long-steps", type=int, default=3000)
+    ap.add_argument("--only", type=lambda s: s.split(","), default=None,
+                    help="a subset of the estimators (e.g. dgml: its own path and page faults)")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="runs of each pipeline per grasp, in alternating order, pooled")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--markdown", type=Path, default=None, help="print tables of a result file")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -271,7 +293,11 @@ def main(argv=None) -> None:
         return
     load0, wall0, res = os.getloadavg(), time.perf_counter(), {}
     for key, spec in cases(args):
-        runs = {p: summarise(in_child({**spec, "pipeline": p})) for p in PIPELINES}
+        raws = {p: [] for p in PIPELINES}
+        for r in range(args.rounds):  # alternate the order: load drift falls on both alike
+            for p in PIPELINES[::1 if r % 2 == 0 else -1]:
+                raws[p].append(in_child({**spec, "pipeline": p}))
+        runs = {p: pooled(raws[p]) for p in PIPELINES}
         res[key] = {"grasp": spec["name"], **runs, "ratio": ratios(runs["baseline"], runs["new"]),
                     "same_final_pose": bool(np.allclose(runs["baseline"]["final_pose"],
                                                         runs["new"]["final_pose"], atol=1e-3))}

@@ -74,3 +74,15 @@ def test_pipeline_bench_reports_components_and_ratios(tiny, tmp_path, capsys):
         assert case["ratio"]["total_cpu_median"] > 0
     assert any("cpu median <= 8.0 ms" in g for g in res["goals"])
     assert res["config"]["load_average_before"]
+
+
+@pytest.mark.slow
+def test_rounds_pool_alternating_runs(tiny, capsys):
+    bench = runpy.run_path(str(BENCH))
+    bench["main"](["--data", str(tiny), "--presets", "shipped", "--short-steps", "3",
+                   "--rounds", "2", "--textured", "tape_a", "--flat", "box_a"])
+    res = json.loads(capsys.readouterr().out)
+    for case in res["cases"].values():
+        for p in ("baseline", "new"):
+            assert case[p]["rounds"] == 2 and case[p]["steps"] == 3
+            assert case[p]["total"]["cpu_ms"]["max"] > 0
