@@ -69,7 +69,7 @@ class _Worker:
                 return
             try:
                 out = Outcome(self.est, frame.index, result=self.est.update(frame=frame))
-            except Exception as exc:  # handed to the caller, who counts or re-raises it
+            except BaseException as exc:  # handed to the caller (a dead worker would hang the step)
                 out = Outcome(self.est, frame.index, error=exc)
             with self.done:
                 self.out.append(out)
