@@ -25,7 +25,8 @@ component it is ``time.thread_time`` in the thread that ran it (the worker's, in
 ``wall_ms`` beside them (on a shared machine wall time includes the queue: the load average is
 recorded). ``minflt_per_step``: minor page faults (``getrusage``) per step. ``ratio``: baseline /
 new of the median and p99. ``--rounds N`` runs each pipeline N times per grasp in alternating
-order (B N, N B, ...) and pools the steps, so that load drift on a shared machine falls on both. ``flat``: median step CPU over the last 150 steps / the first 150.
+order (B N, N B, ...) and pools the steps, so that load drift on a shared machine falls on both.
+``flat``: median step CPU over the last 150 steps / the first 150.
 Prints JSON; ``--out FILE`` also writes it (atomically).
 """
 
@@ -228,12 +229,14 @@ def goals(res: dict) -> dict:
         new = case["new"]["total"]["cpu_ms"]
         whole = len(case["new"]["components"]) == len(COMPONENTS)  # not --only
         if key.startswith("shipped/") and whole:
-            g[f"{key}: cpu median <= {GOALS['total_cpu_median_ms']} ms"] = new["median"] <= GOALS["total_cpu_median_ms"]
-            g[f"{key}: cpu p99 <= {GOALS['total_cpu_p99_ms']} ms"] = new["p99"] <= GOALS["total_cpu_p99_ms"]
-            g[f"{key}: cpu median >= {GOALS['speedup']}x baseline"] = case["ratio"]["total_cpu_median"] >= GOALS["speedup"]
+            med, p99, sp = (GOALS[k] for k in ("total_cpu_median_ms", "total_cpu_p99_ms", "speedup"))
+            g[f"{key}: cpu median <= {med} ms"] = new["median"] <= med
+            g[f"{key}: cpu p99 <= {p99} ms"] = new["p99"] <= p99
+            g[f"{key}: cpu median >= {sp}x baseline"] = case["ratio"]["total_cpu_median"] >= sp
         if key.startswith("paper/"):
             d = case["new"]["components"].get("dgml", {}).get("cpu_ms", {}).get("median", np.inf)
-            g[f"{key}: dgml cpu median <= {GOALS['paper_dgml_cpu_median_ms']} ms"] = d <= GOALS["paper_dgml_cpu_median_ms"]
+            lim = GOALS["paper_dgml_cpu_median_ms"]
+            g[f"{key}: dgml cpu median <= {lim} ms"] = d <= lim
     return g
 
 

@@ -156,12 +156,13 @@ def tune_allocator() -> bool:
     glibc serves blocks above ``M_MMAP_THRESHOLD`` (128 KiB at start, raised only when such a
     block is freed) with ``mmap`` and gives them back with ``munmap``; a streaming step that
     allocates and frees its activations (1-2.5 MB at the paper preset) then pays page faults on
-    every step (issue 13: 581k vs 50k minor faults over a run). Whether it happens depends on
-    what the process freed before (a freed large block raises glibc's dynamic threshold), so
-    ``bench/pipeline_speed.py`` (``minflt_per_step``) sees few faults either way. Fixed thresholds (mmap above 32 MiB, trim above 128 MiB: the
-    process keeps up to that much freed memory) stop it. Process-wide and idempotent; does
-    nothing off glibc or when the user set ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_``
-    (glibc's own environment tunables win). Returns True when the thresholds were set."""
+    every step (issue 13: 581k vs 50k minor faults over a run). Whether it happens depends on what
+    the process freed before (a freed large block raises glibc's dynamic threshold), so
+    ``bench/pipeline_speed.py`` (``minflt_per_step``) sees few faults either way. Fixed thresholds
+    (mmap above 32 MiB, trim above 128 MiB: the process keeps up to that much freed memory) stop
+    it. Process-wide and idempotent; does nothing off glibc or when the user set
+    ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` (glibc's own environment tunables
+    win). Returns True when the thresholds were set."""
     if any(k in os.environ for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")):
         return False
     import ctypes

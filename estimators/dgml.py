@@ -122,8 +122,9 @@ class DGMLEstimator:
     ``model.step`` with the same signature; ``fast=None`` (default) is ``"onnx"`` on CPU
     where onnx and onnxruntime are installed, else ``True``; ``fast="onnx"``: the step graph in
     onnxruntime on one intra-op thread (the ``onnx`` extra; fastest on CPU, same outputs to
-    float rounding, see ``bench/pipeline_speed.py``); ``fast=True`` uses :func:`dgml.fast.fast_step` (BN folded,
-    TorchScript; same outputs to float rounding), ``fast="bf16"`` the same in bfloat16 autocast
+    float rounding, see ``bench/pipeline_speed.py``); ``fast=True`` uses
+    :func:`dgml.fast.fast_step` (BN folded, TorchScript; same outputs to float rounding),
+    ``fast="bf16"`` the same in bfloat16 autocast
     (about 3x faster on AVX512-BF16/AMX CPUs, outputs change by ~1e-3 of their scale; see
     ``bench/dgml_speed.py``); ``False``: eager ``model.step``. On CPU, construction also sets
     glibc's allocator thresholds (:func:`dgml.fast.tune_allocator`, process-wide) so that the

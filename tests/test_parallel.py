@@ -142,7 +142,8 @@ def test_parallel_tracker_with_a_deadline_fuses_the_late_measurement():
     tac = np.zeros((4, 4), np.uint8)
     states.append(tr.step(tactile=tac, stamp=20 / 15))
     c = states[-1].counters
-    assert c.accepted == 20 and c.rejected_stale == 0 and c.estimator_errors == 0  # every measurement, the late one included
+    # every measurement, the late one included
+    assert c.accepted == 20 and c.rejected_stale == 0 and c.estimator_errors == 0
     assert states[5].counters.accepted < 5  # at step 5 the measurement was not there yet
 
 
