@@ -130,28 +130,34 @@ def fit_target_scale(cache: FrameCache, *, mode: str, window: int) -> tuple[floa
 
 @dataclass(frozen=True)
 class Batch:
-    """camera (B, L, H, W) u8, tactile (B, L, H', W') u8, target (B, L, 3) float32, mask (B, L)."""
+    """camera (B, L, H, W) u8, tactile (B, L, H', W') u8, target (B, L, 3) float32, mask (B, L);
+    with corruption augmentation, the gate's target alpha and its weight (B, L) float32."""
 
     camera: np.ndarray
     tactile: np.ndarray
     target: np.ndarray
     mask: np.ndarray
+    gate_target: np.ndarray | None = None
+    gate_weight: np.ndarray | None = None
 
 
 def sample_batch(cache: FrameCache, rng: np.random.Generator, *, batch: int, length: int,
-                 mode: str, modality_dropout: float = 0.0) -> Batch:
+                 mode: str, modality_dropout: float = 0.0, corruption=None) -> Batch:
     """Random training windows. ``windowed``: ``length``-step windows at uniform random starts;
     ``paper``: the first ``length`` steps of random sequences (the target is the change since
     the grasp start), zero-padded and masked where a sequence is shorter.
 
     ``modality_dropout`` p: with probability p a window's camera or tactile frames (50/50) are
-    replaced by uniform noise (an extension; the paper trains on complete data only)."""
+    replaced by uniform noise (an extension; the paper trains on complete data only).
+    ``corruption``: a :class:`dgml.augment.CorruptionAugment` (another extension): one
+    modality of a window corrupted by a trained family, with the gate targets it implies."""
     lengths = cache.lengths
     seqs = rng.integers(0, len(lengths), size=batch)
     cam = np.zeros((batch, length) + cache.camera[0].shape[1:], np.uint8)
     tac = np.zeros((batch, length) + cache.tactile[0].shape[1:], np.uint8)
     tgt = np.zeros((batch, length, 3), np.float32)
     mask = np.zeros((batch, length), np.float32)
+    gate = np.zeros((2, batch, length), np.float32) if corruption is not None else None
     for b, s in enumerate(seqs):
         n = min(length, int(lengths[s]))
         start = int(rng.integers(0, lengths[s] - n + 1)) if mode == "windowed" else 0
@@ -162,4 +168,8 @@ def sample_batch(cache: FrameCache, rng: np.random.Generator, *, batch: int, len
         if modality_dropout > 0 and rng.random() < modality_dropout:
             victim = cam if rng.random() < 0.5 else tac
             victim[b, :n] = rng.integers(0, 256, size=victim[b, :n].shape, dtype=np.uint8)
-    return Batch(cam, tac, tgt, mask)
+        if corruption is not None:
+            from dgml.augment import augment_window, gate_targets
+
+            gate[:, b] = gate_targets(augment_window(cam[b], tac[b], n, corruption, rng), length)
+    return Batch(cam, tac, tgt, mask, *(gate if gate is not None else (None, None)))

@@ -69,8 +69,10 @@ def shard(batch, d: Dist):
         return batch
     n = batch.target.shape[0] // d.world
     sl = slice(d.rank * n, (d.rank + 1) * n)
+    gate = {k: getattr(batch, k)[sl] for k in ("gate_target", "gate_weight")
+            if getattr(batch, k, None) is not None}
     return replace(batch, camera=batch.camera[sl], tactile=batch.tactile[sl],
-                   target=batch.target[sl], mask=batch.mask[sl])
+                   target=batch.target[sl], mask=batch.mask[sl], **gate)
 
 
 def any_rank(flag: bool, d: Dist, device: torch.device) -> bool:

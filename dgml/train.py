@@ -52,6 +52,11 @@ class TrainConfig(BaseModel):
     threads: int = Field(2, ge=1)
     max_minutes: float | None = Field(None, gt=0)
     modality_dropout: float = Field(0.0, ge=0, le=1)
+    # corruption augmentation (dgml.augment, an extension): P per window, held-out families,
+    # and the weight of the gate's teaching signal (BCE of alpha against 0 / 1, 0 = none)
+    corrupt_augment: float = Field(0.0, ge=0, le=1)
+    corrupt_holdout: str = "uniform_noise"
+    gate_supervision: float = Field(0.0, ge=0)
     gate_norm: bool = False
     bf16: bool = Field(False, description="CPU/CUDA bfloat16 autocast of the forward pass")
     channels_last: bool = Field(False, description="channels_last memory format for the CNNs")
@@ -160,6 +165,8 @@ def train_step(model: DGMLNet, opt: torch.optim.Optimizer, batch, cfg: TrainConf
             out, alpha, beta, state = net(cam[:, sl] if model.uses_camera else None,
                                           tac[:, sl] if model.uses_tactile else None, state)
         loss = huber_loss(out.float(), tgt[:, sl], mask[:, sl], model.target_scale)
+        if cfg.gate_supervision > 0 and batch.gate_weight is not None:
+            loss = loss + cfg.gate_supervision * _gate_loss(alpha, batch, sl, mask, device)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -169,6 +176,16 @@ def train_step(model: DGMLNet, opt: torch.optim.Optimizer, batch, cfg: TrainConf
         alphas.append(float((alpha.detach() * m).sum() / m.sum()))
         betas.append(float((beta.detach() * m).sum() / m.sum()))
     return float(np.mean(losses)), float(np.mean(alphas)), float(np.mean(betas))
+
+
+def _gate_loss(alpha: torch.Tensor, batch, sl: slice, mask: torch.Tensor,
+               device: torch.device) -> torch.Tensor:
+    """Mean BCE of alpha (B, L) against the augmentation's gate targets over weighted steps."""
+    w = _to(batch.gate_weight, device)[:, sl] * mask[:, sl]
+    bce = torch.nn.functional.binary_cross_entropy(
+        alpha.float().clamp(1e-6, 1 - 1e-6), _to(batch.gate_target, device)[:, sl],
+        reduction="none")
+    return (bce * w).sum() / w.sum().clamp_min(1.0)
 
 
 def _run_epoch(model: DGMLNet, opt: torch.optim.Optimizer, cache: FrameCache,
@@ -187,9 +204,13 @@ def _run_epoch(model: DGMLNet, opt: torch.optim.Optimizer, cache: FrameCache,
     bar = tqdm(range(n_batches), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
                leave=False)
     done = 0
+    from dgml.augment import CorruptionAugment
+
+    corruption = CorruptionAugment.from_options(cfg.corrupt_augment, cfg.corrupt_holdout)
     for _ in bar:
         batch = sample_batch(cache, rng, batch=cfg.batch_size * dist.world, length=length,
-                             mode=cfg.mode, modality_dropout=cfg.modality_dropout)
+                             mode=cfg.mode, modality_dropout=cfg.modality_dropout,
+                             corruption=corruption)
         frames += int(batch.mask.sum())  # all ranks' frames
         sums += train_step(model, opt, distributed.shard(batch, dist), cfg, device, net)
         done += 1
@@ -228,6 +249,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True) -> d
         cfg, ckpt = _resumed(cfg, run)
     elif (run / "last.pt").exists():
         raise DGMLError(f"{run}: already holds a checkpoint; pass --resume or another --out")
+    from dgml.augment import CorruptionAugment
+
+    CorruptionAugment.from_options(cfg.corrupt_augment, cfg.corrupt_holdout)  # bad option: now
     if cfg.val_split == "auto":
         cfg = cfg.model_copy(update={"val_split": default_val_split(cfg.data)})
     torch.set_num_threads(cfg.threads)

@@ -31,6 +31,12 @@ def train(
     device: str = Opt("auto", help="auto | cpu | cuda."),
     resume: bool = Opt(False, "--resume", help="Continue from RUN/last.pt."),
     modality_dropout: float = Opt(0.0, help="P of replacing a window's modality by noise."),
+    corrupt_augment: float = Opt(0.0, help="P of corrupting a window's camera or tactile "
+                                 "(noise, blackout, blur, freeze, occlusion; an extension)."),
+    corrupt_holdout: str = Opt("uniform_noise", help="Corruption families left out of "
+                               "training (comma-separated), for testing."),
+    gate_supervision: float = Opt(0.0, help="Weight of the gate target (alpha -> 0 for a "
+                                  "corrupted image, -> 1 for a corrupted tactile)."),
     gate_norm: bool = Opt(False, "--gate-norm", help="LayerNorm the gate's input features."),
     bf16: bool = Opt(False, "--bf16", help="bfloat16 autocast (fast on AVX512-BF16/AMX CPUs)."),
     channels_last: bool = Opt(False, "--channels-last", help="channels_last CNN memory format."),
