@@ -19,6 +19,13 @@ Registry (``CORRUPTIONS``):
   with probability ``rate`` per step, during which a random box of ``size`` times the image
   sides is painted ``value``.
 
+- ``blackout(at=0.5, value=0)``: from the fraction ``at`` of the sequence on (0: from the
+  first step, 0.5: mid-grasp), every pixel ``value`` (a camera that goes dark).
+- ``contact_lost(at=0.5, sigma=0.25)``: from the fraction ``at`` on, the tactile image of a gel
+  without contact: the frame at ``at`` low-passed (Gaussian, ``sigma`` times the shorter image
+  side), so the smooth illumination and vignetting stay and the contact imprint is gone.
+- ``blur(sigma=2)``: Gaussian blur of ``sigma`` pixels on every frame (defocus, a smeared gel).
+
 Spec strings (CLI): ``"tactile:gaussian_noise(variance=400)"``, ``"camera:uniform_noise"``,
 several joined by ``+``.
 """
@@ -83,6 +90,39 @@ def _occlusion(frames: np.ndarray, rng: np.random.Generator, *, rate: float = 0.
     return out
 
 
+def _at(frames: np.ndarray, at: float) -> int:
+    if not 0.0 <= at <= 1.0:
+        raise EvalError(f"corruption: 'at' is a fraction of the sequence in [0, 1], got {at}")
+    return min(int(round(at * len(frames))), len(frames))
+
+
+def _blackout(frames: np.ndarray, rng: np.random.Generator, *, at: float = 0.5, value: int = 0) -> np.ndarray:
+    out = frames.copy()
+    out[_at(frames, at):] = np.uint8(np.clip(value, 0, 255))
+    return out
+
+
+def _gauss(frames: np.ndarray, sigma: float) -> np.ndarray:
+    import cv2
+
+    if sigma <= 0:
+        raise EvalError(f"corruption: blur sigma must be > 0, got {sigma}")
+    return np.stack([cv2.GaussianBlur(f, (0, 0), float(sigma)) for f in frames]).reshape(frames.shape)
+
+
+def _contact_lost(frames: np.ndarray, rng: np.random.Generator, *, at: float = 0.5,
+                  sigma: float = 0.25) -> np.ndarray:
+    out, t = frames.copy(), _at(frames, at)
+    if t < len(frames):
+        ref = frames[min(t, len(frames) - 1)][None]
+        out[t:] = _gauss(ref, sigma * min(frames.shape[1:3]))[0]
+    return out
+
+
+def _blur(frames: np.ndarray, rng: np.random.Generator, *, sigma: float = 2.0) -> np.ndarray:
+    return _gauss(np.asarray(frames), sigma)
+
+
 #: name -> function(frames, rng, **params)
 CORRUPTIONS: dict[str, Corrupt] = {
     "uniform_noise": _uniform_noise,
@@ -90,6 +130,9 @@ CORRUPTIONS: dict[str, Corrupt] = {
     "dead": _dead,
     "dropout": _dropout,
     "occlusion": _occlusion,
+    "blackout": _blackout,
+    "contact_lost": _contact_lost,
+    "blur": _blur,
 }
 
 

@@ -89,6 +89,31 @@ def tracking_rows(tracking: Mapping, scenario: str | None = None) -> Table:
     return head, rows
 
 
+ROBUST_KEYS = ("ate_trans_mm", "ate_rot_deg", "anees", "coverage95")
+
+
+def robustness_rows(rob: Mapping) -> Table:
+    """Fault matrix: one row per (scenario, setup)."""
+    rows = [[scen, setup] + [_f(m.get(k)) for k in ROBUST_KEYS]
+            for scen, setups in rob.items() for setup, m in sorted(setups.items())]
+    return ["scenario", "setup", *ROBUST_KEYS], rows
+
+
+def robustness_summary_rows(summary: Mapping) -> Table:
+    """Per scenario: everything graph vs best single and classical-only graph; verdict of the
+    issue's rule (fused <= 1.05 x best single and <= classical-only graph)."""
+    head = ["scenario", "everything graph", "best single", "(setup)", "classical graph", "ratio",
+            "fused ok"]
+    rows = []
+    for scen, v in summary.items():
+        f, b, c = (v.get(k) for k in ("fused_ate_trans_mm", "best_single_ate_trans_mm",
+                                      "classical_graph_ate_trans_mm"))
+        ok = None if f is None or b is None else (f <= 1.05 * b and (c is None or f <= c))
+        rows.append([scen, _f(f), _f(b), str(v.get("best_single") or "–"), _f(c),
+                     _f(v.get("ratio")), "–" if ok is None else ("yes" if ok else "NO")])
+    return head, rows
+
+
 def markdown(table: Table) -> str:
     head, rows = table
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -118,6 +143,9 @@ def headline(metrics: Mapping, details: Mapping | None = None) -> str:
     if metrics.get("tracking"):
         parts += ["Tracking (ATE/RPE RMSE, no alignment; ANEES 3 = consistent)",
                   plain(tracking_rows(metrics["tracking"]))]
+    if metrics.get("robustness_summary"):
+        parts += ["Fault matrix (in-hand ATE translation, mm)",
+                  plain(robustness_summary_rows(metrics["robustness_summary"]))]
     if details.get("findings"):
         parts += ["The paper's findings on our data\n" + "\n".join(
             f"  {'PASS' if ok else 'FAIL'}: {claim} ({ev})" for claim, ok, ev in details["findings"])]
@@ -166,6 +194,13 @@ def _tracking_sections(metrics: Mapping, details: Mapping, figures: Mapping) -> 
                 for k, v in sorted(details["long_growth"].items(), key=lambda kv: kv[1]["last10_trans_mm"])]
         lines += _section("Error growth over long grasps (translation RMSE, mm)",
                           markdown((["setup", "first 10 % of steps", "last 10 % of steps"], rows)))
+    if metrics.get("robustness"):
+        body = ("Fused = factor graph over DGML + classical; the rule: fused <= 1.05 x best "
+                "single and <= classical-only graph.\n\n"
+                + markdown(robustness_summary_rows(metrics.get("robustness_summary", {})))
+                + "\n\n" + markdown(robustness_rows(metrics["robustness"])))
+        lines += _section("Fault matrix (in-hand pose under sensor failures)", body,
+                          figures.get("robustness", []))
     return lines
 
 

@@ -43,6 +43,10 @@ def evaluate(
     scenario: list[str] = typer.Option([], help="extra tracking scenario NAME=SPEC, e.g. "
                                                 "'drop=tactile:dropout(p=0.3)' (repeat)"),
     threads: int = typer.Option(1, min=1, help="torch threads for DGML inference"),
+    robustness: bool = typer.Option(False, "--robustness", help="also run the fault matrix "
+                                    "(every setup under every sensor failure, unknown objects)"),
+    robustness_scenarios: str = typer.Option("all", help="fault-matrix scenarios: all, or "
+                                             "comma-separated names (see docs/robustness.md)"),
 ) -> None:
     """Paper Tables I/II, gate under noise, gate per object, learning curves, tracking comparison."""
     from eval.experiments.learning import find_checkpoint
@@ -62,9 +66,24 @@ def evaluate(
         parse(spec)  # fail before any work on a bad spec
         scenarios[name.strip()] = spec
     cfg = EvalConfig(data=data, out=out, checkpoints=ckpts, long_data=long_data, scenarios=scenarios,
-                     max_sequences=max_sequences, max_long=max_long, seed=seed)
+                     max_sequences=max_sequences, max_long=max_long, seed=seed,
+                     robustness=_robustness(robustness_scenarios) if robustness else ())
     run_evaluation(cfg, echo=typer.echo)
     typer.echo(f"{out}: metrics.json, details.json, report.md, figures/")
+
+
+def _robustness(names: str) -> tuple[str, ...]:
+    """``all`` or comma-separated fault-matrix scenario names, checked before any work."""
+    from eval.errors import EvalError
+    from eval.experiments.robustness import SCENARIOS
+
+    picked = tuple(SCENARIOS) if names.strip() == "all" else \
+        tuple(n.strip() for n in names.split(",") if n.strip())
+    bad = [n for n in picked if n not in SCENARIOS]
+    if bad or not picked:
+        raise EvalError(f"--robustness-scenarios {names!r}: unknown {bad}; expected 'all' or "
+                        f"names from {list(SCENARIOS)}")
+    return picked
 
 
 def shipped_checkpoints() -> list[Path]:
@@ -113,6 +132,8 @@ def demo(
     long_steps: int = typer.Option(DEMO_LONG_STEPS, min=20, help="steps of the long grasp"),
     max_sequences: Optional[int] = typer.Option(None, min=1, help="at most this many held-out sequences"),
     threads: int = typer.Option(1, min=1, help="torch threads for DGML inference"),
+    robustness: bool = typer.Option(True, help="the small fault matrix (normal, camera / "
+                                    "tactile noise, camera blackout mid-grasp, one drifting input)"),
 ) -> None:
     """The main job: simulate held-out data, load the shipped checkpoints, compare, report."""
     from eval.experiments.learning import find_checkpoint
@@ -124,7 +145,9 @@ def demo(
     if ckpts:
         _set_threads(threads)
     short, long_ = simulate_demo(out, seed=seed, long_steps=long_steps)
+    from eval.experiments.robustness import DEMO_SCENARIOS
+
     cfg = EvalConfig(data=short, out=out, checkpoints=tuple(ckpts), long_data=long_, seed=seed,
-                     max_sequences=max_sequences)
+                     max_sequences=max_sequences, robustness=DEMO_SCENARIOS if robustness else ())
     run_evaluation(cfg, notes=notes, echo=typer.echo)
     typer.echo(f"{out}/report.md written in {time.perf_counter() - t0:.0f} s")

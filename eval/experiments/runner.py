@@ -44,6 +44,8 @@ class EvalConfig(BaseModel):
     tracking_conditions: tuple[str, ...] = ("normal", "no_image", "no_tactile")
     scenarios: dict[str, str] = Field({}, description="extra tracking scenarios: name -> corruption spec "
                                                       "(eval.corruptions.parse), e.g. tactile:dropout(p=0.3)")
+    robustness: tuple[str, ...] = Field((), description="fault-matrix scenarios "
+                                        "(eval.experiments.robustness.SCENARIOS); () = none")
 
 
 def _tqdm(desc: str):
@@ -255,6 +257,14 @@ def run_evaluation(cfg: EvalConfig, *, predictors: Mapping[str, Predictor] | Non
     tracking, tdetails, tfigs = tracking_experiment(ds, track_groups, long_ds, sources, trackers, setups,
                                                     cfg, fig_dir, notes)
     figs.update(cfigs), figs.update(tfigs), details.update(tdetails)
+    if cfg.robustness:
+        from eval.experiments.robustness import robustness_experiment
+
+        rob, rfigs = robustness_experiment(ds, track_groups, long_ds, sources, trackers,
+                                           scenarios=cfg.robustness, max_long=cfg.max_long,
+                                           seed=cfg.seed, fig_dir=fig_dir, notes=notes,
+                                           progress=_tqdm("robustness"))
+        metrics.update(rob), figs.update(rfigs)
     details["findings"] = details.get("findings", []) + tracking_findings(tracking, tdetails.get("long_growth", {}))
     metrics["tracking"] = tracking
     metrics["meta"] = {"version": _version(), "seed": cfg.seed, "data": str(cfg.data),
@@ -269,8 +279,8 @@ def run_evaluation(cfg: EvalConfig, *, predictors: Mapping[str, Predictor] | Non
 
 def check_metrics_schema(m: Mapping) -> list[str]:
     """Problems with a ``metrics.json`` dict against the issue's shape (empty list = ok)."""
-    probs = []
-    if set(m) != {"table1", "table2", "noise_sweep", "tracking", "meta"}:
+    probs, optional = [], {"robustness", "robustness_summary"}
+    if set(m) - optional != {"table1", "table2", "noise_sweep", "tracking", "meta"}:
         probs.append(f"top-level keys {sorted(m)}")
     for v, conds in m.get("table1", {}).items():
         if v not in paper.VARIANTS:
@@ -293,6 +303,9 @@ def check_metrics_schema(m: Mapping) -> list[str]:
         for s, vals in scens.items():
             if set(vals) != keys:
                 probs.append(f"tracking/{t}/{s}: {sorted(vals)}")
+    for scen, rows in m.get("robustness", {}).items():
+        probs += [f"robustness/{scen}/{k}: {sorted(v)}" for k, v in rows.items()
+                  if set(v) != {"ate_trans_mm", "ate_rot_deg", "anees", "coverage95"}]
     if set(m.get("meta", {})) != {"version", "seed", "data", "checkpoints", "seconds"}:
         probs.append(f"meta: {sorted(m.get('meta', {}))}")
     return probs

@@ -1,0 +1,204 @@
+"""The fault matrix (issue 15, item 5): every setup under every sensor failure.
+
+A *scenario* is a failure applied to a clean stored sequence: a corruption from the registry
+(:mod:`eval.corruptions`, e.g. the camera replaced by noise, going dark mid-grasp, 30 % of the
+frames dropped), one estimator made **confidently wrong** (a drift added to its output,
+covariance unchanged: no detector on the frames can see it, only disagreement with the others
+can), or a long grasp. The *setups* are each single estimator's own chain (dead reckoning over
+its measurements, DGML alone among them), the classical-only factor graph, and everything
+(DGML + classical) in the factor graph and in the EKF.
+
+``metrics.json`` gains ``robustness[scenario][setup]{ate_trans_mm, ate_rot_deg, anees,
+coverage95}`` and ``robustness_summary[scenario]{fused_ate_trans_mm, best_single_ate_trans_mm,
+ratio}`` (fused = the everything graph; ``ratio`` > 1 means fusing lost to its best input),
+plus the name of that best single setup and the classical-only graph's ATE, which the figure
+shows beside them. Sources run once per (sequence, modality corruption) and are shared by every
+scenario and setup (:func:`shared_cache`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Callable, Iterable, Mapping
+
+import numpy as np
+
+from eval.corruptions import parse
+from eval.experiments.tracking import Setup, Source, TrackFn, run_tracking
+from eval.sequence import Sequence
+from eval.store import Dataset
+from fusion import se2
+from fusion.types import Measurement
+
+#: scenario name -> corruption spec (eval.corruptions.parse); "" = clean
+SCENARIOS: dict[str, str] = {
+    "normal": "",
+    "camera_noise": "camera:uniform_noise",
+    "tactile_noise": "tactile:uniform_noise",
+    "camera_blackout_mid": "camera:blackout(at=0.5)",
+    "tactile_contact_lost_mid": "tactile:contact_lost(at=0.5)",
+    "camera_occlusion": "camera:occlusion(rate=0.05,length=10,size=0.4)",
+    "camera_dropout30": "camera:dropout(p=0.3)",
+    "tactile_dropout30": "tactile:dropout(p=0.3)",
+}
+#: the demo's smaller matrix
+DEMO_SCENARIOS = ("normal", "camera_noise", "tactile_noise", "camera_blackout_mid")
+#: the confidently-wrong estimator: tactile slip (the most accurate classical input on the
+#: simulator, so the one a "trust the smallest covariance" fusion follows) and its drift per
+#: step (mm, mm, rad): 0.03 mm and 0.03 deg a step, 4.5 mm / 4.5 deg over a 150-step grasp,
+#: many times the per-step standard deviation the estimators claim
+DRIFT_SOURCE = "tactile_slip"
+DRIFT_PER_STEP = (0.03, 0.0, float(np.radians(0.03)))
+KEYS = ("ate_trans_mm", "ate_rot_deg", "anees", "coverage95")
+SINGLE_TRACKER, GRAPH, EKF = "dead_reckoning", "factor_graph", "ekf"
+LEARNED = "dgml"
+
+
+def drift_scenario(source: str = DRIFT_SOURCE) -> str:
+    return f"drift_{source}"
+
+
+def drifted(source: Source, per_step: tuple[float, float, float] = DRIFT_PER_STEP) -> Source:
+    """``source`` with a drift composed onto every measurement: mean (i0 -> i1) becomes
+    ``mean . (per_step * (i1 - i0))``; the covariance is left as it was (confidently wrong)."""
+    rate = np.asarray(per_step, np.float64)
+
+    def run(seq: Sequence) -> list[Measurement]:
+        return [dataclasses.replace(m, mean=se2.compose(m.mean, rate * (m.i1 - m.i0)))
+                for m in source(seq)]
+
+    return run
+
+
+def shared_cache(sources: Mapping[str, Source], inputs: Mapping[str, frozenset[str]]
+                 ) -> dict[str, Source]:
+    """Sources memoised on (name, sequence, the corruptions of the modalities it reads), so the
+    drift and long runs reuse what the corruption scenarios computed."""
+    memo: dict = {}
+
+    def wrap(name: str, src: Source) -> Source:
+        def run(seq: Sequence) -> list[Measurement]:
+            labels = tuple(seq.meta.get("corruption", ()))
+            seen = tuple(l for l in labels if name not in inputs or l.split(":")[0] in inputs[name])
+            key = (name, seq.name, seq.length, seen)
+            if key not in memo:
+                memo[key] = src(seq)
+            return memo[key]
+
+        return run
+
+    return {n: wrap(n, s) for n, s in sources.items()}
+
+
+def robustness_setups(sources: Iterable[str], trackers: Iterable[str]) -> list[Setup]:
+    """Each single source's own chain, the classical-only graph, everything in graph and EKF
+    (those whose tracker and sources exist)."""
+    sources, trackers = list(sources), set(trackers)
+    single = SINGLE_TRACKER if SINGLE_TRACKER in trackers else GRAPH
+    classical = tuple(s for s in sources if s != LEARNED)
+    everything = ((LEARNED,) if LEARNED in sources else ()) + classical
+    out = [Setup(single, (s,)) for s in sources if single in trackers]
+    if len(classical) > 1 and GRAPH in trackers:
+        out.append(Setup(GRAPH, classical))
+    for tracker in (GRAPH, EKF):
+        if tracker in trackers and len(everything) > 1 and everything != classical:
+            out.append(Setup(tracker, everything))
+    return list(dict.fromkeys(out))
+
+
+def _invert(metrics: Mapping[str, Mapping[str, Mapping]]) -> dict[str, dict[str, dict]]:
+    out: dict[str, dict[str, dict]] = {}
+    for setup, scens in metrics.items():
+        for scen, m in scens.items():
+            out.setdefault(scen, {})[setup] = {k: float(m[k]) for k in KEYS}
+    return out
+
+
+def summarise(robustness: Mapping[str, Mapping[str, Mapping]], setups: list[Setup]
+              ) -> dict[str, dict]:
+    """Per scenario: the everything graph's ATE against the best single setup's and the
+    classical-only graph's (None where a setup is missing)."""
+    singles = {s.name for s in setups if len(s.sources) == 1}
+    fused = next((s.name for s in setups if s.tracker == GRAPH and LEARNED in s.sources
+                  and len(s.sources) > 1), None)
+    classical = next((s.name for s in setups if s.tracker == GRAPH and LEARNED not in s.sources
+                      and len(s.sources) > 1), None)
+    out = {}
+    for scen, rows in robustness.items():
+        cand = {k: v["ate_trans_mm"] for k, v in rows.items() if k in singles}
+        best = min(cand, key=cand.get) if cand else None
+        f = rows.get(fused, {}).get("ate_trans_mm")
+        b = cand.get(best) if best else None
+        out[scen] = {"fused_ate_trans_mm": f, "best_single_ate_trans_mm": b,
+                     "ratio": (f / b) if f is not None and b else None, "best_single": best,
+                     "fused_setup": fused,
+                     "classical_graph_ate_trans_mm": rows.get(classical, {}).get("ate_trans_mm")}
+    return out
+
+
+def run_robustness(ds: Dataset, names: list[str], sources: Mapping[str, Source],
+                   trackers: Mapping[str, TrackFn], *, inputs: Mapping[str, frozenset[str]],
+                   scenarios: Iterable[str] = tuple(SCENARIOS), drift_source: str = DRIFT_SOURCE,
+                   drift_per_step: tuple[float, float, float] = DRIFT_PER_STEP,
+                   long_ds: Dataset | None = None, long_names: list[str] = (), seed: int = 0,
+                   progress: Callable | None = None, notes: list[str] | None = None) -> dict:
+    """``{"robustness": ..., "robustness_summary": ...}`` over ``names`` of ``ds`` (plus the
+    drift scenario when ``drift_source`` is a source, and ``long`` over ``long_names``)."""
+    shared = shared_cache(sources, inputs)
+    setups = robustness_setups(shared, trackers)
+    kw = dict(seed=seed, progress=progress, notes=notes, inputs=inputs)
+    scen = {s: (names, parse(SCENARIOS[s])) for s in scenarios}
+    metrics = _invert(run_tracking(ds, scen, shared, trackers, setups, **kw)[0])
+    if drift_source in shared:
+        bad = {**shared, drift_source: drifted(shared[drift_source], drift_per_step)}
+        m, _ = run_tracking(ds, {drift_scenario(drift_source): (names, ())}, bad, trackers,
+                            setups, **kw)
+        metrics.update(_invert(m))
+    if long_ds is not None and long_names:
+        metrics.update(_invert(run_tracking(long_ds, {"long": (list(long_names), ())}, shared,
+                                            trackers, setups, **kw)[0]))
+    return {"robustness": metrics, "robustness_summary": summarise(metrics, setups)}
+
+
+def figure(summary: Mapping[str, Mapping], path: Path) -> Path:
+    """Per scenario: fused (everything graph) vs best single vs classical-only graph ATE."""
+    from eval.experiments.plots import _plt, _save
+
+    plt = _plt()
+    scen = list(summary)
+    bars = (("fused_ate_trans_mm", "everything graph"), ("best_single_ate_trans_mm", "best single"),
+            ("classical_graph_ate_trans_mm", "classical-only graph"))
+    x, w = np.arange(len(scen)), 0.27
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(scen) + 2), 3.6))
+    for i, (key, label) in enumerate(bars):
+        vals = [summary[s].get(key) for s in scen]
+        ax.bar(x + (i - 1) * w, [np.nan if v is None else v for v in vals], w, label=label)
+    ax.set_xticks(x, scen, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("in-hand ATE, translation (mm)")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    ax.set_title("fault matrix: fused vs best single input vs classical-only graph", fontsize=9)
+    return _save(fig, path)
+
+
+def robustness_experiment(ds: Dataset, groups: Mapping[str, list[str]], long_ds: Dataset | None,
+                          sources: Mapping[str, Source], trackers: Mapping[str, TrackFn], *,
+                          scenarios: Iterable[str], max_long: int | None, seed: int,
+                          fig_dir: Path, notes: list[str], progress: Callable | None = None
+                          ) -> tuple[dict, dict]:
+    """The matrix on the unknown objects (else every group given) and the long grasps:
+    the ``metrics.json`` part and ``{"robustness": [(figure, caption)]}``."""
+    from dgml.data import evenly_spaced
+    from eval.experiments.components import SOURCE_INPUTS
+
+    names = list(groups.get("unknown") or [n for g in groups.values() for n in g])
+    if not sources or not trackers or not names:
+        return {}, {}
+    long_names = evenly_spaced(long_ds.names, max_long) if long_ds is not None else []
+    res = run_robustness(ds, names, sources, trackers, inputs=SOURCE_INPUTS, scenarios=scenarios,
+                         long_ds=long_ds, long_names=long_names, seed=seed, progress=progress,
+                         notes=notes)
+    fig = figure(res["robustness_summary"], Path(fig_dir) / "robustness.png")
+    return res, {"robustness": [(fig, "fault matrix: everything graph vs best single input vs "
+                                      "classical-only graph, per scenario")]}
