@@ -103,13 +103,16 @@ def _sequences(data: Path | str, split: str, max_sequences: int | None) -> list[
 
 
 def _rows_for(checkpoint: Path, data: Path | str, split: str, max_sequences: int | None,
-              progress: bool) -> dict[str, np.ndarray]:
+              progress: bool, variants: Callable[[Any], list[Any]] | None = None
+              ) -> dict[str, np.ndarray]:
     from tqdm import tqdm
 
     from estimators.dgml import DGMLEstimator
 
     est = DGMLEstimator.from_checkpoint(checkpoint, emit="partial")
     seqs = _sequences(data, split, max_sequences)
+    if variants is not None:  # e.g. corrupted copies: fit on clean plus failing inputs
+        seqs = [v for seq in seqs for v in (seq, *variants(seq))]
     with tqdm(total=len(seqs), desc=f"calibrate {split}", disable=not progress) as bar:
         return collect(est, seqs, progress=bar.update)
 
@@ -117,7 +120,8 @@ def _rows_for(checkpoint: Path, data: Path | str, split: str, max_sequences: int
 def calibrate(run: Path | str, data: Path | str, *, split: str = "eval_known",
               report_splits: tuple[str, ...] = ("eval_unknown",), out: Path | str | None = None,
               max_sequences: int | None = None, kind: str = "auto", target: str = "coverage",
-              progress: bool = True) -> dict[str, Any]:
+              progress: bool = True, variants: Callable[[Any], list[Any]] | None = None
+              ) -> dict[str, Any]:
     """Fit the gate covariance model of ``run`` (a .pt or a run directory: best.pt, else
     last.pt) on ``split`` and write the calibrated checkpoint to ``out``; returns the report.
 
@@ -126,7 +130,9 @@ def calibrate(run: Path | str, data: Path | str, *, split: str = "eval_known",
     (all rows and, separately, the window-end rows that ``emit="window"`` produces; the larger
     scale wins):
     DGML's residuals are heavier-tailed than Gaussian, so mean NEES 3 leaves the ellipses
-    covering only ~85-90 %, while the coverage target keeps the mean NEES near 3 as well."""
+    covering only ~85-90 %, while the coverage target keeps the mean NEES near 3 as well.
+    ``variants(seq) -> [Sequence, ...]``: further versions of each fitting sequence (corrupted
+    copies, made by the caller) fitted beside it; the report splits stay clean."""
     from dgml.checkpoint import load_checkpoint, save_checkpoint
     from fusion.gate_covariance import GateCovarianceModel
 
@@ -134,7 +140,7 @@ def calibrate(run: Path | str, data: Path | str, *, split: str = "eval_known",
         raise DGMLError(f"--split {split!r}: calibrate on known objects; the unknown objects are "
                         "the NEES test set")
     src = _source(run)
-    rows = _rows_for(src, data, split, max_sequences, progress)
+    rows = _rows_for(src, data, split, max_sequences, progress, variants)
     total = rows["alpha"] + rows["beta"]  # the image share the model reads (nogate: 0.5)
     share = np.where(total > 0, rows["alpha"] / np.where(total > 0, total, 1.0), 0.5)
     model = GateCovarianceModel.fit(alpha=np.clip(share, 0.0, 1.0),

@@ -125,3 +125,30 @@ def test_train_config_and_cli_options(tmp_path):
     with pytest.raises(DGMLError, match="--corrupt-holdout"):
         train(cfg, progress=False)
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_augmented_training_and_corrupted_calibration(tmp_path):
+    """A tiny run trains with corruption augmentation and gate supervision (the gate term is in
+    the loss: alpha moves), and calibration on clean plus corrupted copies fits twice the rows."""
+    pytest.importorskip("torch")
+    from dgml.calibrate import calibrate
+    from dgml.checkpoint import load_checkpoint
+    from dgml.train import TrainConfig, train
+    from eval.experiments.gate_check import calibrate_corrupted
+    from tests.test_dgml_train import synthetic_dataset
+
+    data = synthetic_dataset(tmp_path / "d", [f"s{i:02d}" for i in range(8)], seed=1,
+                             splits={"train": slice(4), "eval_known": slice(4, 6),
+                                     "eval_unknown": slice(6, None)})
+    m = train(TrainConfig(data=str(data), out=str(tmp_path / "run"), preset="tiny-motion",
+                          epochs=1, windows_per_epoch=16, threads=1, corrupt_augment=1.0,
+                          gate_supervision=1.0), progress=False)
+    assert m["epochs_completed"] == 1
+    cfg = load_checkpoint(tmp_path / "run" / "last.pt")["config"]
+    assert cfg["corrupt_augment"] == 1.0 and cfg["corrupt_holdout"] == "uniform_noise"
+    plain = calibrate(tmp_path / "run" / "last.pt", data, out=tmp_path / "a.pt", progress=False)
+    both = calibrate_corrupted(tmp_path / "run" / "last.pt", data, tmp_path / "b.pt")
+    rows = lambda r: r["splits"]["eval_known"]["all"]["rows"]  # noqa: E731
+    assert rows(both) == 2 * rows(plain)
+    assert both["splits"]["eval_unknown"]["all"]["rows"] == plain["splits"]["eval_unknown"]["all"]["rows"]
