@@ -3,7 +3,7 @@
 The files ``dgml/pretrained/{dgml,image,tactile,nogate}.pt`` are the four variants of the paper
 (quarter preset, simulated paper data), calibrated (field ``gate_covariance``) and packed to
 half-precision weights by ``python -m dgml.pretrained pack``; the extensions (modality dropout,
-paper sequence mode) live in ``dgml/pretrained/extensions/`` so that tools that glob the shipped
+paper sequence mode, corruption augmentation with a supervised gate) live in ``dgml/pretrained/extensions/`` so that tools that glob the shipped
 ``*.pt`` see one checkpoint per variant. ``MANIFEST.json`` records source run, epochs, sizes and
 the packing error. ``python -m dgml.pretrained make`` regenerates everything (see
 :mod:`dgml.pretrained.build`).
@@ -18,7 +18,7 @@ from dgml.errors import DGMLError
 
 ROOT = Path(__file__).resolve().parent
 VARIANTS = ("dgml", "image", "tactile", "nogate")
-EXTENSIONS = ("dgml-md", "dgml-paper")
+EXTENSIONS = ("dgml-md", "dgml-paper", "dgml-ca")
 
 
 def path(variant: str = "dgml") -> Path:

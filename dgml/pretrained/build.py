@@ -48,7 +48,9 @@ COMMON: dict[str, Any] = dict(preset="quarter-motion", mode="windowed", window=2
                               epochs=500, windows_per_epoch=256, batch_size=8, lr=1e-3, seed=0,
                               threads=1, max_minutes=46.0, modality_dropout=0.0, gate_norm=False,
                               train_split="train", val_split="eval", val_max_sequences=16,
-                              lr_schedule="constant", lr_min=1e-5, init_from=())
+                              lr_schedule="constant", lr_min=1e-5, init_from=(),
+                              corrupt_augment=0.0, corrupt_holdout="uniform_noise",
+                              gate_supervision=0.0)
 RECIPES: dict[str, dict[str, Any]] = {
     "dgml": dict(variant="dgml"),
     "image": dict(variant="image"),
@@ -56,6 +58,10 @@ RECIPES: dict[str, dict[str, Any]] = {
     "nogate": dict(variant="nogate"),
     "dgml-md": dict(variant="dgml", modality_dropout=0.2),
     "dgml-paper": dict(variant="dgml", mode="paper", windows_per_epoch=16),
+    # the gate that reacts (issue 15): corruption augmentation (dgml.augment, uniform noise held
+    # out for testing) and the gate's teaching signal; fine-tuning stage only (FINETUNES)
+    "dgml-ca": dict(variant="dgml", corrupt_augment=0.5, corrupt_holdout="uniform_noise",
+                    gate_supervision=0.5),
 }
 #: recipe set -> (run directory prefix, overrides of COMMON)
 SETS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -79,7 +85,15 @@ FINETUNES: dict[str, tuple[tuple[str, str], ...]] = {
     "dgml": (("m-tactile", "last.pt"), ("ft-image", "best.pt")),
     # the modality-dropout extension: the shipped DGML fine-tuned with --modality-dropout 0.2
     "dgml-md": (("ft-dgml", "best.pt"),),
+    # corruption augmentation + gate supervision, from the shipped DGML (the shipped run was
+    # started from its packed copy dgml/pretrained/dgml.pt; 40 epochs, 40 min bound)
+    "dgml-ca": (("ft-dgml", "best.pt"),),
 }
+#: per-recipe changes of FINETUNE
+FINETUNE_EXTRA: dict[str, dict[str, Any]] = {"dgml-ca": dict(epochs=40)}
+#: recipes whose gate covariance is fitted on clean plus corrupted copies of the calibration
+#: grasps (eval.experiments.gate_check.corrupted_copies), so a failing modality's error is seen
+CALIBRATE_CORRUPTED = ("dgml-ca",)
 HALF_MIN_NUMEL = 256
 
 
@@ -97,7 +111,7 @@ def finetune_recipe(name: str, runs: Path) -> dict[str, Any]:
     and ``init_from`` the FINETUNES sources under ``runs``."""
     if name not in FINETUNES:
         raise DGMLError(f"recipe {name!r}: no fine-tuning stage (have {sorted(FINETUNES)})")
-    return {**recipe(name), **FINETUNE,
+    return {**recipe(name), **FINETUNE, **FINETUNE_EXTRA.get(name, {}),
             "init_from": tuple(str(runs / d / f) for d, f in FINETUNES[name])}
 
 
@@ -216,8 +230,13 @@ def pack(runs: Path | str, out: Path | str = ROOT, *, data: Path | str | None = 
             ckpt = load_checkpoint(src)
             cal_data = data if data is not None else _train_data(ckpt) if calibrate_missing else None
             if "gate_covariance" not in ckpt and cal_data is not None:
+                variants = None
+                if name in CALIBRATE_CORRUPTED:  # lazily: dgml does not import eval otherwise
+                    from eval.experiments.gate_check import corrupted_copies
+
+                    variants = corrupted_copies()
                 rep = calibrate(src, cal_data, out=Path(tmp) / f"{name}.pt",
-                                max_sequences=max_sequences, progress=progress)
+                                max_sequences=max_sequences, progress=progress, variants=variants)
                 src, note = Path(rep["out"]), rep
             entry = pack_checkpoint(src, _dest(out, name), max_mb=max_mb)
             entry["source"] = str(dirs[name]) if note else entry["source"]
