@@ -202,3 +202,67 @@ def robustness_experiment(ds: Dataset, groups: Mapping[str, list[str]], long_ds:
     fig = figure(res["robustness_summary"], Path(fig_dir) / "robustness.png")
     return res, {"robustness": [(fig, "fault matrix: everything graph vs best single input vs "
                                       "classical-only graph, per scenario")]}
+
+
+def _table(rob: Mapping, summary: Mapping) -> str:
+    from eval.report import markdown, robustness_rows, robustness_summary_rows
+
+    return (markdown(robustness_summary_rows(summary)) + "\n\n"
+            + markdown(robustness_rows(rob)) + "\n")
+
+
+def _progress(items, *label):
+    from tqdm.auto import tqdm
+
+    return tqdm(items, desc=f"robustness {label[0] if label else ''}", leave=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m eval.experiments.robustness --data DATA --checkpoint CKPT --out OUT
+    [--max-sequences 8] [--scenarios a,b] [--long-data LONG --max-long N]``: the fault matrix
+    alone (no paper tables), into OUT/robustness.json, OUT/robustness.md and the figure."""
+    import argparse
+    import json
+
+    from common.atomic import atomic_write_text
+    from dgml.data import evenly_spaced
+    from eval.experiments import components
+    from eval.experiments.base import eval_groups
+
+    ap = argparse.ArgumentParser(prog="python -m eval.experiments.robustness")
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--checkpoint", type=Path, help="DGML checkpoint (the dgml source)")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--max-sequences", type=int, default=8)
+    ap.add_argument("--scenarios", default=",".join(SCENARIOS))
+    ap.add_argument("--long-data", type=Path)
+    ap.add_argument("--max-long", type=int)
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    ds, notes = Dataset.open(args.data), []
+    unknown = evenly_spaced(eval_groups(ds)["unknown"], args.max_sequences)
+    sources, n = components.classical_sources()
+    notes += n
+    if args.checkpoint is not None:
+        preds, n, _ = components.dgml_predictors([args.checkpoint])
+        d, n2 = components.dgml_source(preds.get("dgml"), args.checkpoint, ds)
+        sources, notes = {**d, **sources}, notes + n + n2
+    trackers, n = components.trackers()
+    notes += n
+    long_ds = Dataset.open(args.long_data) if args.long_data else None
+    res, _ = robustness_experiment(ds, {"unknown": unknown}, long_ds, sources, trackers,
+                                   scenarios=[s for s in args.scenarios.split(",") if s],
+                                   max_long=args.max_long, seed=0, fig_dir=args.out / "figures",
+                                   notes=notes, progress=_progress)
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.out / "robustness.json", json.dumps({**res, "notes": notes}, indent=1))
+    text = _table(res["robustness"], res["robustness_summary"])
+    atomic_write_text(args.out / "robustness.md", text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
