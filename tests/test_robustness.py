@@ -123,13 +123,13 @@ def test_shared_cache_runs_a_source_once_per_visible_corruption(dataset):
 def test_setups_and_summary():
     setups = rb.robustness_setups(SOURCES, TRACKERS)
     names = [s.name for s in setups]
-    assert names == ["dead_reckoning/dgml", "dead_reckoning/optical_flow", "dead_reckoning/tactile_slip",
+    assert names == ["factor_graph/dgml", "factor_graph/optical_flow", "factor_graph/tactile_slip",
                      "factor_graph/optical_flow+tactile_slip", "factor_graph/dgml+optical_flow+tactile_slip",
                      "ekf/dgml+optical_flow+tactile_slip"]
     rows = {"normal": {n: {"ate_trans_mm": v, "ate_rot_deg": 0.0, "anees": 3.0, "coverage95": 0.95}
                        for n, v in zip(names, (3.0, 2.0, 1.0, 1.5, 1.2, 1.1))}}
     s = rb.summarise(rows, setups)["normal"]
-    assert s["best_single"] == "dead_reckoning/tactile_slip" and s["best_single_ate_trans_mm"] == 1.0
+    assert s["best_single"] == "factor_graph/tactile_slip" and s["best_single_ate_trans_mm"] == 1.0
     assert s["fused_ate_trans_mm"] == 1.2 and s["ratio"] == pytest.approx(1.2)
     assert s["classical_graph_ate_trans_mm"] == 1.5
     assert [x.name for x in rb.robustness_setups(["optical_flow"], ["factor_graph"])] == \
@@ -145,9 +145,10 @@ def test_run_robustness_matrix(dataset):
     rob, summ = res["robustness"], res["robustness_summary"]
     assert set(rob) == {"normal", "camera_noise", "tactile_dropout30", "drift_tactile_slip", "long"}
     assert all(set(m) == set(rb.KEYS) for rows in rob.values() for m in rows.values())
-    flow = "dead_reckoning/optical_flow"
+    flow = "factor_graph/optical_flow"
     assert rob["camera_noise"][flow]["ate_trans_mm"] > 3 * rob["normal"][flow]["ate_trans_mm"]
-    slip = "dead_reckoning/tactile_slip"
+    assert "hold/prior" in rob["normal"]
+    slip = "factor_graph/tactile_slip"
     assert rob["drift_tactile_slip"][slip]["ate_trans_mm"] > 3 * rob["normal"][slip]["ate_trans_mm"]
     assert rob["drift_tactile_slip"][flow] == rob["normal"][flow]  # the others are untouched
     for v in summ.values():
@@ -193,6 +194,6 @@ def test_fault_matrix_with_real_estimators_on_tiny_sim(small_dataset):
                             scenarios=("normal", "camera_noise"))
     rob = res["robustness"]
     assert set(rob) == {"normal", "camera_noise", "drift_tactile_slip"}
-    slip = "dead_reckoning/tactile_slip" if "dead_reckoning" in trackers else "factor_graph/tactile_slip"
+    slip = "factor_graph/tactile_slip"
     assert rob["drift_tactile_slip"][slip]["ate_trans_mm"] > rob["normal"][slip]["ate_trans_mm"]
     assert all(np.isfinite(m["ate_trans_mm"]) for rows in rob.values() for m in rows.values())

@@ -4,9 +4,10 @@ A *scenario* is a failure applied to a clean stored sequence: a corruption from 
 (:mod:`eval.corruptions`, e.g. the camera replaced by noise, going dark mid-grasp, 30 % of the
 frames dropped), one estimator made **confidently wrong** (a drift added to its output,
 covariance unchanged: no detector on the frames can see it, only disagreement with the others
-can), or a long grasp. The *setups* are each single estimator's own chain (dead reckoning over
-its measurements, DGML alone among them), the classical-only factor graph, and everything
-(DGML + classical) in the factor graph and in the EKF.
+can), or a long grasp. The *setups* are each single estimator alone in the factor graph (DGML
+alone among them), the classical-only factor graph, everything (DGML + classical) in the
+factor graph and in the EKF, and the null tracker ``hold/prior`` (the prior at every step: what
+a setup must beat to have measured any in-hand motion).
 
 ``metrics.json`` gains ``robustness[scenario][setup]{ate_trans_mm, ate_rot_deg, anees,
 coverage95}`` and ``robustness_summary[scenario]{fused_ate_trans_mm, best_single_ate_trans_mm,
@@ -25,7 +26,7 @@ from typing import Callable, Iterable, Mapping
 import numpy as np
 
 from eval.corruptions import parse
-from eval.experiments.tracking import Setup, Source, TrackFn, run_tracking
+from eval.experiments.tracking import HOLD, Setup, Source, TrackFn, hold, run_tracking
 from eval.sequence import Sequence
 from eval.store import Dataset
 from fusion import se2
@@ -51,7 +52,9 @@ DEMO_SCENARIOS = ("normal", "camera_noise", "tactile_noise", "camera_blackout_mi
 DRIFT_SOURCE = "tactile_slip"
 DRIFT_PER_STEP = (0.03, 0.0, float(np.radians(0.03)))
 KEYS = ("ate_trans_mm", "ate_rot_deg", "anees", "coverage95")
-SINGLE_TRACKER, GRAPH, EKF = "dead_reckoning", "factor_graph", "ekf"
+#: a single estimator is tracked by the same factor graph as the fused setups, so the summary's
+#: comparison isolates what fusing adds, not a difference of back-ends
+SINGLE_TRACKER, GRAPH, EKF = "factor_graph", "factor_graph", "ekf"
 LEARNED = "dgml"
 
 
@@ -146,7 +149,8 @@ def run_robustness(ds: Dataset, names: list[str], sources: Mapping[str, Source],
     """``{"robustness": ..., "robustness_summary": ...}`` over ``names`` of ``ds`` (plus the
     drift scenario when ``drift_source`` is a source, and ``long`` over ``long_names``)."""
     shared = shared_cache(sources, inputs)
-    setups = robustness_setups(shared, trackers)
+    setups = robustness_setups(shared, trackers) + [HOLD]
+    trackers = {**trackers, HOLD.tracker: hold}
     kw = dict(seed=seed, progress=progress, notes=notes, inputs=inputs)
     scen = {s: (names, parse(SCENARIOS[s])) for s in scenarios}
     metrics = _invert(run_tracking(ds, scen, shared, trackers, setups, **kw)[0])
