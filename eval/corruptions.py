@@ -24,7 +24,8 @@ Registry (``CORRUPTIONS``):
 - ``contact_lost(at=0.5, sigma=0.25)``: from the fraction ``at`` on, the tactile image of a gel
   without contact: the frame at ``at`` low-passed (Gaussian, ``sigma`` times the shorter image
   side), so the smooth illumination and vignetting stay and the contact imprint is gone.
-- ``blur(sigma=2)``: Gaussian blur of ``sigma`` pixels on every frame (defocus, a smeared gel).
+- ``defocus(sigma=2)``: Gaussian blur of ``sigma`` pixels on every frame (a defocused camera,
+  a smeared gel).
 
 Spec strings (CLI): ``"tactile:gaussian_noise(variance=400)"``, ``"camera:uniform_noise"``,
 several joined by ``+``.
@@ -119,7 +120,7 @@ def _contact_lost(frames: np.ndarray, rng: np.random.Generator, *, at: float = 0
     return out
 
 
-def _blur(frames: np.ndarray, rng: np.random.Generator, *, sigma: float = 2.0) -> np.ndarray:
+def _defocus(frames: np.ndarray, rng: np.random.Generator, *, sigma: float = 2.0) -> np.ndarray:
     return _gauss(np.asarray(frames), sigma)
 
 
@@ -132,7 +133,7 @@ CORRUPTIONS: dict[str, Corrupt] = {
     "occlusion": _occlusion,
     "blackout": _blackout,
     "contact_lost": _contact_lost,
-    "blur": _blur,
+    "defocus": _defocus,
 }
 
 

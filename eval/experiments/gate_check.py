@@ -32,7 +32,7 @@ EXTRA_CONDITIONS = {"camera_blackout_mid": "camera:blackout(at=0.5)",
                     "tactile_contact_lost_mid": "tactile:contact_lost(at=0.5)"}
 CALIBRATION_CORRUPTIONS = ("camera:gaussian_noise(variance=1500)", "tactile:gaussian_noise(variance=1500)",
                            "camera:blackout(at=0.5)", "tactile:contact_lost(at=0.5)",
-                           "camera:occlusion(rate=0.1,length=10,size=0.5)", "tactile:blur(sigma=2)")
+                           "camera:occlusion(rate=0.1,length=10,size=0.5)", "tactile:defocus(sigma=2)")
 
 
 def conditions() -> dict[str, tuple]:
