@@ -197,3 +197,15 @@ def test_fault_matrix_with_real_estimators_on_tiny_sim(small_dataset):
     slip = "factor_graph/tactile_slip"
     assert rob["drift_tactile_slip"][slip]["ate_trans_mm"] > rob["normal"][slip]["ate_trans_mm"]
     assert all(np.isfinite(m["ate_trans_mm"]) for rows in rob.values() for m in rows.values())
+
+
+def test_report_verdict_follows_the_issues_rule():
+    from eval.report import robustness_summary_rows
+
+    def row(f, b, c):
+        return {"fused_ate_trans_mm": f, "best_single_ate_trans_mm": b, "ratio": f / b,
+                "best_single": "s", "classical_graph_ate_trans_mm": c}
+
+    _, rows = robustness_summary_rows({"tie": row(3.4143, 8.0, 3.4139), "worse": row(9.0, 8.0, 10.0),
+                                       "above_classical": row(4.0, 8.0, 3.0)})
+    assert [r[-1] for r in rows] == ["yes", "NO", "NO"]

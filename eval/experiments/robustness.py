@@ -47,10 +47,11 @@ SCENARIOS: dict[str, str] = {
 DEMO_SCENARIOS = ("normal", "camera_noise", "tactile_noise", "camera_blackout_mid")
 #: the confidently-wrong estimator: tactile slip (the most accurate classical input on the
 #: simulator, so the one a "trust the smallest covariance" fusion follows) and its drift per
-#: step (mm, mm, rad): 0.03 mm and 0.03 deg a step, 4.5 mm / 4.5 deg over a 150-step grasp,
-#: many times the per-step standard deviation the estimators claim
+#: step (mm, mm, rad): 0.1 mm and 0.1 deg a step, 15 mm / 15 deg over a 150-step grasp (0.03
+#: was measured to be lost in the estimators' own error on the simulator), many times the
+#: per-step standard deviation the estimators claim
 DRIFT_SOURCE = "tactile_slip"
-DRIFT_PER_STEP = (0.03, 0.0, float(np.radians(0.03)))
+DRIFT_PER_STEP = (0.1, 0.0, float(np.radians(0.1)))
 KEYS = ("ate_trans_mm", "ate_rot_deg", "anees", "coverage95")
 #: a single estimator is tracked by the same factor graph as the fused setups, so the summary's
 #: comparison isolates what fusing adds, not a difference of back-ends
