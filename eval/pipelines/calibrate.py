@@ -9,7 +9,7 @@ writes the calibrated copy with :func:`dgml.calibrate.save_calibrated`.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -29,14 +29,18 @@ def sequences(data: Path | str, split: str, max_sequences: int | None) -> list[A
 
 
 def rows_for(checkpoint: Path, data: Path | str, split: str, max_sequences: int | None,
-             progress: bool) -> dict[str, np.ndarray]:
-    """Calibration rows (:func:`dgml.calibrate.collect`) of ``checkpoint`` on ``split``."""
+             progress: bool, variants: Callable[[Any], list[Any]] | None = None
+             ) -> dict[str, np.ndarray]:
+    """Calibration rows (:func:`dgml.calibrate.collect`) of ``checkpoint`` on ``split``;
+    ``variants(seq)``: further versions of each sequence (e.g. corrupted copies) fitted beside it."""
     from tqdm import tqdm
 
     from estimators.dgml import DGMLEstimator
 
     est = DGMLEstimator.from_checkpoint(checkpoint, emit="partial")
     seqs = sequences(data, split, max_sequences)
+    if variants is not None:  # e.g. corrupted copies: fit on clean plus failing inputs
+        seqs = [v for seq in seqs for v in (seq, *variants(seq))]
     with tqdm(total=len(seqs), desc=f"calibrate {split}", disable=not progress) as bar:
         return collect(est, seqs, progress=bar.update)
 
@@ -44,11 +48,13 @@ def rows_for(checkpoint: Path, data: Path | str, split: str, max_sequences: int 
 def calibrate(run: Path | str, data: Path | str, *, split: str = "eval_known",
               report_splits: tuple[str, ...] = ("eval_unknown",), out: Path | str | None = None,
               max_sequences: int | None = None, kind: str = "auto", target: str = "coverage",
-              progress: bool = True) -> dict[str, Any]:
+              progress: bool = True, variants: Callable[[Any], list[Any]] | None = None
+              ) -> dict[str, Any]:
     """Fit the gate covariance model of ``run`` (a .pt or a run directory: best.pt, else
     last.pt, :func:`dgml.checkpoint.resolve_checkpoint` with ``calibrated=False``) on ``split``
     and write the calibrated checkpoint to ``out``; returns the report (``target``: see
-    :func:`dgml.calibrate.fit_rows`)."""
+    :func:`dgml.calibrate.fit_rows`; ``variants``: see :func:`rows_for`, fitting rows only: the
+    report splits stay clean)."""
     from dgml.checkpoint import resolve_checkpoint
 
     if "unknown" in split:
@@ -57,7 +63,7 @@ def calibrate(run: Path | str, data: Path | str, *, split: str = "eval_known",
     if target not in ("nees", "coverage"):
         raise DGMLError(f"--target {target!r}: expected nees or coverage")
     src = resolve_checkpoint(run, calibrated=False)
-    rows = rows_for(src, data, split, max_sequences, progress)
+    rows = rows_for(src, data, split, max_sequences, progress, variants)
     model, before = fit_rows(rows, kind=kind, target=target)
     report: dict[str, Any] = {"checkpoint": str(src), "data": str(data), "split": split,
                               "kind": model.kind, "heldout_loglik": dict(model.heldout_loglik),

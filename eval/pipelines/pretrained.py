@@ -22,9 +22,10 @@ from dgml.checkpoint import load_checkpoint
 from dgml.errors import DGMLError
 from dgml.pretrained import ROOT
 from dgml.runtime import set_threads
-from dgml.pretrained.build import (FINETUNE_PREFIX, FINETUNES, RECIPES, SETS, _dest,
+from dgml.pretrained.build import (CALIBRATE_CORRUPTED, FINETUNE_PREFIX, FINETUNES, RECIPES, SETS, _dest,
                                    _shipped_epochs, _source, _train_data, finetune_recipe,
                                    pack_checkpoint, recipe, run_dir)
+from eval.experiments.gate_check import corrupted_copies
 from eval.pipelines.calibrate import calibrate
 from eval.pipelines.train_data import train
 
@@ -51,8 +52,10 @@ def pack(runs: Path | str, out: Path | str = ROOT, *, data: Path | str | None = 
             ckpt = load_checkpoint(src)
             cal_data = data if data is not None else _train_data(ckpt) if calibrate_missing else None
             if "gate_covariance" not in ckpt and cal_data is not None:
+                # the corruption-trained extension is fitted on clean plus corrupted inputs
+                variants = corrupted_copies() if name in CALIBRATE_CORRUPTED else None
                 rep = calibrate(src, cal_data, out=Path(tmp) / f"{name}.pt",
-                                max_sequences=max_sequences, progress=progress)
+                                max_sequences=max_sequences, progress=progress, variants=variants)
                 src, note = Path(rep["out"]), rep
             entry = pack_checkpoint(src, _dest(out, name), max_mb=max_mb)
             entry["source"] = str(dirs[name]) if note else entry["source"]
