@@ -197,8 +197,8 @@ prints the headline tables; OUT is as for `eval`.""",
 FOOTER = """\
 ## Related commands outside `inhand`
 
-- `python -m dgml.pretrained pack --runs runs --out dgml/pretrained` packs finished runs into
-  calibrated half-precision shipped checkpoints; `python -m dgml.pretrained make --work DIR
+- `python -m eval.pipelines.pretrained pack --runs runs --out dgml/pretrained` packs finished runs into
+  calibrated half-precision shipped checkpoints; `python -m eval.pipelines.pretrained make --work DIR
   [--exact]` regenerates them from scratch (simulate, train both stages, calibrate, pack).
 - `bench/*.py` print JSON speed and accuracy measurements; see [results.md](results.md).
 - `python -m docs.gen_cli` regenerates this page.

@@ -122,9 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     ca.add_argument("--out", type=Path, required=True)
     ca.add_argument("--max-sequences", type=int)
     args = ap.parse_args(argv)
-    import torch
+    from dgml.runtime import set_threads
 
-    torch.set_num_threads(1)
+    set_threads(1)
     if args.cmd == "calibrate":
         rep = calibrate_corrupted(args.checkpoint, args.data, args.out, max_sequences=args.max_sequences)
         print(json.dumps(rep["splits"], indent=1))

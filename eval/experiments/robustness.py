@@ -243,9 +243,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--long-data", type=Path)
     ap.add_argument("--max-long", type=int)
     args = ap.parse_args(argv)
-    import torch
+    from dgml.runtime import set_threads
 
-    torch.set_num_threads(1)
+    set_threads(1)
     ds, notes = Dataset.open(args.data), []
     unknown = evenly_spaced(eval_groups(ds)["unknown"], args.max_sequences)
     sources, n = components.classical_sources()
