@@ -58,7 +58,12 @@ class OpticalFlowConfig(BaseModel):
     max_independent: float = Field(4.0, gt=0, description="correlated features count as at most this many")
     max_stretch: float = Field(0.06, ge=0, description="principal stretch of the features' affine "
                                "fit beyond which the motion counts as leaving the image plane")
-    lost_std: tuple[float, float, float] = (20.0, 20.0, 0.5)
+    # A lost or blind step carries no information: its measurement (kept so that its health
+    # flags reach the tracker) is uninformative, 1 m / 3 rad. A tighter "lost" claim (it was
+    # 10-20 mm) said "no motion since the keyframe" on every blind step, and a tracker fusing
+    # those repeated claims was pulled to zero motion (tactile replaced by noise: fused 11.2 mm
+    # vs optical flow alone 8.16 mm in the fault matrix).
+    lost_std: tuple[float, float, float] = (1000.0, 1000.0, 3.0)
     max_std: tuple[float, float, float] = (50.0, 50.0, 1.0)
     auto_occluders: bool = Field(True, description="mask static features (fingers) found while the "
                                  "scene moves; off when finger_rects are given")

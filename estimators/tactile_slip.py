@@ -67,7 +67,12 @@ class TactileSlipConfig(BaseModel):
                             "quantisation, JPEG) or px (markers)")
     min_std_px: float = Field(0.03, ge=0, description="precision floor of the registration, px")
     max_independent: float = Field(200.0, gt=0, description="correlated pixels count as this many")
-    lost_std: tuple[float, float, float] = (10.0, 10.0, 0.5)
+    # A lost or blind step carries no information: its measurement (kept so that its health
+    # flags reach the tracker) is uninformative, 1 m / 3 rad. A tighter "lost" claim (it was
+    # 10-20 mm) said "no motion since the keyframe" on every blind step, and a tracker fusing
+    # those repeated claims was pulled to zero motion (tactile replaced by noise: fused 11.2 mm
+    # vs optical flow alone 8.16 mm in the fault matrix).
+    lost_std: tuple[float, float, float] = (1000.0, 1000.0, 3.0)
     max_std: tuple[float, float, float] = (30.0, 30.0, 1.0)
 
 
