@@ -90,7 +90,8 @@ class RobustStep:
                 continue
             self.reliability.disagree(m.source)
             self.tracker.health.event("downweighted")
-            chi2 = robust.pair_chi2(*props[k], z, cov)
+            za, ca = props[k]
+            chi2 = robust.pair_chi2(za, ca, z, cov)
             factor = robust.dcs_inflation(chi2, MINORITY_PHI) / self.reliability.weight(m.source)
             if factor > REJECT_INFLATION / RELIABILITY_FLOOR:   # nothing left of it: refused
                 self.tracker.health.reject("outlier")

@@ -60,7 +60,7 @@ def _no_half_result(out, before, complete) -> str:
     return "complete"
 
 
-def _run_kills(args, rerun_args, out, before, complete, duration, seed):
+def _run_kills(args, rerun_args, out, before, complete, duration, seed, refuses_existing=False):
     seen = []
     for delay in _moments(duration, seed):
         rc = _kill_at(args, float(delay))
@@ -68,7 +68,13 @@ def _run_kills(args, rerun_args, out, before, complete, duration, seed):
         seen.append(state)
         if state == "complete":
             before = snapshot(out)  # a finished run is the new previous state
-    assert cli(*rerun_args, timeout=900).returncode == 0  # the rerun succeeds
+    if refuses_existing and "complete" in seen:
+        # a kill came after the run had finished (a loaded machine): a command that never
+        # overwrites a dataset must refuse the rerun and leave the finished one as it was
+        assert cli(*rerun_args, timeout=900).returncode == 1
+        assert snapshot(out) == before
+    else:
+        assert cli(*rerun_args, timeout=900).returncode == 0  # the rerun succeeds
     assert complete(out)
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".tmp-")]
     return seen
@@ -87,7 +93,7 @@ def test_simulate_killed(tmp_path):
     import shutil
 
     shutil.rmtree(out)  # the previous state is "no dataset"
-    _run_kills(args, args, out, {}, _valid(n), duration, seed=0)
+    _run_kills(args, args, out, {}, _valid(n), duration, seed=0, refuses_existing=True)
 
 
 def _frames(folder, n=8, seed=0):
