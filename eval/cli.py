@@ -15,6 +15,7 @@ from eval.commands import evaluate as eval_cmd
 from eval.commands import importers as importer_cmds
 from eval.commands import ros as ros_commands
 from eval.commands import sim as sim_commands
+from eval.commands import slip as slip_cmd
 from eval.commands import train as train_cmd
 from eval.errors import EvalError
 from fusion.errors import FusionError
@@ -75,6 +76,7 @@ app.command("calibrate")(train_cmd.calibrate)
 app.command("export-onnx")(train_cmd.export_onnx)
 app.command("eval")(eval_cmd.evaluate)
 app.command("demo")(eval_cmd.demo)
+app.command("slip")(slip_cmd.slip)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,90 @@
+"""``inhand slip``: per-grasp slip scores of the default tracker (work in :mod:`eval.slip`)."""
+
+from __future__ import annotations
+
+import contextlib
+import tempfile
+from pathlib import Path
+from typing import Iterator, Optional
+
+import typer
+
+
+def _is_bag(path: Path) -> bool:
+    return (path.is_file() and path.suffix == ".bag") or (path / "metadata.yaml").is_file()
+
+
+@contextlib.contextmanager
+def _dataset(data: Path, *, mapping: Path | None, camera_prefix: str | None,
+             tactile_prefix: str | None, rate_hz: float, sensor: Path | None) -> Iterator[object]:
+    """The dataset at ``data``: a store as it is; a bag or an image-folder tree imported into a
+    temporary directory that is removed afterwards."""
+    from eval.slip import SlipError
+    from eval.store import Dataset
+
+    if (data / "manifest.json").is_file():
+        yield Dataset.open(data)
+        return
+    if not data.exists():
+        raise SlipError(f"{data}: no such dataset, bag or image-folder tree")
+    with tempfile.TemporaryDirectory(prefix="inhand-slip-") as tmp:
+        out = Path(tmp) / "dataset"
+        if _is_bag(data):
+            from eval.importers.mapping import load_mapping
+            from eval.importers.rosbag import import_bag
+
+            for line in import_bag(data, out, load_mapping(mapping), overwrite=True, progress=False).warnings:
+                typer.echo(f"inhand: warning: {line}", err=True)
+        else:
+            from eval.importers.folder import FolderOptions, import_folders, load_sensor_yaml
+
+            options = FolderOptions(camera_prefix=camera_prefix, tactile_prefix=tactile_prefix,
+                                    rate_hz=rate_hz, sensor=load_sensor_yaml(sensor) if sensor else None)
+            import_folders(data, out, options, progress=False)
+        yield Dataset.open(out)
+
+
+def slip(
+    data: Path = typer.Argument(..., help="a dataset directory, an image-folder tree (imported on the "
+                                "fly, like import-folder) or a ROS bag (imported with --mapping)"),
+    out: Path = typer.Option(..., help="results directory (slip.json, slip.csv), replaced whole"),
+    checkpoint: Optional[Path] = typer.Option(None, help="DGML checkpoint file or training run "
+                                              "directory: adds DGML to the classical estimators"),
+    labels: Optional[Path] = typer.Option(None, help="CSV of name,slip (1 slipped, 0 stable): "
+                                          "adds the AUC of the fused score and of each estimator"),
+    tracker: str = typer.Option("graph", help="graph (GTSAM iSAM2) or ekf (filterpy)"),
+    mapping: Optional[Path] = typer.Option(None, help="bag mapping file (when DATA is a bag)"),
+    camera_prefix: Optional[str] = typer.Option(None, help="image folders: start of the camera files' names"),
+    tactile_prefix: Optional[str] = typer.Option(None, help="image folders: start of the tactile files' names"),
+    rate_hz: float = typer.Option(30.0, help="image folders: recording rate in Hz"),
+    sensor: Optional[Path] = typer.Option(None, help="image folders: YAML with camera/tactile sensor sections"),
+) -> None:
+    """Per-grasp slip scores of the default tracker: slip probability, flag and evidence.
+
+    Example: inhand slip DATA --out OUT --labels labels.csv --checkpoint dgml/pretrained/dgml.pt
+    """
+    import json
+
+    from common.atomic import atomic_write_text, staged_dir
+    from eval.commands.ros import _checkpoint_file
+    from eval.slip import SlipError, read_labels, score_dataset, tracker_builder
+
+    if tracker not in ("graph", "ekf"):
+        raise typer.BadParameter(f"{tracker!r}: expected graph or ekf", param_hint="--tracker")
+    ckpt = _checkpoint_file(checkpoint)
+    truth = read_labels(labels) if labels is not None else None
+    config = {"data": str(data), "checkpoint": None if ckpt is None else str(ckpt), "tracker": tracker,
+              "labels": None if labels is None else str(labels)}
+    with _dataset(data, mapping=mapping, camera_prefix=camera_prefix, tactile_prefix=tactile_prefix,
+                  rate_hz=rate_hz, sensor=sensor) as ds:
+        if not len(ds.names):
+            raise SlipError(f"{data}: no grasps to score")
+        make = tracker_builder(checkpoint=ckpt, backend=tracker)
+        report = score_dataset(ds, ds.names, make, labels=truth, config=config)
+    with staged_dir(out, markers=("slip.json", "slip.csv"), inputs=(data,)) as tmp:
+        atomic_write_text(tmp / "slip.json", json.dumps(report.to_dict(), indent=1))
+        atomic_write_text(tmp / "slip.csv", report.csv())
+    flagged = sum(g["flag"] for g in report.grasps.values())
+    summary = "" if not report.auc else ", AUC " + ", ".join(
+        f"{k} {'n/a' if v is None else f'{v:.2f}'}" for k, v in report.auc.items())
+    typer.echo(f"{out}: {len(report.grasps)} grasp(s) scored, {flagged} flagged{summary}")
