@@ -163,3 +163,28 @@ def test_own_motion_chains_keyframe_measurements():
     poses = own_motion(ms, 5)
     np.testing.assert_allclose(poses[4], steps[4], atol=1e-12)
     np.testing.assert_allclose(poses[3], poses[2])  # no measurement: the pose is held
+
+
+def test_bag_input_is_imported_with_its_mapping(dataset, tmp_path, capsys):
+    """A bag (ROS 2, mcap) is imported with its mapping into a temporary; this bag carries no
+    calibration, so the importer's defaults (warned about) set the scale: compared bag to bag."""
+    pytest.importorskip("rosbags")
+    from eval.export_sensors import write_sequence_bag
+
+    ds, _ = dataset
+    moved = {}
+    for name in ("held", "slides"):
+        seq = ds.load(name)
+        bag = write_sequence_bag(tmp_path / name, seq, ros=2, storage="mcap")
+        mapping = tmp_path / "map.yaml"
+        mapping.write_text("camera_topic: /camera/image_raw\ntactile_topic: /tactile/image_raw\n"
+                           f"pose_topic: /gripper/pose\npregrasp_pose: {seq.pregrasp_pose.tolist()}\n"
+                           "pregrasp_sigma: [2.0, 2.0, 0.1]\n")
+        out = tmp_path / f"out_{name}"
+        assert main(["slip", str(bag), "--mapping", str(mapping), "--out", str(out)]) == 0, \
+            capsys.readouterr().err
+        report = json.loads((out / "slip.json").read_text())
+        assert list(report["grasps"]) == [f"{name}_g000"]
+        moved[name] = report["grasps"][f"{name}_g000"]["max_motion_mm"]
+    assert "no '/camera/camera_info' in the bag" in capsys.readouterr().err
+    assert moved["slides"] > 2 * moved["held"]
