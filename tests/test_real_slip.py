@@ -4,6 +4,9 @@
 slipping; the imprint estimator must follow it, with opposite signs on the two facing fingers
 (one gel sees the other's rotation mirrored). ``..._slip``: reported, see the README. Plots and
 JSON go to ``out/real/``.
+
+``inhand slip`` on the 9 ``gelsight_camera_slip`` grasps (4 stable, 5 slip), default settings,
+the tree imported on the fly; labels from ``object002_result.dat`` (docs/slip.md).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import numpy as np
 import pytest
 
 from estimators.runner import build_classical, run
+from eval.cli import main
 from tests_real_util import mini_sensor, read_video, results_dir
 
 WIGGLE = "screw_driver_blue_gray_exp_num_1_wiggle"
@@ -84,3 +88,49 @@ def test_slip_videos_report_what_they_see(real_data):
     for r in report.values():
         assert r["imprint_healthy"] < 0.2 and r["markers_healthy"] > 0.9
         assert r["markers_max_mm"] < 3.0  # measured 0.20-2.06 mm
+
+
+def _labels_csv(real_data, path):
+    """``object002_result.dat`` (label 1 stable, 0 slip; width tag in column 7) as ``name,slip``."""
+    rows = [line.split() for line in (real_data / "gelsight_camera_slip" / "object002_result.dat")
+            .read_text().splitlines() if line.strip()]
+    path.write_text("name,slip\n" + "".join(f"object002_{r[6]},{1 - int(r[2])}\n" for r in rows))
+    return path
+
+
+def _slip_report(real_data, tmp_path, *extra: str) -> dict:
+    out = tmp_path / ("out" + "_".join(extra).replace("/", "_"))
+    assert main(["slip", str(real_data / "gelsight_camera_slip"), "--out", str(out),
+                 "--labels", str(_labels_csv(real_data, tmp_path / "labels.csv")),
+                 "--camera-prefix", "external_img", "--tactile-prefix", "gelsight_img", *extra]) == 0
+    return json.loads((out / "slip.json").read_text())
+
+
+@pytest.mark.real
+@pytest.mark.slow
+def test_slip_command_ranks_the_camera_slip_grasps(real_data, tmp_path):
+    """Measured (docs/slip.md): classical only, fused AUC 0.55 and the decision score 0.55; with
+    the shipped DGML, DGML's own motion and the decision score 1.0 while the fused tracker's
+    probability stays at 0.50 (the precise markers and camera outvote DGML's one window)."""
+    from pathlib import Path
+
+    ckpt = Path(__file__).resolve().parents[1] / "dgml" / "pretrained" / "dgml.pt"
+    classical = _slip_report(real_data, tmp_path)
+    with_dgml = _slip_report(real_data, tmp_path, "--checkpoint", str(ckpt)) if ckpt.is_file() else None
+    (results_dir() / "camera_slip_scores.json").write_text(json.dumps(
+        {"classical": classical, "dgml": with_dgml}, indent=1))
+    for report in filter(None, (classical, with_dgml)):
+        assert len(report["grasps"]) == 9
+        assert sum(g["slip_label"] for g in report["grasps"].values()) == 5
+        assert all(v is not None for v in report["auc"].values())
+        assert report["auc"]["score"] >= report["auc"]["fused"]  # the OR never ranks worse here
+    if with_dgml is not None:
+        assert with_dgml["auc"]["dgml"] == 1.0 and with_dgml["auc"]["score"] == 1.0
+
+
+@pytest.mark.real
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured: the fused TrackState.slip ranks the 9 grasps with "
+                                       "AUC 0.55 (0.50 with DGML); see docs/slip.md")
+def test_fused_tracker_slip_probability_ranks_every_slip_above_every_stable(real_data, tmp_path):
+    assert _slip_report(real_data, tmp_path)["auc"]["fused"] == 1.0
