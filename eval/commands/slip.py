@@ -61,6 +61,10 @@ def slip(
 ) -> None:
     """Per-grasp slip scores of the default tracker: slip probability, flag and evidence.
 
+    OUT holds slip.json (per grasp: fused SlipState summary, decision score, each estimator's
+    own motion and health; AUCs with --labels) and slip.csv. Details and measured numbers:
+    docs/slip.md.
+
     Example: inhand slip DATA --out OUT --labels labels.csv --checkpoint dgml/pretrained/dgml.pt
     """
     import json
