@@ -63,8 +63,11 @@ def main(argv: list[str] | None = None) -> int:
                              gripper_pose=seq.gripper_poses[t], stamp=seq.stamps[t])
         x, y, theta = state.in_hand.pose                   # object in the gripper frame, mm/mm/rad
         sigma = np.sqrt(np.diag(state.in_hand.covariance))
-        if any(f in (INCONSISTENT, NO_MEASUREMENTS) or f.startswith(ESTIMATOR_FAILED)
-               for f in state.health):
+        if state.slip.flag:                                # p >= fusion.slip.THRESHOLD
+            print(f"step {t}: slipping (p={state.slip.probability:.2f}, "
+                  f"{state.slip.motion_mm:.1f} mm since contact): regrasp")
+        elif any(f in (INCONSISTENT, NO_MEASUREMENTS) or f.startswith(ESTIMATOR_FAILED)
+                 for f in state.health):
             print(f"step {t}: do not trust the pose, re-grasp or look again: {state.health}")
         elif t % 10 == 0:
             print(f"step {t}: in hand x={x:.2f} y={y:.2f} mm theta={np.degrees(theta):.2f} deg, "
