@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from common.preprocess import resize, to_gray
+from estimators import quality as ql
 from estimators.errors import EstimatorError
 from fusion import se2
 from fusion.gate_covariance import GateCovarianceModel
@@ -50,6 +51,12 @@ from fusion.types import Measurement
 #: gate model and no validation history: per-step std 0.5 mm, 0.5 mm, 0.5 deg
 DEFAULT_VARIANCES = (0.25, 0.25, float(np.radians(0.5)) ** 2)
 BAD_STEP_INFLATION = 10.0
+#: variance factor of a window whose every step had a blind modality (noise, blackout; scaled by
+#: the blind share): 1e4 (std x100) makes such a window uninformative. The clean-trained gate
+#: does not react to a failed modality, so its output there is not a measurement (fault matrix,
+#: ``inhand demo``: camera replaced by noise, fused 7.1 mm with x11 vs 4.7 mm for the classical
+#: graph). A model whose gate does react (``dgml-ca``) may pass ``blind_inflation=0``.
+BLIND_INFLATION = 1e4
 EMITS = ("window", "partial")
 
 
@@ -120,7 +127,7 @@ class DGMLEstimator:
     def __init__(self, *, model: Any, gate_model: GateCovarianceModel | None = None,
                  emit: str = "window", name: str = "dgml", device: str = "cpu",
                  history: list[dict[str, Any]] | None = None, step_fn: Any = None,
-                 fast: bool | str | None = None):
+                 fast: bool | str | None = None, blind_inflation: float = BLIND_INFLATION):
         if emit not in EMITS:
             raise EstimatorError(f"emit: expected one of {EMITS}, got {emit!r}")
         self.model = model.eval().to(device)
@@ -129,6 +136,9 @@ class DGMLEstimator:
         if self.mode == "windowed" and self.window < 2:
             raise EstimatorError("windowed DGML needs window >= 2 (windows overlap by one step)")
         self.calibrated = gate_model is not None
+        if not (np.isfinite(blind_inflation) and blind_inflation >= 0):
+            raise EstimatorError(f"blind_inflation: expected a finite number >= 0, got {blind_inflation!r}")
+        self.blind_inflation = float(blind_inflation)
         self.gate_model = gate_model or default_gate_model(history, self.window)
         self.emit, self.name, self.device = emit, name, torch.device(device)
         self.inputs: FrozenSet[str] = frozenset(
@@ -174,7 +184,25 @@ class DGMLEstimator:
             a = resize(a, hw)
         except Exception:  # None, wrong shape or dtype: a constant frame, flagged
             a, bad = np.full((1,) + tuple(hw), fill, np.uint8), True
+        else:
+            bad |= self._blind(a[0], k)
         return torch.from_numpy(np.ascontiguousarray(a)).to(self.device), bad
+
+    def _blind(self, img: np.ndarray, k: int) -> bool:
+        """Whether the frame of modality ``k`` carries no information (noise, blackout:
+        :mod:`estimators.quality`, from the frames alone). Such a step counts as a bad step (its
+        window's covariance is inflated) and its flag goes into the measurement's health: the
+        clean-trained gate does not react to a failed modality (alpha stays ~0.88), so without
+        this the network's output on a noise image was fused at its clean-data covariance."""
+        q = self._quality[k]
+        if q is None:
+            q = self._quality[k] = ql.FrameQuality(modality=("camera", "tactile")[k])
+            report = q.reset(first=img)
+        else:
+            report = q.check(img)
+        self._flags.update(f for f in report.flags if report.blind)
+        self._blind_steps += int(report.blind)
+        return report.blind
 
     # -- protocol ---------------------------------------------------------------------------
     def reset(self, *, first_frame: Frame) -> None:
@@ -187,6 +215,9 @@ class DGMLEstimator:
         self._steps = 0
         self._total = 0  # steps since the grasp start (paper mode's motion-input chunks)
         self._prev: tuple = (None, None)
+        self._quality: list = [None, None]  # per-modality frame-quality detectors
+        self._flags: set[str] = set()
+        self._blind_steps = 0
         self._last = first_frame
         self._feed(first_frame)
 
@@ -224,6 +255,7 @@ class DGMLEstimator:
         self._i0, self._t0 = int(frame.index), float(frame.stamp)
         self._state = self.model.initial_state(1, self.device)
         self._alphas, self._betas, self._bad, self._steps = [], [], 0, 0
+        self._flags, self._blind_steps = set(), 0
         self._feed(frame)
 
     def update(self, *, frame: Frame) -> Measurement | None:
@@ -254,10 +286,11 @@ class DGMLEstimator:
         beta = float(np.mean(self._betas)) if self._betas else 0.5
         cov = self.gate_model.covariance(alpha=alpha, beta=beta, span=max(span, 1))
         n_steps = max(len(self._alphas), 1)
-        cov = cov * (1.0 + BAD_STEP_INFLATION * min(self._bad, n_steps) / n_steps)
+        cov = cov * (1.0 + BAD_STEP_INFLATION * min(self._bad, n_steps) / n_steps
+                     + self.blind_inflation * min(self._blind_steps, n_steps) / n_steps)
         extras = {"alpha": alpha, "beta": beta, "span": float(span), "bad_steps": float(self._bad),
                   "calibrated": float(self.calibrated)}
         y = y.copy()
         y[2] = float(se2.wrap_angle(y[2]))
         return Measurement(y, cov, self._i0, int(frame.index), self._t0, float(frame.stamp),
-                           self.name, extras)
+                           self.name, extras, health=tuple(sorted(self._flags)))

@@ -243,3 +243,35 @@ def test_fast_step_equals_model_step(variant, preset, impl):
         for r, g in zip(ref[:3], got[:3]):
             torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
         s1, s2, prev = ref[3], got[3], (c, t)
+
+
+def test_blind_modality_makes_the_window_uninformative_and_is_flagged(dataset, run):
+    """A camera replaced by uniform noise is found from the frames (estimators.quality): the
+    window's measurement carries ``camera_noise`` and a covariance inflated by about
+    BLIND_INFLATION; ``blind_inflation=0`` (a gate that reacts) keeps the clean-data law."""
+    from estimators.dgml import BAD_STEP_INFLATION, BLIND_INFLATION
+    from estimators.errors import EstimatorError
+    from eval.store import Dataset
+
+    seq = Dataset.open(dataset).load(Dataset.open(dataset).names[0])
+    rng = np.random.default_rng(0)
+    clean = _frames(seq)
+    noisy = [clean[0]] + [Frame(index=f.index, stamp=f.stamp, tactile=f.tactile,
+                                camera=rng.integers(0, 256, f.camera.shape).astype(np.uint8))
+                          for f in clean[1:]]
+
+    def first(frames, **kw):
+        est = DGMLEstimator.from_checkpoint(run, emit="partial", **kw)
+        est.reset(first_frame=frames[0])
+        return est.update(frame=frames[1]), est
+
+    m_clean, _ = first(clean)
+    m_noisy, _ = first(noisy)
+    m_kept, _ = first(noisy, blind_inflation=0.0)
+    assert m_clean.health == () and "camera_noise" in m_noisy.health
+    ratio = np.diag(m_noisy.covariance) / np.diag(m_kept.covariance)
+    # one step read after the reference, blind: bad-step and blind terms both apply
+    expected = (1 + BAD_STEP_INFLATION + BLIND_INFLATION) / (1 + BAD_STEP_INFLATION)
+    assert ratio == pytest.approx(np.full(3, expected), rel=1e-6)
+    with pytest.raises(EstimatorError, match="blind_inflation"):
+        DGMLEstimator.from_checkpoint(run, blind_inflation=float("nan"))
