@@ -71,7 +71,7 @@ inhand import-bag rosbag2_recording --out DATA/robot2 --mapping robot.yaml --gra
   rgb16, bgr16; padded rows and big-endian data handled; 16 bit keeps the high byte) and
   `sensor_msgs/CompressedImage` (jpeg, png via `cv2.imdecode`). Each frame is made gray (the
   tactile stream may keep RGB: `tactile_channels: 3`) and resized as it is read
-  (`estimators.preprocess`; camera 80x120, tactile 160x120 by default).
+  (`common.preprocess`; camera 80x120, tactile 160x120 by default).
 - Gripper pose: `geometry_msgs/PoseStamped`, `PoseWithCovarianceStamped`, `TransformStamped`,
   `nav_msgs/Odometry`, or a TF chain `parent:child` through `/tf` and `/tf_static`
   (any tree path; yaw of the composed rotation). Metres become millimetres.

@@ -73,7 +73,7 @@ def test_compressed_rgb_tactile_and_resize(tmp_path):
     assert got.meta["sensor"]["camera"] == own and got.meta["sensor"]["tactile"]["channels"] == 3
     np.testing.assert_array_equal(got.tactile, seq.tactile)  # png is lossless, RGB order kept
     assert got.camera.shape == (20, 40, 60)
-    from estimators.preprocess import resize
+    from common.preprocess import resize
     np.testing.assert_array_equal(got.camera, resize(seq.camera, (40, 60)))
 
 

@@ -191,7 +191,7 @@ def _out_size(options: FolderOptions, key: str, src_hw: tuple[int, int],
 
 def _stream(files: list[Path], size_hw: tuple[int, int], channels: int) -> np.ndarray:
     """(T, H, W[, 3]) frames, each resized as it is read (memory: the output, not the sources)."""
-    from estimators.preprocess import resize, to_gray
+    from common.preprocess import resize, to_gray
 
     from eval.bounds import check
 
@@ -248,8 +248,6 @@ def import_folders(root: Path, out: Path, options: FolderOptions, *, overwrite: 
                    progress: bool = True) -> list[str]:
     """Import every grasp folder under ``root`` into the dataset at ``out``; their names."""
     from tqdm import tqdm
-
-    from eval.store import Dataset
 
     if options.tactile_channels not in (1, 3):
         raise FolderImportError(f"tactile_channels: expected 1 or 3, got {options.tactile_channels}")

@@ -2,10 +2,10 @@
 
 Reading goes through ``rosbags.highlevel.AnyReader`` (the optional extra ``inhand[ros]``,
 imported lazily). The camera stream is the reference clock: per grasp its frames are resampled
-to the target rate (``estimators.preprocess.resample_indices``; the paper records at 30 Hz and
+to the target rate (``common.preprocess.resample_indices``; the paper records at 30 Hz and
 uses 15 Hz, Sec. IV-B), the tactile frame and the gripper pose nearest in time (within the
 sync tolerance; poses interpolated between their neighbours) are attached, images are made
-gray and resized by ``estimators.preprocess``, and ground truth is the paper's formula
+gray and resized by ``common.preprocess``, and ground truth is the paper's formula
 ``fusion.frames.pose_changes`` (Eq. 6). ROS positions are metres; everything inside is mm.
 
 Decoding lives in :mod:`~eval.importers.rosbag_streams`, sync in :mod:`~eval.importers.rosbag_sync`

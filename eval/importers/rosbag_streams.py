@@ -12,7 +12,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from estimators import preprocess
+from common import preprocess
 from eval.importers.rosbag_tf import ChainError, tf_chain, yaw_from_quaternion
 from eval.sequence import Sequence
 from fusion.frames import pose_changes

@@ -1,7 +1,7 @@
 """Synchronisation of the bag importer's streams: nearest stamps, pose interpolation, resampling.
 
 The camera is the clock: per grasp its frames are resampled to the target rate
-(``estimators.preprocess.resample_indices``; the paper records at 30 Hz and uses 15 Hz,
+(``common.preprocess.resample_indices``; the paper records at 30 Hz and uses 15 Hz,
 Sec. IV-B) and each kept step takes the nearest tactile frame and the interpolated gripper
 pose within the sync tolerance; steps without them are dropped and counted.
 """
@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from estimators import preprocess
+from common import preprocess
 
 
 def nearest(stamps_ns: np.ndarray, at_ns: np.ndarray, tol_ns: int) -> tuple[np.ndarray, np.ndarray]:

@@ -14,7 +14,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from estimators.preprocess import resample_indices
+from common.preprocess import resample_indices
 from eval.sequence import Sequence
 from eval.sim.camera import CameraRenderer
 from eval.sim.catalog import ObjectSpec
