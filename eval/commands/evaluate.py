@@ -51,13 +51,13 @@ def evaluate(
 
     Example: inhand eval --data DATA/paper --checkpoints dgml/pretrained/dgml.pt --out OUT
     """
-    from eval.experiments.learning import find_checkpoint
+    from dgml.checkpoint import resolve_checkpoint
     from eval.experiments.runner import EvalConfig, run_evaluation
 
     from eval.corruptions import parse
     from eval.errors import EvalError
 
-    ckpts = tuple(find_checkpoint(p) for p in _split_paths(checkpoints))
+    ckpts = tuple(resolve_checkpoint(p) for p in _split_paths(checkpoints))
     if ckpts:
         _set_threads(threads)
     scenarios = {}
@@ -149,11 +149,11 @@ def demo(
 
     Example: inhand demo --out inhand-demo
     """
-    from eval.experiments.learning import find_checkpoint
+    from dgml.checkpoint import resolve_checkpoint
     from eval.experiments.runner import EvalConfig, run_evaluation
 
     t0 = time.perf_counter()
-    ckpts = [find_checkpoint(p) for p in _split_paths(checkpoints)] or shipped_checkpoints()
+    ckpts = [resolve_checkpoint(p) for p in _split_paths(checkpoints)] or shipped_checkpoints()
     notes = [] if ckpts else ["no shipped DGML checkpoints found (dgml/pretrained/*.pt): DGML rows are missing"]
     if ckpts:
         _set_threads(threads)

@@ -8,14 +8,6 @@ from pathlib import Path
 
 from eval.errors import EvalError
 
-def find_checkpoint(run: Path | str) -> Path:
-    """``run`` itself when it is a file, else the run directory's checkpoint: the one
-    resolver, :func:`dgml.checkpoint.resolve_checkpoint` (calibrated.pt, best.pt, last.pt)."""
-    from dgml.checkpoint import resolve_checkpoint
-
-    return resolve_checkpoint(run)
-
-
 def read_curves(run: Path | str) -> dict[str, list[float]] | None:
     """Columns of ``curves.csv`` in the run directory (of a checkpoint file's folder), as floats;
     None when the run has no curves file. Empty cells become NaN."""
