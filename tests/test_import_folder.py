@@ -135,3 +135,98 @@ def test_real_camera_slip_tree_one_command(real_data, tmp_path):
     seq = Dataset.open(tmp_path / "ds").load("object002_065_50")
     assert seq.camera.shape[1:] == (240, 320) and seq.tactile.shape[1:] == (240, 320)  # 480x640 / 2
     assert seq.meta["sensor"]["tactile"]["mm_per_px_xy"] == pytest.approx([0.059, 0.059])
+
+
+def _write_video(path: Path, n: int = 8, size_hw: tuple[int, int] = (48, 64), fps: float = 25.0,
+                 shift: int = 0) -> np.ndarray:
+    """A tiny MJPG .avi of smooth moving gradients (MJPG is lossy: smooth frames decode within a
+    few grey levels); returns the (n, H, W, 3) RGB frames written."""
+    h, w = size_hw
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
+    assert writer.isOpened()
+    yy, xx = np.mgrid[0:h, 0:w]
+    frames = []
+    for k in range(n):
+        img = np.stack([(xx * 3 + k * 5 + shift) % 256, (yy * 4) % 256, np.full_like(xx, 128)], -1).astype(np.uint8)
+        frames.append(img)
+        writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    writer.release()
+    return np.stack(frames)
+
+
+def _write_video_grasp(folder: Path, n: int = 8) -> np.ndarray:
+    """A GelSight Mini-like grasp folder: two finger videos, a still of the first and a preview."""
+    folder.mkdir(parents=True)
+    frames = _write_video(folder / "camera_0.avi", n)
+    _write_video(folder / "camera_2.avi", n, shift=40)
+    cv2.imwrite(str(folder / "camera_0_frame0000.png"), frames[0])  # a numbered still: not the stream
+    cv2.imwrite(str(folder / "camera_0_preview_strip.png"), frames[0])
+    return frames
+
+
+def test_video_stream_tactile_only_with_container_rate(tmp_path):
+    frames = _write_video_grasp(tmp_path / "src" / "obj" / "g1")
+    _write_video_grasp(tmp_path / "src" / "obj" / "g2", n=5)
+    opts = FolderOptions(tactile_prefix="camera_0", tactile_mm_per_px=0.058)
+    names = import_folders(tmp_path / "src", tmp_path / "ds", opts, progress=False)
+    assert names == ["obj__g1", "obj__g2"]
+    seq = Dataset.open(tmp_path / "ds").load("obj__g1")
+    assert seq.camera is None and seq.tactile.shape == (8, 48, 64)  # not enlarged into 240x320
+    assert np.allclose(seq.stamps, np.arange(8) / 25.0)  # the container's 25 fps
+    assert seq.meta["rate_hz"] == 25.0 and seq.meta["generator"]["videos"] == {"tactile": "camera_0.avi"}
+    assert set(seq.meta["sensor"]) == {"tactile"}
+    assert seq.meta["sensor"]["tactile"]["mm_per_px_xy"] == pytest.approx([0.058, 0.058])
+    from common.preprocess import to_gray
+    assert np.abs(seq.tactile.astype(float) - to_gray(frames).astype(float)).mean() < 3.0
+    assert Dataset.open(tmp_path / "ds").load("obj__g2").length == 5
+    again = FolderOptions(tactile_prefix="camera_0", rate_hz=10.0)  # --rate-hz overrides the container
+    import_folders(tmp_path / "src" / "obj" / "g1", tmp_path / "ds2", again, progress=False)
+    assert np.allclose(Dataset.open(tmp_path / "ds2").load("g1").stamps, np.arange(8) / 10.0)
+
+
+def test_video_and_image_streams_together_and_ambiguity(tmp_path):
+    folder = tmp_path / "g"
+    _write_video_grasp(folder, n=6)
+    for k in range(6):  # a camera of numbered images 0..5 beside the tactile video
+        cv2.imwrite(str(folder / f"external_img{k:04d}.png"), np.full((30, 40, 3), 20 * k, np.uint8))
+    opts = FolderOptions(camera_prefix="external_img", tactile_prefix="camera_2")
+    import_folders(folder, tmp_path / "ds", opts, progress=False)
+    seq = Dataset.open(tmp_path / "ds").load("g")
+    assert seq.camera.shape == (6, 30, 40) and seq.tactile.shape == (6, 48, 64)
+    assert np.allclose(seq.stamps, np.arange(6) / 25.0)
+    with pytest.raises(FolderImportError, match=r"prefix 'camera' is ambiguous.*camera_0.*camera_2"):
+        import_folders(folder, tmp_path / "ds3", FolderOptions(tactile_prefix="camera"), progress=False)
+
+
+def test_unreadable_or_truncated_video_is_one_line_naming_the_file(tmp_path, capsys):
+    from eval.importers.video import VideoError
+
+    bad = tmp_path / "bad" / "g"
+    bad.mkdir(parents=True)
+    (bad / "camera_0.avi").write_bytes(b"RIFF not a video at all" * 10)
+    with pytest.raises(VideoError, match=r"camera_0.avi: not a readable video"):
+        import_folders(bad, tmp_path / "ds", FolderOptions(tactile_prefix="camera_0"), progress=False)
+    cut = tmp_path / "cut" / "g"
+    cut.mkdir(parents=True)
+    _write_video(cut / "camera_0.avi", n=30)
+    data = (cut / "camera_0.avi").read_bytes()
+    (cut / "camera_0.avi").write_bytes(data[: len(data) // 2])
+    with pytest.raises(VideoError, match=r"camera_0.avi: (not a readable video|decoded \d+ of the 30 frames)"):
+        import_folders(cut, tmp_path / "ds", FolderOptions(tactile_prefix="camera_0"), progress=False)
+    assert main(["import-folder", str(bad), str(tmp_path / "ds"), "--tactile-prefix", "camera_0"]) == 1
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]
+    assert len(err) == 1 and "camera_0.avi: not a readable video" in err[0]
+    assert not (tmp_path / "ds").exists()
+
+
+def test_health_pass_names_no_camera_and_flag_shares(tmp_path, capsys):
+    _write_video_grasp(tmp_path / "src" / "g", n=6)
+    assert main(["import-folder", str(tmp_path / "src"), str(tmp_path / "ds"), "--tactile-prefix", "camera_0"]) == 0
+    cap = capsys.readouterr()
+    line = next(ln for ln in cap.out.splitlines() if ln.startswith("inhand: g: 6 frames"))
+    assert "optical_flow no camera" in line
+    from eval.importers.health import GraspHealth
+    h = GraspHealth("g", 10, None, {"tactile_icp": 0.1}, {"tactile_icp": {"flat_surface": 0.9, "no_measurement": 0.2}})
+    warn = h.lines()[1]
+    assert warn == ("warning: g: tactile_icp would be lost on 90% of the steps; dominant health flags: "
+                    "flat_surface 90%, no_measurement 20%")

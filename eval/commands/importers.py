@@ -18,11 +18,15 @@ def _size(text: str, option: str) -> tuple[int, int]:
 
 
 def import_folder(
-    source: Path = typer.Argument(..., help="A grasp folder of numbered frames, or a tree with such folders below."),
+    source: Path = typer.Argument(..., help="A grasp folder of numbered frames or videos, or a tree "
+                                  "with such folders below."),
     out: Path = typer.Argument(..., help="Dataset directory to create (manifest.json + sequences/)."),
-    camera_prefix: str = typer.Option(None, help="Start of the camera files' names, e.g. external_img."),
-    tactile_prefix: str = typer.Option(None, help="Start of the tactile files' names, e.g. gelsight_img."),
-    rate_hz: float = typer.Option(30.0, help="Recording rate: stamp = (frame number - first) / rate."),
+    camera_prefix: str = typer.Option(None, help="Start of the camera files' names, e.g. external_img "
+                                      "(leave out for a recording without a camera)."),
+    tactile_prefix: str = typer.Option(None, help="Start of the tactile files' names, e.g. gelsight_img, "
+                                       "or a video's name, e.g. camera_0 for camera_0.avi."),
+    rate_hz: float = typer.Option(None, help="Recording rate: stamp = (frame number - first) / rate "
+                                  "(default: a video's own frame rate, else 30 Hz)."),
     camera_size: str = typer.Option("240x320", help="Camera HxW box: frames are fitted inside it "
                                     "(source aspect kept; default: half VGA, see eval/importers/folder.py)."),
     tactile_size: str = typer.Option("240x320", help="Tactile HxW box, fitted like --camera-size."),
@@ -37,9 +41,11 @@ def import_folder(
     health: bool = typer.Option(True, help="After the import, run each classical estimator once "
                                 "per grasp and report its healthy share of steps."),
 ) -> None:
-    """Import numbered image frames (one folder per grasp) into a dataset.
+    """Import numbered image frames or videos (one folder per grasp) into a dataset.
 
     Example: inhand import-folder recordings DATA/real --camera-prefix external_img --tactile-prefix gelsight_img
+
+    Tactile videos only (GelSight Mini, docs/importing.md): inhand import-folder gelsight_mini_slip DATA/mini --tactile-prefix camera_0 --tactile-mm-per-px 0.058
     """
     from eval.importers.folder import FolderOptions, import_folders, load_sensor_yaml
 

@@ -16,7 +16,7 @@ def _is_bag(path: Path) -> bool:
 
 @contextlib.contextmanager
 def _dataset(data: Path, *, mapping: Path | None, camera_prefix: str | None,
-             tactile_prefix: str | None, rate_hz: float, sensor: Path | None) -> Iterator[object]:
+             tactile_prefix: str | None, rate_hz: float | None, sensor: Path | None) -> Iterator[object]:
     """The dataset at ``data``: a store as it is; a bag or an image-folder tree imported into a
     temporary directory that is removed afterwards."""
     from eval.slip import SlipError
@@ -56,7 +56,8 @@ def slip(
     mapping: Optional[Path] = typer.Option(None, help="bag mapping file (when DATA is a bag)"),
     camera_prefix: Optional[str] = typer.Option(None, help="image folders: start of the camera files' names"),
     tactile_prefix: Optional[str] = typer.Option(None, help="image folders: start of the tactile files' names"),
-    rate_hz: float = typer.Option(30.0, help="image folders: recording rate in Hz"),
+    rate_hz: Optional[float] = typer.Option(None, help="image folders: recording rate in Hz (default: "
+                                            "a video's own rate, else 30)"),
     sensor: Optional[Path] = typer.Option(None, help="image folders: YAML with camera/tactile sensor sections"),
 ) -> None:
     """Per-grasp slip scores of the default tracker: slip probability, flag and evidence.

@@ -3,10 +3,19 @@
 Layout: one folder per grasp anywhere below the given root (a tree of objects and grasps is
 walked; hidden folders and symbolic links are not followed), each holding image files
 ``<stream prefix><frame number>.<png|jpg|jpeg|bmp|tif|tiff>``; the frame number is shared by
-the streams (e.g. ``external_img..._00003285.jpg`` and ``gelsight_img..._00003285.jpg``). A
-stream is chosen by the start of its prefix (``camera_prefix``, ``tactile_prefix``). Frames are
-sorted by number; stamps are ``(number - first) / rate_hz``. Camera frames become grey, tactile
-frames keep one or three channels.
+the streams (e.g. ``external_img..._00003285.jpg`` and ``gelsight_img..._00003285.jpg``), or a
+stream as one video file ``<stream name>.<avi|mp4|...>`` (:mod:`eval.importers.video`; frame
+``k`` is number ``k``). A stream is chosen by the start of its name (``camera_prefix``,
+``tactile_prefix``); a stream named exactly the prefix wins over longer ones (``camera_0``
+picks ``camera_0.avi`` beside ``camera_0_frame0000.png``). Frames are sorted by number; stamps
+are ``(number - first) / rate_hz``, where ``rate_hz`` None (the default) means the videos'
+frame rate from their container (all videos of a grasp must agree) and 30 Hz for images.
+Camera frames become grey, tactile frames keep one or three channels.
+
+Either stream may be absent (give only its prefix): a tactile-only recording such as the
+GelSight Mini videos of two fingers imports one finger as ``tactile`` and no camera; the
+sequence then has ``camera`` None and no ``camera`` sensor section, and the camera estimators
+report ``no camera`` in the health pass and are left out of tracking (they contribute nothing).
 
 Names: a grasp folder's path relative to the root, its parts joined by ``__`` and made safe
 (``obj/grasp 1`` -> ``obj__grasp_1``; the root itself keeps its own name); where two paths
@@ -32,11 +41,14 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
 import numpy as np
 
 from eval.errors import EvalError
+
+if TYPE_CHECKING:
+    from eval.importers.video import VideoSource
 
 _FRAME = re.compile(r"^(?P<prefix>.*?)(?P<num>\d+)\.(?P<ext>png|jpe?g|bmp|tiff?)$", re.IGNORECASE)
 
@@ -51,7 +63,7 @@ class FolderOptions:
 
     camera_prefix: str | None = None
     tactile_prefix: str | None = None
-    rate_hz: float = 30.0
+    rate_hz: float | None = None
     camera_size: tuple[int, int] = (240, 320)
     tactile_size: tuple[int, int] = (240, 320)
     fit: bool = True
@@ -77,6 +89,37 @@ def scan(folder: Path, prefix: str) -> dict[int, Path]:
     return next(iter(found.values()))
 
 
+#: frame rate of numbered images when ``rate_hz`` is not given
+IMAGE_RATE_HZ = 30.0
+
+
+def find_stream(folder: Path, prefix: str) -> "dict[int, Path] | VideoSource":
+    """The one stream in ``folder`` whose name starts with ``prefix``: numbered images (frame
+    number -> file) or a video; a stream named exactly ``prefix`` wins over longer names."""
+    from eval.importers.video import is_video, probe
+
+    images: dict[str, dict[int, Path]] = {}
+    videos: dict[str, Path] = {}
+    for path in sorted(Path(folder).iterdir()):
+        m = _FRAME.match(path.name)
+        if m and m["prefix"].startswith(prefix):
+            images.setdefault(m["prefix"], {})[int(m["num"])] = path
+        elif is_video(path.name) and path.stem.startswith(prefix) and path.is_file():
+            videos[path.stem] = path
+    names = sorted(set(images) | set(videos))
+    if prefix in videos:
+        return probe(videos[prefix])
+    if prefix in images:
+        return images[prefix]
+    if not names:
+        raise FolderImportError(f"{folder}: no image files named '{prefix}<number>.<png|jpg|...>' "
+                                f"and no video named '{prefix}*.<avi|mp4|...>'")
+    if len(names) > 1:
+        raise FolderImportError(f"{folder}: prefix {prefix!r} is ambiguous, it matches streams "
+                                f"{names}; give a longer prefix")
+    return probe(videos[names[0]]) if names[0] in videos else images[names[0]]
+
+
 def grasp_folders(root: Path, prefixes: list[str]) -> list[Path]:
     """Every folder at or below ``root`` that holds frames of the first stream, sorted by
     relative path (hidden folders and symbolic links are skipped: nothing outside is read)."""
@@ -86,8 +129,10 @@ def grasp_folders(root: Path, prefixes: list[str]) -> list[Path]:
     if not root.is_dir():
         raise FolderImportError(f"{root}: not a directory")
 
+    from eval.importers.video import is_video
+
     def holds(folder: Path, files: list[str]) -> bool:
-        return any(_FRAME.match(f) and f.startswith(prefixes[0]) for f in files)
+        return any((_FRAME.match(f) or is_video(f)) and f.startswith(prefixes[0]) for f in files)
 
     found = []
     for here, dirs, files in os.walk(root, followlinks=False):
@@ -95,8 +140,8 @@ def grasp_folders(root: Path, prefixes: list[str]) -> list[Path]:
         if holds(Path(here), files):
             found.append(Path(here))
     if not found:
-        raise FolderImportError(f"{root}: neither it nor a folder below holds files starting with "
-                                f"{prefixes[0]!r}")
+        raise FolderImportError(f"{root}: neither it nor a folder below holds image or video files "
+                                f"starting with {prefixes[0]!r}")
     return sorted(found, key=lambda p: p.relative_to(root).parts)
 
 
@@ -189,58 +234,90 @@ def _out_size(options: FolderOptions, key: str, src_hw: tuple[int, int],
     return fitted_size(src_hw, box_hw, fit=options.fit)
 
 
-def _stream(files: list[Path], size_hw: tuple[int, int], channels: int) -> np.ndarray:
-    """(T, H, W[, 3]) frames, each resized as it is read (memory: the output, not the sources)."""
+def _stream(images: Iterator[np.ndarray], count: int, size_hw: tuple[int, int], channels: int,
+            where: str) -> np.ndarray:
+    """(T, H, W[, 3]) frames from ``count`` (H, W[, 3]) uint8 ``images``, each resized as it is
+    read (memory: the output, not the sources); ``where`` names the source in errors."""
     from common.preprocess import resize, to_gray
 
     from eval.bounds import check
 
     check("max_frame_bytes", float(size_hw[0]) * size_hw[1] * 3, field="resized frame")
-    check("max_stream_bytes", float(size_hw[0]) * size_hw[1] * (3 if channels == 3 else 1) * len(files),
-          field=f"{files[0].parent}: {len(files)} frames at {size_hw[0]}x{size_hw[1]}")
-    first = read_image(files[0]).shape
+    check("max_stream_bytes", float(size_hw[0]) * size_hw[1] * (3 if channels == 3 else 1) * count,
+          field=f"{where}: {count} frames at {size_hw[0]}x{size_hw[1]}")
     out = []
-    for path in files:
-        img = read_image(path)
-        if img.shape != first:
-            raise FolderImportError(f"{path}: frame of shape {img.shape}, the stream's first frame "
-                                    f"({files[0].name}) has {first}")
+    for img in images:
         img = img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=-1)
         img = resize(img[None], size_hw)[0]
         out.append(to_gray(img) if channels == 1 else img)
     return np.stack(out)
 
 
+def _images(files: list[Path]) -> Iterator[np.ndarray]:
+    """The images of ``files``, each of the first one's shape (else an error naming the file)."""
+    first = None
+    for path in files:
+        img = read_image(path)
+        first = img.shape if first is None else first
+        if img.shape != first:
+            raise FolderImportError(f"{path}: frame of shape {img.shape}, the stream's first frame "
+                                    f"({files[0].name}) has {first}")
+        yield img
+
+
+def _numbers(source: "dict[int, Path] | VideoSource") -> set[int]:
+    return set(source) if isinstance(source, dict) else set(range(source.frames))
+
+
+def _read(source: "dict[int, Path] | VideoSource", numbers: list[int], size: tuple[int, int],
+          options: FolderOptions, key: str, channels: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """One stream's frames ``numbers`` resized (see :func:`_out_size`) and its original (H, W)."""
+    from eval.importers.video import frames
+
+    if isinstance(source, dict):
+        files = [source[n] for n in numbers]
+        orig = read_image(files[0]).shape[:2]
+        images, where = _images(files), str(files[0].parent)
+    else:
+        keep = set(numbers)
+        orig = (source.height, source.width)
+        images = (img for k, img in enumerate(frames(source)) if k in keep)
+        where = str(source.path)
+    return _stream(images, len(numbers), _out_size(options, key, orig, size), channels, where), orig
+
+
 def load_grasp(folder: Path, options: FolderOptions, *, name: str | None = None):
-    """One grasp folder -> (``Sequence``, original sizes); frames all streams share."""
+    """One grasp folder -> ``Sequence`` of the frames all its streams share."""
+    from eval.importers.video import grasp_rate
     from eval.sequence import Sequence
 
     prefixes = {k: p for k, p in (("camera", options.camera_prefix),
                                    ("tactile", options.tactile_prefix)) if p}
     if not prefixes:
         raise FolderImportError("give at least one of camera_prefix / tactile_prefix")
-    streams = {k: scan(folder, p) for k, p in prefixes.items()}
-    numbers = sorted(set.intersection(*(set(s) for s in streams.values())))
-    for key, s in streams.items():
-        missing = sorted(set().union(*(set(o) for o in streams.values())) - set(s))
+    streams = {k: find_stream(folder, p) for k, p in prefixes.items()}
+    have = {k: _numbers(s) for k, s in streams.items()}
+    numbers = sorted(set.intersection(*have.values()))
+    for key, s in have.items():
+        missing = sorted(set().union(*have.values()) - s)
         if missing:
             raise FolderImportError(f"{folder}: stream {key} ({prefixes[key]!r}) lacks frame(s) "
                                     f"{missing[:5]}")
     if len(numbers) < 2:
         raise FolderImportError(f"{folder}: needs at least 2 frames, found {len(numbers)}")
+    rate = grasp_rate(folder, streams.values(), options.rate_hz, default=IMAGE_RATE_HZ)
     arrays: dict[str, np.ndarray] = {}
     orig: dict[str, tuple[int, int]] = {}
     for key, size, ch in (("camera", options.camera_size, 1),
                           ("tactile", options.tactile_size, options.tactile_channels)):
         if key in streams:
-            files = [streams[key][n] for n in numbers]
-            orig[key] = read_image(files[0]).shape[:2]
-            arrays[key] = _stream(files, _out_size(options, key, orig[key], size), ch)
-    stamps = (np.asarray(numbers, np.float64) - numbers[0]) / options.rate_hz
+            arrays[key], orig[key] = _read(streams[key], numbers, size, options, key, ch)
+    videos = {k: s.path.name for k, s in streams.items() if not isinstance(s, dict)}
     meta = {"object": options.object, "known": False, "motion": "unknown", "source": "folder",
-            "generator": {"folder": str(folder), "prefixes": prefixes, "first_frame": numbers[0]},
-            "rate_hz": options.rate_hz,
-            "sensor": sensor_meta(options, orig.get("camera"), orig.get("tactile"))}
+            "generator": {"folder": str(folder), "prefixes": prefixes, "first_frame": numbers[0],
+                          **({"videos": videos} if videos else {})},
+            "rate_hz": rate, "sensor": sensor_meta(options, orig.get("camera"), orig.get("tactile"))}
+    stamps = (np.asarray(numbers, np.float64) - numbers[0]) / rate
     return Sequence(name=name or Path(folder).name, stamps=stamps, meta=meta, **arrays)
 
 
@@ -251,11 +328,12 @@ def import_folders(root: Path, out: Path, options: FolderOptions, *, overwrite: 
 
     if options.tactile_channels not in (1, 3):
         raise FolderImportError(f"tactile_channels: expected 1 or 3, got {options.tactile_channels}")
-    if not options.rate_hz > 0:
+    if options.rate_hz is not None and not options.rate_hz > 0:
         raise FolderImportError(f"rate_hz: must be positive, got {options.rate_hz}")
     from eval.bounds import check
 
-    check("max_rate_hz", options.rate_hz, field="rate_hz")
+    if options.rate_hz is not None:
+        check("max_rate_hz", options.rate_hz, field="rate_hz")
     for field, size in (("camera_size", options.camera_size), ("tactile_size", options.tactile_size)):
         if min(size) < 1:
             raise FolderImportError(f"{field}: expected positive HxW, got {size}")
