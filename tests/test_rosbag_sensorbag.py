@@ -113,3 +113,97 @@ def test_tracked_back_without_sensor_block_gives_the_store_track(tmp_path, capsy
         b = np.load(tmp_path / "bag" / "grasps" / got / "track.npz")
         for key in ("in_hand", "in_hand_cov", "world"):
             np.testing.assert_allclose(b[key], a[key], atol=1e-6, err_msg=key)
+
+
+
+TRACK_KEYS = ("in_hand", "in_hand_cov", "world", "world_cov")
+TOPIC_ONLY_MAPPING = TOPICS  # no sensor block, no pre-grasp: everything else comes from the bag
+
+
+def _track(data, out, args, mapping=None) -> None:
+    from eval.cli import main
+
+    extra = ["--mapping", str(mapping)] if mapping else []
+    assert main(["track", "--data", str(data), "--out", str(out), *extra, *args]) == 0
+
+
+def _track_both_ways(tmp_path, ds, direct, fmt: str, args: list[str]) -> dict[str, tuple]:
+    """``track`` on ``ds``'s ``export --formats sensorbag`` bag with a mapping of topics only:
+    grasp name -> (store track.npz in ``direct``, bag track.npz, store Sequence, imported one)."""
+    import yaml
+
+    from eval.cli import main
+
+    (tmp_path / "m.yaml").write_text(yaml.safe_dump(TOPIC_ONLY_MAPPING))
+    assert main(["export", str(ds.root), "--out", str(tmp_path / f"x{fmt}"), "--formats", "sensorbag",
+                 "--bag-format", fmt]) == 0
+    bag = next((tmp_path / f"x{fmt}").glob("sensors*"))
+    _track(bag, tmp_path / fmt, args, mapping=tmp_path / "m.yaml")
+    imported = Dataset.open(tmp_path / fmt / "imported")
+    assert len(imported.names) == len(ds.names)
+    return {name: (np.load(direct / "grasps" / name / "track.npz"),
+                   np.load(tmp_path / fmt / "grasps" / got / "track.npz"), ds.load(name), imported.load(got))
+            for name, got in zip(ds.names, imported.names)}
+
+
+def _assert_same(pairs: dict[str, tuple]) -> None:
+    """Frames, stamps (from the grasp's first step), calibration, pre-grasp and track (1e-6 mm)."""
+    for name, (a, b, seq, got) in pairs.items():
+        assert got.length == seq.length, name  # no step lost
+        np.testing.assert_array_equal(got.camera, seq.camera)
+        np.testing.assert_array_equal(got.tactile, seq.tactile)
+        np.testing.assert_allclose(got.stamps - got.stamps[0], seq.stamps - seq.stamps[0], atol=1e-9)
+        np.testing.assert_allclose(got.pregrasp_pose, seq.pregrasp_pose, atol=1e-9)
+        np.testing.assert_allclose(got.pregrasp_cov, seq.pregrasp_cov, atol=1e-9)
+        for part in ("camera", "tactile"):
+            want, have = seq.meta["sensor"][part], got.meta["sensor"][part]
+            for key, value in want.items():
+                np.testing.assert_allclose(have[key], value, atol=1e-9, err_msg=f"{name} {part}.{key}")
+        for key in TRACK_KEYS:
+            np.testing.assert_allclose(b[key], a[key], atol=1e-6, err_msg=f"{name} {key}")
+        np.testing.assert_allclose(b["stamps"] - b["stamps"][0], a["stamps"] - a["stamps"][0], atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    """Two short simulated grasps (one object, translation and combined motion: real frames of
+    the simulator, its calibration, finger boxes and pre-grasp noise)."""
+    from eval.sim.config import MotionConfig, preset
+    from eval.sim.generate import generate
+
+    base = preset("small")
+    cfg = base.model_copy(update={"objects": ["tape_a"], "motion": MotionConfig(
+        counts={"translation": 1, "combined": 1}, train_counts={}, steps=12)})
+    ds = generate(cfg, tmp_path_factory.mktemp("sim") / "ds", seed=0)
+    direct = tmp_path_factory.mktemp("direct") / "track"
+    _track(ds.root, direct, FAST_ARGS)
+    return ds, direct
+
+
+FAST_ARGS = ["--tracker", "ekf", "--estimators", "optical_flow,tactile_slip", "--bag-format", "none"]
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "ros2", "mcap"])
+def test_simulated_store_round_trip_tracks_the_same(simulated, tmp_path, fmt):
+    """Issue 16's round trip on simulated grasps, for each bag format: the in-hand and world
+    track of the classical estimators (the imprint estimator and the camera flow, which
+    read the calibration and the finger boxes) from the bag equal the store's."""
+    ds, direct = simulated
+    _assert_same(_track_both_ways(tmp_path, ds, direct, fmt, FAST_ARGS))
+
+
+@pytest.mark.slow
+def test_small_preset_round_trip_all_estimators_graph(tmp_path):
+    """The larger check: two full-length grasps of ``simulate --preset small``, the default
+    graph tracker with all four classical estimators, each bag format."""
+    from eval.sim.config import MotionConfig, preset
+    from eval.sim.generate import generate
+
+    cfg = preset("small").model_copy(update={"objects": ["can_b"], "motion": MotionConfig(
+        counts={"rotation": 1, "combined": 1}, train_counts={})})
+    ds = generate(cfg, tmp_path / "ds", seed=0)
+    args = ["--tracker", "graph", "--estimators", "optical_flow,tactile_slip,tactile_markers,tactile_icp",
+            "--bag-format", "none"]
+    _track(ds.root, tmp_path / "direct", args)
+    for fmt in ("ros1", "ros2", "mcap"):
+        _assert_same(_track_both_ways(tmp_path, ds, tmp_path / "direct", fmt, args))

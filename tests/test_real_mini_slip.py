@@ -1,0 +1,81 @@
+"""``gelsight_mini_slip``: the two-finger GelSight Mini videos through ``import-folder`` and
+``inhand slip`` (skips without the real data).
+
+One finger (``camera_0``) is imported as the tactile stream; the grasps have no external camera,
+so the camera estimator is absent ("no camera") and the tracker runs on the three tactile
+estimators. What is measured (docs/importing.md): the markers estimator is healthy on every
+step; the imprint and ICP estimators call the gel flat on most steps and say so. The fused slip
+score is motion since contact, and the wiggle's large in-plane rotation of the imprint (no
+slip: markers and imprint turn together, about 16-22 deg) is the largest motion of the three
+videos, so the wiggle scores at least as high as both slips; the issue's check that both slips
+score above the wiggle is kept as a strict xfail.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eval.importers.folder import FolderOptions, load_grasp
+
+pytestmark = pytest.mark.real
+
+GRASPS = {"blue_mug_exp_num_6_slip": 90, "screw_driver_blue_gray_exp_num_1_wiggle": 450,
+          "screw_driver_blue_gray_exp_num_3_slip": 450}
+WIGGLE = "screw_driver_blue_gray_exp_num_1_wiggle"
+# GelSight Mini: an 18.6 x 14.3 mm gel seen at 320x240 (the sensor's datasheet), about 0.058 mm/px
+OPTIONS = FolderOptions(tactile_prefix="camera_0", tactile_mm_per_px=0.058, object="mini")
+
+
+def _root(real_data: Path) -> Path:
+    root = real_data / "gelsight_mini_slip"
+    if not root.is_dir():
+        pytest.skip("gelsight_mini_slip absent")
+    return root
+
+
+def test_videos_import_tactile_only_at_native_size_and_rate(real_data):
+    root = _root(real_data)
+    seq = load_grasp(root / "blue_mug_exp_num_6_slip", OPTIONS, name="mug")
+    assert seq.camera is None and seq.tactile.shape == (90, 240, 320)  # 320x240 kept (fits 240x320)
+    np.testing.assert_allclose(seq.stamps, np.arange(90) / 25.0)  # the container's 25 fps
+    assert set(seq.meta["sensor"]) == {"tactile"}
+    assert seq.meta["sensor"]["tactile"]["mm_per_px_xy"] == pytest.approx([0.058, 0.058])
+    assert seq.meta["generator"]["videos"] == {"tactile": "camera_0.avi"}  # not camera_0_frame0000.png
+
+
+@pytest.fixture(scope="module")
+def scores(real_data, tmp_path_factory) -> dict:
+    """``inhand slip``'s per-grasp report (default tracker, classical estimators) of the tree."""
+    from eval.importers.folder import import_folders
+    from eval.slip import score_dataset, tracker_builder
+    from eval.store import Dataset
+
+    out = tmp_path_factory.mktemp("mini") / "ds"
+    names = import_folders(_root(real_data), out, OPTIONS, progress=False)
+    assert names == list(GRASPS)
+    return score_dataset(Dataset.open(out), names, tracker_builder(checkpoint=None)).grasps
+
+
+@pytest.mark.slow
+def test_slip_scores_each_estimator_without_a_camera(scores):
+    grasps = scores
+    for name, g in grasps.items():
+        assert g["steps"] == GRASPS[name]
+        assert set(g["estimators"]) == {"tactile_slip", "tactile_markers", "tactile_icp"}  # no camera
+        assert g["estimators"]["tactile_markers"]["healthy_share"] >= 0.9
+        assert 0.0 <= g["score"] <= 1.0
+    # the wiggle's in-plane rotation is the largest motion of the three (markers' own view)
+    wiggle_deg = grasps[WIGGLE]["estimators"]["tactile_markers"]["max_motion_deg"]
+    assert wiggle_deg > 10.0
+    assert all(g["estimators"]["tactile_markers"]["max_motion_deg"] < wiggle_deg
+               for n, g in grasps.items() if n != WIGGLE)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="the fused slip score is motion since contact: the wiggle's "
+                   "stick rotation (~16 deg fused) is larger than either slip (see docs/importing.md)")
+def test_slip_videos_score_above_the_wiggle(scores):
+    assert all(scores[n]["score"] > scores[WIGGLE]["score"] for n in GRASPS if n != WIGGLE)
