@@ -230,3 +230,17 @@ def test_health_pass_names_no_camera_and_flag_shares(tmp_path, capsys):
     warn = h.lines()[1]
     assert warn == ("warning: g: tactile_icp would be lost on 90% of the steps; dominant health flags: "
                     "flat_surface 90%, no_measurement 20%")
+
+
+def test_slip_on_a_video_tree_without_camera(tmp_path):
+    """``inhand slip TREE --tactile-prefix camera_0``: imported on the fly at the videos' rate;
+    the camera estimator is left out, the tactile ones are scored."""
+    import json
+
+    for rel in ("obj/g1", "obj/g2"):
+        _write_video_grasp(tmp_path / "src" / rel, n=6)
+    assert main(["slip", str(tmp_path / "src"), "--out", str(tmp_path / "out"), "--tactile-prefix", "camera_0"]) == 0
+    report = json.loads((tmp_path / "out" / "slip.json").read_text())
+    assert sorted(report["grasps"]) == ["obj__g1", "obj__g2"]
+    for g in report["grasps"].values():
+        assert g["steps"] == 6 and set(g["estimators"]) == {"tactile_slip", "tactile_markers", "tactile_icp"}
