@@ -47,14 +47,18 @@ def test_videos_import_tactile_only_at_native_size_and_rate(real_data):
 
 
 @pytest.fixture(scope="module")
-def scores(real_data, tmp_path_factory) -> dict:
+def scores(tmp_path_factory) -> dict:
     """``inhand slip``'s per-grasp report (default tracker, classical estimators) of the tree."""
     from eval.importers.folder import import_folders
     from eval.slip import score_dataset, tracker_builder
     from eval.store import Dataset
+    from tests.conftest import real_data_dir
 
+    real = real_data_dir()
+    if real is None:
+        pytest.skip("real data folder absent (set INHAND_REAL_DATA or provide ../shared/data/real)")
     out = tmp_path_factory.mktemp("mini") / "ds"
-    names = import_folders(_root(real_data), out, OPTIONS, progress=False)
+    names = import_folders(_root(real), out, OPTIONS, progress=False)
     assert names == list(GRASPS)
     return score_dataset(Dataset.open(out), names, tracker_builder(checkpoint=None)).grasps
 
