@@ -83,3 +83,14 @@ def test_slip_scores_each_estimator_without_a_camera(scores):
                    "stick rotation (~16 deg fused) is larger than either slip (see docs/importing.md)")
 def test_slip_videos_score_above_the_wiggle(scores):
     assert all(scores[n]["score"] > scores[WIGGLE]["score"] for n in GRASPS if n != WIGGLE)
+
+
+def test_health_pass_says_why_the_imprint_estimators_are_lost(real_data):
+    from eval.importers.health import grasp_health
+
+    health = grasp_health(load_grasp(_root(real_data) / "blue_mug_exp_num_6_slip", OPTIONS, name="mug"))
+    assert health.absent == {"optical_flow": "no camera"}
+    assert health.healthy["tactile_markers"] >= 0.9
+    assert health.healthy["tactile_icp"] < 0.5 and health.flags["tactile_icp"].get("flat_surface", 0) > 0.5
+    warning = next(ln for ln in health.lines() if "tactile_icp would be lost" in ln)
+    assert "dominant health flags: flat_surface" in warning
