@@ -14,10 +14,11 @@ Units: pixels in, millimetres out (``mm_per_px``); depth is positive into the ge
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
+import scipy.linalg
 
 from estimators.errors import EstimatorError
 
@@ -71,23 +72,48 @@ def _positions(shape, v, u) -> np.ndarray:
 class PhotometricModel:
     """Colour difference (0-255 scale, per channel) -> surface gradient (dz/dx, dz/dy), unitless.
 
-    ``coef``: (F, 2) float64 on the features of :func:`_features`; ``channels``: C.
+    ``coef``: (F, 2) float64 on the features of :func:`_features`; ``channels``: C of the image.
+    ``normalise``: ``"difference"`` (``I - I0``) or ``"brightness"`` (``(I - I0)`` over the
+    background's per-pixel channel mean, x 128: the lights' falloff across the gel divides out).
+    ``scales_mm``: extra Gaussian blurs (sigma, mm of gel) whose colour differences join the
+    features: a little neighbourhood, so a rim's saturated colour and the halo outside the contact
+    are told apart (docs/depth.md). Empty: the per-pixel map of before.
     """
 
     coef: np.ndarray
     channels: int
     degree: int = 2
     target: str = "gradient"  # or "normal": the map predicts the normal's in-plane part
+    normalise: str = "difference"
+    scales_mm: tuple[float, ...] = ()
 
-    def gradients(self, image: np.ndarray, background: np.ndarray, *, blur_px: float = 1.0
-                  ) -> tuple[np.ndarray, np.ndarray]:
-        diff = _difference(image, background, self.channels, blur_px)
+    def gradients(self, image: np.ndarray, background: np.ndarray, *, blur_px: float = 1.0,
+                  mm_per_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W) ``dz/dx``, ``dz/dy`` of one image; ``mm_per_px`` is needed with ``scales_mm``."""
+        diff = _colour_stack(image, background, self, blur_px, mm_per_px)
         v, u = np.mgrid[0:diff.shape[0], 0:diff.shape[1]]
-        g = _features(diff.reshape(-1, self.channels), _positions(diff.shape[:2], v, u),
+        g = _features(diff.reshape(-1, diff.shape[2]), _positions(diff.shape[:2], v, u),
                       self.degree) @ self.coef
         if self.target == "normal":
             g = _to_gradient(g)
         return g[:, 0].reshape(diff.shape[:2]), g[:, 1].reshape(diff.shape[:2])
+
+
+def _colour_stack(image, background, model, blur_px: float, mm_per_px: float | None) -> np.ndarray:
+    """(H, W, C x (1 + len(scales_mm))) float32 colour differences the model's features use."""
+    diff = _difference(image, background, model.channels, blur_px)
+    if model.normalise == "brightness":
+        bright = np.asarray(background, np.float32).reshape(diff.shape[:2] + (-1,)).mean(axis=2)
+        diff = diff * (128.0 / np.maximum(bright, 1.0))[..., None]
+    elif model.normalise != "difference":
+        raise EstimatorError(f"PhotometricModel.normalise: expected 'difference' or 'brightness', "
+                             f"got {model.normalise!r}")
+    if not model.scales_mm:
+        return diff
+    if mm_per_px is None or mm_per_px <= 0:
+        raise EstimatorError("PhotometricModel with scales_mm needs mm_per_px > 0")
+    blurred = [cv2.GaussianBlur(diff, (0, 0), s / mm_per_px).reshape(diff.shape) for s in model.scales_mm]
+    return np.concatenate([diff] + blurred, axis=2)
 
 
 def _difference(image, background, channels: int, blur_px: float) -> np.ndarray:
@@ -127,36 +153,79 @@ def sphere_cap(shape: tuple[int, int], center_uv, radius_px: float, *, ball_radi
 def fit_photometric(images, background, centers, radii_px, *, ball_radius_mm: float,
                     mm_per_px: float, blur_px: float = 1.0, edge: float = 1.0,
                     outer: float = 1.0, stride: int = 3, degree: int = 2,
-                    target: str = "gradient") -> PhotometricModel:
+                    target: str = "gradient", normalise: str = "difference",
+                    scales_mm: tuple[float, ...] = ()) -> PhotometricModel:
     """Least-squares colour -> gradient map from ball presses (lists of (H, W[, C]) images,
     (u, v) centres and radii in px). Pixels within ``edge`` x radius teach the cap's gradient,
     pixels beyond ``outer`` x radius teach zero, a rim band in between (``edge < outer``) is
     left out. Default 1.0 / 1.0: the labelled circle is the contact's boundary (inside the cap,
     outside zero); leaving out 0.9-1.3 let the untaught rim ramp down by about 0.5 mm and
-    biased the real presses by +0.2 mm (rms 0.30 -> 0.25 mm, docs/estimators.md)."""
+    biased the real presses by +0.2 mm (rms 0.30 -> 0.25 mm, docs/estimators.md).
+    ``normalise`` / ``scales_mm``: see :class:`PhotometricModel` (the defaults keep the
+    per-pixel difference map)."""
+    proto = photometric_prototype(background, degree=degree, target=target, normalise=normalise,
+                                  scales_mm=scales_mm)
+    rows = [calibration_rows(img, background, proto, c, r, ball_radius_mm=ball_radius_mm,
+                             mm_per_px=mm_per_px, blur_px=blur_px, edge=edge, outer=outer, stride=stride)
+            for img, c, r in zip(images, centers, radii_px)]
+    return solve_photometric(proto, rows)
+
+
+def photometric_prototype(background, *, degree: int = 2, target: str = "gradient",
+                          normalise: str = "difference", scales_mm=()) -> PhotometricModel:
+    """A :class:`PhotometricModel` with the settings and no coefficients yet ((0, 2))."""
     background = np.asarray(background)
-    channels = 1 if background.ndim == 2 else background.shape[2]
-    feats, targets = [], []
-    for img, c, r in zip(images, centers, radii_px):
-        diff = _difference(img, background, channels, blur_px)
-        _, gx, gy, _ = sphere_cap(diff.shape[:2], c, r, ball_radius_mm=ball_radius_mm, mm_per_px=mm_per_px)
-        v, u = np.mgrid[0:diff.shape[0]:stride, 0:diff.shape[1]:stride]
-        rr = np.hypot(u - c[0], v - c[1]) / r
-        sel = (rr < edge) | (rr > outer)
-        feats.append(_features(diff[v[sel], u[sel]], _positions(diff.shape[:2], v[sel], u[sel]), degree))
-        g = np.stack([gx[v[sel], u[sel]], gy[v[sel], u[sel]]], axis=1)
-        targets.append(g / np.sqrt(1.0 + np.sum(g * g, axis=1, keepdims=True)) if target == "normal" else g)
-    if not feats:
+    return PhotometricModel(coef=np.zeros((0, 2)), channels=1 if background.ndim == 2 else background.shape[2],
+                            degree=degree, target=target, normalise=normalise, scales_mm=tuple(scales_mm))
+
+
+def solve_photometric(proto: PhotometricModel, rows) -> PhotometricModel:
+    """Least-squares coefficients from a list of :func:`calibration_rows` (features, gradients)."""
+    return solve_normal(proto, [normal_equations(r, target=proto.target) for r in rows])
+
+
+def solve_normal(proto: PhotometricModel, eqs) -> PhotometricModel:
+    """Least-squares coefficients from presses' :func:`normal_equations`, summed (each press
+    reduced once, then reused by every fold of a cross-validation)."""
+    if not eqs:
         raise EstimatorError("fit_photometric: no calibration presses given")
-    f, t = np.concatenate(feats), np.concatenate(targets)
-    coef, *_ = np.linalg.lstsq(f, t, rcond=None)
-    return PhotometricModel(coef=coef, channels=channels, degree=degree, target=target)
+    a, b = sum(e[0] for e in eqs), sum(e[1] for e in eqs)
+    # columns scaled to unit norm (the features spread over 1e3): the same minimum as an SVD
+    # lstsq on these well-determined fits, many times faster
+    scale = np.sqrt(np.maximum(np.diag(a), 1e-24))
+    a_s = a / np.outer(scale, scale) + 1e-10 * np.eye(len(a))
+    coef = scipy.linalg.solve(a_s, b / scale[:, None], assume_a="pos") / scale[:, None]
+    return replace(proto, coef=coef)
+
+
+def normal_equations(rows: tuple[np.ndarray, np.ndarray], *, target: str = "gradient"
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(F, F) ``X^T X`` and (F, 2) ``X^T y`` of one press's :func:`calibration_rows`."""
+    f, g = rows
+    if target == "normal":
+        g = g / np.sqrt(1.0 + np.sum(g * g, axis=1, keepdims=True))
+    return f.T @ f, f.T @ g
+
+
+def calibration_rows(img, background, proto: PhotometricModel, c, r, *, ball_radius_mm: float,
+                     mm_per_px: float, blur_px: float = 1.0, edge: float = 1.0, outer: float = 1.0,
+                     stride: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """One press's (N, F) features and (N, 2) true cap gradients on a ``stride`` grid (the
+    pixels :func:`fit_photometric` teaches)."""
+    diff = _colour_stack(img, background, proto, blur_px, mm_per_px)
+    _, gx, gy, _ = sphere_cap(diff.shape[:2], c, r, ball_radius_mm=ball_radius_mm, mm_per_px=mm_per_px)
+    v, u = np.mgrid[0:diff.shape[0]:stride, 0:diff.shape[1]:stride]
+    rr = np.hypot(u - c[0], v - c[1]) / r
+    sel = (rr < edge) | (rr > outer)
+    v, u = v[sel], u[sel]
+    return (_features(diff[v, u], _positions(diff.shape[:2], v, u), proto.degree),
+            np.stack([gx[v, u], gy[v, u]], axis=1))
 
 
 def photometric_depth(image, background, model: PhotometricModel, *, mm_per_px: float,
                       blur_px: float = 1.0) -> np.ndarray:
     """(H, W) depth mm (into the gel, 0 at the no-contact level) from one GelSight image."""
-    gx, gy = model.gradients(image, background, blur_px=blur_px)
+    gx, gy = model.gradients(image, background, blur_px=blur_px, mm_per_px=mm_per_px)
     z = frankot_chellappa(gx, gy) * mm_per_px  # unitless slope x px spacing in mm
     # the integration constant: the gel is at rest where the colour did not change
     change = np.abs(_difference(image, background, model.channels, 2.0 * blur_px)).max(axis=2)

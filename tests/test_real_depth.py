@@ -1,49 +1,75 @@
 """Depth from the real GelSight ball presses against the spherical cap (skips without data).
 
-Two-fold cross-validation: the colour -> gradient map is fitted on four presses and tested on
-the other four, and the other way round. Numbers go to ``out/real/depth.json``.
+Leave-one-out: the colour -> gradient map is fitted on 7 of the 8 presses and scored on the
+eighth, for each press in turn (the press scored is never one the map saw). Numbers go to
+``out/real/depth.json``; docs/depth.md has them per press.
 """
 
 from __future__ import annotations
 
 import json
 
-import cv2
 import numpy as np
 import pytest
 
 from estimators import depth as dep
+from estimators import depth_calibration as dc
+from conftest import real_data_dir
 from tests_real_util import results_dir
 
-BALL_MM, MM_PER_PX, HALF = 2.0, 0.0295, 2  # README of gelsight_ball_press; half resolution
+PER_PIXEL = {"normalise": "difference", "scales_mm": (), "degree": 2, "blur_px": 1.0}
+
+
+@pytest.fixture(scope="module")
+def pack():
+    root = real_data_dir()
+    if root is None:
+        pytest.skip("real data folder absent (set INHAND_REAL_DATA or provide ../shared/data/real)")
+    return dc.load_datapack(root / "gelsight_ball_press" / "subset.npz")
+
+
+def _summary(rows):
+    keys = [k for k in rows[0] if k != "press"]
+    return {"mean": {k: float(np.mean([r[k] for r in rows])) for k in keys},
+            "max_rmse_mm": float(max(r["rmse_mm"] for r in rows)), "presses": rows}
 
 
 @pytest.mark.real
-def test_depth_error_inside_the_labelled_circle(real_data):
-    d = np.load(real_data / "gelsight_ball_press" / "subset.npz")
+def test_held_out_depth_error_inside_the_labelled_circle(pack):
+    shipped = _summary(dc.leave_one_out(pack))
+    per_pixel = _summary(dc.leave_one_out(pack, settings=PER_PIXEL))
+    (results_dir() / "depth.json").write_text(json.dumps(
+        {"shipped_settings": shipped, "per_pixel_difference": per_pixel}, indent=1))
+    m = shipped["mean"]
+    # measured (docs/depth.md): held-out rmse mean 0.150, max 0.220 mm on caps 1.0-1.4 mm deep,
+    # against 0.257 / 0.398 for the per-pixel map; the issue's 0.1 mm is not reached
+    assert m["rmse_mm"] < 0.17 and shipped["max_rmse_mm"] < 0.25 and abs(m["bias_mm"]) < 0.05
+    assert m["rmse_mm"] < 0.7 * per_pixel["mean"]["rmse_mm"]
+    assert m["rmse_mm"] < 0.2 * m["zero_depth_rmse_mm"]
 
-    def small(img):
-        return cv2.resize(img, None, fx=1 / HALF, fy=1 / HALF, interpolation=cv2.INTER_AREA)
 
-    bg, imgs = small(d["f0"]), np.stack([small(i) for i in d["imgs"]])
-    centers, radii, s = (d["touch_center"] + 0.5) / HALF - 0.5, d["touch_radius"] / HALF, MM_PER_PX * HALF
-    rows = []
-    for train, test in ((slice(0, None, 2), slice(1, None, 2)), (slice(1, None, 2), slice(0, None, 2))):
-        model = dep.fit_photometric(imgs[train], bg, centers[train], radii[train],
-                                    ball_radius_mm=BALL_MM, mm_per_px=s, stride=2)
-        for img, c, r, idx in zip(imgs[test], centers[test], radii[test], d["idx"][test]):
-            z = dep.photometric_depth(img, bg, model, mm_per_px=s)
-            true, _, _, inside = dep.sphere_cap(z.shape, c, r, ball_radius_mm=BALL_MM, mm_per_px=s)
-            e = z[inside] - true[inside]
-            rows.append({"press": int(idx), "rmse_mm": float(np.sqrt(np.mean(e**2))),
-                         "shape_rmse_mm": float(np.std(e)), "bias_mm": float(e.mean()),
-                         "peak_mm": float(z[inside].max()), "true_peak_mm": float(true.max()),
-                         "zero_depth_rmse_mm": float(np.sqrt(np.mean(true[inside] ** 2)))})
-    mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "press"}
-    (results_dir() / "depth.json").write_text(json.dumps({"mean": mean, "presses": rows}, indent=1))
-    # measured: rmse 0.25 mm (bias +0.05, shape 0.17) on caps 1.0-1.4 mm deep; the issue's
-    # target is 0.1 mm (not reached: docs/estimators.md has what was tried)
-    assert mean["rmse_mm"] < 0.28 and abs(mean["bias_mm"]) < 0.1
-    assert mean["rmse_mm"] < 0.5 * mean["zero_depth_rmse_mm"]
-    assert mean["shape_rmse_mm"] < 0.2
-    assert abs(mean["peak_mm"] - mean["true_peak_mm"]) < 0.35
+@pytest.mark.real
+def test_shipped_calibration_is_the_fit_on_all_presses(pack):
+    """The shipped file reproduces from the data (same settings, all 8 presses)."""
+    shipped = dc.load_photometric()
+    refit = dc.fit_datapack(pack)
+    assert shipped.scales_mm == refit.scales_mm and shipped.normalise == refit.normalise
+    gx0, gy0 = shipped.gradients(pack["images"][0], pack["background"], mm_per_px=pack["mm_per_px"])
+    gx1, gy1 = refit.gradients(pack["images"][0], pack["background"], mm_per_px=pack["mm_per_px"])
+    assert np.allclose(gx0, gx1, atol=1e-6) and np.allclose(gy0, gy1, atol=1e-6)
+    rows = [dc.score_press(pack, i, shipped) for i in range(len(pack["images"]))]
+    # in-sample (the presses it was fitted on): smaller than the held-out error above
+    assert np.mean([r["rmse_mm"] for r in rows]) < 0.15
+
+
+@pytest.mark.real
+def test_label_resolution_floor(pack):
+    """A 1 px change of a labelled radius (the labels step in 2 px) moves the cap by more
+    than 0.05 mm rms: the ground truth itself is no finer than that."""
+    s, i = pack["mm_per_px"] / dc.DOWNSAMPLE, 0  # full-resolution pixels
+    c = (pack["centers"][i] + 0.5) * dc.DOWNSAMPLE - 0.5
+    r = pack["radii"][i] * dc.DOWNSAMPLE
+    shape = tuple(2 * n for n in pack["background"].shape[:2])
+    true, _, _, inside = dep.sphere_cap(shape, c, r, ball_radius_mm=dc.BALL_RADIUS_MM, mm_per_px=s)
+    other, *_ = dep.sphere_cap(shape, c, r + 1, ball_radius_mm=dc.BALL_RADIUS_MM, mm_per_px=s)
+    assert np.sqrt(np.mean((other[inside] - true[inside]) ** 2)) > 0.05
