@@ -37,6 +37,7 @@ DEFAULT_NAME = "depth_gelsight_lab"
 # three blurs, 0.2 / 0.5 / 1.0 mm, so a saturated rim and the halo around a contact differ.
 SETTINGS = {"normalise": "brightness", "scales_mm": (0.2, 0.5, 1.0), "degree": 2, "blur_px": 1.0}
 BALL_RADIUS_MM, MM_PER_PX, DOWNSAMPLE = 2.0, 0.0295, 2  # gelsight_ball_press README
+LABEL_STEP_PX = 2.0  # the pack's radii step by 2 px (59, 61, 63, ...) at full resolution
 
 
 def load_datapack(path: Path | str, *, downsample: int = DOWNSAMPLE) -> dict:
@@ -86,16 +87,29 @@ def fit_datapack(pack: dict, *, only=None, settings: dict | None = None) -> dep.
 
 
 def score_press(pack: dict, i: int, model: dep.PhotometricModel, *, blur_px: float = 1.0) -> dict:
-    """Depth error (mm) of press ``i`` inside its labelled circle against the spherical cap."""
-    s = pack["mm_per_px"]
+    """Depth error (mm) of press ``i`` inside its labelled circle against the spherical cap.
+
+    Evaluation only (the estimate never sees the label): ``label_step_mm`` is how far the cap
+    itself moves (rms) when the labelled radius changes by one step of the labels (2 px of the
+    full-resolution frame), and ``rmse_within_step_mm`` the error against the best cap whose
+    radius is within one such step: the ground truth is no finer than that."""
+    s, c, r = pack["mm_per_px"], pack["centers"][i], pack["radii"][i]
     z = dep.photometric_depth(pack["images"][i], pack["background"], model, mm_per_px=s, blur_px=blur_px)
-    true, _, _, inside = dep.sphere_cap(z.shape, pack["centers"][i], pack["radii"][i],
-                                        ball_radius_mm=BALL_RADIUS_MM, mm_per_px=s)
+    true, _, _, inside = dep.sphere_cap(z.shape, c, r, ball_radius_mm=BALL_RADIUS_MM, mm_per_px=s)
     e = z[inside] - true[inside]
+    step = LABEL_STEP_PX * MM_PER_PX / pack["mm_per_px"]  # one label step in this pack's pixels
+
+    def rms_against(radius):
+        other = dep.sphere_cap(z.shape, c, radius, ball_radius_mm=BALL_RADIUS_MM, mm_per_px=s)[0]
+        return float(np.sqrt(np.mean((z[inside] - other[inside]) ** 2)))
+
+    cap_up = dep.sphere_cap(z.shape, c, r + step, ball_radius_mm=BALL_RADIUS_MM, mm_per_px=s)[0]
     return {"press": int(pack["press"][i]), "rmse_mm": float(np.sqrt(np.mean(e**2))),
             "bias_mm": float(e.mean()), "shape_rmse_mm": float(np.std(e)),
             "peak_mm": float(z[inside].max()), "true_peak_mm": float(true.max()),
-            "zero_depth_rmse_mm": float(np.sqrt(np.mean(true[inside] ** 2)))}
+            "zero_depth_rmse_mm": float(np.sqrt(np.mean(true[inside] ** 2))),
+            "label_step_mm": float(np.sqrt(np.mean((cap_up[inside] - true[inside]) ** 2))),
+            "rmse_within_step_mm": min(rms_against(r + k * step / 4) for k in range(-4, 5))}
 
 
 def leave_one_out(pack: dict, *, settings: dict | None = None) -> list[dict]:

@@ -12,7 +12,6 @@ import json
 import numpy as np
 import pytest
 
-from estimators import depth as dep
 from estimators import depth_calibration as dc
 from conftest import real_data_dir
 from tests_real_util import results_dir
@@ -46,6 +45,9 @@ def test_held_out_depth_error_inside_the_labelled_circle(pack):
     assert m["rmse_mm"] < 0.17 and shipped["max_rmse_mm"] < 0.25 and abs(m["bias_mm"]) < 0.05
     assert m["rmse_mm"] < 0.7 * per_pixel["mean"]["rmse_mm"]
     assert m["rmse_mm"] < 0.2 * m["zero_depth_rmse_mm"]
+    # the labels' radii step by 2 px: one step moves the true cap by 0.11-0.26 mm rms (mean
+    # 0.17), more than the remaining error; against the best cap within one step: 0.113
+    assert m["label_step_mm"] > m["rmse_mm"] and m["rmse_within_step_mm"] < m["rmse_mm"]
 
 
 @pytest.mark.real
@@ -60,16 +62,3 @@ def test_shipped_calibration_is_the_fit_on_all_presses(pack):
     rows = [dc.score_press(pack, i, shipped) for i in range(len(pack["images"]))]
     # in-sample (the presses it was fitted on): smaller than the held-out error above
     assert np.mean([r["rmse_mm"] for r in rows]) < 0.15
-
-
-@pytest.mark.real
-def test_label_resolution_floor(pack):
-    """A 1 px change of a labelled radius (the labels step in 2 px) moves the cap by more
-    than 0.05 mm rms: the ground truth itself is no finer than that."""
-    s, i = pack["mm_per_px"] / dc.DOWNSAMPLE, 0  # full-resolution pixels
-    c = (pack["centers"][i] + 0.5) * dc.DOWNSAMPLE - 0.5
-    r = pack["radii"][i] * dc.DOWNSAMPLE
-    shape = tuple(2 * n for n in pack["background"].shape[:2])
-    true, _, _, inside = dep.sphere_cap(shape, c, r, ball_radius_mm=dc.BALL_RADIUS_MM, mm_per_px=s)
-    other, *_ = dep.sphere_cap(shape, c, r + 1, ball_radius_mm=dc.BALL_RADIUS_MM, mm_per_px=s)
-    assert np.sqrt(np.mean((other[inside] - true[inside]) ** 2)) > 0.05
