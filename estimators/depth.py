@@ -4,7 +4,9 @@ GelSight (Johnson & Adelson 2009) lights the gel from several colours so each pi
 change against the no-contact background encodes the surface gradient. The map colour ->
 gradient is calibrated from presses of a ball of known radius (the standard procedure): inside
 the contact circle the gradient of a spherical cap is known exactly, outside it is zero. Here
-that map is a least-squares polynomial in the colour difference (:class:`PhotometricModel`).
+that map is a least-squares polynomial in the colour difference (:class:`PhotometricModel`),
+optionally brightness-normalised and with the differences blurred at a few scales as extra
+features (the real lab GelSight's shipped map: :mod:`estimators.depth_calibration`, docs/depth.md).
 The gradient field is integrated with Frankot-Chellappa (projection onto integrable fields by
 FFT). Single-channel (grey) sensors cannot give two gradients per pixel, so
 :func:`intensity_depth` uses the shading difference as a height proxy instead.
