@@ -218,3 +218,21 @@ def default_for(section: Mapping[str, Any]) -> str:
     a real one, with the one-pixel floor (the simulator's gel is far easier than real gel, and
     its calibration's 0.01 px floor would make a real sensor claim sub-pixel certainty)."""
     return str(section.get("covariance_calibration", "gelsight"))
+
+
+def sensor_with_default(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """``meta["sensor"]`` of a stored sequence with each section's shipped calibration made
+    explicit: a section that declares ``covariance_calibration`` keeps it; on a simulated
+    sequence (``meta["source"] == "sim"``) the others get ``"sim"``, elsewhere they keep the
+    :func:`default_for` rule (``"gelsight"``). Why: with the 1-px floor the simulator's
+    estimators claim 10-100x their per-step error (NEES 0.01-1, fused coverage 1.00 in the
+    fault matrix), and a too-wide classical input lets a confidently wrong one (DGML blind to
+    rotation on a long grasp) pull the fused pose; ``sim.json`` was fitted on the simulator's
+    train split and is checked on the unknown objects (docs/robustness.md)."""
+    sensor = {k: (dict(v) if isinstance(v, Mapping) else v)
+              for k, v in dict(meta.get("sensor", {})).items()}
+    if meta.get("source") == "sim":
+        for v in sensor.values():
+            if isinstance(v, dict):
+                v.setdefault("covariance_calibration", "sim")
+    return sensor

@@ -32,7 +32,15 @@ from fusion import se2
 from fusion.pose1 import adjoint_inv1, between1, compose1, log1, mahalanobis3
 
 RELIABILITY_DECAY = 0.5      # per step of disagreement with the consensus (halves the weight)
-RELIABILITY_RECOVER = 1.5    # per agreeing step (from the floor back to 1 in ~17 steps)
+#: per agreeing step. Decay and recovery set the disagreement rate a source may have and keep
+#: its weight: ``p* = log r / (log r - log d)``. With 1.5 that was 37 %: DGML, blind to rotation
+#: on a 1500-step grasp, failed the test on 19 % of its windows (and was off by 2-4 sigma on
+#: most others), was back at full weight after each, and pulled the fused rotation 2.3x past
+#: optical flow alone. 1.1 gives p* = 12 % (~100x the 0.1 % false alarms of the 99.9 % gate,
+#: leaving room for heavy-tailed calibrated errors): a source that disagrees more often than that
+#: loses weight over the long span; back to 1 from one disagreement in 8 agreeing tests, from the
+#: floor in ~73.
+RELIABILITY_RECOVER = 1.1
 RELIABILITY_FLOOR = 1e-3     # covariance inflated at most 1000x by reliability alone
 
 
@@ -103,6 +111,12 @@ def mixture(props: list[tuple[np.ndarray, np.ndarray]], weights: list[float]) ->
     dev = [log1(between1(mean, z)) for z, _ in props]
     cov = sum(wi * (c + np.outer(e, e)) for wi, (_, c), e in zip(w, props, dev))
     return mean, 0.5 * (cov + cov.T), dev
+
+
+def tolerated_rate(decay: float = RELIABILITY_DECAY, recover: float = RELIABILITY_RECOVER) -> float:
+    """The disagreement rate ``p*`` at which a source's weight neither falls nor rises on
+    average: ``p log(decay) + (1 - p) log(recover) = 0``."""
+    return math.log(recover) / (math.log(recover) - math.log(decay))
 
 
 class Reliability:

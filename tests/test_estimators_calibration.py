@@ -106,3 +106,15 @@ def test_calibrate_dataset_on_the_small_simulated_set(small_dataset, tmp_path):
     assert again == models and record["consistency"]["tactile_slip"]["test_steps"] > 50
     text = cal.models_to_json(models, **record)
     assert cal.models_from_json(text, where="x") == models
+
+
+def test_simulated_sequences_get_the_simulator_calibration_unless_declared():
+    meta = {"source": "sim", "sensor": {"camera": {"height": 8},
+                                        "tactile": {"covariance_calibration": "gelsight"}}}
+    out = cal.sensor_with_default(meta)
+    assert out["camera"]["covariance_calibration"] == "sim"
+    assert out["tactile"]["covariance_calibration"] == "gelsight"      # declared: kept
+    assert "covariance_calibration" not in meta["sensor"]["camera"]       # input untouched
+    real = cal.sensor_with_default({"source": "rosbag", "sensor": {"camera": {"height": 8}}})
+    assert cal.default_for(real["camera"]) == "gelsight"
+    assert cal.sensor_with_default({"source": "sim"}) == {}

@@ -86,7 +86,7 @@ def test_two_disagreeing_inputs_widen_the_covariance_to_cover_both_and_raise_the
 
 @pytest.mark.parametrize("name", TRACKERS)
 def test_reliability_decays_with_repeated_disagreement_then_recovers(name):
-    T, steps = 80, truth_steps(80, seed=5)
+    T, steps = 130, truth_steps(130, seed=5)
     rng = np.random.default_rng(6)
     weights = []
 
@@ -102,7 +102,28 @@ def test_reliability_decays_with_repeated_disagreement_then_recovers(name):
     w = np.array(weights)
     assert w[:8].min() == 1.0 and w[20:28].max() < 0.01      # decayed during the bias
     assert w[-5:].min() == 1.0                                # recovered after it ended
-    assert np.argmax(w[30:] == 1.0) < 25
+    from_floor = np.log(1 / robust.RELIABILITY_FLOOR) / np.log(robust.RELIABILITY_RECOVER)
+    assert np.argmax(w[30:] == 1.0) < from_floor + 10
+
+
+def test_tolerated_disagreement_rate_is_near_ten_percent():
+    """A calibrated source fails the 99.9 % gate on ~0.1 % of its tests (heavy tails: a few
+    %); one that fails on 20 % (DGML blind to rotation on a long grasp) must lose weight."""
+    p = robust.tolerated_rate()
+    assert 0.05 < p < 0.15
+    assert robust.tolerated_rate(0.5, 1.5) > 0.35   # the old recovery kept a 37 %-wrong source
+
+
+@pytest.mark.parametrize("rate,falls", [(0.03, False), (0.2, True)])
+def test_reliability_follows_the_long_run_disagreement_rate(rate, falls):
+    rel = robust.Reliability()
+    rng = np.random.default_rng(11)
+    w = []
+    for _ in range(400):
+        (rel.disagree if rng.random() < rate else rel.agree)("s")
+        w.append(rel.weight("s"))
+    mean = float(np.mean(w[100:]))
+    assert (mean < 0.1) if falls else (mean > 0.7)
 
 
 @pytest.mark.parametrize("name", TRACKERS)

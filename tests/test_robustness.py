@@ -136,6 +136,57 @@ def test_setups_and_summary():
         ["factor_graph/optical_flow"]
 
 
+def test_change_nees_takes_the_prior_out_and_is_chi2_3_for_an_honest_track():
+    from eval.experiments.tracker_adapters import compose_prior
+    from fusion.types import PoseEstimate
+
+    rng = np.random.default_rng(5)
+    T, p_dp = 4000, np.diag([0.04, 0.09, 1e-4])
+    dp_true = se2.cumulative_compose(rng.normal(0, 0.2, (T - 1, 3)) * [1, 1, 0.01])
+    assert dp_true.shape == (T, 3) and np.allclose(dp_true[0], 0.0)
+    noise = rng.multivariate_normal(np.zeros(3), p_dp, T)
+    noise[0] = 0.0
+    dp_est = se2.compose(dp_true, se2.exp(noise))
+    cov = np.repeat(p_dp[None], T, 0)
+    cov[0] = np.diag([1e-6, 1e-6, 1e-10])
+    q0_true = np.array([9.0, -3.0, 0.1])
+    prior = PoseEstimate(q0_true + [3.0, -2.0, 0.05], np.diag([4.0, 4.0, 1e-3]), 0.0)  # 3.6 mm off
+    poses, covs = compose_prior(dp_est, cov, prior)
+    ref = se2.compose(dp_true, q0_true[None])
+    d2 = rb.change_nees(Track(poses, covs), ref)
+    assert d2.shape == (T - 1,) and 2.7 < d2.mean() < 3.3
+    assert 0.93 < np.mean(d2 <= 7.815) < 0.97
+
+
+def test_paired_bootstrap_interval_excludes_zero_only_for_a_real_difference():
+    rng = np.random.default_rng(0)
+    grasps = [f"g{i}" for i in range(40)]
+    classical = {g: 3.0 + rng.normal(0, 0.5) for g in grasps}
+    better = {g: v - 0.4 + rng.normal(0, 0.2) for g, v in classical.items()}   # fused 0.4 mm better
+    same = {g: v + rng.normal(0, 0.2) for g, v in classical.items()}
+    b = rb.paired_bootstrap(classical, better)
+    assert b["ci95_mm"][0] > 0 and b["excludes_zero"] and b["grasps"] == 40
+    assert b["mean_diff_mm"] == pytest.approx(np.mean([classical[g] - better[g] for g in grasps]))
+    assert b == rb.paired_bootstrap(classical, better)                    # seeded
+    n = rb.paired_bootstrap(classical, same)
+    assert n["ci95_mm"][0] < 0 < n["ci95_mm"][1] and not n["excludes_zero"]
+    assert rb.paired_bootstrap({"a": 1.0}, {"a": 2.0, "b": 1.0}) is None    # one common grasp
+
+
+def test_summary_carries_the_bootstrap_and_the_report_row():
+    setups = rb.robustness_setups(SOURCES, TRACKERS)
+    names = [s.name for s in setups]
+    rows = {"normal": {n: {"ate_trans_mm": 1.0, "ate_rot_deg": 1.0, "anees": 3.0, "coverage95": 0.95}
+                       for n in names}}
+    fused, classical = "factor_graph/dgml+optical_flow+tactile_slip", "factor_graph/optical_flow+tactile_slip"
+    per = {"normal": {classical: {"a": 2.0, "b": 2.1, "c": 1.9}, fused: {"a": 1.0, "b": 1.2, "c": 1.1}}}
+    s = rb.summarise(rows, setups, per)["normal"]
+    assert s["paired_bootstrap"]["excludes_zero"] and s["paired_bootstrap"]["grasps"] == 3
+    assert s["fused_ate_rot_deg"] == 1.0 and s["best_single_ate_rot_deg"] == 1.0
+    head, body = rb.bootstrap_rows({"normal": s})
+    assert body[0][0] == "normal" and body[0][-1] == "yes" and len(body[0]) == len(head)
+
+
 def test_run_robustness_matrix(dataset):
     res = rb.run_robustness(dataset, ["u0", "u1"], SOURCES, TRACKERS,
                             inputs={"optical_flow": frozenset({"camera"}),
@@ -153,6 +204,8 @@ def test_run_robustness_matrix(dataset):
     assert rob["drift_tactile_slip"][flow] == rob["normal"][flow]  # the others are untouched
     for v in summ.values():
         assert v["ratio"] == pytest.approx(v["fused_ate_trans_mm"] / v["best_single_ate_trans_mm"])
+    assert summ["long"]["paired_bootstrap"] is None          # one grasp: no interval
+    assert summ["normal"]["paired_bootstrap"]["grasps"] == 2
 
 
 def test_run_evaluation_with_robustness_writes_metrics_report_figure(dataset, tmp_path):

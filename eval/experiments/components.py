@@ -39,8 +39,10 @@ def dgml_predictors(checkpoints: list[Path]) -> tuple[dict[str, Predictor], list
 
 
 def _classical_factory(build, kind: str) -> Callable[[Sequence], object]:
-    def make(seq: Sequence):
-        return build(kind, dict(seq.meta.get("sensor", {})))
+    from estimators.calibration import sensor_with_default
+
+    def make(seq: Sequence):   # simulated data: the simulator's calibration (sim.json)
+        return build(kind, sensor_with_default(seq.meta))
 
     return make
 

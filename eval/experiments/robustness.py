@@ -57,6 +57,8 @@ KEYS = ("ate_trans_mm", "ate_rot_deg", "anees", "coverage95")
 #: comparison isolates what fusing adds, not a difference of back-ends
 SINGLE_TRACKER, GRAPH, EKF = "factor_graph", "factor_graph", "ekf"
 LEARNED = "dgml"
+#: paired bootstrap over grasps (DGML + classical against classical-only): resamples and seed
+BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED = 2000, 0
 
 
 def drift_scenario(source: str = DRIFT_SOURCE) -> str:
@@ -119,7 +121,70 @@ def _invert(metrics: Mapping[str, Mapping[str, Mapping]]) -> dict[str, dict[str,
     return out
 
 
-def summarise(robustness: Mapping[str, Mapping[str, Mapping]], setups: list[Setup]
+def per_grasp_ate(kept: Mapping[tuple[str, str, str], tuple]) -> dict[str, dict[str, dict[str, float]]]:
+    """``{scenario: {setup: {grasp: translation ATE (mm, RMSE over the grasp's steps)}}}`` from
+    :func:`run_tracking`'s kept trajectories."""
+    from eval.metrics import ate
+
+    out: dict = {}
+    for (setup, scen, grasp), (track, ref) in kept.items():
+        out.setdefault(scen, {}).setdefault(setup, {})[grasp] = ate(track.poses, ref).trans_rmse
+    return out
+
+
+def change_nees(track, ref: np.ndarray) -> np.ndarray:
+    """NEES (T-1,) of the tracked in-hand motion since contact, the pre-grasp prior taken out.
+
+    The in-hand pose is ``q_t = dp_t . q_0`` with the prior ``q_0`` composed at output, so one
+    grasp's error is dominated by the prior's, constant over the grasp: with 8 grasps the pooled
+    95 % coverage can only take a few values (all 8 priors inside their ellipses, 1.00, has
+    probability 0.95^8 = 0.66 when honest). ``dp_t = q_t . inv(q_0)`` (both estimate and
+    reference), covariance ``Ad(q_0) (P_t - P_0) Ad(q_0)^T`` (the prior's part removed; exact
+    for the harness's tracks, which start at ``dp_0 = 0``)."""
+    est, cov = np.asarray(track.poses, np.float64), np.asarray(track.covariances, np.float64)
+    q0 = est[0]
+    dp_e = se2.compose(est[1:], se2.inverse(q0)[None])
+    dp_r = se2.compose(ref[1:], se2.inverse(ref[0])[None])
+    ad = se2.adjoint(q0)
+    c = ad @ (cov[1:] - cov[0]) @ ad.T
+    w, v = np.linalg.eigh(0.5 * (c + np.swapaxes(c, 1, 2)))
+    c = (v * np.maximum(w, 1e-12)[:, None, :]) @ np.swapaxes(v, 1, 2)
+    e = se2.log(se2.between(dp_e, dp_r))
+    return np.einsum("ti,ti->t", e, np.linalg.solve(c, e[..., None])[..., 0])
+
+
+def change_consistency(kept: Mapping[tuple[str, str, str], tuple]) -> dict[str, dict[str, dict]]:
+    """``{scenario: {setup: {anees, coverage95}}}`` of :func:`change_nees`, pooled over grasps."""
+    from eval.metrics import consistency
+
+    pooled: dict = {}
+    for (setup, scen, _), (track, ref) in kept.items():
+        if not setup.startswith(HOLD.tracker + "/"):
+            pooled.setdefault(scen, {}).setdefault(setup, []).append(change_nees(track, ref))
+    return {scen: {k: consistency(np.concatenate(v)) for k, v in rows.items()}
+            for scen, rows in pooled.items()}
+
+
+def paired_bootstrap(a: Mapping[str, float], b: Mapping[str, float], *,
+                     resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> dict | None:
+    """Paired bootstrap of the mean per-grasp difference ``a - b`` (mm) over the grasps both
+    have: grasps resampled with replacement ``resamples`` times (seeded); the 95 % percentile
+    interval. ``a`` the classical-only graph, ``b`` the everything graph: an interval above 0
+    means DGML + classical beats classical-only. None with fewer than 2 common grasps."""
+    keys = sorted(set(a) & set(b))
+    if len(keys) < 2:
+        return None
+    d = np.array([a[k] - b[k] for k in keys])
+    idx = np.random.default_rng(seed).integers(0, len(d), (int(resamples), len(d)))
+    means = d[idx].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return {"mean_diff_mm": float(d.mean()), "ci95_mm": [float(lo), float(hi)], "grasps": len(d),
+            "fused_better_grasps": int(np.sum(d > 0)), "resamples": int(resamples), "seed": int(seed),
+            "excludes_zero": bool(lo > 0 or hi < 0)}
+
+
+def summarise(robustness: Mapping[str, Mapping[str, Mapping]], setups: list[Setup],
+              grasp_ate: Mapping[str, Mapping[str, Mapping[str, float]]] | None = None
               ) -> dict[str, dict]:
     """Per scenario: the everything graph's ATE against the best single setup's and the
     classical-only graph's (None where a setup is missing)."""
@@ -134,10 +199,17 @@ def summarise(robustness: Mapping[str, Mapping[str, Mapping]], setups: list[Setu
         best = min(cand, key=cand.get) if cand else None
         f = rows.get(fused, {}).get("ate_trans_mm")
         b = cand.get(best) if best else None
+        rot = {k: v["ate_rot_deg"] for k, v in rows.items() if k in singles}
         out[scen] = {"fused_ate_trans_mm": f, "best_single_ate_trans_mm": b,
                      "ratio": (f / b) if f is not None and b else None, "best_single": best,
                      "fused_setup": fused,
-                     "classical_graph_ate_trans_mm": rows.get(classical, {}).get("ate_trans_mm")}
+                     "classical_graph_ate_trans_mm": rows.get(classical, {}).get("ate_trans_mm"),
+                     "fused_ate_rot_deg": rows.get(fused, {}).get("ate_rot_deg"),
+                     "best_single_ate_rot_deg": min(rot.values()) if rot else None,
+                     "classical_graph_ate_rot_deg": rows.get(classical, {}).get("ate_rot_deg")}
+        per = (grasp_ate or {}).get(scen, {})
+        if fused in per and classical in per:
+            out[scen]["paired_bootstrap"] = paired_bootstrap(per[classical], per[fused])
     return out
 
 
@@ -154,16 +226,26 @@ def run_robustness(ds: Dataset, names: list[str], sources: Mapping[str, Source],
     trackers = {**trackers, HOLD.tracker: hold}
     kw = dict(seed=seed, progress=progress, notes=notes, inputs=inputs)
     scen = {s: (names, parse(SCENARIOS[s])) for s in scenarios}
-    metrics = _invert(run_tracking(ds, scen, shared, trackers, setups, **kw)[0])
+    kw["keep"] = _keep_all
+    m, kept = run_tracking(ds, scen, shared, trackers, setups, **kw)
+    metrics, kept = _invert(m), dict(kept)
     if drift_source in shared:
         bad = {**shared, drift_source: drifted(shared[drift_source], drift_per_step)}
-        m, _ = run_tracking(ds, {drift_scenario(drift_source): (names, ())}, bad, trackers,
+        m, k = run_tracking(ds, {drift_scenario(drift_source): (names, ())}, bad, trackers,
                             setups, **kw)
-        metrics.update(_invert(m))
+        metrics.update(_invert(m)), kept.update(k)
     if long_ds is not None and long_names:
-        metrics.update(_invert(run_tracking(long_ds, {"long": (list(long_names), ())}, shared,
-                                            trackers, setups, **kw)[0]))
-    return {"robustness": metrics, "robustness_summary": summarise(metrics, setups)}
+        m, k = run_tracking(long_ds, {"long": (list(long_names), ())}, shared, trackers, setups, **kw)
+        metrics.update(_invert(m)), kept.update(k)
+    summary = summarise(metrics, setups, per_grasp_ate(kept))
+    for scen, rows in change_consistency(kept).items():
+        summary.get(scen, {})["change_consistency"] = rows
+    return {"robustness": metrics, "robustness_summary": summary}
+
+
+def _keep_all(scenario: str, grasp: str) -> bool:
+    """Every grasp's trajectories are kept: the bootstrap compares setups per grasp."""
+    return True
 
 
 def figure(summary: Mapping[str, Mapping], path: Path) -> Path:
@@ -209,10 +291,28 @@ def robustness_experiment(ds: Dataset, groups: Mapping[str, list[str]], long_ds:
                                       "classical-only graph, per scenario")]}
 
 
+def bootstrap_rows(summary: Mapping) -> tuple[list[str], list[list[str]]]:
+    """Per scenario: the paired bootstrap of classical-only minus everything graph ATE."""
+    head = ["scenario", "grasps", "mean diff (mm)", "95 % CI (mm)", "fused better (grasps)",
+            "DGML + classical beats classical-only"]
+    rows = []
+    for scen, v in summary.items():
+        b = v.get("paired_bootstrap")
+        if not b:
+            continue
+        lo, hi = b["ci95_mm"]
+        rows.append([scen, str(b["grasps"]), f"{b['mean_diff_mm']:.3f}", f"[{lo:.3f}, {hi:.3f}]",
+                     str(b["fused_better_grasps"]), "yes" if lo > 0 else "no"])
+    return head, rows
+
+
 def _table(rob: Mapping, summary: Mapping) -> str:
     from eval.report import markdown, robustness_rows, robustness_summary_rows
 
     return (markdown(robustness_summary_rows(summary)) + "\n\n"
+            + "Paired bootstrap over grasps (classical-only graph minus everything graph, "
+            f"translation ATE per grasp; {BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}):"
+            "\n\n" + markdown(bootstrap_rows(summary)) + "\n\n"
             + markdown(robustness_rows(rob)) + "\n")
 
 
