@@ -204,6 +204,8 @@ def test_run_robustness_matrix(dataset):
     assert rob["drift_tactile_slip"][flow] == rob["normal"][flow]  # the others are untouched
     for v in summ.values():
         assert v["ratio"] == pytest.approx(v["fused_ate_trans_mm"] / v["best_single_ate_trans_mm"])
+    mc = summ["normal"]["measurement_consistency"]
+    assert set(mc) == set(SOURCES) and all(0.0 < v["nees"] < 100 and v["n"] > 0 for v in mc.values())
     assert summ["long"]["paired_bootstrap"] is None          # one grasp: no interval
     assert summ["normal"]["paired_bootstrap"]["grasps"] == 2
 

@@ -57,6 +57,9 @@ KEYS = ("ate_trans_mm", "ate_rot_deg", "anees", "coverage95")
 #: comparison isolates what fusing adds, not a difference of back-ends
 SINGLE_TRACKER, GRAPH, EKF = "factor_graph", "factor_graph", "ekf"
 LEARNED = "dgml"
+#: a measurement claiming more than this std (mm, mm, rad) says "cannot tell" (a lost or blind
+#: step: 1 m / 3 rad, DGML's blind window x100): left out of the per-estimator NEES
+UNINFORMATIVE_STD = (100.0, 100.0, 1.0)
 #: paired bootstrap over grasps (DGML + classical against classical-only): resamples and seed
 BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED = 2000, 0
 
@@ -165,6 +168,34 @@ def change_consistency(kept: Mapping[tuple[str, str, str], tuple]) -> dict[str, 
             for scen, rows in pooled.items()}
 
 
+def measurement_consistency(ds: Dataset, names: Iterable[str], sources: Mapping[str, Source]
+                            ) -> dict[str, dict]:
+    """Per source, NEES / 95 % coverage of its own measurements (each ``i0 -> i1`` against the
+    true in-hand motion over that span) on the clean grasps ``names``; uninformative ones
+    (:data:`UNINFORMATIVE_STD`) are counted apart (``uninformative_share``)."""
+    from estimators.calibration import consistency
+    from eval.experiments.tracking import reference_poses
+
+    errs: dict = {}
+    for name in names:
+        seq = ds.load(name)
+        ref = reference_poses(seq)
+        dp = se2.compose(ref, se2.inverse(ref[0])[None])
+        for src, run in sources.items():
+            e, c, skipped = errs.setdefault(src, ([], [], [0]))
+            for m in run(seq):
+                if np.any(np.sqrt(np.diag(m.covariance)) > UNINFORMATIVE_STD):
+                    skipped[0] += 1
+                    continue
+                e.append(se2.log(se2.between(se2.between(dp[m.i0], dp[m.i1]), m.mean)))
+                c.append(m.covariance)
+    out = {}
+    for src, (e, c, skipped) in errs.items():
+        out[src] = consistency(np.array(e).reshape(-1, 3), np.array(c).reshape(-1, 3, 3))
+        out[src]["uninformative_share"] = skipped[0] / max(1, skipped[0] + len(e))
+    return out
+
+
 def paired_bootstrap(a: Mapping[str, float], b: Mapping[str, float], *,
                      resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> dict | None:
     """Paired bootstrap of the mean per-grasp difference ``a - b`` (mm) over the grasps both
@@ -238,6 +269,8 @@ def run_robustness(ds: Dataset, names: list[str], sources: Mapping[str, Source],
         m, k = run_tracking(long_ds, {"long": (list(long_names), ())}, shared, trackers, setups, **kw)
         metrics.update(_invert(m)), kept.update(k)
     summary = summarise(metrics, setups, per_grasp_ate(kept))
+    if "normal" in summary:   # the clean measurements, memoised by the normal scenario's run
+        summary["normal"]["measurement_consistency"] = measurement_consistency(ds, names, shared)
     for scen, rows in change_consistency(kept).items():
         summary.get(scen, {})["change_consistency"] = rows
     return {"robustness": metrics, "robustness_summary": summary}
