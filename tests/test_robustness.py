@@ -13,6 +13,7 @@ import pytest
 from eval.corruptions import corrupt_sequence, parse
 from eval.errors import EvalError
 from eval.experiments import robustness as rb
+from eval.experiments import robustness_stats as rs
 from eval.experiments.base import chain_measurements
 from eval.experiments.runner import EvalConfig, check_metrics_schema, run_evaluation
 from eval.experiments.tracking import Setup, Track
@@ -153,7 +154,7 @@ def test_change_nees_takes_the_prior_out_and_is_chi2_3_for_an_honest_track():
     prior = PoseEstimate(q0_true + [3.0, -2.0, 0.05], np.diag([4.0, 4.0, 1e-3]), 0.0)  # 3.6 mm off
     poses, covs = compose_prior(dp_est, cov, prior)
     ref = se2.compose(dp_true, q0_true[None])
-    d2 = rb.change_nees(Track(poses, covs), ref)
+    d2 = rs.change_nees(Track(poses, covs), ref)
     assert d2.shape == (T - 1,) and 2.7 < d2.mean() < 3.3
     assert 0.93 < np.mean(d2 <= 7.815) < 0.97
 
@@ -164,13 +165,13 @@ def test_paired_bootstrap_interval_excludes_zero_only_for_a_real_difference():
     classical = {g: 3.0 + rng.normal(0, 0.5) for g in grasps}
     better = {g: v - 0.4 + rng.normal(0, 0.2) for g, v in classical.items()}   # fused 0.4 mm better
     same = {g: v + rng.normal(0, 0.2) for g, v in classical.items()}
-    b = rb.paired_bootstrap(classical, better)
+    b = rs.paired_bootstrap(classical, better)
     assert b["ci95_mm"][0] > 0 and b["excludes_zero"] and b["grasps"] == 40
     assert b["mean_diff_mm"] == pytest.approx(np.mean([classical[g] - better[g] for g in grasps]))
-    assert b == rb.paired_bootstrap(classical, better)                    # seeded
-    n = rb.paired_bootstrap(classical, same)
+    assert b == rs.paired_bootstrap(classical, better)                    # seeded
+    n = rs.paired_bootstrap(classical, same)
     assert n["ci95_mm"][0] < 0 < n["ci95_mm"][1] and not n["excludes_zero"]
-    assert rb.paired_bootstrap({"a": 1.0}, {"a": 2.0, "b": 1.0}) is None    # one common grasp
+    assert rs.paired_bootstrap({"a": 1.0}, {"a": 2.0, "b": 1.0}) is None    # one common grasp
 
 
 def test_summary_carries_the_bootstrap_and_the_report_row():
@@ -183,7 +184,7 @@ def test_summary_carries_the_bootstrap_and_the_report_row():
     s = rb.summarise(rows, setups, per)["normal"]
     assert s["paired_bootstrap"]["excludes_zero"] and s["paired_bootstrap"]["grasps"] == 3
     assert s["fused_ate_rot_deg"] == 1.0 and s["best_single_ate_rot_deg"] == 1.0
-    head, body = rb.bootstrap_rows({"normal": s})
+    head, body = rs.bootstrap_rows({"normal": s})
     assert body[0][0] == "normal" and body[0][-1] == "yes" and len(body[0]) == len(head)
 
 
@@ -207,6 +208,9 @@ def test_run_robustness_matrix(dataset):
     mc = summ["normal"]["measurement_consistency"]
     assert set(mc) == set(SOURCES) and all(0.0 < v["nees"] < 100 and v["n"] > 0 for v in mc.values())
     assert summ["long"]["paired_bootstrap"] is None          # one grasp: no interval
+    early = summ["long"]["first_steps"]
+    assert early["steps"] == rs.LONG_EARLY_STEPS and flow in early["ate"]
+    assert early["ate"][flow]["ate_trans_mm"] >= 0.0
     assert summ["normal"]["paired_bootstrap"]["grasps"] == 2
 
 
