@@ -26,6 +26,11 @@ from typing import Callable, Iterable, Mapping
 import numpy as np
 
 from eval.corruptions import parse
+from eval.experiments.robustness_stats import (BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED,
+                                               LONG_EARLY_STEPS, bootstrap_rows,
+                                               change_consistency, early_ate,
+                                               measurement_consistency, paired_bootstrap,
+                                               per_grasp_ate)
 from eval.experiments.tracking import HOLD, Setup, Source, TrackFn, hold, run_tracking
 from eval.sequence import Sequence
 from eval.store import Dataset
@@ -119,7 +124,8 @@ def _invert(metrics: Mapping[str, Mapping[str, Mapping]]) -> dict[str, dict[str,
     return out
 
 
-def summarise(robustness: Mapping[str, Mapping[str, Mapping]], setups: list[Setup]
+def summarise(robustness: Mapping[str, Mapping[str, Mapping]], setups: list[Setup],
+              grasp_ate: Mapping[str, Mapping[str, Mapping[str, float]]] | None = None
               ) -> dict[str, dict]:
     """Per scenario: the everything graph's ATE against the best single setup's and the
     classical-only graph's (None where a setup is missing)."""
@@ -134,10 +140,17 @@ def summarise(robustness: Mapping[str, Mapping[str, Mapping]], setups: list[Setu
         best = min(cand, key=cand.get) if cand else None
         f = rows.get(fused, {}).get("ate_trans_mm")
         b = cand.get(best) if best else None
+        rot = {k: v["ate_rot_deg"] for k, v in rows.items() if k in singles}
         out[scen] = {"fused_ate_trans_mm": f, "best_single_ate_trans_mm": b,
                      "ratio": (f / b) if f is not None and b else None, "best_single": best,
                      "fused_setup": fused,
-                     "classical_graph_ate_trans_mm": rows.get(classical, {}).get("ate_trans_mm")}
+                     "classical_graph_ate_trans_mm": rows.get(classical, {}).get("ate_trans_mm"),
+                     "fused_ate_rot_deg": rows.get(fused, {}).get("ate_rot_deg"),
+                     "best_single_ate_rot_deg": min(rot.values()) if rot else None,
+                     "classical_graph_ate_rot_deg": rows.get(classical, {}).get("ate_rot_deg")}
+        per = (grasp_ate or {}).get(scen, {})
+        if fused in per and classical in per:
+            out[scen]["paired_bootstrap"] = paired_bootstrap(per[classical], per[fused])
     return out
 
 
@@ -154,16 +167,30 @@ def run_robustness(ds: Dataset, names: list[str], sources: Mapping[str, Source],
     trackers = {**trackers, HOLD.tracker: hold}
     kw = dict(seed=seed, progress=progress, notes=notes, inputs=inputs)
     scen = {s: (names, parse(SCENARIOS[s])) for s in scenarios}
-    metrics = _invert(run_tracking(ds, scen, shared, trackers, setups, **kw)[0])
+    kw["keep"] = _keep_all
+    m, kept = run_tracking(ds, scen, shared, trackers, setups, **kw)
+    metrics, kept = _invert(m), dict(kept)
     if drift_source in shared:
         bad = {**shared, drift_source: drifted(shared[drift_source], drift_per_step)}
-        m, _ = run_tracking(ds, {drift_scenario(drift_source): (names, ())}, bad, trackers,
+        m, k = run_tracking(ds, {drift_scenario(drift_source): (names, ())}, bad, trackers,
                             setups, **kw)
-        metrics.update(_invert(m))
+        metrics.update(_invert(m)), kept.update(k)
     if long_ds is not None and long_names:
-        metrics.update(_invert(run_tracking(long_ds, {"long": (list(long_names), ())}, shared,
-                                            trackers, setups, **kw)[0]))
-    return {"robustness": metrics, "robustness_summary": summarise(metrics, setups)}
+        m, k = run_tracking(long_ds, {"long": (list(long_names), ())}, shared, trackers, setups, **kw)
+        metrics.update(_invert(m)), kept.update(k)
+    summary = summarise(metrics, setups, per_grasp_ate(kept))
+    if "long" in summary:
+        summary["long"]["first_steps"] = {"steps": LONG_EARLY_STEPS, "ate": early_ate(kept)}
+    if "normal" in summary:   # the clean measurements, memoised by the normal scenario's run
+        summary["normal"]["measurement_consistency"] = measurement_consistency(ds, names, shared)
+    for scen, rows in change_consistency(kept).items():
+        summary.get(scen, {})["change_consistency"] = rows
+    return {"robustness": metrics, "robustness_summary": summary}
+
+
+def _keep_all(scenario: str, grasp: str) -> bool:
+    """Every grasp's trajectories are kept: the bootstrap compares setups per grasp."""
+    return True
 
 
 def figure(summary: Mapping[str, Mapping], path: Path) -> Path:
@@ -213,6 +240,9 @@ def _table(rob: Mapping, summary: Mapping) -> str:
     from eval.report import markdown, robustness_rows, robustness_summary_rows
 
     return (markdown(robustness_summary_rows(summary)) + "\n\n"
+            + "Paired bootstrap over grasps (classical-only graph minus everything graph, "
+            f"translation ATE per grasp; {BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}):"
+            "\n\n" + markdown(bootstrap_rows(summary)) + "\n\n"
             + markdown(robustness_rows(rob)) + "\n")
 
 
