@@ -23,6 +23,7 @@ from common.atomic import atomic_write_bytes
 from eval.errors import EvalError
 from eval.export import PoseTrack, write_csv, write_tum
 from eval.sequence import Sequence
+from eval.sources import Source, as_source
 from fusion.frames import world_poses
 
 
@@ -94,25 +95,24 @@ def _scalars(state: Any) -> dict[str, float]:
     return out
 
 
-def track_sequence(tracker: StepTracker, seq: Sequence, *, progress: Callable[[], None] | None = None
-                   ) -> GraspTrack:
-    """Stream ``seq`` step by step through ``tracker`` (started at step 0 with the pre-grasp prior)."""
-    g = None if seq.gripper_poses is None else np.asarray(seq.gripper_poses, np.float64)
-
-    def frame(key: str, t: int) -> np.ndarray | None:
-        arr = getattr(seq, key)
-        return None if arr is None else arr[t]
-
-    states = [tracker.start(pre_grasp_pose=np.asarray(seq.pregrasp_pose, np.float64),
-                            covariance=np.asarray(seq.pregrasp_cov, np.float64),
-                            gripper_pose=None if g is None else g[0], stamp=float(seq.stamps[0]),
-                            camera=frame("camera", 0), tactile=frame("tactile", 0))]
-    for t in range(1, seq.length):
-        states.append(tracker.step(camera=frame("camera", t), tactile=frame("tactile", t),
-                                   gripper_pose=None if g is None else g[t],
-                                   stamp=float(seq.stamps[t])))
+def track_sequence(tracker: StepTracker, seq: Sequence | Source, *,
+                   progress: Callable[[], None] | None = None) -> GraspTrack:
+    """Stream ``seq`` (a Sequence or an :class:`eval.sources.Source`) frame by frame through
+    ``tracker`` (started at frame 0 with the pre-grasp prior); frames are not kept."""
+    states: list[Any] = []
+    for fr in as_source(seq):
+        if not states:
+            states.append(tracker.start(pre_grasp_pose=np.asarray(seq.pregrasp_pose, np.float64),
+                                        covariance=np.asarray(seq.pregrasp_cov, np.float64),
+                                        gripper_pose=fr.gripper_pose, stamp=fr.stamp,
+                                        camera=fr.camera, tactile=fr.tactile))
+            continue
+        states.append(tracker.step(camera=fr.camera, tactile=fr.tactile,
+                                   gripper_pose=fr.gripper_pose, stamp=fr.stamp))
         if progress is not None:
             progress()
+    if len(states) != seq.length:
+        raise TrackError(f"{seq.name}: the source gave {len(states)} frame(s), its header {seq.length}")
     est = {k: [_estimate(s, k) for s in states] for k in ("in_hand", "world")}
     scalars = [_scalars(s) for s in states]
     keys = sorted({k for s in scalars for k in s})

@@ -232,9 +232,10 @@ def test_simulated_grasps_through_a_sensor_bag_track_identically(tmp_path, capsy
     assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "direct"), *args]) == 0
     assert main(["track", "--data", str(tmp_path / "x" / "sensors"), "--mapping", str(tmp_path / "m.yaml"),
                  "--out", str(tmp_path / "bag"), *args]) == 0, capsys.readouterr().err
-    imported = Dataset.open(tmp_path / "bag" / "imported")
-    assert len(imported) == len(ds) == 6
-    for name, got in zip(ds.names, imported.names):
+    assert not (tmp_path / "bag" / "imported").exists()  # streamed: no HDF5 copy
+    streamed = sorted(p.name for p in (tmp_path / "bag" / "grasps").iterdir())
+    assert len(streamed) == len(ds) == 6
+    for name, got in zip(ds.names, streamed):
         a = np.load(tmp_path / "direct" / "grasps" / name / "track.npz")
         b = np.load(tmp_path / "bag" / "grasps" / got / "track.npz")
         np.testing.assert_allclose(b["in_hand"], a["in_hand"], atol=1e-9)

@@ -74,12 +74,8 @@ def tracker_factory(*, tracker: str, checkpoint: Path | None, estimators: list[s
     return lambda seq: build(cfg, sensor=dict(seq.meta.get("sensor", {})))
 
 
-def _is_bag(path: Path) -> bool:
-    return (path.is_file() and path.suffix == ".bag") or (path / "metadata.yaml").is_file()
-
-
 def track(
-    data: Path = typer.Option(..., help="dataset directory, or a ROS bag (imported with --mapping)"),
+    data: Path = typer.Option(..., help="dataset directory, or a ROS bag (streamed with --mapping)"),
     out: Path = typer.Option(..., help="results directory"),
     checkpoint: Optional[Path] = typer.Option(None, help="DGML checkpoint file or training run directory"),
     tracker: str = typer.Option("graph", help="graph (GTSAM iSAM2) or ekf (filterpy)"),
@@ -90,32 +86,27 @@ def track(
 ) -> None:
     """Track recorded grasps offline: TUM/CSV/bag exports, a plot per grasp, config and metrics.
 
+    A bag is streamed frame by frame into the tracker (no HDF5 copy; eval.sources).
+
     Example: inhand track --data DATA/robot --out OUT --estimators tactile_slip --tracker graph
     """
+    from common.atomic import staged_dir
     from eval.offline import run_track
-    from eval.store import Dataset
+    from eval.sources import open_recording
 
     ckpt = _checkpoint_file(checkpoint)
     make = tracker_factory(tracker=tracker, checkpoint=ckpt,
                            estimators=[e.strip() for e in estimators.split(",") if e.strip()])
     config = {"data": str(data), "checkpoint": None if ckpt is None else str(ckpt), "tracker": tracker,
               "estimators": estimators, "split": split, "bag_format": bag_format}
-    from common.atomic import staged_dir
-
+    recording = open_recording(data, mapping=mapping, progress=True)  # before anything is written
+    for line in recording.notes:
+        typer.echo(f"inhand: warning: {line}", err=True)
+    if getattr(recording, "mapping", None) is not None:
+        config["mapping"] = recording.mapping.model_dump(mode="json")
+    names = recording.split(split) if split else recording.names
     with staged_dir(out, markers=("config.json", "metrics.json"), inputs=(data,)) as tmp:  # swapped whole
-        if _is_bag(data):
-            from eval.importers.mapping import load_mapping
-            from eval.importers.rosbag import import_bag as run_import
-
-            cfg = load_mapping(mapping)
-            report = run_import(data, tmp / "imported", cfg, overwrite=True, progress=True)
-            for line in report.warnings:
-                typer.echo(f"inhand: warning: {line}", err=True)
-            config["mapping"] = cfg.model_dump(mode="json")
-            data = tmp / "imported"
-        ds = Dataset.open(data)
-        names = ds.split(split) if split else ds.names
-        metrics = run_track(ds, names, make, tmp, config=config, bag_format=bag_format)
+        metrics = run_track(recording, names, make, tmp, config=config, bag_format=bag_format)
     pooled = metrics.get("pooled", {}).get("in_hand")
     summary = (f", in-hand ATE {pooled['ate_trans_mm']:.3f} mm / {pooled['ate_rot_deg']:.3f} deg"
                if pooled else "")

@@ -172,15 +172,15 @@ def _sizes(m: BagMapping, infos: dict) -> BagMapping:
     return m.model_copy(update=update) if update else m
 
 
-def _collectors(reader: Any, bag: Path, m: BagMapping) -> dict[int, tuple[str, rs.Collector]]:
+def _collectors(reader: Any, bag: Path, m: BagMapping, images: type = rs.ImageCollector
+                ) -> dict[int, tuple[str, rs.Collector]]:
     """Connection id -> (role, collector) for every stream the mapping names."""
     pose_types = POSE_TYPES if m.tf_frames else POSE_TYPES[:-1]
     roles: list[tuple[str, str, tuple[str, ...], rs.Collector]] = [
         ("camera", m.camera_topic, IMAGE_TYPES,
-         rs.ImageCollector(size=m.camera_size, channels=1, stamp_source=m.stamp_source)),
+         images(size=m.camera_size, channels=1, stamp_source=m.stamp_source)),
         ("tactile", m.tactile_topic, IMAGE_TYPES,
-         rs.ImageCollector(size=m.tactile_size, channels=m.tactile_channels,
-                           stamp_source=m.stamp_source)),
+         images(size=m.tactile_size, channels=m.tactile_channels, stamp_source=m.stamp_source)),
         ("pose", m.pose_topic, pose_types, rs.PoseCollector(stamp_source=m.stamp_source)),
     ]
     pose_given = m.pregrasp_pose and "pregrasp_topic" not in m.model_fields_set  # the mapping's wins
@@ -234,8 +234,10 @@ def _read_errors() -> tuple[type[BaseException], ...]:
             EOFError, OSError, ValueError, IndexError, KeyError, RuntimeError)
 
 
-def read_bag(bag: Path | str, mapping: BagMapping, *, progress: bool = False) -> BagStreams:
-    """Read the streams ``mapping`` names from ``bag`` (ROS 1 file or ROS 2 directory)."""
+def read_bag(bag: Path | str, mapping: BagMapping, *, progress: bool = False,
+             images: type = rs.ImageCollector) -> BagStreams:
+    """Read the streams ``mapping`` names from ``bag`` (ROS 1 file or ROS 2 directory);
+    ``images``: the image collector class (:mod:`eval.sources.bag` keeps stamps only)."""
     bag = Path(bag)
     mapping.require_topics(where=str(bag))
     AnyReader = _rosbags()
@@ -250,7 +252,7 @@ def read_bag(bag: Path | str, mapping: BagMapping, *, progress: bool = False) ->
         infos = _read_infos(reader, bag, mapping, progress)
         mapping = _sizes(mapping, infos)
         notes = _missing_calibration(reader, bag, mapping)
-        collectors = _collectors(reader, bag, mapping)
+        collectors = _collectors(reader, bag, mapping, images)
         start_ns = int(reader.start_time)
         _prepass_grasps(reader, bag, collectors, mapping, start_ns, progress)
         rest = {k: v for k, v in collectors.items() if not v[0].startswith("grasp ")}
@@ -334,8 +336,8 @@ def _grasp_windows(bag: Path, start_ns: int, by_role: dict, m: BagMapping
     return windows
 
 
-def build_sequences(streams: BagStreams, mapping: BagMapping, *, name: str
-                    ) -> tuple[list[Sequence], int, list[str]]:
+def build_sequences(streams: BagStreams, mapping: BagMapping, *, name: str,
+                    make: Any = rs.make_sequence) -> tuple[list[Sequence], int, list[str]]:
     """Cut, synchronise and resample ``streams`` into one :class:`Sequence` per grasp.
 
     Returns the sequences, the number of camera steps dropped for want of a tactile frame or a
@@ -357,8 +359,8 @@ def build_sequences(streams: BagStreams, mapping: BagMapping, *, name: str
             if pre is None:
                 notes.append(f"{streams.bag}: grasp {k}: no pre-grasp pose on {mapping.pregrasp_topic!r} "
                              f"before contact; using the {'mapping' if mapping.pregrasp_pose else 'gripper'} pose")
-        seqs.append(rs.make_sequence(f"{name}_g{k:03d}", steps, streams, mapping,
-                                     grasp=k, window_ns=(t0, t1), pregrasp_msg=pre))
+        seqs.append(make(f"{name}_g{k:03d}", steps, streams, mapping,
+                         grasp=k, window_ns=(t0, t1), pregrasp_msg=pre))
     return seqs, dropped, notes
 
 

@@ -95,6 +95,19 @@ def decode_compressed(msg: Any) -> np.ndarray:
     return img
 
 
+def decode_frame(msg: Any, msgtype: str, *, size: tuple[int, int], channels: int
+                 ) -> tuple[np.ndarray, tuple[int, ...]]:
+    """An image message as the importer's frame (gray, or RGB when ``channels`` is 3, resized
+    to ``size`` (H, W)) and the recorded shape; the one decoding of import and streaming."""
+    img = decode_compressed(msg) if msgtype.endswith("CompressedImage") else decode_raw(msg)
+    shape = img.shape
+    if channels == 1:
+        img = preprocess.to_gray(img)
+    elif img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    return preprocess.resize(img[None], tuple(size))[0], shape
+
+
 @dataclass(frozen=True)
 class ImageStream:
     """stamps_ns (N,) int64 increasing; frames (N, H, W[, C]) uint8 at the output size."""
@@ -136,17 +149,12 @@ class ImageCollector:
     def add(self, msg: Any, msgtype: str, t_ns: int) -> None:
         if self.windows is not None and not np.any((self.windows[:, 0] <= t_ns) & (t_ns <= self.windows[:, 1])):
             return
-        img = decode_compressed(msg) if msgtype.endswith("CompressedImage") else decode_raw(msg)
+        frame, shape = decode_frame(msg, msgtype, size=self.size, channels=self.channels)
         if self.raw_shape is None:
-            self.raw_shape = img.shape
-        elif img.shape[:2] != self.raw_shape[:2]:
-            raise StreamError(f"message {len(self.frames)} is {img.shape[0]}x{img.shape[1]} px, "
+            self.raw_shape = shape
+        elif shape[:2] != self.raw_shape[:2]:
+            raise StreamError(f"message {len(self.frames)} is {shape[0]}x{shape[1]} px, "
                               f"earlier ones {self.raw_shape[0]}x{self.raw_shape[1]}")
-        if self.channels == 1:
-            img = preprocess.to_gray(img)
-        elif img.ndim == 2:
-            img = np.repeat(img[..., None], 3, axis=2)
-        frame = preprocess.resize(img[None], self.size)[0]
         self._bytes = getattr(self, "_bytes", 0) + frame.nbytes
         from common.bounds import exceeded
 
