@@ -108,6 +108,8 @@ class BagRecording:
         return dict(self.grasps[name][0].meta)
 
     def load(self, name: str) -> Source:
+        if name not in self.grasps:
+            raise rb.BagImportError(f"{self.root}: no grasp {name!r} (grasps: {', '.join(self.grasps)})")
         return StreamedGrasp(self.grasps[name][0], lambda: self._frames(name))
 
     def _frames(self, name: str) -> Iterator[Frame]:
