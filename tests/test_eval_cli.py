@@ -51,7 +51,7 @@ def tiny(tmp_path_factory):
 def test_eval_cli_smoke(tiny, tmp_path, capsys):
     data, runs = tiny
     out = tmp_path / "out"
-    args = ["eval", "--data", str(data), "--out", str(out), "--long-data", str(data), "--max-long", "1",
+    args = ["eval", str(data), "--out", str(out), "--long-data", str(data), "--max-long", "1",
             "--scenario", "drop=camera:dropout(p=0.5)",
             "--checkpoints", f"{runs / 'image'},{runs / 'tactile'}",
             "--checkpoints", str(runs / "nogate"), "--checkpoints", str(runs / "dgml" / "best.pt")]

@@ -312,10 +312,10 @@ def test_generate_is_deterministic_valid_and_independent_of_workers(tmp_path):
 
 
 def test_cli_simulate_errors_are_one_line(tmp_path, capsys):
-    assert main(["simulate", "--preset", "nope", "--out", str(tmp_path / "x")]) == 1
-    assert "preset 'nope'" in capsys.readouterr().err
-    assert main(["simulate", "--tactile-renderer", "magic", "--out", str(tmp_path / "y")]) == 1
-    assert "expected shader or taxim" in capsys.readouterr().err
+    assert main(["simulate", "--preset", "nope", "--out", str(tmp_path / "x")]) == 2  # a bad choice: usage
+    assert "'nope' is not one of" in capsys.readouterr().err
+    assert main(["simulate", "--tactile-renderer", "magic", "--out", str(tmp_path / "y")]) == 2
+    assert "'magic' is not one of" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -338,7 +338,7 @@ def test_cli_sim_preview_writes_png(tmp_path):
                  "--frames", "3", "--tactile-channels", "3", "--out", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["sim-preview", "--object", "nothing", "--out", str(out)]) == 1
-    assert main(["sim-preview", "--tactile-renderer", "magic", "--out", str(out)]) == 1
+    assert main(["sim-preview", "--tactile-renderer", "magic", "--out", str(out)]) == 2
     assert main(["sim-preview", "--shader-lights", "sun", "--out", str(out)]) == 2  # a bad choice: usage
     assert main(["sim-preview", "--object", "cup_a", "--shader-lights", "gelsight", "--frames", "2",
                  "--out", str(out)]) == 0

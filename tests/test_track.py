@@ -153,6 +153,8 @@ def test_export_command_from_dataset_and_run(tmp_path, capsys):
 
 
 def test_state_adapter_and_errors(tmp_path, capsys):
+    from eval.commands import ros as ros_cmd
+
     est = PoseEstimate(np.array([1.0, 2.0, 0.1]), np.eye(3), 0.0)
 
     @dataclass
@@ -165,8 +167,15 @@ def test_state_adapter_and_errors(tmp_path, capsys):
     with pytest.raises(TrackError, match="has no world pose and covariance"):
         _estimate(Flat(est.pose, est.covariance), "world")
     ds = _dataset(tmp_path, [grasp("a")])
-    assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "r"), "--tracker", "kalman"]) == 1
-    assert "--tracker 'kalman': expected graph or ekf" in capsys.readouterr().err
+    assert main(["track", str(ds.root), "--out", str(tmp_path / "r"), "--tracker", "kalman"]) == 2  # a choice: usage
+    assert "'kalman' is not one of" in capsys.readouterr().err
+    with pytest.raises(TrackError, match="--tracker 'kalman': expected graph or ekf"):
+        ros_cmd.tracker_factory(tracker="kalman", checkpoint=None, estimators=["optical_flow"])
+    assert main(["track", "--out", str(tmp_path / "r")]) == 2  # no input
+    assert "missing input DATA" in capsys.readouterr().err
+    assert main(["track", str(ds.root), "--data", str(ds.root), "--out", str(tmp_path / "r")]) == 2
+    assert "give DATA or --data, not both" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
     assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "r"), "--estimators", "sonar"]) == 1
     assert "unknown estimator 'sonar'" in capsys.readouterr().err
     assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "r"), "--checkpoint", str(tmp_path)]) == 1

@@ -8,6 +8,8 @@ from typing import Optional
 
 import typer
 
+from eval.commands import options as opt
+
 #: the demo's embedded default: the unknown objects, one rotation and one combined motion each
 #: (small objects: rotation only), plus one long grasp; sized for 5 minutes on 2 CPU cores
 DEMO_OBJECTS = ("tape_b", "can_b", "cup_b", "green_bottle")
@@ -32,24 +34,26 @@ def _split_paths(values: list[Path]) -> list[Path]:
 
 
 def evaluate(
-    data: Path = typer.Option(..., help="dataset directory with eval_known / eval_unknown (or eval) splits"),
-    checkpoints: list[Path] = typer.Option([], "--checkpoints", help="DGML run directories or .pt files (repeat, or comma-separate)"),
-    out: Path = typer.Option(..., help="results directory"),
+    data: Optional[Path] = opt.input_argument("dataset directory with eval_known / eval_unknown "
+                                              "(or eval) splits"),
+    checkpoints: list[Path] = opt.checkpoints_option(),
+    out: Path = opt.out_option(),
     long_data: Optional[Path] = typer.Option(None, help="dataset of long grasps (simulate --preset long)"),
     max_sequences: Optional[int] = typer.Option(None, min=1, help="at most this many sequences per group"),
     max_long: Optional[int] = typer.Option(None, min=1, help="at most this many long grasps"),
     seed: int = typer.Option(0, help="seed of the corruptions"),
     scenario: list[str] = typer.Option([], help="extra tracking scenario NAME=SPEC, e.g. "
                                                 "'drop=tactile:dropout(p=0.3)' (repeat)"),
-    threads: int = typer.Option(1, min=1, help="torch threads for DGML inference"),
+    threads: int = opt.threads_option(),
     robustness: bool = typer.Option(False, "--robustness", help="also run the fault matrix "
                                     "(every setup under every sensor failure, unknown objects)"),
     robustness_scenarios: str = typer.Option("all", help="fault-matrix scenarios: all, or "
                                              "comma-separated names (see docs/robustness.md)"),
+    data_flag: Optional[Path] = opt.deprecated_input_flag(),
 ) -> None:
     """Paper Tables I/II, gate under noise, gate per object, learning curves, tracking comparison.
 
-    Example: inhand eval --data DATA/paper --checkpoints dgml/pretrained/dgml.pt --out OUT
+    Example: inhand eval DATA/paper --checkpoints dgml/pretrained/dgml.pt --out OUT
     """
     from dgml.checkpoint import resolve_checkpoint
     from eval.experiments.runner import EvalConfig, run_evaluation
@@ -136,12 +140,13 @@ def simulate_demo(out: Path, *, seed: int, long_steps: int = DEMO_LONG_STEPS) ->
 
 
 def demo(
-    out: Path = typer.Option(Path("inhand-demo"), help="results directory"),
+    out: Path = opt.out_option(default=Path("inhand-demo")),
     seed: int = typer.Option(0, help="seed of the simulation and the corruptions"),
-    checkpoints: list[Path] = typer.Option([], "--checkpoints", help="override the shipped checkpoints"),
+    checkpoints: list[Path] = opt.checkpoints_option("checkpoints instead of the shipped ones (repeat, "
+                                                     "or comma-separate)"),
     long_steps: int = typer.Option(DEMO_LONG_STEPS, min=20, help="steps of the long grasp"),
     max_sequences: Optional[int] = typer.Option(None, min=1, help="at most this many held-out sequences"),
-    threads: int = typer.Option(1, min=1, help="torch threads for DGML inference"),
+    threads: int = opt.threads_option(),
     robustness: bool = typer.Option(True, help="the small fault matrix (normal, camera / "
                                     "tactile noise, camera blackout mid-grasp, one drifting input)"),
 ) -> None:

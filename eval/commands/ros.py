@@ -11,15 +11,18 @@ from typing import Optional
 
 import typer
 
+from eval.commands import options as opt
+
 
 def import_bag(
     bag: Path = typer.Argument(..., help="ROS 1 .bag file or ROS 2 bag directory (sqlite3 or mcap)"),
-    out: Path = typer.Option(..., help="output dataset directory (created atomically)"),
+    out: Path = opt.out_option("output dataset directory (created atomically)"),
     camera_topic: Optional[str] = typer.Option(None, help="sensor_msgs/Image or CompressedImage"),
     tactile_topic: Optional[str] = typer.Option(None, help="sensor_msgs/Image or CompressedImage"),
     pose_topic: Optional[str] = typer.Option(None, help="PoseStamped (or similar) topic, or /tf"),
     pose_frame: Optional[str] = typer.Option(None, help="parent:child frames of a TF chain"),
-    rate: Optional[float] = typer.Option(None, help="target rate in Hz (default 15, the paper's)"),
+    rate: Optional[float] = typer.Option(None, "--rate-hz", "--rate",
+                                         help="target rate in Hz (default 15, the paper's)"),
     mapping: Optional[Path] = typer.Option(None, help="YAML mapping file with any of these settings"),
     grasp_topic: Optional[str] = typer.Option(None, help="gripper state: Bool, JointState or Float"),
     grasps: Optional[str] = typer.Option(None, help="grasps as t0:t1,t0:t1 (s from the bag start)"),
@@ -54,15 +57,16 @@ def _checkpoint_file(path: Path | None) -> Path | None:
     return resolve_checkpoint(path)
 
 
-def tracker_factory(*, tracker: str, checkpoint: Path | None, estimators: list[str]):
+def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, estimators: list[str]):
     """``seq -> fusion.api.InHandTracker`` with fresh estimators per grasp, built by the one
     factory (:func:`estimators.factory.build`) from a typed :class:`InHandConfig`; names are
     checked here, before any grasp is read."""
     from estimators.factory import ESTIMATORS, EstimatorConfig, InHandConfig, TrackerConfig, build
     from eval.offline import TrackError
 
-    if tracker not in ("graph", "ekf"):
+    if tracker not in list(opt.Tracker):  # the CLI's choice check; here for callers in Python
         raise TrackError(f"--tracker {tracker!r}: expected graph or ekf")
+    tracker = opt.Tracker(tracker).value
     for name in estimators:
         if name not in ESTIMATORS:
             raise TrackError(f"--estimators: unknown estimator {name!r} ({', '.join(ESTIMATORS)})")
@@ -75,20 +79,22 @@ def tracker_factory(*, tracker: str, checkpoint: Path | None, estimators: list[s
 
 
 def track(
-    data: Path = typer.Option(..., help="dataset directory, or a ROS bag (streamed with --mapping)"),
-    out: Path = typer.Option(..., help="results directory"),
-    checkpoint: Optional[Path] = typer.Option(None, help="DGML checkpoint file or training run directory"),
-    tracker: str = typer.Option("graph", help="graph (GTSAM iSAM2) or ekf (filterpy)"),
+    data: Optional[Path] = opt.input_argument("dataset directory, or a ROS bag (ROS 1 .bag, ROS 2 "
+                                              "sqlite3 or mcap directory), streamed with --mapping"),
+    out: Path = opt.out_option(),
+    checkpoint: Optional[Path] = opt.checkpoint_option(),
+    tracker: opt.Tracker = opt.tracker_option(),
     estimators: str = typer.Option("dgml", help="comma list: dgml, optical_flow, tactile_slip, tactile_markers, tactile_icp"),
     split: Optional[str] = typer.Option(None, help="track only this split of the dataset"),
-    mapping: Optional[Path] = typer.Option(None, help="bag mapping file (when --data is a bag)"),
-    bag_format: str = typer.Option("ros2", help="pose bag: ros1, ros2, mcap or none"),
+    mapping: Optional[Path] = typer.Option(None, help="bag mapping file (when DATA is a bag)"),
+    bag_format: opt.BagFormat = opt.bag_format_option(),
+    data_flag: Optional[Path] = opt.deprecated_input_flag(),
 ) -> None:
     """Track recorded grasps offline: TUM/CSV/bag exports, a plot per grasp, config and metrics.
 
     A bag is streamed frame by frame into the tracker (no HDF5 copy; eval.sources).
 
-    Example: inhand track --data DATA/robot --out OUT --estimators tactile_slip --tracker graph
+    Example: inhand track DATA/robot.bag --mapping robot.yaml --out OUT --estimators tactile_slip
     """
     from common.atomic import staged_dir
     from eval.offline import run_track
@@ -97,6 +103,7 @@ def track(
     ckpt = _checkpoint_file(checkpoint)
     make = tracker_factory(tracker=tracker, checkpoint=ckpt,
                            estimators=[e.strip() for e in estimators.split(",") if e.strip()])
+    tracker, bag_format = tracker.value, bag_format.value
     config = {"data": str(data), "checkpoint": None if ckpt is None else str(ckpt), "tracker": tracker,
               "estimators": estimators, "split": split, "bag_format": bag_format}
     recording = open_recording(data, mapping=mapping, progress=True)  # before anything is written
@@ -115,10 +122,10 @@ def track(
 
 def export(
     source: Path = typer.Argument(..., help="a dataset directory (ground truth) or a track results directory"),
-    out: Path = typer.Option(..., help="output directory"),
+    out: Path = opt.out_option("output directory"),
     formats: str = typer.Option("tum,csv,bag", help="comma list of tum, csv, bag (poses), "
                                 "sensorbag (a dataset's frames, gripper poses and state as a bag)"),
-    bag_format: str = typer.Option("ros2", help="ros1, ros2 or mcap"),
+    bag_format: opt.BagFormat = opt.bag_format_option("bag format of bag / sensorbag (not none)"),
 ) -> None:
     """Export trajectories as TUM files (evo), CSV with covariances and a pose bag.
 
@@ -133,6 +140,6 @@ def export(
     fmts = [f.strip() for f in formats.split(",") if f.strip()]
     with staged_dir(out, markers=("poses", "poses.bag", "sensors", "sensors.bag", "export.json"),
                     inputs=(source,)) as tmp:
-        written = export_tracks(source, tmp, formats=fmts, bag_format=bag_format)
+        written = export_tracks(source, tmp, formats=fmts, bag_format=bag_format.value)
         atomic_write_text(tmp / "export.json", json.dumps({"source": str(source), "formats": fmts}))
     typer.echo(f"{out}: {len(written)} file(s) written")

@@ -7,19 +7,19 @@ from pathlib import Path
 
 import typer
 
-
-def _check_lights(lights: str) -> None:
-    # a bad choice is a usage error (exit 2), as click's own choice checks are
-    if lights not in ("default", "gelsight"):
-        raise typer.BadParameter(f"{lights!r}: expected default or gelsight", param_hint="--shader-lights")
+from eval.commands import options as opt
 
 
-def _check_gel(gel: str, renderer: str) -> None:
-    if gel not in ("default", "real"):
-        raise typer.BadParameter(f"{gel!r}: expected default or real", param_hint="--gel")
-    if gel != "default" and renderer != "shader":
-        raise typer.BadParameter(f"{gel}: gel profiles are for --tactile-renderer shader only",
+def _check_gel(gel: opt.Gel, renderer: opt.Renderer) -> None:
+    # an impossible combination is a usage error (exit 2), as click's own choice checks are
+    if gel != opt.Gel.default and renderer != opt.Renderer.shader:
+        raise typer.BadParameter(f"{gel.value}: gel profiles are for --tactile-renderer shader only",
                                  param_hint="--gel")
+
+
+def _check_channels(channels: int) -> None:
+    if channels not in (1, 3):
+        raise typer.BadParameter(f"{channels}: expected 1 or 3", param_hint="--tactile-channels")
 
 
 def generate_staged(cfg, out: Path, **kwargs):
@@ -42,17 +42,17 @@ def generate_staged(cfg, out: Path, **kwargs):
 
 
 def simulate(
-    preset: str = typer.Option("small", help="paper (15 objects, paper's split), small, or long"),
+    preset: opt.Preset = typer.Option(opt.Preset.small, help="paper (15 objects, paper's split), small, or long"),
     seed: int = typer.Option(0, help="seed; the same seed gives byte-identical arrays"),
-    out: Path = typer.Option(..., help="output dataset directory (must not hold a dataset)"),
-    tactile_renderer: str = typer.Option("shader", help="shader or taxim"),
+    out: Path = opt.out_option("output dataset directory (must not hold a dataset)"),
+    tactile_renderer: opt.Renderer = typer.Option(opt.Renderer.shader, help="shader or taxim"),
     workers: int = typer.Option(1, min=1, help="worker processes"),
     objects_file: list[Path] = typer.Option([], "--objects", help="extra object spec YAML files"),
     tactile_channels: int = typer.Option(1, help="1 or 3 tactile channels"),
     markers: bool = typer.Option(False, help="print markers on the gel"),
-    shader_lights: str = typer.Option("default", help="shader lighting: default, or gelsight "
-                                      "(fitted on a real sensor's ball presses)"),
-    gel: str = typer.Option("default", help="shader gel profile: default, or real (fitted on real "
+    shader_lights: opt.Lights = typer.Option(opt.Lights.default, help="shader lighting: default, or "
+                                             "gelsight (fitted on a real sensor's ball presses)"),
+    gel: opt.Gel = typer.Option(opt.Gel.default, help="shader gel profile: default, or real (fitted on real "
                             "GelSight frames; docs/sim_realism.md)"),
 ) -> None:
     """Simulate a visuo-tactile grasp dataset (camera + GelSight, ground truth, splits).
@@ -61,16 +61,14 @@ def simulate(
     """
     from tqdm import tqdm
 
-    from eval.sim.catalog import SimError, load_catalog
+    from eval.sim.catalog import load_catalog
     from eval.sim.config import preset as make_preset
     from eval.sim.generate import plan
 
-    if tactile_renderer not in ("shader", "taxim"):
-        raise SimError(f"--tactile-renderer {tactile_renderer!r}: expected shader or taxim")
-    if tactile_channels not in (1, 3):
-        raise SimError(f"--tactile-channels {tactile_channels}: expected 1 or 3")
-    _check_lights(shader_lights)  # usage first (exit 2), then what the machine lacks (exit 1)
+    _check_channels(tactile_channels)  # usage first (exit 2), then what the machine lacks (exit 1)
     _check_gel(gel, tactile_renderer)
+    preset, tactile_renderer, shader_lights, gel = (
+        preset.value, tactile_renderer.value, shader_lights.value, gel.value)
     if tactile_renderer == "taxim":  # before anything is written
         from eval.sim.taxim_backend import require_taxim
 
@@ -89,18 +87,18 @@ def simulate(
 
 
 def sim_preview(
-    out: Path = typer.Option(Path("sim_preview.png"), help="PNG to write"),
+    out: Path = opt.out_option("PNG to write", default=Path("sim_preview.png")),
     dataset: Path = typer.Option(None, help="read a sequence from this dataset instead of simulating"),
     sequence: str = typer.Option(None, help="sequence name in --dataset (default: the first)"),
     object_names: list[str] = typer.Option(["tape_a", "box_a"], "--object",
                                            help="catalog object(s) to simulate, one strip each"),
-    motion: str = typer.Option("combined", help="translation, rotation, combined or long"),
+    motion: opt.Motion = typer.Option(opt.Motion.combined, help="translation, rotation, combined or long"),
     seed: int = typer.Option(0, help="seed of the simulated sequence"),
     frames: int = typer.Option(6, min=1, max=20, help="frames in the strip"),
-    tactile_renderer: str = typer.Option("shader", help="shader or taxim"),
+    tactile_renderer: opt.Renderer = typer.Option(opt.Renderer.shader, help="shader or taxim"),
     tactile_channels: int = typer.Option(1, help="1 or 3 tactile channels"),
     markers: bool = typer.Option(False, help="print markers on the gel"),
-    shader_lights: str = typer.Option("default", help="shader lighting: default or gelsight"),
+    shader_lights: opt.Lights = typer.Option(opt.Lights.default, help="shader lighting: default or gelsight"),
 ) -> None:
     """Write a PNG strip of camera and tactile frames with their ground truth.
 
@@ -124,16 +122,10 @@ def sim_preview(
         missing = [n for n in object_names if n not in catalog]
         if missing:
             raise SimError(f"--object {missing[0]!r}: not in the catalog (has {sorted(catalog)})")
-        if motion not in ("translation", "rotation", "combined", "long"):
-            raise SimError(f"--motion {motion!r}: expected translation, rotation, combined or long")
-        if tactile_channels not in (1, 3):
-            raise SimError(f"--tactile-channels {tactile_channels}: expected 1 or 3")
-        if tactile_renderer not in ("shader", "taxim"):
-            raise SimError(f"--tactile-renderer {tactile_renderer!r}: expected shader or taxim")
-        _check_lights(shader_lights)
-        cfg = preset("long" if motion == "long" else "paper", renderer=tactile_renderer,
-                     channels=tactile_channels, markers=markers, shader_lights=shader_lights)
-        seqs = [simulate_sequence(spec=catalog[name], kind=motion, index=0,
+        _check_channels(tactile_channels)
+        cfg = preset("long" if motion == opt.Motion.long else "paper", renderer=tactile_renderer.value,
+                     channels=tactile_channels, markers=markers, shader_lights=shader_lights.value)
+        seqs = [simulate_sequence(spec=catalog[name], kind=motion.value, index=0,
                                   seed=np.random.SeedSequence(seed), cfg=cfg) for name in object_names]
     path = preview_png(seqs, out, frames=frames)
     typer.echo(f"{path}: {', '.join(s.name for s in seqs)}")
