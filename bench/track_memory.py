@@ -9,13 +9,16 @@ is recorded:
           into the tracker, no HDF5)
   import  the path ``track`` took before streaming, in one process: the bag imported into the
           store (``eval.importers.rosbag.import_bag``), then the store tracked (the baseline)
+  source  the bag source alone (``eval.sources.bag.BagRecording``): every frame read and
+          dropped, no tracker; separates the source's memory from the tracker's and the
+          outputs' (which hold O(T) poses and covariances by design)
 
 ``growth_mb``: peak at the longest minus the shortest length, per mode; flat means the stream's
 growth is small against the frames' size (``frames_mb``, what the import holds). Also checks
 that the stream run leaves no HDF5 file in its output.
 
 Usage: python -m bench.track_memory [--steps 300,3000] [--estimators optical_flow]
-                                    [--tracker graph] [--modes stream,import] --work DIR
+                                    [--tracker graph] [--modes stream,import,source] --work DIR
 """
 
 from __future__ import annotations
@@ -65,6 +68,16 @@ def child_import(bag: Path, mapping: Path, out: Path, estimators: str, tracker: 
     run_track(ds, ds.names, make, out / "run", config={}, bag_format="none", progress=False)
 
 
+def child_source(bag: Path, mapping: Path) -> None:
+    """Every frame of every grasp from the bag source, nothing kept (a checksum is printed)."""
+    from eval.importers.mapping import load_mapping
+    from eval.sources.bag import BagRecording
+
+    rec = BagRecording.open(bag, load_mapping(mapping))
+    total = sum(int(fr.camera[0, 0]) + int(fr.tactile[0, 0]) for n in rec.names for fr in rec.load(n))
+    print(total)
+
+
 def measure(argv: list[str]) -> dict[str, float]:
     """Peak RSS (MiB) and wall time (s) of one child process."""
     t0 = time.perf_counter()
@@ -89,6 +102,9 @@ def run_length(steps: int, work: Path, modes: list[str], estimators: str, tracke
             argv = ["-m", "eval.cli", "track", "--data", str(bag), "--mapping", str(mapping),
                     "--out", str(out), "--estimators", estimators, "--tracker", tracker,
                     "--bag-format", "none"]
+        elif mode == "source":
+            argv = ["-m", "bench.track_memory", "--child-source", str(bag), "--mapping", str(mapping),
+                    "--work", str(out)]
         else:
             argv = ["-m", "bench.track_memory", "--child-import", str(bag), "--mapping", str(mapping),
                     "--work", str(out), "--estimators", estimators, "--tracker", tracker]
@@ -102,13 +118,17 @@ def run_length(steps: int, work: Path, modes: list[str], estimators: str, tracke
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", default="300,3000", help="comma list of grasp lengths")
-    ap.add_argument("--modes", default="stream,import")
+    ap.add_argument("--modes", default="stream,import,source")
     ap.add_argument("--estimators", default="optical_flow")
     ap.add_argument("--tracker", default="graph")
     ap.add_argument("--work", type=Path, required=True, help="scratch directory for bags and runs")
     ap.add_argument("--mapping", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--child-import", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--child-source", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.child_source:
+        child_source(args.child_source, args.mapping)
+        return
     if args.child_import:
         child_import(args.child_import, args.mapping, args.work, args.estimators, args.tracker)
         return

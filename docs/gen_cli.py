@@ -32,6 +32,15 @@ command line behind it, are in [results.md](results.md); `DATA` and `OUT` stand 
 of your choice (`inhand simulate --preset paper --seed 0 --out DATA/paper` makes the paper's
 dataset).
 
+Conventions shared by every command (one definition each, `eval/commands/options.py`): the
+input is the first argument (`inhand track DATA`; the old `--data DATA` still works, hidden);
+`--out` is the result directory; choices (`--tracker graph|ekf`, `--bag-format`, `--preset`,
+...) are checked by the parser, a bad one is a usage error (exit 2); `--checkpoint` takes one
+DGML checkpoint (`track`, `slip`), `--checkpoints` several compared side by side (`eval`,
+`demo`, where `--checkpoint` is accepted too), each a `.pt` file or a training run directory
+(calibrated.pt, else best.pt, else last.pt); `--threads` defaults to 1 for inference;
+`--rate-hz` is a rate in Hz.
+
 | command | purpose |
 |---|---|
 """
@@ -63,7 +72,7 @@ Needs the extra `pip install -e ".[ros]"` (rosbags; `.[evo]` to check exports wi
 ```bash
 inhand import-bag recording.bag --out DATA/robot --camera-topic /gripper/camera/image_raw \\
     --tactile-topic /gelsight/image/compressed --pose-topic /tf --pose-frame base_link:tool0 \\
-    --grasp-topic /gripper/joint_states --rate 15
+    --grasp-topic /gripper/joint_states --rate-hz 15
 inhand import-bag rosbag2_recording --out DATA/robot2 --mapping robot.yaml --grasps 2.0:9.5,14:20
 ```
 
@@ -79,7 +88,7 @@ inhand import-bag rosbag2_recording --out DATA/robot2 --mapping robot.yaml --gra
   `std_msgs/Float32/64` width below `grasp_width_m`, joints summed per `grasp_joints`), explicit
   `--grasps t0:t1,...` (seconds from the bag start), or the whole bag as one grasp. The state
   topic is read first; images received more than 2 s outside every grasp are not decoded.
-- Sync: the camera is the clock. Its frames in each grasp are resampled to `--rate`
+- Sync: the camera is the clock. Its frames in each grasp are resampled to `--rate-hz`
   (`resample_indices`: 30 Hz -> 15 Hz keeps every second frame); each step takes the nearest
   tactile frame and the gripper pose (interpolated between neighbours) within
   `sync_tolerance_s` (0.02 s); steps without them are dropped and counted in a warning.
@@ -117,8 +126,11 @@ pregrasp_sigma: [2.0, 2.0, 0.035]
 # sensor: {camera: {...}, tactile: {...}}   # full meta["sensor"] sections, used as given
 ```""",
     "track": """\
-Tracks every grasp step by step through `fusion.api.InHandTracker` (a bag is first imported
-into `OUT/imported`). OUT holds `config.json`, `metrics.json` (per grasp and pooled over all
+Tracks every grasp step by step through `fusion.api.InHandTracker`. A bag is streamed
+(`eval.sources`): a first pass reads stamps, poses and calibration, the importer's
+synchronisation picks each step's frames, and a second pass decodes only those frames and hands
+them to the tracker one step at a time; no HDF5 copy, memory flat in the grasp length
+(docs/architecture.md, streaming). The steps are exactly those `import-bag` would store. OUT holds `config.json`, `metrics.json` (per grasp and pooled over all
 steps: ATE / RPE RMSE, ANEES, 95 % coverage of the in-hand and the world pose against the
 paper's ground truth; mean gate values), per grasp `grasps/NAME/{in_hand,world}.tum` (TUM:
 `stamp tx ty tz qx qy qz qw`, metres, readable by evo), `{in_hand,world}_reference.tum`,

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from eval.commands import options as opt
+
 
 def _size(text: str, option: str) -> tuple[int, int]:
     from eval.importers.folder import FolderImportError
@@ -25,8 +27,8 @@ def import_folder(
                                       "(leave out for a recording without a camera)."),
     tactile_prefix: str = typer.Option(None, help="Start of the tactile files' names, e.g. gelsight_img, "
                                        "or a video's name, e.g. camera_0 for camera_0.avi."),
-    rate_hz: float = typer.Option(None, help="Recording rate: stamp = (frame number - first) / rate "
-                                  "(default: a video's own frame rate, else 30 Hz)."),
+    rate_hz: float = opt.rate_hz_option(None, "Recording rate: stamp = (frame number - first) / rate "
+                                        "(default: a video's own frame rate, else 30 Hz)."),
     camera_size: str = typer.Option("240x320", help="Camera HxW box: frames are fitted inside it "
                                     "(source aspect kept; default: half VGA, see eval/importers/folder.py)."),
     tactile_size: str = typer.Option("240x320", help="Tactile HxW box, fitted like --camera-size."),

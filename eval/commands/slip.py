@@ -9,6 +9,8 @@ from typing import Iterator, Optional
 
 import typer
 
+from eval.commands import options as opt
+
 
 def _is_bag(path: Path) -> bool:
     return (path.is_file() and path.suffix == ".bag") or (path / "metadata.yaml").is_file()
@@ -52,12 +54,12 @@ def slip(
                                               "directory: adds DGML to the classical estimators"),
     labels: Optional[Path] = typer.Option(None, help="CSV of name,slip (1 slipped, 0 stable): "
                                           "adds the AUC of the fused score and of each estimator"),
-    tracker: str = typer.Option("graph", help="graph (GTSAM iSAM2) or ekf (filterpy)"),
+    tracker: opt.Tracker = opt.tracker_option(),
     mapping: Optional[Path] = typer.Option(None, help="bag mapping file (when DATA is a bag)"),
     camera_prefix: Optional[str] = typer.Option(None, help="image folders: start of the camera files' names"),
     tactile_prefix: Optional[str] = typer.Option(None, help="image folders: start of the tactile files' names"),
-    rate_hz: Optional[float] = typer.Option(None, help="image folders: recording rate in Hz (default: "
-                                            "a video's own rate, else 30)"),
+    rate_hz: Optional[float] = opt.rate_hz_option(None, "image folders: recording rate in Hz (default: "
+                                                  "a video's own rate, else 30)"),
     sensor: Optional[Path] = typer.Option(None, help="image folders: YAML with camera/tactile sensor sections"),
 ) -> None:
     """Per-grasp slip scores of the default tracker: slip probability, flag and evidence.

@@ -7,11 +7,13 @@ from typing import List, Optional
 
 import typer
 
+from eval.commands import options as opt
+
 Opt = typer.Option
 
 
 def train(
-    data: Path = Opt(..., "--data", help="Dataset directory (manifest splits train / eval)."),
+    data: Optional[Path] = opt.input_argument("Dataset directory (manifest splits train / eval)."),
     preset: str = Opt("half", help="Network preset: paper | half | half-lite | tiny."),
     variant: str = Opt("dgml", help="image | tactile | nogate | dgml."),
     out: Path = Opt(..., "--out", help="Run directory (config, metrics, curves, checkpoints)."),
@@ -46,10 +48,11 @@ def train(
                          "the manifest has it, else eval; unknown objects stay held out)."),
     val_max_sequences: int = Opt(16, help="Validate on at most this many sequences."),
     no_progress: bool = Opt(False, "--no-progress", help="Hide the progress bars."),
+    data_flag: Optional[Path] = opt.deprecated_input_flag(),
 ) -> None:
     """Train DGML (or a comparison variant) with Huber loss and Adam; validate every epoch.
 
-    Example: inhand train --data DATA/small --preset tiny --variant dgml --out RUN --epochs 2
+    Example: inhand train DATA/small --preset tiny --variant dgml --out RUN --epochs 2
     """
     from pydantic import ValidationError
 
