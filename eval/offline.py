@@ -374,7 +374,10 @@ def _sensor_bag(ds: Any, out: Path, bag_format: str) -> Path:
 def _offsets_of_run(run: Path) -> dict[str, int]:
     """ROS time offsets of the grasps of a track run, from the dataset its config names."""
     try:
-        data = Path(json.loads((run / "config.json").read_text())["data"])
+        config = json.loads((run / "config.json").read_text())
+        if "stamp_offsets_ns" in config:  # a streamed bag: no dataset to read them from
+            return {k: int(v) for k, v in config["stamp_offsets_ns"].items()}
+        data = Path(config["data"])
         if not (data / "manifest.json").is_file():
             data = run / "imported"
         from eval.store import Dataset

@@ -1,4 +1,6 @@
-"""CLI smoke tests: help lists the sub-commands; known errors are one line and exit 2."""
+"""CLI smoke tests: help lists the sub-commands; exit 0 / 1 (run-time error) / 2 (usage, a bad
+choice included); positional inputs with the hidden old ``--data``; a failing command leaves --out
+untouched."""
 
 from __future__ import annotations
 
@@ -20,3 +22,55 @@ def test_console_script_runs():
 
 def test_unknown_command_is_a_usage_error():
     assert main(["no-such-command"]) == 2
+
+
+import pytest  # noqa: E402
+
+BAD_CHOICES = [  # every Enum option: a value outside the choice is a usage error, before any work
+    ["track", "D", "--out", "O", "--tracker", "kalman"],
+    ["track", "D", "--out", "O", "--bag-format", "zip"],
+    ["export", "D", "--out", "O", "--bag-format", "zip"],
+    ["slip", "D", "--out", "O", "--tracker", "kalman"],
+    ["simulate", "--out", "O", "--preset", "huge"],
+    ["simulate", "--out", "O", "--tactile-renderer", "magic"],
+    ["simulate", "--out", "O", "--gel", "moon"],
+    ["sim-preview", "--out", "O.png", "--motion", "spin"],
+    ["sim-preview", "--out", "O.png", "--shader-lights", "sun"],
+]
+
+
+@pytest.mark.parametrize("argv", BAD_CHOICES, ids=lambda a: f"{a[0]}{a[-2]}")
+def test_bad_choice_is_a_usage_error_and_writes_nothing(argv, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert "is not one of" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+def test_input_is_positional_and_the_old_data_flag_still_works(tmp_path, capsys):
+    missing = str(tmp_path / "nothing")
+    flow = ["--estimators", "optical_flow"]
+    for argv in (["track", missing, *flow], ["track", "--data", missing, *flow], ["eval", missing],
+                 ["eval", "--data", missing]):
+        assert main([*argv, "--out", str(tmp_path / "o")]) == 1, argv
+        assert "nothing" in capsys.readouterr().err  # reached the command: a run-time error naming the input
+    assert main(["track", "--out", str(tmp_path / "o")]) == 2
+    assert main(["track", missing, "--data", missing, "--out", str(tmp_path / "o")]) == 2
+    assert not (tmp_path / "o").exists()
+
+
+def test_failing_command_leaves_its_out_untouched(tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "metrics.json").write_text("{}")  # a previous result
+    assert main(["track", str(tmp_path / "nothing"), "--out", str(out), "--estimators", "optical_flow"]) == 1
+    assert main(["eval", str(tmp_path / "nothing"), "--out", str(out), "--checkpoint", str(tmp_path)]) == 1
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json"] and (out / "metrics.json").read_text() == "{}"
+
+
+def test_shared_options_have_one_definition():
+    from eval.commands import options
+
+    assert options.THREADS == 1
+    assert [t.value for t in options.Tracker] == ["graph", "ekf"]
+    assert [f.value for f in options.BagFormat] == ["ros1", "ros2", "mcap", "none"]

@@ -107,8 +107,8 @@ def test_tracked_back_without_sensor_block_gives_the_store_track(tmp_path, capsy
     assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "direct"), *args]) == 0
     assert main(["track", "--data", str(tmp_path / "x" / "sensors"), "--mapping", str(tmp_path / "m.yaml"),
                  "--out", str(tmp_path / "bag"), *args]) == 0, capsys.readouterr().err
-    imported = Dataset.open(tmp_path / "bag" / "imported")
-    for name, got in zip(ds.names, imported.names):
+    streamed = sorted(p.name for p in (tmp_path / "bag" / "grasps").iterdir())  # no HDF5 copy
+    for name, got in zip(ds.names, streamed):
         a = np.load(tmp_path / "direct" / "grasps" / name / "track.npz")
         b = np.load(tmp_path / "bag" / "grasps" / got / "track.npz")
         for key in ("in_hand", "in_hand_cov", "world"):

@@ -136,6 +136,10 @@ def test_track_on_imported_bag_reproduces_original(tmp_path, monkeypatch, capsys
     np.testing.assert_allclose(b["in_hand"], a["in_hand"], atol=1e-9)
     np.testing.assert_allclose(b["world"], a["world"], atol=1e-9)
     assert (tmp_path / "run1" / "poses.bag").is_file()
+    assert not (tmp_path / "run1" / "imported").exists() and not list((tmp_path / "run1").rglob("*.h5"))
+    from eval.offline import _offsets_of_run  # `export RUN` restores the bag's ROS time
+
+    assert _offsets_of_run(tmp_path / "run1") == {"rec_g000": 1_700_000_000_000_000_000}
 
 
 def test_export_command_from_dataset_and_run(tmp_path, capsys):

@@ -109,9 +109,10 @@ def track(
     recording = open_recording(data, mapping=mapping, progress=True)  # before anything is written
     for line in recording.notes:
         typer.echo(f"inhand: warning: {line}", err=True)
-    if getattr(recording, "mapping", None) is not None:
-        config["mapping"] = recording.mapping.model_dump(mode="json")
     names = recording.split(split) if split else recording.names
+    if getattr(recording, "mapping", None) is not None:  # a bag: what `export RUN` needs later
+        config["mapping"] = recording.mapping.model_dump(mode="json")
+        config["stamp_offsets_ns"] = {n: int(recording.meta(n).get("stamp_offset_ns", 0)) for n in names}
     with staged_dir(out, markers=("config.json", "metrics.json"), inputs=(data,)) as tmp:  # swapped whole
         metrics = run_track(recording, names, make, tmp, config=config, bag_format=bag_format)
     pooled = metrics.get("pooled", {}).get("in_hand")
