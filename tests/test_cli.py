@@ -74,3 +74,15 @@ def test_shared_options_have_one_definition():
     assert options.THREADS == 1
     assert [t.value for t in options.Tracker] == ["graph", "ekf"]
     assert [f.value for f in options.BagFormat] == ["ros1", "ros2", "mcap", "none"]
+
+
+def test_a_missing_extra_is_refused_at_the_start(tmp_path, monkeypatch, capsys):
+    from eval.commands import options
+
+    monkeypatch.setattr(options, "_have", lambda module: module != "rosbags")
+    out = tmp_path / "o"
+    assert main(["track", str(tmp_path), "--out", str(out), "--estimators", "optical_flow"]) == 1
+    assert "--bag-format ros2 (or give --bag-format none) needs the optional extra" in capsys.readouterr().err
+    assert main(["export", str(tmp_path), "--out", str(out), "--formats", "tum,bag"]) == 1
+    assert "inhand[ros]" in capsys.readouterr().err
+    assert not out.exists()

@@ -144,3 +144,18 @@ def input_argument(help: str, *, key: str = "data") -> Any:
 def deprecated_input_flag(key: str = "data") -> Any:
     """Hidden ``--data PATH``: the old spelling of the positional input, still accepted."""
     return typer.Option(None, f"--{key}", hidden=True, callback=_input_callback(key, flag=True))
+
+
+def _have(module: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(module) is not None
+
+
+def require_extra(module: str, *, extra: str, why: str) -> None:
+    """Refuse to start (exit 1, nothing written) when the optional ``module`` is missing,
+    rather than failing after the work is done."""
+    if not _have(module):
+        from eval.errors import EvalError
+
+        raise EvalError(f"{why} needs the optional extra: pip install 'inhand[{extra}]'")

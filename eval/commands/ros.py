@@ -104,6 +104,8 @@ def track(
     make = tracker_factory(tracker=tracker, checkpoint=ckpt,
                            estimators=[e.strip() for e in estimators.split(",") if e.strip()])
     tracker, bag_format = tracker.value, bag_format.value
+    if bag_format != "none":
+        opt.require_extra("rosbags", extra="ros", why=f"--bag-format {bag_format} (or give --bag-format none)")
     config = {"data": str(data), "checkpoint": None if ckpt is None else str(ckpt), "tracker": tracker,
               "estimators": estimators, "split": split, "bag_format": bag_format}
     recording = open_recording(data, mapping=mapping, progress=True)  # before anything is written
@@ -139,6 +141,8 @@ def export(
     from eval.store import atomic_write_text
 
     fmts = [f.strip() for f in formats.split(",") if f.strip()]
+    if {"bag", "sensorbag"} & set(fmts):
+        opt.require_extra("rosbags", extra="ros", why="--formats bag / sensorbag")
     with staged_dir(out, markers=("poses", "poses.bag", "sensors", "sensors.bag", "export.json"),
                     inputs=(source,)) as tmp:
         written = export_tracks(source, tmp, formats=fmts, bag_format=bag_format.value)
