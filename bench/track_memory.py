@@ -80,14 +80,17 @@ def child_source(bag: Path, mapping: Path) -> None:
 
 def measure(argv: list[str]) -> dict[str, float]:
     """Peak RSS (MiB) and wall time (s) of one child process."""
+    import tempfile
+
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, *argv], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
-    err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
-    proc.returncode = os.waitstatus_to_exitcode(status)
+    with tempfile.TemporaryFile() as log:  # a file, not a pipe: a full pipe would block the child
+        proc = subprocess.Popen([sys.executable, *argv], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log)
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        log.seek(max(0, log.seek(0, 2) - 2000))
+        err = log.read().decode(errors="replace")
     if proc.returncode:
-        raise SystemExit(f"child {' '.join(argv)} failed ({proc.returncode}): {err[-2000:]}")
+        raise SystemExit(f"child {' '.join(argv)} failed ({proc.returncode}): {err}")
     return {"peak_rss_mb": round(usage.ru_maxrss / 1024.0, 1), "wall_s": round(time.perf_counter() - t0, 1)}
 
 
