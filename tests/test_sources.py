@@ -25,13 +25,13 @@ TOPICS = dict(camera_topic="/camera/image_raw", tactile_topic="/tactile/image_ra
 START = 1_700_000_000_000_000_000
 
 
-def _bag(path, *, ros=2, storage="sqlite3", compressed=False, seconds=3.0, seed=0):
-    """Camera 30 Hz, tactile 24 Hz (offset 7 ms), poses 100 Hz, gripper closed in two windows;
-    messages written in time order as a recorder does."""
+def _bag(path, *, ros=2, storage="sqlite3", compressed=False, seconds=3.0, seed=0, tactile_hz=24):
+    """Camera 30 Hz, tactile ``tactile_hz`` (offset 7 ms), poses 100 Hz, gripper closed in two
+    windows; messages written in time order as a recorder does."""
     rng = np.random.default_rng(seed)
     typ = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
     events = [(int(k * 1e9 / 30), "camera") for k in range(int(seconds * 30))]
-    events += [(int(7e6 + k * 1e9 / 24), "tactile") for k in range(int(seconds * 24))]
+    events += [(int(7e6 + k * 1e9 / tactile_hz), "tactile") for k in range(int(seconds * tactile_hz))]
     events += [(int(k * 1e7), "pose") for k in range(int(seconds * 100))]
     events += [(int(k * 1e8), "closed") for k in range(int(seconds * 10))]
     with BagWriter(path, ros=ros, storage=storage) as w:
@@ -130,3 +130,19 @@ def test_bag_without_synchronised_steps_is_refused_before_tracking(tmp_path):
     bag = _bag(tmp_path / "rec", seconds=1.5)
     with pytest.raises(BagImportError, match="no grasp has two or more synchronised steps"):
         BagRecording.open(bag, load_mapping(None, **TOPICS, sync_tolerance_s=1e-6))
+
+
+def test_a_tactile_frame_shared_by_steps_is_handed_on_as_a_copy(tmp_path):
+    """Tactile at 10 Hz under a 15 Hz camera: several steps take the same tactile message (as
+    the import does, within a 70 ms tolerance); each step gets its own array, as from the store."""
+    bag = _bag(tmp_path / "slow", seconds=2.0, tactile_hz=10)
+    mapping = load_mapping(None, **TOPICS, sync_tolerance_s=0.07)
+    import_bag(bag, tmp_path / "ds", mapping)
+    ds, rec = Dataset.open(tmp_path / "ds"), BagRecording.open(bag, mapping)
+    name = ds.names[0]
+    picks = rec.grasps[name][1]["tactile"]
+    assert len(set(picks)) < len(picks)  # shared messages
+    assert _same(rec.load(name), ds.load(name)) == ds.length(name)
+    frames = list(rec.load(name))
+    for a, b in zip(frames, frames[1:]):
+        assert not np.shares_memory(a.tactile, b.tactile)

@@ -123,12 +123,13 @@ class BagRecording:
                 continue
             buf[role][ordinal] = self._decode(role, msg, msgtype, ordinal)
             while t < header.length and all(picks[r][t] in buf[r] for r in ROLES):
-                yield Frame(t, float(header.stamps[t]), buf["camera"][picks["camera"][t]],
-                            buf["tactile"][picks["tactile"][t]], np.asarray(header.gripper_poses[t]))
-                for r in ROLES:
-                    uses[r][picks[r][t]] -= 1
-                    if not uses[r][picks[r][t]]:
-                        del buf[r][picks[r][t]]
+                frames = {}
+                for r in ROLES:  # a frame that a later step reuses is handed on as a copy, as the
+                    uses[r][picks[r][t]] -= 1  # store's arrays are, so no step sees another's edits
+                    keep = uses[r][picks[r][t]] > 0
+                    frames[r] = buf[r][picks[r][t]].copy() if keep else buf[r].pop(picks[r][t])
+                yield Frame(t, float(header.stamps[t]), frames["camera"], frames["tactile"],
+                            np.asarray(header.gripper_poses[t]))
                 t += 1
         if t < header.length:
             raise rb.BagImportError(f"{self.root}: grasp {name}: step {t} of {header.length} not found "
