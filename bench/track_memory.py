@@ -3,7 +3,8 @@
 For each length in ``--steps`` a seeded synthetic grasp (15 Hz, the paper's frame sizes 80x120
 camera and 160x120 tactile, noise images, a smooth gripper motion) is written as a ROS 1 bag;
 then each mode runs in a fresh child process and its peak RSS (``ru_maxrss`` from ``wait4``)
-is recorded:
+is recorded (the bag is written by a child as well, so the parent stays small: Linux carries a
+parent's peak RSS into its children's ``ru_maxrss``; ``parent_peak_rss_mb`` is that floor):
 
   stream  ``python -m eval.cli track --data BAG`` (eval.sources: frames from the bag straight
           into the tracker, no HDF5)
@@ -95,7 +96,10 @@ def measure(argv: list[str]) -> dict[str, float]:
 
 
 def run_length(steps: int, work: Path, modes: list[str], estimators: str, tracker: str) -> list[dict]:
-    bag = synthetic_bag(work / f"grasp{steps}.bag", steps)
+    # the bag is written by a child too: Linux carries a parent's peak RSS into a child's
+    # ru_maxrss across fork / exec, so the parent must never hold the frames itself
+    bag = work / f"grasp{steps}.bag"
+    measure(["-m", "bench.track_memory", "--child-bag", str(bag), "--steps", str(steps), "--work", str(work)])
     mapping = work / "mapping.yaml"
     mapping.write_text(MAPPING)
     rows = []
@@ -128,7 +132,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--mapping", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--child-import", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--child-source", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--child-bag", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.child_bag:
+        synthetic_bag(args.child_bag, int(args.steps))
+        return
     if args.child_source:
         child_source(args.child_source, args.mapping)
         return
@@ -143,7 +151,11 @@ def main(argv: list[str] | None = None) -> None:
     lo, hi = min(lengths), max(lengths)
     growth = {m: round(peak[(m, hi)] - peak[(m, lo)], 1) for m in modes}
     frames_mb = round((hi - lo) * (80 * 120 + 160 * 120) / 2**20, 1)
+    import resource
+
+    floor = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
     print(json.dumps({"bench": "track_memory", "python": platform.python_version(),
+                      "parent_peak_rss_mb": floor,  # a lower bound of every child's reading
                       "estimators": args.estimators, "tracker": args.tracker, "rows": rows,
                       "growth_mb": growth, "frames_mb_between_lengths": frames_mb,
                       "ratio_import_over_stream_at_longest":

@@ -47,7 +47,9 @@ def simulate(
     out: Path = opt.out_option("output dataset directory (must not hold a dataset)"),
     tactile_renderer: opt.Renderer = typer.Option(opt.Renderer.shader, help="shader or taxim"),
     workers: int = typer.Option(1, min=1, help="worker processes"),
-    objects_file: list[Path] = typer.Option([], "--objects", help="extra object spec YAML files"),
+    objects_file: list[Path] = typer.Option([], "--object-spec", "--objects",
+                                            help="extra object spec YAML file (repeat); catalog "
+                                            "names are --object, in sim-preview"),
     tactile_channels: int = typer.Option(1, help="1 or 3 tactile channels"),
     markers: bool = typer.Option(False, help="print markers on the gel"),
     shader_lights: opt.Lights = typer.Option(opt.Lights.default, help="shader lighting: default, or "
