@@ -99,22 +99,24 @@ def track_sequence(tracker: StepTracker, seq: Sequence | Source, *,
                    progress: Callable[[], None] | None = None) -> GraspTrack:
     """Stream ``seq`` (a Sequence or an :class:`eval.sources.Source`) frame by frame through
     ``tracker`` (started at frame 0 with the pre-grasp prior); frames are not kept."""
-    states: list[Any] = []
+    est: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {"in_hand": [], "world": []}
+    scalars: list[dict[str, float]] = []
     for fr in as_source(seq):
-        if not states:
-            states.append(tracker.start(pre_grasp_pose=np.asarray(seq.pregrasp_pose, np.float64),
-                                        covariance=np.asarray(seq.pregrasp_cov, np.float64),
-                                        gripper_pose=fr.gripper_pose, stamp=fr.stamp,
-                                        camera=fr.camera, tactile=fr.tactile))
-            continue
-        states.append(tracker.step(camera=fr.camera, tactile=fr.tactile,
-                                   gripper_pose=fr.gripper_pose, stamp=fr.stamp))
-        if progress is not None:
-            progress()
-    if len(states) != seq.length:
-        raise TrackError(f"{seq.name}: the source gave {len(states)} frame(s), its header {seq.length}")
-    est = {k: [_estimate(s, k) for s in states] for k in ("in_hand", "world")}
-    scalars = [_scalars(s) for s in states]
+        if not scalars:
+            state = tracker.start(pre_grasp_pose=np.asarray(seq.pregrasp_pose, np.float64),
+                                  covariance=np.asarray(seq.pregrasp_cov, np.float64),
+                                  gripper_pose=fr.gripper_pose, stamp=fr.stamp,
+                                  camera=fr.camera, tactile=fr.tactile)
+        else:
+            state = tracker.step(camera=fr.camera, tactile=fr.tactile,
+                                 gripper_pose=fr.gripper_pose, stamp=fr.stamp)
+            if progress is not None:
+                progress()
+        for kind in est:  # what the result needs, not the whole state (memory per step)
+            est[kind].append(_estimate(state, kind))
+        scalars.append(_scalars(state))
+    if len(scalars) != seq.length:
+        raise TrackError(f"{seq.name}: the source gave {len(scalars)} frame(s), its header {seq.length}")
     keys = sorted({k for s in scalars for k in s})
     # a health flag absent at a step is 0 there; a gate value absent is unknown (NaN)
     extras = {k: np.array([s.get(k, 0.0 if k.startswith("health_") else np.nan) for s in scalars])
