@@ -139,7 +139,12 @@ def _track_both_ways(tmp_path, ds, direct, fmt: str, args: list[str]) -> dict[st
                  "--bag-format", fmt]) == 0
     bag = next((tmp_path / f"x{fmt}").glob("sensors*"))
     _track(bag, tmp_path / fmt, args, mapping=tmp_path / "m.yaml")
-    imported = Dataset.open(tmp_path / fmt / "imported")
+    from eval.importers.mapping import load_mapping  # track streams the bag (no OUT/imported):
+    from eval.importers.rosbag import import_bag  # the same grasps, imported for the comparison
+
+    assert not (tmp_path / fmt / "imported").exists()
+    import_bag(bag, tmp_path / f"imported{fmt}", load_mapping(tmp_path / "m.yaml"))
+    imported = Dataset.open(tmp_path / f"imported{fmt}")
     assert len(imported.names) == len(ds.names)
     return {name: (np.load(direct / "grasps" / name / "track.npz"),
                    np.load(tmp_path / fmt / "grasps" / got / "track.npz"), ds.load(name), imported.load(got))
