@@ -107,8 +107,8 @@ def test_tracked_back_without_sensor_block_gives_the_store_track(tmp_path, capsy
     assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "direct"), *args]) == 0
     assert main(["track", "--data", str(tmp_path / "x" / "sensors"), "--mapping", str(tmp_path / "m.yaml"),
                  "--out", str(tmp_path / "bag"), *args]) == 0, capsys.readouterr().err
-    imported = Dataset.open(tmp_path / "bag" / "imported")
-    for name, got in zip(ds.names, imported.names):
+    streamed = sorted(p.name for p in (tmp_path / "bag" / "grasps").iterdir())  # no HDF5 copy
+    for name, got in zip(ds.names, streamed):
         a = np.load(tmp_path / "direct" / "grasps" / name / "track.npz")
         b = np.load(tmp_path / "bag" / "grasps" / got / "track.npz")
         for key in ("in_hand", "in_hand_cov", "world"):
@@ -139,7 +139,12 @@ def _track_both_ways(tmp_path, ds, direct, fmt: str, args: list[str]) -> dict[st
                  "--bag-format", fmt]) == 0
     bag = next((tmp_path / f"x{fmt}").glob("sensors*"))
     _track(bag, tmp_path / fmt, args, mapping=tmp_path / "m.yaml")
-    imported = Dataset.open(tmp_path / fmt / "imported")
+    from eval.importers.mapping import load_mapping  # track streams the bag (no OUT/imported):
+    from eval.importers.rosbag import import_bag  # the same grasps, imported for the comparison
+
+    assert not (tmp_path / fmt / "imported").exists()
+    import_bag(bag, tmp_path / f"imported{fmt}", load_mapping(tmp_path / "m.yaml"))
+    imported = Dataset.open(tmp_path / f"imported{fmt}")
     assert len(imported.names) == len(ds.names)
     return {name: (np.load(direct / "grasps" / name / "track.npz"),
                    np.load(tmp_path / fmt / "grasps" / got / "track.npz"), ds.load(name), imported.load(got))

@@ -136,6 +136,10 @@ def test_track_on_imported_bag_reproduces_original(tmp_path, monkeypatch, capsys
     np.testing.assert_allclose(b["in_hand"], a["in_hand"], atol=1e-9)
     np.testing.assert_allclose(b["world"], a["world"], atol=1e-9)
     assert (tmp_path / "run1" / "poses.bag").is_file()
+    assert not (tmp_path / "run1" / "imported").exists() and not list((tmp_path / "run1").rglob("*.h5"))
+    from eval.offline import _offsets_of_run  # `export RUN` restores the bag's ROS time
+
+    assert _offsets_of_run(tmp_path / "run1") == {"rec_g000": 1_700_000_000_000_000_000}
 
 
 def test_export_command_from_dataset_and_run(tmp_path, capsys):
@@ -153,6 +157,8 @@ def test_export_command_from_dataset_and_run(tmp_path, capsys):
 
 
 def test_state_adapter_and_errors(tmp_path, capsys):
+    from eval.commands import ros as ros_cmd
+
     est = PoseEstimate(np.array([1.0, 2.0, 0.1]), np.eye(3), 0.0)
 
     @dataclass
@@ -165,8 +171,15 @@ def test_state_adapter_and_errors(tmp_path, capsys):
     with pytest.raises(TrackError, match="has no world pose and covariance"):
         _estimate(Flat(est.pose, est.covariance), "world")
     ds = _dataset(tmp_path, [grasp("a")])
-    assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "r"), "--tracker", "kalman"]) == 1
-    assert "--tracker 'kalman': expected graph or ekf" in capsys.readouterr().err
+    assert main(["track", str(ds.root), "--out", str(tmp_path / "r"), "--tracker", "kalman"]) == 2  # a choice: usage
+    assert "'kalman' is not one of" in capsys.readouterr().err
+    with pytest.raises(TrackError, match="--tracker 'kalman': expected graph or ekf"):
+        ros_cmd.tracker_factory(tracker="kalman", checkpoint=None, estimators=["optical_flow"])
+    assert main(["track", "--out", str(tmp_path / "r")]) == 2  # no input
+    assert "missing input DATA" in capsys.readouterr().err
+    assert main(["track", str(ds.root), "--data", str(ds.root), "--out", str(tmp_path / "r")]) == 2
+    assert "give DATA or --data, not both" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
     assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "r"), "--estimators", "sonar"]) == 1
     assert "unknown estimator 'sonar'" in capsys.readouterr().err
     assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "r"), "--checkpoint", str(tmp_path)]) == 1
@@ -232,9 +245,10 @@ def test_simulated_grasps_through_a_sensor_bag_track_identically(tmp_path, capsy
     assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "direct"), *args]) == 0
     assert main(["track", "--data", str(tmp_path / "x" / "sensors"), "--mapping", str(tmp_path / "m.yaml"),
                  "--out", str(tmp_path / "bag"), *args]) == 0, capsys.readouterr().err
-    imported = Dataset.open(tmp_path / "bag" / "imported")
-    assert len(imported) == len(ds) == 6
-    for name, got in zip(ds.names, imported.names):
+    assert not (tmp_path / "bag" / "imported").exists()  # streamed: no HDF5 copy
+    streamed = sorted(p.name for p in (tmp_path / "bag" / "grasps").iterdir())
+    assert len(streamed) == len(ds) == 6
+    for name, got in zip(ds.names, streamed):
         a = np.load(tmp_path / "direct" / "grasps" / name / "track.npz")
         b = np.load(tmp_path / "bag" / "grasps" / got / "track.npz")
         np.testing.assert_allclose(b["in_hand"], a["in_hand"], atol=1e-9)
