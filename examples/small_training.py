@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ds = tiny_dataset(args.out / "sim", steps=args.steps)
     run = args.out / "run"
-    command = ["train", "--data", str(ds.root), "--preset", "tiny", "--variant", "dgml",
+    command = ["train", str(ds.root), "--preset", "tiny", "--variant", "dgml",
                "--out", str(run), "--epochs", str(args.epochs), "--window", "5",
                "--windows-per-epoch", "16", "--threads", "1", "--no-progress"]
     print("inhand", " ".join(command))

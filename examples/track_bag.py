@@ -5,7 +5,7 @@ Run from the repository root (needs the ``ros`` extra, ``pip install -e ".[ros]"
     python examples/track_bag.py --out OUT --steps 40
 
 The same three steps work on a recording of your own robot: write a mapping file naming your
-topics (and, for real sensors, their calibration), then ``inhand track --data BAG --mapping
+topics (and, for real sensors, their calibration), then ``inhand track BAG --mapping
 FILE --out OUT``. Here the mapping file also carries the simulator's ``sensor:`` section, so the
 bag is read with the geometry it was rendered with. Without the ``ros`` extra the example says
 so and exits 0.
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     commands = [
         ["export", str(ds.root), "--out", str(args.out / "export"), "--formats", "sensorbag",
          "--bag-format", "mcap"],
-        ["track", "--data", str(bag), "--mapping", str(mapping), "--out", str(args.out / "track"),
+        ["track", str(bag), "--mapping", str(mapping), "--out", str(args.out / "track"),
          "--estimators", "tactile_slip", "--tracker", "graph", "--bag-format", "none"],
     ]
     for command in commands:
