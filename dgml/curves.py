@@ -45,7 +45,9 @@ def _plot(path: Path, history: Sequence[dict[str, Any]]) -> None:
              title="gate values")
     ax_g.legend()
     fig.tight_layout()
-    tmp = path.with_name(f".tmp-{path.name}")
-    fig.savefig(tmp, dpi=100, format="png")
+    buf = io.BytesIO()  # rendered in memory, written by the one atomic writer
+    fig.savefig(buf, dpi=100, format="png")
     plt.close(fig)
-    tmp.replace(path)
+    from dgml.checkpoint import atomic_write_bytes
+
+    atomic_write_bytes(path, buf.getvalue())

@@ -286,6 +286,7 @@ def fit(cfg: TrainConfig, *, train_cache: FrameCache, val_cache: FrameCache,
     net = distributed.wrap(model, dist, device)
     if dist.main:
         run.mkdir(parents=True, exist_ok=True)
+        _remove_stale(run)
         _write_json(run / "config.json", {"train": cfg.model_dump(),
                                           "model": model.config.to_dict(), "world_size": dist.world})
     deadline = None if cfg.max_minutes is None else time.monotonic() + 60 * cfg.max_minutes
@@ -310,13 +311,32 @@ def fit(cfg: TrainConfig, *, train_cache: FrameCache, val_cache: FrameCache,
     distributed.finish(dist)
     if not dist.main:
         return {"rank": dist.rank, "epochs_completed": len(history)}
-    return metrics or json.loads((run / "metrics.json").read_text())
+    if not metrics:  # resumed with no epoch left: last.pt may be newer than metrics.json
+        metrics = _summarise(run, model, history, train_cache, val_cache)
+    return metrics
+
+
+#: what :func:`fit` writes into a run directory (each through ``atomic_write_bytes``)
+RUN_FILES = ("config.json", "last.pt", "best.pt", "curves.csv", "curves.png", "metrics.json")
+
+
+def _remove_stale(run: Path) -> None:
+    """Remove the temporaries (``.tmp-<file>-*``) of a run killed while writing one of
+    :data:`RUN_FILES`; the files themselves are whole (written by rename)."""
+    for name in RUN_FILES:
+        for tmp in run.glob(f".tmp-{name}*"):
+            if tmp.is_file() and not tmp.is_symlink():
+                tmp.unlink(missing_ok=True)
 
 
 def _finish_epoch(run: Path, model: DGMLNet, opt: torch.optim.Optimizer,
                   rng: np.random.Generator, cfg: TrainConfig, history: list[dict[str, Any]],
                   train_cache: FrameCache, val_cache: FrameCache) -> dict[str, Any]:
-    """Checkpoint (last.pt, best.pt), curves and metrics.json after an epoch."""
+    """Checkpoints, curves and metrics.json after an epoch, in an order that a SIGKILL between
+    any two writes cannot break: ``best.pt`` before ``last.pt`` (a resume from ``last.pt``
+    never skips the epoch that set ``best.pt``), ``last.pt`` (what ``--resume`` continues
+    from) before the summary, ``metrics.json`` last (it never claims an epoch ``last.pt``
+    lacks; a resume with no epoch left rewrites the summary)."""
     payload = {"model": model.config.to_dict(),
                "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
                "normalisation": {"input_mean": model.input_mean.tolist(),
@@ -324,10 +344,16 @@ def _finish_epoch(run: Path, model: DGMLNet, opt: torch.optim.Optimizer,
                                  "target_scale": model.target_scale.tolist()},
                "optimizer": opt.state_dict(), "epoch": len(history), "rng": rng_state(rng),
                "config": cfg.model_dump(), "history": history}
-    save_checkpoint(run / "last.pt", payload)
-    best = min(history, key=lambda h: h["val_loss"])
-    if best is history[-1]:
+    if min(history, key=lambda h: h["val_loss"]) is history[-1]:
         save_checkpoint(run / "best.pt", payload)
+    save_checkpoint(run / "last.pt", payload)
+    return _summarise(run, model, history, train_cache, val_cache)
+
+
+def _summarise(run: Path, model: DGMLNet, history: list[dict[str, Any]],
+               train_cache: FrameCache, val_cache: FrameCache) -> dict[str, Any]:
+    """Write ``curves.csv/png`` and then ``metrics.json`` from the epoch history."""
+    best = min(history, key=lambda h: h["val_loss"])
     write_curves(run, history)
     last = history[-1]
     metrics = {"epochs_completed": len(history), "best_epoch": best["epoch"],

@@ -370,7 +370,10 @@ def _safe_name(bag: Path) -> str:
 def import_bag(bag: Path | str, out: Path | str, mapping: BagMapping, *, overwrite: bool = False,
                progress: bool = False) -> ImportReport:
     """Import ``bag`` into a new dataset at ``out``; on any error ``out`` is left as it was."""
+    from common.atomic import clean_stale
+
     bag, out = Path(bag), Path(out)
+    clean_stale(out)  # a killed run's leftovers go even when this run is refused
     if out.exists() and not overwrite:
         raise BagImportError(f"{out}: output exists (give --overwrite to replace it)")
     if out.exists() and not (out / "manifest.json").is_file() and any(Path(out).iterdir()):
