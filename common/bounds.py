@@ -63,8 +63,14 @@ def exceeded(name: str, value: float, *, field: str) -> str | None:
     b, lim = BOUNDS[name], limit(name)
     if value == value and value <= lim:  # NaN fails
         return None
-    return (f"{field}: {value:g} {b.unit} exceeds the bound {name} = {lim:g} ({b.why}; "
-            f"set {b.env} to raise it)")
+    return (f"{field}: {_number(value)} {b.unit} exceeds the bound {name} = {_number(lim)} "
+            f"({b.why}; set {b.env} to raise it)")
+
+
+def _number(value: float) -> str:
+    """An exact integer where the value is one (1048577, not 1.04858e+06), else ``%g``."""
+    return f"{int(value)}" if value == value and abs(value) < 1e15 and value == int(value) \
+        else f"{value:g}"
 
 
 def table() -> str:

@@ -230,11 +230,42 @@ def _run_epoch(model: DGMLNet, opt: torch.optim.Optimizer, cache: FrameCache,
 
 def _resumed(cfg: TrainConfig, run: Path) -> tuple[TrainConfig, dict[str, Any]]:
     """The stored config (with this call's epochs/max_minutes/device/threads) and checkpoint."""
-    ckpt = load_checkpoint(run / "last.pt")
+    from pydantic import ValidationError
+
+    path = run / "last.pt"
+    ckpt = load_checkpoint(path)
+    for key, kind in (("config", dict), ("history", list), ("optimizer", dict), ("rng", dict)):
+        if not isinstance(ckpt.get(key), kind):
+            raise DGMLError(f"{path}: field {key!r} must be a {kind.__name__} to resume from")
+    if not all(isinstance(h, dict) and {"epoch", "val_loss", "timed_out"} <= set(h)
+               for h in ckpt["history"]):
+        raise DGMLError(f"{path}: field 'history' must hold one record per epoch")
     stored = dict(ckpt["config"])
     stored.update(epochs=cfg.epochs, max_minutes=cfg.max_minutes, device=cfg.device,
                   threads=cfg.threads, data=cfg.data, out=cfg.out)
-    return TrainConfig(**stored), ckpt
+    try:
+        return TrainConfig(**stored), ckpt
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise DGMLError(f"{path}: field 'config.{'.'.join(map(str, err['loc']))}': "
+                        f"{err['msg']}") from None
+
+
+def _restore(model: DGMLNet, opt: torch.optim.Optimizer, rng: np.random.Generator,
+             ckpt: dict[str, Any], where: Path) -> list[dict[str, Any]]:
+    """Weights, optimiser and every RNG of a resumed run; its epoch history. A checkpoint
+    whose parts do not fit this model (another preset, damaged state) is one DGMLError."""
+    parts = (("state_dict", lambda: model.load_state_dict(ckpt["state_dict"])),
+             ("optimizer", lambda: opt.load_state_dict(ckpt["optimizer"])),
+             ("rng", lambda: restore_rng_state(ckpt["rng"], rng)))
+    for field, load in parts:
+        try:
+            load()
+        except (RuntimeError, ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:
+            msg = " ".join(str(exc).split())[:200]
+            raise DGMLError(f"{where}: field {field!r} does not fit this run, cannot resume "
+                            f"({type(exc).__name__}: {msg})") from None
+    return list(ckpt["history"])
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -279,10 +310,7 @@ def fit(cfg: TrainConfig, *, train_cache: FrameCache, val_cache: FrameCache,
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     history: list[dict[str, Any]] = []
     if resume:
-        model.load_state_dict(ckpt["state_dict"])
-        opt.load_state_dict(ckpt["optimizer"])
-        restore_rng_state(ckpt["rng"], rng)
-        history = list(ckpt["history"])
+        history = _restore(model, opt, rng, ckpt, run / "last.pt")
     net = distributed.wrap(model, dist, device)
     if dist.main:
         run.mkdir(parents=True, exist_ok=True)

@@ -85,10 +85,15 @@ def load_yaml(path: Path | str, *, what: str = "YAML file") -> Any:
     """``yaml.safe_load`` of a user file, at most ``max_yaml_bytes`` and without aliases;
     every failure is one :class:`BoundError` naming the file."""
     path = Path(path)
+    cap = int(limit("max_yaml_bytes"))
     try:
-        size = path.stat().st_size
-        check("max_yaml_bytes", float(size), field=f"{path}: {what}")
-        text = path.read_bytes()[: int(limit("max_yaml_bytes")) + 1].decode("utf-8")
+        check("max_yaml_bytes", float(path.stat().st_size), field=f"{path}: {what}")
+        with open(path, "rb") as f:  # read to the bound only: /dev/zero or a FIFO has size 0
+            data = f.read(cap + 1)
+        check("max_yaml_bytes", float(len(data)), field=f"{path}: {what}")
+        text = data.decode("utf-8")
+    except IsADirectoryError:
+        raise BoundError(f"{path}: {what} is a directory, expected a file") from None
     except OSError as exc:
         raise BoundError(f"{path}: cannot read {what} ({exc.strerror})") from None
     except UnicodeDecodeError:

@@ -83,6 +83,10 @@ def check_manifest(root: Path, manifest: dict[str, Any]) -> None:
             raise DatasetError(f"{where}: field 'splits.{split}' must be a list of names")
         if len(set(names)) != len(names):
             raise DatasetError(f"{where}: field 'splits.{split}' lists a sequence twice")
+        unknown = sorted(set(names) - set(manifest["sequences"]))
+        if unknown:  # what set_splits refuses to write
+            raise DatasetError(f"{where}: field 'splits.{split}' names unknown sequence(s) "
+                               f"{unknown[:5]}")
 
 
 def _jsonable(obj: Any) -> Any:

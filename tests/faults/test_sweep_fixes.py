@@ -1,0 +1,94 @@
+"""Cases a hostile-user sweep of the CLI still got wrong after the first hardening pass (one
+test per fix): a YAML "file" with no end, split entries naming no sequence, a damaged resume
+checkpoint, the bound messages' numbers."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from eval.bounds import BoundError, load_yaml
+from eval.cli import main
+from eval.errors import DatasetError
+from eval.store import Dataset
+from tests.faults.util import dataset, edit_manifest, one_error, snapshot
+
+
+def test_yaml_from_a_device_reads_no_further_than_the_bound(monkeypatch):
+    """/dev/zero has size 0 to stat(): the cap must apply to what is read (2 GiB before)."""
+    monkeypatch.setenv("INHAND_MAX_YAML_BYTES", "4096")
+    with pytest.raises(BoundError, match="max_yaml_bytes = 4096"):
+        load_yaml("/dev/zero", what="mapping file")
+
+
+def test_directory_as_yaml_is_one_line(tmp_path):
+    with pytest.raises(BoundError, match="is a directory"):
+        load_yaml(tmp_path, what="mapping file")
+
+
+def test_bound_message_gives_exact_integers():
+    from common.bounds import exceeded
+
+    msg = exceeded("max_yaml_bytes", 1048577.0, field="f")
+    assert "1048577 bytes exceeds the bound max_yaml_bytes = 1048576" in msg
+
+
+def test_split_naming_an_unknown_sequence_refused_on_open(tmp_path, capsys):
+    ds = dataset(tmp_path / "ds")
+    edit_manifest(ds.root, lambda m: m["splits"].update(eval=["a", "zzz"]))
+    with pytest.raises(DatasetError, match=r"splits\.eval.*zzz"):
+        Dataset.open(ds.root)
+    before = snapshot(tmp_path)
+    assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "out"),
+                 "--estimators", "tactile_slip", "--bag-format", "none"]) == 1
+    assert "zzz" in one_error(capsys.readouterr().err)
+    assert snapshot(tmp_path) == before
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    pytest.importorskip("torch")
+    from tests.test_dgml_train import synthetic_dataset
+
+    root = tmp_path_factory.mktemp("resume_bad")
+    data = synthetic_dataset(root / "data", ["q0", "q1", "q2"], seed=1, t=12,
+                             splits={"train": slice(2), "eval": slice(2, None)})
+    args = ["train", "--data", str(data), "--out", str(root / "run"), "--preset", "tiny",
+            "--window", "5", "--epochs", "1", "--windows-per-epoch", "4", "--batch-size", "4",
+            "--threads", "1", "--device", "cpu", "--no-progress"]
+    assert main(args) == 0
+    return root / "run", args
+
+
+def _damaged(run, tmp_path, fn):
+    import shutil
+
+    import torch
+
+    dst = tmp_path / "run"
+    shutil.copytree(run, dst)
+    ckpt = torch.load(dst / "last.pt", weights_only=True)
+    fn(ckpt)
+    torch.save(ckpt, dst / "last.pt")
+    return dst
+
+
+@pytest.mark.parametrize("what,fn", [
+    ("history", lambda c: c.update(history="garbage")),
+    ("history", lambda c: c.update(history=[{"epoch": 1}])),
+    ("rng", lambda c: c.update(rng={"torch": 1})),
+    ("config.window", lambda c: c["config"].update(window=-3)),
+    ("optimizer", lambda c: c.update(optimizer={"state": 3})),
+    ("state_dict", lambda c: c["config"].update(preset="half")),  # weights of another preset
+])
+def test_damaged_resume_checkpoint_is_one_line(run, tmp_path, capsys, what, fn):
+    src, args = run
+    dst = _damaged(src, tmp_path, fn)
+    before = snapshot(dst)
+    argv = [*args[:args.index("--out") + 1], str(dst), *args[args.index("--out") + 2:]]
+    assert main([*argv, "--epochs", "2", "--resume"]) == 1
+    line = one_error(capsys.readouterr().err)
+    assert "last.pt" in line and what in line, line
+    assert snapshot(dst) == before  # nothing rewritten, not even config.json
+    assert json.loads((dst / "metrics.json").read_text())["epochs_completed"] == 1
