@@ -253,6 +253,9 @@ def import_folders(root: Path, out: Path, options: FolderOptions, *, overwrite: 
         raise FolderImportError(f"tactile_channels: expected 1 or 3, got {options.tactile_channels}")
     if not options.rate_hz > 0:
         raise FolderImportError(f"rate_hz: must be positive, got {options.rate_hz}")
+    for field in ("camera_mm_per_px", "tactile_mm_per_px"):  # a scale of 0 divided by zero
+        if not 0 < getattr(options, field) < float("inf"):
+            raise FolderImportError(f"{field}: must be a positive number, got {getattr(options, field)}")
     from eval.bounds import check
 
     check("max_rate_hz", options.rate_hz, field="rate_hz")

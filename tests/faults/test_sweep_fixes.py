@@ -92,3 +92,20 @@ def test_damaged_resume_checkpoint_is_one_line(run, tmp_path, capsys, what, fn):
     assert "last.pt" in line and what in line, line
     assert snapshot(dst) == before  # nothing rewritten, not even config.json
     assert json.loads((dst / "metrics.json").read_text())["epochs_completed"] == 1
+
+
+@pytest.mark.parametrize("option", ["--camera-mm-per-px", "--tactile-mm-per-px"])
+@pytest.mark.parametrize("value", ["0", "-1", "inf", "nan"])
+def test_folder_scale_must_be_positive(tmp_path, capsys, option, value):
+    """A zero camera scale was a ZeroDivisionError traceback."""
+    import cv2
+    import numpy as np
+
+    src = tmp_path / "src"
+    src.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(src / f"cam_{i:04d}.png"), np.full((24, 32), 40 * i, np.uint8))
+    assert main(["import-folder", str(src), str(tmp_path / "out"), "--camera-prefix", "cam_",
+                 option, value, "--no-health"]) == 1
+    assert option[2:].replace("-", "_") in one_error(capsys.readouterr().err)
+    assert not (tmp_path / "out").exists()
