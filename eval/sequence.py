@@ -115,6 +115,8 @@ def check_prior_and_sensor(name: str, *, pregrasp_pose: Any, pregrasp_cov: Any,
     sensor = meta.get("sensor", {}) if isinstance(meta, Mapping) else {}
     for key in ("camera", "tactile"):
         sec, shape = sensor.get(key) if isinstance(sensor, Mapping) else None, shapes.get(key)
+        if sec is not None and not isinstance(sec, Mapping):  # estimators read it as one
+            problems.append(f"{name}/meta.sensor.{key}: expected a mapping, got {str(sec)[:40]!r}")
         if not isinstance(sec, Mapping) or shape is None or len(shape) < 3:
             continue
         want = (sec.get("height"), sec.get("width"))

@@ -109,3 +109,19 @@ def test_folder_scale_must_be_positive(tmp_path, capsys, option, value):
                  option, value, "--no-health"]) == 1
     assert option[2:].replace("-", "_") in one_error(capsys.readouterr().err)
     assert not (tmp_path / "out").exists()
+
+
+def test_sensor_section_that_is_not_a_mapping_is_refused(tmp_path, capsys):
+    """``sensor: {camera: 5}`` in a bag mapping was imported and validated, then ``track``
+    died with a TypeError traceback; now the import refuses it and writes nothing."""
+    from eval.export_sensors import write_sequence_bag
+    from tests.faults.util import tiny
+
+    bag = write_sequence_bag(tmp_path / "rec.bag", tiny("g", length=12), ros=1)
+    mapping = tmp_path / "m.yaml"
+    mapping.write_text("camera_topic: /camera/image_raw\ntactile_topic: /tactile/image_raw\n"
+                       "pose_topic: /gripper/pose\nsensor:\n  camera: 5\n")
+    assert main(["import-bag", str(bag), "--out", str(tmp_path / "o" / "ds"),
+                 "--mapping", str(mapping)]) == 1
+    assert "meta.sensor.camera" in one_error(capsys.readouterr().err)
+    assert not (tmp_path / "o").exists() or not list((tmp_path / "o").iterdir())
