@@ -70,6 +70,10 @@ def check_manifest(root: Path, manifest: dict[str, Any]) -> None:
         safe_name(name, field=f"{where}: sequences key")
         if not isinstance(entry, dict):
             raise DatasetError(f"{where}: field 'sequences.{name}' must be an object")
+        n = entry.get("length")
+        if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+            raise DatasetError(f"{where}: field 'sequences.{name}.length' must be a "
+                               f"non-negative integer, got {n!r}")
         rel = entry.get("file")
         field = f"{where}: field 'sequences.{name}.file'"
         confined(root, rel, field=field)
@@ -261,9 +265,15 @@ class Dataset:
     def _h5(self, name: str, *, verify: bool = True) -> h5py.File:
         path = self.verify(name) if verify else self.path(name)
         try:
-            return h5py.File(path, "r")
+            f = h5py.File(path, "r")
         except (OSError, FileNotFoundError) as exc:
             raise DatasetError(f"{path}: cannot open sequence file ({exc})") from None
+        steps = f["stamps"].shape[0] if "stamps" in f else None
+        if steps != self.entry(name).get("length"):  # readers size windows by the manifest
+            f.close()
+            raise DatasetError(f"{self.root / MANIFEST}: field 'sequences.{name}.length' is "
+                               f"{self.entry(name).get('length')!r}, the file holds {steps} steps")
+        return f
 
     def window(self, name: str, i0: int, i1: int,
                fields: Iterable[str] = ("stamps", "camera", "tactile", "ground_truth")

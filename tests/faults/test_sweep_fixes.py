@@ -125,3 +125,17 @@ def test_sensor_section_that_is_not_a_mapping_is_refused(tmp_path, capsys):
                  "--mapping", str(mapping)]) == 1
     assert "meta.sensor.camera" in one_error(capsys.readouterr().err)
     assert not (tmp_path / "o").exists() or not list((tmp_path / "o").iterdir())
+
+
+@pytest.mark.parametrize("length", [10**12, 5, "12x"])
+def test_manifest_length_must_match_the_file(tmp_path, capsys, length):
+    """A manifest length of 1e12 made ``track`` exit 0 with a progress bar of 1e12 steps
+    (readers size windows by it); a non-integer one would have been a ValueError."""
+    ds = dataset(tmp_path / "ds")
+    edit_manifest(ds.root, lambda m: m["sequences"]["a"].update(length=length))
+    with pytest.raises(DatasetError, match=r"sequences\.a\.length"):
+        Dataset.open(ds.root).window("a", 0, 3)
+    assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "out"),
+                 "--estimators", "tactile_slip", "--bag-format", "none"]) == 1
+    assert "sequences.a.length" in one_error(capsys.readouterr().err)
+    assert not (tmp_path / "out").exists()
