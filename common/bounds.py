@@ -36,6 +36,9 @@ BOUNDS: dict[str, Bound] = {b.name: b for b in (
     Bound("max_rate_hz", 1000.0, "Hz", "a recording or resampling rate (rate_hz)"),
     Bound("max_steps", 200_000, "steps", "steps of one grasp after resampling (3.7 h at 15 Hz)"),
     Bound("max_stamp_gap_s", 60.0, "s", "largest gap between consecutive frames inside a grasp"),
+    Bound("max_abs_position_mm", 1_000_000, "mm",
+          "|x| or |y| of a ground-truth or gripper pose (1 km: finite but absurd values once "
+          "gave an ATE of 1e306 mm)"),
     Bound("max_model_params", 100_000_000, "parameters",
           "DGML preset size, estimated before building (400 MB of float32 weights); the paper "
           "preset has 2.50 M"),

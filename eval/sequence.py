@@ -97,6 +97,12 @@ def _check_values(name: str, arrays: Mapping[str, Any]) -> list[str]:
         if arr is not None and arr.dtype.kind == "f" and not np.all(np.isfinite(np.asarray(arr))):
             bad = int(np.argmax(~np.isfinite(np.asarray(arr)).all(axis=-1)))
             problems.append(f"{name}/{key}: NaN or inf at step {bad}")
+        elif arr is not None and arr.dtype.kind == "f" and arr.ndim == 2 and arr.shape[1] >= 2:
+            from common.bounds import exceeded
+
+            big = float(np.abs(arr[:, :2]).max(initial=0.0))
+            msg = exceeded("max_abs_position_mm", big, field=f"{name}/{key}: position")
+            problems += [msg] if msg else []
     return problems
 
 

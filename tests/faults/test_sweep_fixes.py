@@ -139,3 +139,24 @@ def test_manifest_length_must_match_the_file(tmp_path, capsys, length):
                  "--estimators", "tactile_slip", "--bag-format", "none"]) == 1
     assert "sequences.a.length" in one_error(capsys.readouterr().err)
     assert not (tmp_path / "out").exists()
+
+
+def test_absurd_but_finite_ground_truth_is_refused(tmp_path, capsys, monkeypatch):
+    """1e306 mm in the ground truth (checksum made consistent) made ``eval`` exit 0 with an
+    ATE of 1e306 mm; positions are bounded by ``max_abs_position_mm`` (overridable)."""
+    import dataclasses
+
+    import numpy as np
+
+    from tests.faults.util import tiny
+
+    seq = tiny("a")
+    gt = seq.ground_truth.copy()
+    gt[3, 0] = 1e306
+    with pytest.raises(DatasetError, match="max_abs_position_mm"):
+        dataclasses.replace(seq, ground_truth=gt)
+    far = seq.ground_truth.copy()
+    far[3, 0] = 2e6
+    monkeypatch.setenv("INHAND_MAX_ABS_POSITION_MM", "1e7")
+    assert dataclasses.replace(seq, ground_truth=far).ground_truth[3, 0] == 2e6
+    assert np.isfinite(gt).all()
