@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Protocol
@@ -182,7 +183,7 @@ def load_grasp(folder: Path) -> GraspTrack:
     try:
         with np.load(path) as z:
             data = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:  # a damaged .npz is not a zip
         raise TrackError(f"{path}: cannot read track ({exc})") from None
     missing = {"stamps", "in_hand", "in_hand_cov", "world", "world_cov"} - set(data)
     if missing:

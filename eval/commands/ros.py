@@ -63,6 +63,8 @@ def tracker_factory(*, tracker: str, checkpoint: Path | None, estimators: list[s
 
     if tracker not in ("graph", "ekf"):
         raise TrackError(f"--tracker {tracker!r}: expected graph or ekf")
+    if not estimators:
+        raise TrackError(f"--estimators: give at least one of {', '.join(ESTIMATORS)}")
     for name in estimators:
         if name not in ESTIMATORS:
             raise TrackError(f"--estimators: unknown estimator {name!r} ({', '.join(ESTIMATORS)})")

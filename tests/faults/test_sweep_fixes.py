@@ -160,3 +160,26 @@ def test_absurd_but_finite_ground_truth_is_refused(tmp_path, capsys, monkeypatch
     monkeypatch.setenv("INHAND_MAX_ABS_POSITION_MM", "1e7")
     assert dataclasses.replace(seq, ground_truth=far).ground_truth[3, 0] == 2e6
     assert np.isfinite(gt).all()
+
+
+def test_track_with_no_estimator_is_one_line(tmp_path, capsys):
+    """``--estimators ,`` was a pydantic ValidationError traceback."""
+    ds = dataset(tmp_path / "ds")
+    assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "out"),
+                 "--estimators", ",", "--bag-format", "none"]) == 1
+    assert "--estimators" in one_error(capsys.readouterr().err)
+    assert not (tmp_path / "out").exists()
+
+
+def test_export_of_damaged_track_results_is_one_line(tmp_path, capsys):
+    """A ``track.npz`` that is not a zip was a BadZipFile traceback in ``export``."""
+    ds = dataset(tmp_path / "ds")
+    run = tmp_path / "run"
+    assert main(["track", "--data", str(ds.root), "--out", str(run), "--estimators",
+                 "tactile_slip", "--bag-format", "none"]) == 0
+    for npz in run.rglob("track.npz"):
+        npz.write_bytes(b"PK\x03\x04 not a zip")
+    capsys.readouterr()
+    assert main(["export", str(run), "--out", str(tmp_path / "exp"), "--formats", "tum,csv"]) == 1
+    assert "track.npz" in one_error(capsys.readouterr().err)
+    assert not (tmp_path / "exp").exists()
