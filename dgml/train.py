@@ -351,10 +351,9 @@ RUN_FILES = ("config.json", "last.pt", "best.pt", "curves.csv", "curves.png", "m
 def _remove_stale(run: Path) -> None:
     """Remove the temporaries (``.tmp-<file>-*``) of a run killed while writing one of
     :data:`RUN_FILES`; the files themselves are whole (written by rename)."""
-    for name in RUN_FILES:
-        for tmp in run.glob(f".tmp-{name}*"):
-            if tmp.is_file() and not tmp.is_symlink():
-                tmp.unlink(missing_ok=True)
+    for tmp in (t for name in RUN_FILES for t in run.glob(f".tmp-{name}*")):
+        if tmp.is_file() and not tmp.is_symlink():
+            tmp.unlink(missing_ok=True)
 
 
 def _finish_epoch(run: Path, model: DGMLNet, opt: torch.optim.Optimizer,

@@ -63,7 +63,7 @@ def _no_half_result(out, before, complete) -> str:
 def _run_kills(args, rerun_args, out, before, complete, duration, seed, refuses_existing=False):
     seen = []
     for delay in _moments(duration, seed):
-        rc = _kill_at(args, float(delay))
+        _kill_at(args, float(delay))
         state = _no_half_result(out, before, complete)
         seen.append(state)
         if state == "complete":
