@@ -67,6 +67,8 @@ def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, esti
     if tracker not in list(opt.Tracker):  # the CLI's choice check; here for callers in Python
         raise TrackError(f"--tracker {tracker!r}: expected graph or ekf")
     tracker = opt.Tracker(tracker).value
+    if not estimators:
+        raise TrackError(f"--estimators: give at least one of {', '.join(ESTIMATORS)}")
     for name in estimators:
         if name not in ESTIMATORS:
             raise TrackError(f"--estimators: unknown estimator {name!r} ({', '.join(ESTIMATORS)})")

@@ -330,6 +330,9 @@ def import_folders(root: Path, out: Path, options: FolderOptions, *, overwrite: 
         raise FolderImportError(f"tactile_channels: expected 1 or 3, got {options.tactile_channels}")
     if options.rate_hz is not None and not options.rate_hz > 0:
         raise FolderImportError(f"rate_hz: must be positive, got {options.rate_hz}")
+    for field in ("camera_mm_per_px", "tactile_mm_per_px"):  # a scale of 0 divided by zero
+        if not 0 < getattr(options, field) < float("inf"):
+            raise FolderImportError(f"{field}: must be a positive number, got {getattr(options, field)}")
     from eval.bounds import check
 
     if options.rate_hz is not None:
