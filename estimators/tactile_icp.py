@@ -12,6 +12,13 @@ geometry, not the grid, decides the match. The reference cloud lives in a KISS v
 (renewed with the keyframe); the planar part (x, y, yaw) of the 6-DoF result is the
 measurement. Its covariance is the direct-alignment covariance of the depth images under that
 motion (depth gradients and residuals), large when the imprint is flat.
+
+Registration (``registration``): ``"direct"`` (default) aligns the depth maps directly
+(:mod:`estimators.tactile_direct`: Gauss-Newton from the last motion, a Fourier-Mellin + phase
+correlation restart) and runs KISS-ICP only when the direct residual ratio stays at or above
+``direct_accept``; the KISS map of a keyframe is built only then. Same measurement, covariance
+and health flags as ``"icp"`` (KISS-ICP on every step), at about a third of the CPU time
+(``bench/tactile_registration.py``, docs/speed.md).
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ from estimators import depth as dep
 from estimators import geometry as geo
 from estimators import quality as ql
 from estimators.keyframe import Observation, Reference, ReferenceChain
+from estimators.tactile_direct import DirectRegistration
 from estimators.tactile_slip import TactileSlipConfig, closing_size, lowpass
 from estimators.errors import EstimatorError
 from fusion import se2
@@ -40,6 +48,11 @@ class TactileICPConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     reference: Reference = "keyframe"
+    # "direct": Gauss-Newton on the depth maps (estimators.tactile_direct), KISS-ICP only when
+    # its residual stays above direct_accept; "icp": KISS-ICP on every step (the path before)
+    registration: Literal["direct", "icp"] = "direct"
+    direct_iterations: int = Field(8, ge=1, description="Gauss-Newton steps of the direct path")
+    direct_accept: float = Field(0.6, gt=0, description="direct residual ratio below this: taken")
     min_overlap: float = Field(0.6, ge=0, le=1)
     max_rotation: float = Field(0.15, gt=0, description="renew the keyframe beyond this rotation, rad")
     depth: Literal["highpass", "photometric"] = "highpass"
@@ -106,6 +119,10 @@ class TactileICPEstimator:
         self._close_px: int | None = None
         self.registration = Registration(max_num_iterations=cfg.max_iterations,
                                          convergence_criterion=cfg.convergence, max_num_threads=1)
+        self.direct = None if cfg.registration == "icp" else DirectRegistration(
+            affine=self.affine, iterations=cfg.direct_iterations, accept=cfg.direct_accept,
+            restart=cfg.search_rotation > 0, floor_mm=cfg.floor_mm, max_std=cfg.max_std,
+            max_independent=cfg.max_independent, min_std_px=cfg.min_std_px)
         self.chain = ReferenceChain(source=self.name, reference=cfg.reference,
                                     min_overlap=cfg.min_overlap, lost_std=cfg.lost_std,
                                     max_rotation=cfg.max_rotation)
@@ -173,24 +190,43 @@ class TactileICPEstimator:
         return np.column_stack([p_hand[keep], cfg.depth_weight * vals[keep]])
 
     def _set_reference(self, z: np.ndarray) -> None:
+        cfg = self.config
+        self.ref_z, self.ref_samples = z, geo.grid_samples(z, self.affine, cfg.grid_step_px)
+        self.map = None
+        if self.direct is None:
+            self._build_map()
+        else:  # overlap from the relief of the direct path's grid; the ICP map only on fallback
+            vals = np.abs(self.ref_samples[3])
+            self.ref_relief = self.ref_samples[1][vals >= np.percentile(vals, cfg.relief_percentile)]
+        self._last_motion = np.zeros(3)
+
+    def _build_map(self) -> None:
         from kiss_icp.mapping import VoxelHashMap
 
         cfg = self.config
-        self.ref_z, self.ref_samples = z, geo.grid_samples(z, self.affine, cfg.grid_step_px)
         # the map samples every map_step_px: point-to-point ICP between two equally sparse
         # samplings of one surface is biased towards zero motion by the sample spacing
-        self.ref_cloud = self.cloud(z, step=cfg.map_step_px)
+        self.ref_cloud = self.cloud(self.ref_z, step=cfg.map_step_px)
+        self.ref_relief = self.ref_cloud[:, :2]
         self.map = VoxelHashMap(voxel_size=cfg.voxel_mm, max_distance=1e6,
                                 max_points_per_voxel=cfg.max_points_per_voxel)
         self.map.add_points(self.ref_cloud)
-        self._last_motion = np.zeros(3)
 
     # -- registration -------------------------------------------------------------------
     def _observe(self, z: np.ndarray) -> Observation:
         cfg = self.config
         relief = float(min(self.ref_z.std(), z.std()))
+        if relief < cfg.min_relief_mm:
+            return _lost(relief, 0)
+        if self.direct is not None:
+            d = self.direct.register(self.ref_samples, self.ref_z, z, guess=self._last_motion)
+            if d.ok:
+                return self._observation(d.motion, d.covariance, d.residual_ratio, relief,
+                                         points=len(self.ref_samples[0]), fallback=0.0)
+        if self.map is None:  # the direct path failed on this keyframe: KISS-ICP needs its map
+            self._build_map()
         src = self.cloud(z)
-        if relief < cfg.min_relief_mm or len(src) < cfg.min_points or len(self.ref_cloud) < cfg.min_points:
+        if len(src) < cfg.min_points or len(self.ref_cloud) < cfg.min_points:
             return _lost(relief, len(src))
         motion, cov, rel = self._register(src, z, self._last_motion)
         if rel >= cfg.max_residual_ratio and cfg.search_rotation > 0:
@@ -200,13 +236,20 @@ class TactileICPEstimator:
             guess = geo.fit_rigid(self.ref_samples[1],
                                   geo.to_hand(self.affine, self.ref_samples[0] @ warp[:, :2].T + warp[:, 2]))
             motion, cov, rel = self._register(src, z, guess)
-        moved = geo.apply(motion, self.ref_cloud[:, :2])
+        return self._observation(motion, cov, rel, relief, points=len(src),
+                                 fallback=float(self.direct is not None))
+
+    def _observation(self, motion, cov, rel: float, relief: float, *, points: int,
+                     fallback: float) -> Observation:
+        """The observation of a registration; ``fallback`` 1: KISS-ICP after the direct path."""
+        moved = geo.apply(motion, self.ref_relief)
         lo, hi = self._hand_box()
         overlap = float(np.mean(np.all((moved >= lo) & (moved <= hi), axis=1)))
-        # ICP converged to a wrong basin when the depth maps still disagree under its motion
-        return Observation(motion=motion, covariance=cov, ok=rel < cfg.max_residual_ratio,
+        # a registration in a wrong basin leaves the depth maps disagreeing under its motion
+        return Observation(motion=motion, covariance=cov, ok=rel < self.config.max_residual_ratio,
                            overlap=overlap,
-                           extras={"relief_mm": relief, "points": float(len(src)), "residual_ratio": rel})
+                           extras={"relief_mm": relief, "points": float(points), "residual_ratio": rel,
+                                   "icp_fallback": fallback})
 
     def _register(self, src: np.ndarray, z: np.ndarray, guess: np.ndarray):
         """KISS-ICP from a (3,) motion guess; (motion, covariance, residual ratio)."""

@@ -1,0 +1,186 @@
+"""Direct SE(2) registration of two tactile depth maps: the fast main path of tactile ICP.
+
+KISS-ICP on the gel's relief costs about 7 of the 9 ms of a tactile ICP step, yet its result is
+refined on the depth maps anyway (``geo.direct_refine``), and its covariance is the depth maps'
+direct-alignment covariance (``geo.direct_fit``). Here the depth maps are aligned directly:
+
+1. Gauss-Newton on ``cur(W(p)) - ref(p)`` (``geo.direct_refine``) from the previous step's motion
+   against the same keyframe (in-hand motion is smooth: one step moves the gel by about a pixel,
+   well inside the basin of the blurred high-pass depth);
+2. if the depth residual is still high (fast motion, a new keyframe far from the guess): a global
+   restart, rotation from Fourier-Mellin (phase correlation of the log-polar magnitude spectra,
+   which do not change with translation; Reddy & Chatterji 1996), translation from phase
+   correlation at that rotation, then Gauss-Newton again;
+3. the quality signal is the same as ICP's: the depth residual's RMS relative to the relief
+   (``residual_ratio``). Below ``accept`` the result is taken; otherwise the caller falls back
+   to KISS-ICP. The phase-correlation peak of a restart is reported beside it (``peak``).
+
+Conventions as in :mod:`estimators.geometry`: the motion ``M`` (3,) mm/mm/rad maps reference
+hand points to current ones; covariances are (3, 3) in the left tangent space.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from estimators import geometry as geo
+from fusion import se2
+
+
+@dataclass(frozen=True)
+class DirectResult:
+    """One direct registration: ``motion`` (3,) ref -> cur, its (3, 3) covariance, the depth
+    residual ratio (1: no better than no alignment), the restart's phase-correlation peak (NaN
+    without a restart), whether it is trusted (``ok``) and whether a restart was needed."""
+
+    motion: np.ndarray
+    covariance: np.ndarray
+    residual_ratio: float
+    peak: float
+    ok: bool
+    restarted: bool
+
+
+class DirectRegistration:
+    """Gauss-Newton on depth from a guess, Fourier-Mellin + phase-correlation restart.
+
+    ``affine``: (2, 3) hand-from-pixel map; ``iterations``: Gauss-Newton steps per attempt;
+    ``accept``: residual ratio below which a result is trusted; ``restart``: whether the global
+    restart is tried; the remaining fields are :func:`estimators.geometry.direct_fit`'s."""
+
+    def __init__(self, *, affine: np.ndarray, iterations: int, accept: float, restart: bool,
+                 floor_mm: float, max_std: Sequence[float], max_independent: float,
+                 min_std_px: float):
+        self.affine = np.asarray(affine, np.float64)
+        self.iterations, self.accept, self.restart = int(iterations), float(accept), bool(restart)
+        self.fit_args = dict(floor=floor_mm, max_std=tuple(max_std), max_independent=max_independent,
+                             min_std_px=min_std_px, fit_gain=False)
+
+    def register(self, samples, ref: np.ndarray, cur: np.ndarray, *, guess: np.ndarray) -> DirectResult:
+        """Align (H, W) float32 depth ``cur`` to ``ref`` (``samples``: ``geo.grid_samples(ref)``)
+        from the (3,) motion ``guess``."""
+        jac = self.steepest(samples)
+        motion, cov, rel = self._refine(samples, jac, cur, np.asarray(guess, np.float64))
+        peak, restarted = float("nan"), False
+        if rel >= self.accept and self.restart:
+            warp, peak = global_warp(ref, cur, predicted=float(guess[2]))
+            p_px, p_hand = samples[0], samples[1]
+            start = geo.fit_rigid(p_hand, geo.to_hand(self.affine, p_px @ warp[:, :2].T + warp[:, 2]))
+            second = self._refine(samples, jac, cur, start)
+            restarted = True
+            if second[2] < rel:
+                motion, cov, rel = second
+        return DirectResult(motion=motion, covariance=cov, residual_ratio=rel, peak=peak,
+                            ok=bool(rel < self.accept), restarted=restarted)
+
+    def steepest(self, samples) -> np.ndarray:
+        """(N, 3) steepest-descent images of the reference samples (cached per reference):
+        d ref(exp(xi) x) / d xi = grad_px(ref) . L^-1 . J_point(x)."""
+        if getattr(self, "_jac_of", None) is not samples:
+            _, p_hand, grad, _ = samples
+            lin_inv = np.linalg.inv(self.affine[:, :2])
+            self._jac = np.einsum("ni,ij,njk->nk", grad, lin_inv, geo.point_jacobian(p_hand))
+            self._jac_of = samples
+        return self._jac
+
+    def _refine(self, samples, jac: np.ndarray, cur: np.ndarray, start: np.ndarray):
+        motion = inverse_compositional(samples, jac, cur, start, self.affine, iterations=self.iterations)
+        _, cov, rel = geo.direct_fit(samples, cur, geo.pixel_warp(self.affine, motion), self.affine,
+                                     **self.fit_args)
+        return motion, cov, rel
+
+
+def inverse_compositional(samples, jac: np.ndarray, cur: np.ndarray, motion: np.ndarray,
+                          affine: np.ndarray, *, iterations: int, tol: float = 1e-5) -> np.ndarray:
+    """Gauss-Newton on ``sum_p [cur(M x_p) - ref(exp(xi) x_p)]^2`` (Baker & Matthews 2004,
+    inverse compositional): the Jacobian ``jac`` (N, 3) lives on the reference and is computed
+    once per keyframe, so an iteration is one bilinear lookup of ``cur`` at N points and a 3x3
+    solve; the update is ``M <- M . exp(xi)^-1``. ``samples``: ``geo.grid_samples(ref)``;
+    ``cur``: (H, W) float32; ``motion``: (3,) start, mm/mm/rad; ``tol``: stop when every
+    component of the step is below it (mm, rad). Returns the (3,) motion."""
+    p_px, _, _, ref_vals = samples
+    h, w = cur.shape
+    a = np.vstack([affine, [0.0, 0.0, 1.0]])
+    a_inv = np.linalg.inv(a)
+    m = se2.to_matrix(np.asarray(motion, np.float64))
+    hess_all = None
+    for _ in range(iterations):
+        warp = a_inv @ m @ a
+        q = p_px @ warp[:2, :2].T + warp[:2, 2]
+        inside = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] <= h - 1)
+        if inside.all():  # the usual case: no masking, the Hessian once
+            j, r_ref, qi = jac, ref_vals, q.astype(np.float32)
+            hess_all = jac.T @ jac if hess_all is None else hess_all
+            hess = hess_all
+        elif inside.sum() >= 10:
+            j, r_ref, qi = jac[inside], ref_vals[inside], q[inside].astype(np.float32)
+            hess = j.T @ j
+        else:
+            break
+        val = cv2.remap(cur, qi[None, :, 0], qi[None, :, 1], cv2.INTER_LINEAR)[0]
+        xi = np.linalg.solve(hess + 1e-9 * np.trace(hess) * np.eye(3), j.T @ (val - r_ref))
+        m = m @ _exp_matrix(-xi)
+        if np.max(np.abs(xi)) < tol:
+            break
+    return se2.from_matrix(m)
+
+
+def _exp_matrix(xi: np.ndarray) -> np.ndarray:
+    """(3, 3) homogeneous matrix of the SE(2) exponential of (3,) ``xi`` (gtsam order; the
+    same map as ``fusion.se2.exp``, written out: it runs in the inner loop)."""
+    t = float(xi[2])
+    c, s = math.cos(t), math.sin(t)
+    a, b = (s / t, (1.0 - c) / t) if abs(t) > 1e-9 else (1.0, 0.5 * t)
+    x, y = a * xi[0] - b * xi[1], b * xi[0] + a * xi[1]
+    return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+
+
+def fourier_mellin_rotation(ref: np.ndarray, cur: np.ndarray, *, predicted: float = 0.0,
+                            bins: int = 360) -> tuple[float, float]:
+    """Rotation (rad, the sign of :func:`global_warp`'s) that turns (H, W) ``ref`` into ``cur``
+    and the phase-correlation peak (0..1) of their polar magnitude spectra. Magnitude spectra
+    do not change with translation, and a rotation of the image is a cyclic shift along the
+    angle axis of its polar spectrum (the Fourier-Mellin idea without the scale axis: the gel
+    does not change scale). The spectra are symmetric, so the angle is known modulo pi: the
+    candidate nearest ``predicted`` is returned."""
+    (_, dy), resp = cv2.phaseCorrelate(_polar_spectrum(ref, bins), _polar_spectrum(cur, bins))
+    angle = dy * 2.0 * np.pi / bins
+    angle = predicted + (angle - predicted + np.pi / 2) % np.pi - np.pi / 2  # nearest mod pi
+    return float(angle), float(resp)
+
+
+def _polar_spectrum(img: np.ndarray, bins: int) -> np.ndarray:
+    """(bins, R) polar map (rows: angle) of the log-magnitude spectrum of the central square
+    of ``img`` under a circular Hann window (a rectangular window's spectrum would not rotate
+    with the image), radii 8-60 % of Nyquist (the lowest carry the window, the highest noise)."""
+    h, w = img.shape
+    s = min(h, w)
+    y0, x0 = (h - s) // 2, (w - s) // 2
+    sq = img[y0:y0 + s, x0:x0 + s].astype(np.float32)
+    yy, xx = np.mgrid[:s, :s]
+    r = np.minimum(np.hypot(yy - (s - 1) / 2, xx - (s - 1) / 2) / (s / 2), 1.0)
+    win = (0.5 + 0.5 * np.cos(np.pi * r)).astype(np.float32)
+    spec = np.log1p(np.fft.fftshift(np.abs(np.fft.fft2((sq - sq.mean()) * win)))).astype(np.float32)
+    polar = cv2.warpPolar(spec, (s // 2, bins), (s / 2, s / 2), s / 2,
+                          cv2.INTER_LINEAR | cv2.WARP_POLAR_LINEAR)
+    return np.ascontiguousarray(polar[:, int(0.08 * s / 2):int(0.6 * s / 2)])
+
+
+def global_warp(ref: np.ndarray, cur: np.ndarray, *, predicted: float) -> tuple[np.ndarray, float]:
+    """(2, 3) float32 pixel warp ref -> cur (``x -> R(a) (x + d)`` about the image centre) and
+    the translation phase-correlation peak (0..1): rotation from
+    :func:`fourier_mellin_rotation`, translation from phase correlation of ``cur`` rotated back."""
+    ref, cur = ref.astype(np.float32), cur.astype(np.float32)
+    h, w = ref.shape
+    ang, _ = fourier_mellin_rotation(ref, cur, predicted=predicted)
+    center = ((w - 1) / 2.0, (h - 1) / 2.0)
+    rot = cv2.getRotationMatrix2D(center, -np.rad2deg(ang), 1.0)  # cv2: degrees, y down
+    back = cv2.warpAffine(cur, rot, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    (dx, dy), resp = cv2.phaseCorrelate(ref, back, cv2.createHanningWindow((w, h), cv2.CV_32F))
+    warp = np.vstack([rot, [0, 0, 1]]) @ np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1]])
+    return warp[:2].astype(np.float32), float(resp)
