@@ -173,14 +173,20 @@ def _polar_spectrum(img: np.ndarray, bins: int) -> np.ndarray:
 
 def global_warp(ref: np.ndarray, cur: np.ndarray, *, predicted: float) -> tuple[np.ndarray, float]:
     """(2, 3) float32 pixel warp ref -> cur (``x -> R(a) (x + d)`` about the image centre) and
-    the translation phase-correlation peak (0..1): rotation from
-    :func:`fourier_mellin_rotation`, translation from phase correlation of ``cur`` rotated back."""
+    the translation phase-correlation peak (0..1). Rotation candidates: Fourier-Mellin's
+    (:func:`fourier_mellin_rotation`) and ``predicted`` (rad): below about 3 degrees the polar
+    spectra's peak merges with their non-rotating part (pixel grid, borders), and then the
+    prediction is the better start. Translation by phase correlation of ``cur`` rotated back
+    by each candidate; the higher peak wins."""
     ref, cur = ref.astype(np.float32), cur.astype(np.float32)
     h, w = ref.shape
-    ang, _ = fourier_mellin_rotation(ref, cur, predicted=predicted)
     center = ((w - 1) / 2.0, (h - 1) / 2.0)
-    rot = cv2.getRotationMatrix2D(center, -np.rad2deg(ang), 1.0)  # cv2: degrees, y down
-    back = cv2.warpAffine(cur, rot, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-    (dx, dy), resp = cv2.phaseCorrelate(ref, back, cv2.createHanningWindow((w, h), cv2.CV_32F))
-    warp = np.vstack([rot, [0, 0, 1]]) @ np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1]])
-    return warp[:2].astype(np.float32), float(resp)
+    win = cv2.createHanningWindow((w, h), cv2.CV_32F)
+    best = None
+    for ang in (fourier_mellin_rotation(ref, cur, predicted=predicted)[0], predicted):
+        rot = cv2.getRotationMatrix2D(center, -np.rad2deg(ang), 1.0)  # cv2: degrees, y down
+        back = cv2.warpAffine(cur, rot, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        (dx, dy), resp = cv2.phaseCorrelate(ref, back, win)
+        if best is None or resp > best[1]:
+            best = (np.vstack([rot, [0, 0, 1]]) @ np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1]]), resp)
+    return best[0][:2].astype(np.float32), float(best[1])
