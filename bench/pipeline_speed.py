@@ -13,18 +13,22 @@ the weights; no paper-preset model is shipped).
 
 Pipelines, each grasp run in a fresh process (glibc allocator settings are process-wide):
 
-* ``baseline``: the sequential loop with DGML on the fused TorchScript step (``fast=True``) and
-  glibc's default allocator: the pipeline as it was before this bench (DGML's old default);
-* ``new``: the estimators in worker threads (``InHandConfig.parallel``, no deadline: the same
-  output as sequential), DGML on onnxruntime with one intra-op thread and the allocator tuned
-  (``dgml.fast.tune_allocator``), i.e. the current defaults plus ``parallel=True``.
+* ``baseline``: the sequential loop with DGML on the fused TorchScript step (``fast=True``),
+  glibc's default allocator and tactile ICP on KISS-ICP every step (``registration="icp"``):
+  the pipeline as it was before this bench (the old defaults);
+* ``new_icp``: the estimators in worker threads (``InHandConfig.parallel``, no deadline: the
+  same output as sequential), DGML on onnxruntime with one intra-op thread and the allocator
+  tuned (``dgml.fast.tune_allocator``), tactile ICP still on KISS-ICP every step;
+* ``new``: ``new_icp`` with tactile ICP's default direct registration (Gauss-Newton on depth,
+  KISS-ICP only as fallback, :mod:`estimators.tactile_direct`), i.e. the current defaults plus
+  ``parallel=True``. ``--pipelines`` picks some (baseline and new always).
 
-Both run with one core per stream: OpenCV and torch on one thread. Clocks: ``cpu_ms`` of the
+All run with one core per stream: OpenCV and torch on one thread. Clocks: ``cpu_ms`` of the
 whole step is ``time.process_time`` (every thread of the process, workers included); of a
 component it is ``time.thread_time`` in the thread that ran it (the worker's, in parallel);
 ``wall_ms`` beside them (on a shared machine wall time includes the queue: the load average is
 recorded). ``minflt_per_step``: minor page faults (``getrusage``) per step. ``ratio``: baseline /
-new of the median and p99. ``--rounds N`` runs each pipeline N times per grasp in alternating
+new of the median and p99; ``ratio_tactile``: new_icp / new (the direct tactile path alone). ``--rounds N`` runs each pipeline N times per grasp in alternating
 order (B N, N B, ...) and pools the steps, so that load drift on a shared machine falls on both.
 ``flat``: median step CPU over the last 150 steps / the first 150.
 Prints JSON; ``--out FILE`` also writes it (atomically).
@@ -44,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-PIPELINES = ("baseline", "new")
+PIPELINES = ("baseline", "new_icp", "new")
 PRESETS = ("shipped", "paper")
 COMPONENTS = ("dgml", "optical_flow", "tactile_slip", "tactile_icp", "tracker")
 GOALS = {"total_cpu_median_ms": 8.0, "total_cpu_p99_ms": 15.0, "speedup": 2.0,
@@ -75,10 +79,11 @@ def build_pipeline(preset: str, pipeline: str, sensor: dict, only: list[str] | N
     from estimators.factory import build
 
     params, registry = _dgml_params(preset, pipeline)
+    tactile = {"registration": "icp"} if pipeline in ("baseline", "new_icp") else {}
     ests = [{"name": "dgml", "params": params}, {"name": "optical_flow"},
-            {"name": "tactile_slip"}, {"name": "tactile_icp"}]
+            {"name": "tactile_slip"}, {"name": "tactile_icp", "params": tactile}]
     cfg = {"estimators": [e for e in ests if not only or e["name"] in only],
-           "parallel": pipeline == "new"}
+           "parallel": pipeline != "baseline"}
     return build(cfg, sensor=sensor, registry=registry)
 
 
@@ -209,6 +214,23 @@ def ratios(base: dict, new: dict) -> dict:
     return out
 
 
+def compare(runs: dict) -> dict:
+    """Ratios baseline / new (``ratio``) and new_icp / new (``ratio_tactile``: the direct tactile
+    path alone); ``same_final_pose``: baseline and new_icp agree (threads and onnxruntime change
+    no result); ``final_pose_diff``: new vs baseline (the direct tactile path's effect, mm / rad)."""
+    out = {}
+    if "baseline" in runs and "new" in runs:
+        out["ratio"] = ratios(runs["baseline"], runs["new"])
+        out["final_pose_diff"] = (np.asarray(runs["new"]["final_pose"])
+                                  - np.asarray(runs["baseline"]["final_pose"])).tolist()
+    if "new_icp" in runs and "new" in runs:
+        out["ratio_tactile"] = ratios(runs["new_icp"], runs["new"])
+    if "baseline" in runs and "new_icp" in runs:
+        out["same_final_pose"] = bool(np.allclose(runs["baseline"]["final_pose"],
+                                                  runs["new_icp"]["final_pose"], atol=1e-3))
+    return out
+
+
 def cases(args) -> list[tuple[str, dict]]:
     out = []
     for preset in args.presets:
@@ -274,6 +296,8 @@ def parse(argv=None):
     ap.add_argument("--long-steps", type=int, default=3000)
     ap.add_argument("--only", type=lambda s: s.split(","), default=None,
                     help="a subset of the estimators (e.g. dgml: its own path and page faults)")
+    ap.add_argument("--pipelines", type=lambda s: s.split(","), default=list(PIPELINES),
+                    help="some of baseline, new_icp, new (in this order)")
     ap.add_argument("--rounds", type=int, default=1,
                     help="runs of each pipeline per grasp, in alternating order, pooled")
     ap.add_argument("--out", type=Path, default=None)
@@ -283,6 +307,8 @@ def parse(argv=None):
     bad = set(args.presets) - set(PRESETS)
     if bad:
         ap.error(f"--presets: unknown {sorted(bad)}; expected some of {PRESETS}")
+    if set(args.pipelines) - set(PIPELINES) or not {"baseline", "new"} <= set(args.pipelines):
+        ap.error(f"--pipelines: expected baseline, new and optionally new_icp, got {args.pipelines}")
     return args
 
 
@@ -296,14 +322,12 @@ def main(argv=None) -> None:
         return
     load0, wall0, res = os.getloadavg(), time.perf_counter(), {}
     for key, spec in cases(args):
-        raws = {p: [] for p in PIPELINES}
+        raws = {p: [] for p in args.pipelines}
         for r in range(args.rounds):  # alternate the order: load drift falls on both alike
-            for p in PIPELINES[::1 if r % 2 == 0 else -1]:
+            for p in args.pipelines[::1 if r % 2 == 0 else -1]:
                 raws[p].append(in_child({**spec, "pipeline": p}))
-        runs = {p: pooled(raws[p]) for p in PIPELINES}
-        res[key] = {"grasp": spec["name"], **runs, "ratio": ratios(runs["baseline"], runs["new"]),
-                    "same_final_pose": bool(np.allclose(runs["baseline"]["final_pose"],
-                                                        runs["new"]["final_pose"], atol=1e-3))}
+        runs = {p: pooled(raws[p]) for p in args.pipelines}
+        res[key] = {"grasp": spec["name"], **runs, **compare(runs)}
     out = {"cases": res, "goals": goals(res),
            "config": {"argv": sys.argv[1:] if argv is None else list(argv), "data": str(args.data),
                       "long_data": None if args.long_data is None else str(args.long_data),

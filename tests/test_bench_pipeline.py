@@ -1,4 +1,4 @@
-"""Smoke test of bench/pipeline_speed.py on a tiny simulated dataset: every case, both pipelines,
+"""Smoke test of bench/pipeline_speed.py on a tiny simulated dataset: every case, the pipelines,
 every component, the same fused result, JSON written atomically."""
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def tiny(tmp_path_factory) -> Path:
     return out
 
 
-def test_one_grasp_in_process_both_pipelines_agree(tiny):
+def test_one_grasp_in_process_the_pipelines_agree(tiny):
     import cv2
     import torch
 
@@ -36,11 +36,15 @@ def test_one_grasp_in_process_both_pipelines_agree(tiny):
     try:
         runs = {p: bench["summarise"](bench["run_grasp"](
             {"data": str(tiny), "name": "tape_a_combined_00", "steps": 4, "preset": "shipped",
-             "pipeline": p})) for p in ("baseline", "new")}
+             "pipeline": p})) for p in ("baseline", "new_icp", "new")}
     finally:
         torch.set_num_threads(threads[0])
         cv2.setNumThreads(threads[1])
-    assert runs["baseline"]["final_pose"] == pytest.approx(runs["new"]["final_pose"], abs=1e-3)
+    # threads + onnxruntime change no result; the direct tactile path changes it only slightly
+    assert runs["baseline"]["final_pose"] == pytest.approx(runs["new_icp"]["final_pose"], abs=1e-3)
+    assert runs["baseline"]["final_pose"] == pytest.approx(runs["new"]["final_pose"], abs=0.1)
+    cmp = bench["compare"](runs)
+    assert cmp["same_final_pose"] and cmp["ratio_tactile"]["tactile_icp_cpu_median"] > 0
     for run in runs.values():
         assert run["steps"] == 4 and run["counters"]["estimator_errors"] == 0
         comp = run["components"]
@@ -63,7 +67,8 @@ def test_pipeline_bench_reports_components_and_ratios(tiny, tmp_path, capsys):
     for key, case in res["cases"].items():
         assert case["grasp"].startswith("tape_a" if key.endswith("textured") else "box_a")
         assert case["same_final_pose"]  # parallel + onnxruntime change no result
-        for p in ("baseline", "new"):
+        assert case["ratio_tactile"]["total_cpu_median"] > 0
+        for p in ("baseline", "new_icp", "new"):
             run = case[p]
             assert run["steps"] == (3 if "/short/" in key else 5)
             assert set(run["components"]) == {"dgml", "optical_flow", "tactile_slip",
@@ -80,9 +85,11 @@ def test_pipeline_bench_reports_components_and_ratios(tiny, tmp_path, capsys):
 def test_rounds_pool_alternating_runs(tiny, capsys):
     bench = runpy.run_path(str(BENCH))
     bench["main"](["--data", str(tiny), "--presets", "shipped", "--short-steps", "3",
-                   "--rounds", "2", "--textured", "tape_a", "--flat", "box_a"])
+                   "--rounds", "2", "--textured", "tape_a", "--flat", "box_a",
+                   "--pipelines", "baseline,new"])
     res = json.loads(capsys.readouterr().out)
     for case in res["cases"].values():
+        assert "new_icp" not in case and "ratio_tactile" not in case
         for p in ("baseline", "new"):
             assert case[p]["rounds"] == 2 and case[p]["steps"] == 3
             assert case[p]["total"]["cpu_ms"]["max"] > 0
