@@ -4,9 +4,11 @@ KISS-ICP on the gel's relief costs about 7 of the 9 ms of a tactile ICP step, ye
 refined on the depth maps anyway (``geo.direct_refine``), and its covariance is the depth maps'
 direct-alignment covariance (``geo.direct_fit``). Here the depth maps are aligned directly:
 
-1. Gauss-Newton on ``cur(W(p)) - ref(p)`` (``geo.direct_refine``) from the previous step's motion
-   against the same keyframe (in-hand motion is smooth: one step moves the gel by about a pixel,
-   well inside the basin of the blurred high-pass depth);
+1. Gauss-Newton on ``cur(W(p)) - ref(p)`` from the previous step's motion against the same
+   keyframe (in-hand motion is smooth: one step moves the gel by about a pixel, well inside the
+   basin of the blurred high-pass depth): inverse-compositional steps (Jacobian once per
+   keyframe), then ``polish`` forward steps, which end at the least-squares optimum that
+   ``geo.direct_refine`` gives the ICP path;
 2. if the depth residual is still high (fast motion, a new keyframe far from the guess): a global
    restart, rotation from Fourier-Mellin (phase correlation of the log-polar magnitude spectra,
    which do not change with translation; Reddy & Chatterji 1996), translation from phase
@@ -49,15 +51,17 @@ class DirectResult:
 class DirectRegistration:
     """Gauss-Newton on depth from a guess, Fourier-Mellin + phase-correlation restart.
 
-    ``affine``: (2, 3) hand-from-pixel map; ``iterations``: Gauss-Newton steps per attempt;
-    ``accept``: residual ratio below which a result is trusted; ``restart``: whether the global
+    ``affine``: (2, 3) hand-from-pixel map; ``iterations``: inverse-compositional Gauss-Newton
+    steps per attempt; ``polish``: forward steps after them (:func:`forward_refine`: the exact
+    least-squares optimum, the one the ICP path ends at); ``accept``: residual ratio below which a result is trusted; ``restart``: whether the global
     restart is tried; the remaining fields are :func:`estimators.geometry.direct_fit`'s."""
 
     def __init__(self, *, affine: np.ndarray, iterations: int, accept: float, restart: bool,
-                 floor_mm: float, max_std: Sequence[float], max_independent: float,
+                 polish: int = 2, floor_mm: float, max_std: Sequence[float], max_independent: float,
                  min_std_px: float):
         self.affine = np.asarray(affine, np.float64)
         self.iterations, self.accept, self.restart = int(iterations), float(accept), bool(restart)
+        self.polish = int(polish)
         self.fit_args = dict(floor=floor_mm, max_std=tuple(max_std), max_independent=max_independent,
                              min_std_px=min_std_px, fit_gain=False)
 
@@ -90,6 +94,8 @@ class DirectRegistration:
 
     def _refine(self, samples, jac: np.ndarray, cur: np.ndarray, start: np.ndarray):
         motion = inverse_compositional(samples, jac, cur, start, self.affine, iterations=self.iterations)
+        if self.polish:  # IC's fixed point (J_ref^T r = 0) is not quite the least-squares one
+            motion = forward_refine(samples, cur, motion, self.affine, iterations=self.polish)
         _, cov, rel = geo.direct_fit(samples, cur, geo.pixel_warp(self.affine, motion), self.affine,
                                      **self.fit_args)
         return motion, cov, rel
@@ -125,6 +131,42 @@ def inverse_compositional(samples, jac: np.ndarray, cur: np.ndarray, motion: np.
         val = cv2.remap(cur, qi[None, :, 0], qi[None, :, 1], cv2.INTER_LINEAR)[0]
         xi = np.linalg.solve(hess + 1e-9 * np.trace(hess) * np.eye(3), j.T @ (val - r_ref))
         m = m @ _exp_matrix(-xi)
+        if np.max(np.abs(xi)) < tol:
+            break
+    return se2.from_matrix(m)
+
+
+def forward_refine(samples, cur: np.ndarray, motion: np.ndarray, affine: np.ndarray, *,
+                   iterations: int, tol: float = 1e-5) -> np.ndarray:
+    """Gauss-Newton on ``sum_p [cur(M x_p) - ref(x_p)]^2`` with the left update
+    ``M <- exp(xi) . M``: the least-squares condition of ``geo.direct_refine`` (which polishes
+    KISS-ICP's result, so both paths end at the same optimum), written for the inner loop:
+    ``cur``'s gradients once per frame, per iteration three bilinear lookups at the N samples
+    and the Jacobian from them without (N, 2, 3) temporaries.
+    ``samples``: ``geo.grid_samples(ref)``; ``cur``: (H, W) float32; ``motion``: (3,) start,
+    mm/mm/rad; ``tol``: stop when every component of the step is below it (mm, rad)."""
+    p_px, p_hand, _, ref_vals = samples
+    h, w = cur.shape
+    images = (cur, cv2.Sobel(cur, cv2.CV_32F, 1, 0, ksize=3, scale=0.125),
+              cv2.Sobel(cur, cv2.CV_32F, 0, 1, ksize=3, scale=0.125))
+    a = np.vstack([affine, [0.0, 0.0, 1.0]])
+    a_inv, lin_inv = np.linalg.inv(a), np.linalg.inv(affine[:, :2])
+    m = se2.to_matrix(np.asarray(motion, np.float64))
+    for _ in range(iterations):
+        warp = a_inv @ m @ a
+        q = p_px @ warp[:2, :2].T + warp[:2, 2]
+        inside = (q[:, 0] >= 1) & (q[:, 1] >= 1) & (q[:, 0] <= w - 2) & (q[:, 1] <= h - 2)
+        if inside.sum() < 10:
+            break
+        qi = q[inside].astype(np.float32)
+        val, gx, gy = (cv2.remap(img, qi[None, :, 0], qi[None, :, 1], cv2.INTER_LINEAR)[0]
+                       .astype(np.float64) for img in images)
+        g = np.stack([gx, gy], 1) @ lin_inv  # d cur / d hand (x, y) at the moved points
+        x = p_hand[inside] @ m[:2, :2].T + m[:2, 2]
+        jac = np.column_stack([g, g[:, 1] * x[:, 0] - g[:, 0] * x[:, 1]])
+        hess = jac.T @ jac
+        xi = -np.linalg.solve(hess + 1e-9 * np.trace(hess) * np.eye(3), jac.T @ (val - ref_vals[inside]))
+        m = _exp_matrix(xi) @ m
         if np.max(np.abs(xi)) < tol:
             break
     return se2.from_matrix(m)

@@ -53,6 +53,7 @@ class TactileICPConfig(BaseModel):
     registration: Literal["direct", "icp"] = "direct"
     direct_iterations: int = Field(8, ge=1, description="Gauss-Newton steps of the direct path")
     direct_accept: float = Field(0.6, gt=0, description="direct residual ratio below this: taken")
+    direct_polish: int = Field(2, ge=0, description="forward Gauss-Newton steps after them")
     min_overlap: float = Field(0.6, ge=0, le=1)
     max_rotation: float = Field(0.15, gt=0, description="renew the keyframe beyond this rotation, rad")
     depth: Literal["highpass", "photometric"] = "highpass"
@@ -121,6 +122,7 @@ class TactileICPEstimator:
                                          convergence_criterion=cfg.convergence, max_num_threads=1)
         self.direct = None if cfg.registration == "icp" else DirectRegistration(
             affine=self.affine, iterations=cfg.direct_iterations, accept=cfg.direct_accept,
+            polish=cfg.direct_polish,
             restart=cfg.search_rotation > 0, floor_mm=cfg.floor_mm, max_std=cfg.max_std,
             max_independent=cfg.max_independent, min_std_px=cfg.min_std_px)
         self.chain = ReferenceChain(source=self.name, reference=cfg.reference,
@@ -192,22 +194,19 @@ class TactileICPEstimator:
     def _set_reference(self, z: np.ndarray) -> None:
         cfg = self.config
         self.ref_z, self.ref_samples = z, geo.grid_samples(z, self.affine, cfg.grid_step_px)
+        # the map samples every map_step_px: point-to-point ICP between two equally sparse
+        # samplings of one surface is biased towards zero motion by the sample spacing. Its
+        # relief points also measure the overlap (both paths: the same keyframes)
+        self.ref_cloud = self.cloud(z, step=cfg.map_step_px)
         self.map = None
-        if self.direct is None:
+        if self.direct is None:  # the direct path builds the KISS map only on a fallback
             self._build_map()
-        else:  # overlap from the relief of the direct path's grid; the ICP map only on fallback
-            vals = np.abs(self.ref_samples[3])
-            self.ref_relief = self.ref_samples[1][vals >= np.percentile(vals, cfg.relief_percentile)]
         self._last_motion = np.zeros(3)
 
     def _build_map(self) -> None:
         from kiss_icp.mapping import VoxelHashMap
 
         cfg = self.config
-        # the map samples every map_step_px: point-to-point ICP between two equally sparse
-        # samplings of one surface is biased towards zero motion by the sample spacing
-        self.ref_cloud = self.cloud(self.ref_z, step=cfg.map_step_px)
-        self.ref_relief = self.ref_cloud[:, :2]
         self.map = VoxelHashMap(voxel_size=cfg.voxel_mm, max_distance=1e6,
                                 max_points_per_voxel=cfg.max_points_per_voxel)
         self.map.add_points(self.ref_cloud)
@@ -242,7 +241,7 @@ class TactileICPEstimator:
     def _observation(self, motion, cov, rel: float, relief: float, *, points: int,
                      fallback: float) -> Observation:
         """The observation of a registration; ``fallback`` 1: KISS-ICP after the direct path."""
-        moved = geo.apply(motion, self.ref_relief)
+        moved = geo.apply(motion, self.ref_cloud[:, :2])
         lo, hi = self._hand_box()
         overlap = float(np.mean(np.all((moved >= lo) & (moved <= hi), axis=1)))
         # a registration in a wrong basin leaves the depth maps disagreeing under its motion
