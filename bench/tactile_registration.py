@@ -17,9 +17,10 @@ order, and reports for each over all grasps:
         [--out results/speed/tactile_registration.json]
 
 ``--known false`` takes the unknown objects (the paper's evaluation objects); ``--per-object N``
-the first N grasps of each (translation, rotation, combined in turn). ``--real FOLDER`` runs a
-dataset written by ``inhand import-folder`` instead (no ground truth needed: health and cost
-only when it has none). Prints JSON; ``--out`` also writes it (atomically).
+the first N grasps of each (translation, rotation, combined in turn). A dataset written by
+``inhand import-folder`` (real recordings, no ground truth) gives health and cost only.
+``--fused`` adds the factory's graph tracker with optical flow, tactile slip and tactile ICP in
+each mode (``--dgml shipped`` adds DGML): the paper's error and ATE of the fused pose changes. Prints JSON; ``--out`` also writes it (atomically).
 """
 
 from __future__ import annotations
@@ -72,6 +73,36 @@ def run_one(seq, mode: str) -> dict:
     return {"poses": poses, "measurements": ms, "cpu": cpu}
 
 
+def run_fused(seq, mode: str, checkpoint: str | None) -> np.ndarray:
+    """(T, 3) in-hand pose changes of the factory's graph tracker with optical flow, tactile slip,
+    tactile ICP (``registration=mode``) and, with ``checkpoint``, DGML: the fused effect."""
+    from estimators.factory import build
+
+    ests = [{"name": "optical_flow"}, {"name": "tactile_slip"},
+            {"name": "tactile_icp", "params": {"registration": mode}}]
+    if checkpoint:
+        ests.insert(0, {"name": "dgml", "params": {"checkpoint": checkpoint}})
+    tr = build({"estimators": ests}, sensor=dict(seq.meta["sensor"]))
+    tr.start(pre_grasp_pose=seq.pregrasp_pose, covariance=seq.pregrasp_cov, camera=seq.camera[0],
+             tactile=seq.tactile[0], stamp=float(seq.stamps[0]))
+    poses = np.zeros((len(seq.stamps), 3))
+    for t in range(1, len(seq.stamps)):
+        poses[t] = tr.step(camera=seq.camera[t], tactile=seq.tactile[t], stamp=float(seq.stamps[t]),
+                           gripper_pose=seq.gripper_poses[t]).change.pose
+    return poses
+
+
+def fused_summary(pairs: list[tuple[np.ndarray, np.ndarray]]) -> dict:
+    from eval.metrics import ate, paper_accuracy
+
+    acc = paper_accuracy(pairs)
+    errs = [ate(p, gt) for p, gt in pairs]
+    return {"acc_trans_mm": acc.trans_mm, "acc_rot_deg": acc.rot_deg,
+            "ate_trans_rmse_mm": float(np.sqrt(np.mean(np.concatenate([e.trans_mm for e in errs]) ** 2))),
+            "ate_rot_rmse_deg": float(np.sqrt(np.mean(np.concatenate([e.rot_deg for e in errs]) ** 2))),
+            "per_grasp_acc_trans_mm": [paper_accuracy([pg]).trans_mm for pg in pairs]}
+
+
 def summarise(runs: list[tuple[object, dict]]) -> dict:
     from estimators.calibration import consistency
     from eval.metrics import ate, paper_accuracy
@@ -121,6 +152,10 @@ def main(argv=None) -> None:
     ap.add_argument("--known", choices=("true", "false", "any"), default="false")
     ap.add_argument("--per-object", type=int, default=4)
     ap.add_argument("--names", type=lambda s: s.split(","), default=None, help="grasps (overrides)")
+    ap.add_argument("--fused", action="store_true",
+                    help="also the factory's graph tracker with optical flow, slip and tactile ICP")
+    ap.add_argument("--dgml", default=None, help="with --fused: a DGML checkpoint to add "
+                    "('shipped': dgml/pretrained/dgml.pt)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     import cv2
@@ -137,6 +172,15 @@ def main(argv=None) -> None:
         for mode in MODES[::1 if i % 2 == 0 else -1]:  # alternate: load drift falls on both
             runs[mode].append((seq, run_one(seq, mode)))
     res = {m: summarise(runs[m]) for m in MODES}
+    if args.fused:
+        ckpt = args.dgml
+        if ckpt == "shipped":
+            from dgml import pretrained
+
+            ckpt = str(pretrained.path("dgml"))
+        for m in MODES:
+            res[m]["fused"] = fused_summary([(run_fused(seq, m, ckpt), seq.ground_truth)
+                                             for seq, _ in runs[m]])
     res["ratio_cpu_icp_over_direct"] = {q: res["icp"]["cpu_ms"][q] / res["direct"]["cpu_ms"][q]
                                         for q in ("median", "p90", "p99", "mean")}
     res["config"] = {"argv": sys.argv[1:] if argv is None else list(argv), "grasps": names,
