@@ -197,11 +197,17 @@ class TactileICPEstimator:
         # the map samples every map_step_px: point-to-point ICP between two equally sparse
         # samplings of one surface is biased towards zero motion by the sample spacing. Its
         # relief points also measure the overlap (both paths: the same keyframes)
-        self.ref_cloud = self.cloud(z, step=cfg.map_step_px)
-        self.map = None
-        if self.direct is None:  # the direct path builds the KISS map only on a fallback
+        self._ref_cloud, self.map = None, None
+        if self.direct is None:  # the direct path builds the cloud on use, the KISS map on fallback
             self._build_map()
         self._last_motion = np.zeros(3)
+
+    @property
+    def ref_cloud(self) -> np.ndarray:
+        """(N, 3) relief cloud of the keyframe (built on first use: a flat step needs none)."""
+        if self._ref_cloud is None:
+            self._ref_cloud = self.cloud(self.ref_z, step=self.config.map_step_px)
+        return self._ref_cloud
 
     def _build_map(self) -> None:
         from kiss_icp.mapping import VoxelHashMap
