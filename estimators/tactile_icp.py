@@ -17,8 +17,8 @@ Registration (``registration``): ``"direct"`` (default) aligns the depth maps di
 (:mod:`estimators.tactile_direct`: Gauss-Newton from the last motion, a Fourier-Mellin + phase
 correlation restart) and runs KISS-ICP only when the direct residual ratio stays at or above
 ``direct_accept``; the KISS map of a keyframe is built only then. Same measurement, covariance
-and health flags as ``"icp"`` (KISS-ICP on every step), at about a third of the CPU time
-(``bench/tactile_registration.py``, docs/speed.md).
+and health flags as ``"icp"`` (KISS-ICP on every step), at less than half its CPU time
+(``bench/tactile_registration.py``, ``bench/pipeline_speed.py``; docs/speed.md).
 """
 
 from __future__ import annotations
