@@ -277,9 +277,28 @@ class TactileSlipEstimator:
         res = q[inl] - geo.apply(motion, p[inl])
         cov = geo.rigid_fit_covariance(q[inl], res, floor_mm=cfg.floor_px * self.scale,
                                        max_std=cfg.max_std)
+        nonrigid, radius = marker_nonrigid(p, q, motion, bound_mm=0.5 * self._spacing * self.scale)
+        # the field's departure from one rigid motion (shear of the gel, a sliding annulus
+        # around a sticking centre) is systematic, shared by all markers: it does not average
+        # down over N markers, so it bounds the rigid motion's precision by itself
+        cov = cov + np.diag([nonrigid ** 2, nonrigid ** 2, (nonrigid / max(radius, 1e-6)) ** 2])
         return Observation(motion=motion, covariance=cov, ok=True,
                            overlap=float(inl.sum()) / n_ref,
-                           extras={"markers": float(n_ref), "inliers": float(inl.sum())})
+                           extras={"markers": float(n_ref), "inliers": float(inl.sum()),
+                                   "moved": float(len(p)), "nonrigid_mm": nonrigid})
+
+
+def marker_nonrigid(p: np.ndarray, q: np.ndarray, motion: np.ndarray, *,
+                    bound_mm: float) -> tuple[float, float]:
+    """Non-rigid part of a marker field ``p -> q`` ((N, 2) hand mm) under the rigid ``motion``:
+    RMS residual of every matched marker (each clipped at ``bound_mm``, the matching radius, so
+    one mismatch counts no more than a marker can move unseen) and the field's RMS radius about
+    its centroid (mm), which turns the residual into a rotation uncertainty."""
+    if len(p) < 3:
+        return 0.0, 0.0
+    r = np.linalg.norm(q - geo.apply(motion, p), axis=1)
+    rms = float(np.sqrt(np.mean(np.minimum(r, bound_mm) ** 2)))
+    return rms, float(np.sqrt(np.mean(np.sum((p - p.mean(0)) ** 2, axis=1))))
 
 
 def _try_ecc(ref, cur, warp, cfg) -> tuple[np.ndarray | None, float]:

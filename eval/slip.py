@@ -37,7 +37,8 @@ CLASSICAL = ("optical_flow", "tactile_slip", "tactile_markers", "tactile_icp")
 HEALTHY_SHARE = 0.5     # an estimator counts in the decision score when most of its measurements are healthy
 CSV_FIELDS = ("name", "slip_label", "score", "max_probability", "final_probability", "flag", "motion_mm",
               "motion_deg", "max_motion_mm", "max_motion_deg", "max_rate_mm_s", "max_rate_deg_s",
-              "max_contact_fade", "contact_lost_share", "disagreement_share")
+              "max_contact_fade", "contact_lost_share", "disagreement_share", "max_estimator_chi2",
+              "max_estimator_evidence")
 
 
 class SlipError(EvalError):
@@ -162,7 +163,8 @@ def summarise(states: Seq[Any]) -> dict[str, Any]:
             "motion_deg": float(last.motion_deg), "max_motion_mm": top("motion_mm"),
             "max_motion_deg": top("motion_deg"), "max_rate_mm_s": top("rate_mm_s"),
             "max_rate_deg_s": top("rate_deg_s"), "max_contact_fade": top("contact_fade"),
-            "contact_lost_share": share("contact_lost"), "disagreement_share": share("disagreement")}
+            "contact_lost_share": share("contact_lost"), "disagreement_share": share("disagreement"),
+            "max_estimator_chi2": top("estimator_chi2"), "max_estimator_evidence": top("estimator_evidence")}
 
 
 def score_grasp(seq: Any, make_tracker: Callable[[Any], Any]) -> dict[str, Any]:

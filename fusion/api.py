@@ -158,6 +158,7 @@ class InHandTracker:
         self._ad = se2.adjoint(se2.inverse(self._q0))
         self._index = 0
         self._history: deque[tuple[float, np.ndarray]] = deque()   # (stamp, dp) for the slip rate
+        self._slip = slip_model.SlipMonitor()   # fused change per step: estimator-vs-fused spans
         self.monitor.reset()
         self.tracker.start(prior=exact_start(stamp), index=0)
         first = Frame(index=0, stamp=float(stamp), camera=camera, tactile=tactile)
@@ -238,8 +239,8 @@ class InHandTracker:
         self._history.append((change.stamp, change.pose))
         while len(self._history) > 2 and self._history[-1][0] - self._history[1][0] >= slip_model.RATE_WINDOW_S:
             self._history.popleft()
-        slip = slip_model.assess(change=change.pose, history=self._history, measurements=ms,
-                                 disagreement=DISAGREEMENT in flags)
+        slip = self._slip.assess(index=self._index, change=change, history=self._history,
+                                 measurements=ms, disagreement=DISAGREEMENT in flags)
         passed = tuple(dict.fromkeys(h for m in ms for h in m.health))
         cov = self._ad @ change.covariance @ self._ad.T + self._prior.covariance
         in_hand = se2.compose(change.pose, self._q0)

@@ -13,8 +13,20 @@ Probability: a noisy-OR of independent pieces of evidence, each a logistic (or a
   zero evidence (``(s(x) - s(0)) / (1 - s(0))``, 0.49 instead of 0.5 at the centre);
 * rate: ``sigmoid((v - RATE_MM_S) / (RATE_MM_S / 4))`` (and ``RATE_DEG_S``);
 * contact: ``contact_fade`` itself, at least ``CONTACT_LOST_P`` when ``contact_lost`` is raised;
-* disagreement between estimators: ``DISAGREEMENT_P`` (alone it never raises the flag: it says
-  that something is off, not what).
+* disagreement between estimators: ``DISAGREEMENT_P`` when the tracker raised its
+  ``disagreement`` flag (alone it never raises the flag: it says that something is off, not what);
+* an estimator that sees motion the fused estimate does not (:class:`SlipMonitor`): each
+  estimator's own motion since contact ``E_t`` (chained from its measurements, covariance
+  ``C_E``) against the fused ``F_t`` over the same span, contact to ``t``:
+  ``chi2 = r^T (C_E + C_F)^-1 r``, ``r = log(inv(F_t) E_t)``, on each healthy measurement;
+  the piece is a logistic in chi2 centred at ``DISAGREE_CHI2`` (the chi-square(3) 99 %
+  quantile) times that estimator's own motion evidence (the motion logistic of ``E_t``). Why: the fused change
+  is a covariance-weighted mean, and the estimators a slip blinds are precise ones (markers
+  measure the gel surface, which a sliding object leaves behind; a camera's planar fit misses
+  a rotation out of its image plane). A calibrated estimator whose own motion since contact
+  the fused one cannot explain (1 % chance for an honest covariance) and that amounts to a
+  slip-sized displacement is slip evidence; an estimator consistent with the fused motion adds
+  nothing however far it moved, and with one estimator the term is zero (it is the fused one).
 
 ``p = 1 - prod(1 - p_k)`` is monotone in every piece of evidence; the flag is ``p >= THRESHOLD``
 (0.5: the point where slipping is more likely than not; a planner wanting fewer false regrasps
@@ -28,11 +40,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from fusion.types import Measurement
+from fusion.pose1 import adjoint_inv1, between1, compose1, log1, mahalanobis3
+from fusion.types import Measurement, PoseEstimate
 
 MOTION_MM = 2.0          # in-hand translation since contact at which motion alone gives p = 0.5
 MOTION_DEG = 5.0         # in-hand rotation since contact, same
@@ -40,6 +53,7 @@ RATE_MM_S = 5.0          # recent translation rate, same
 RATE_DEG_S = 10.0        # recent rotation rate, same
 CONTACT_LOST_P = 0.9     # evidence of a "contact_lost" health flag
 DISAGREEMENT_P = 0.25    # evidence of estimator disagreement
+DISAGREE_CHI2 = 11.345   # chi-square(3) 99 % quantile: an estimator's disagreement gives half its motion evidence
 THRESHOLD = 0.5          # flag: p >= THRESHOLD
 RATE_WINDOW_S = 0.5      # the rate is measured over the last half second
 CONTACT_LOST = "contact_lost"
@@ -49,8 +63,9 @@ CONTACT_LOST = "contact_lost"
 class SlipState:
     """Slip estimate at one step: ``probability`` in [0, 1], ``flag`` (p >= ``THRESHOLD``) and
     the evidence: in-hand motion since contact (``motion_mm``, ``motion_deg``), its recent rate
-    (``rate_mm_s``, ``rate_deg_s``), ``contact_fade`` in [0, 1], ``contact_lost`` and
-    ``disagreement``."""
+    (``rate_mm_s``, ``rate_deg_s``), ``contact_fade`` in [0, 1], ``contact_lost``,
+    ``disagreement`` (the tracker's flag), and the strongest estimator-against-fused evidence:
+    its chi-square ``estimator_chi2`` and ``estimator_evidence`` in [0, 1] (:class:`SlipMonitor`)."""
 
     probability: float = 0.0
     flag: bool = False
@@ -61,6 +76,8 @@ class SlipState:
     contact_fade: float = 0.0
     contact_lost: bool = False
     disagreement: bool = False
+    estimator_chi2: float = 0.0
+    estimator_evidence: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (bool(v) if isinstance(v, bool) else float(v)) for k, v in self.__dict__.items()}
@@ -74,6 +91,11 @@ def _logistic(value: float, centre: float) -> float:
     """Logistic in ``value`` (0.5 at ``centre``, width centre / 4), rescaled to 0 at value 0."""
     base = _sigmoid(-4.0)
     return max(0.0, (_sigmoid((value - centre) / (0.25 * centre)) - base) / (1.0 - base))
+
+
+def motion_evidence(motion_mm: float, motion_deg: float) -> float:
+    """The motion piece: the larger of the translation and rotation logistics."""
+    return max(_logistic(motion_mm, MOTION_MM), _logistic(motion_deg, MOTION_DEG))
 
 
 def motion(change: np.ndarray) -> tuple[float, float]:
@@ -109,26 +131,102 @@ def contact(measurements: Iterable[Measurement]) -> tuple[float, bool]:
 
 def probability(*, motion_mm: float, motion_deg: float, rate_mm_s: float = 0.0,
                 rate_deg_s: float = 0.0, contact_fade: float = 0.0, contact_lost: bool = False,
-                disagreement: bool = False) -> float:
+                disagreement: bool = False, estimator_evidence: float = 0.0) -> float:
     """Noisy-OR slip probability from the evidence (module docstring); monotone in each."""
-    pieces = [max(_logistic(motion_mm, MOTION_MM), _logistic(motion_deg, MOTION_DEG)),
+    pieces = [motion_evidence(motion_mm, motion_deg),
               max(_logistic(rate_mm_s, RATE_MM_S), _logistic(rate_deg_s, RATE_DEG_S)),
               max(min(1.0, max(0.0, contact_fade)), CONTACT_LOST_P if contact_lost else 0.0),
-              DISAGREEMENT_P if disagreement else 0.0]
+              DISAGREEMENT_P if disagreement else 0.0,
+              min(1.0, max(0.0, estimator_evidence))]
     return float(1.0 - np.prod([1.0 - p for p in pieces]))
 
 
 def assess(*, change: np.ndarray, history: Iterable[tuple[float, np.ndarray]],
            measurements: Iterable[Measurement] = (), disagreement: bool = False,
-           threshold: float = THRESHOLD) -> SlipState:
+           estimator: tuple[float, float] = (0.0, 0.0), threshold: float = THRESHOLD) -> SlipState:
     """The :class:`SlipState` of one step from the fused ``change`` (3,), the recent
-    ``(stamp, change)`` history (over ``RATE_WINDOW_S``), the step's measurements and the
-    tracker's disagreement flag."""
+    ``(stamp, change)`` history (over ``RATE_WINDOW_S``), the step's measurements, the
+    tracker's disagreement flag and ``estimator`` = (chi2, evidence) of
+    :meth:`SlipMonitor.estimator_evidence` (none by default)."""
     mm, deg = motion(change)
     v_mm, v_deg = rate(history)
     fade, lost = contact(measurements)
     p = probability(motion_mm=mm, motion_deg=deg, rate_mm_s=v_mm, rate_deg_s=v_deg,
-                    contact_fade=fade, contact_lost=lost, disagreement=disagreement)
+                    contact_fade=fade, contact_lost=lost, disagreement=disagreement,
+                    estimator_evidence=estimator[1])
     return SlipState(probability=p, flag=p >= threshold, motion_mm=mm, motion_deg=deg,
                      rate_mm_s=v_mm, rate_deg_s=v_deg, contact_fade=fade, contact_lost=lost,
-                     disagreement=disagreement)
+                     disagreement=disagreement, estimator_chi2=float(estimator[0]),
+                     estimator_evidence=float(estimator[1]))
+
+
+def healthy(m: Measurement) -> bool:
+    """A measurement its estimator stands behind: no health flag, ``health_ok`` not 0."""
+    return not m.health and float(m.extras.get("health_ok", 1.0)) > 0.0
+
+
+def chained(base: tuple[np.ndarray, np.ndarray], m: Measurement) -> tuple[np.ndarray, np.ndarray]:
+    """An estimator's own pose since contact after ``m``: ``base`` (pose (3,), covariance (3, 3))
+    at ``m.i0`` composed with ``m``; covariance in the tangent of the result, cross terms none."""
+    z, cz = np.asarray(m.mean, np.float64), np.asarray(m.covariance, np.float64)
+    ad = adjoint_inv1(z)
+    return compose1(base[0], z), ad @ base[1] @ ad.T + cz
+
+
+def since_contact_chi2(own: tuple[np.ndarray, np.ndarray], fused: PoseEstimate) -> float:
+    """Chi-square (3 dof) of an estimator's own motion since contact against the fused one at
+    the same step, with both covariances (their positive correlation ignored: conservative)."""
+    r = log1(between1(np.asarray(fused.pose, np.float64), own[0]))
+    return mahalanobis3(r, own[1] + np.asarray(fused.covariance, np.float64))
+
+
+def estimator_piece(chi2: float, own_since_contact: np.ndarray) -> float:
+    """Disagreement significance (logistic in ``chi2`` at ``DISAGREE_CHI2``) times the
+    estimator's own motion evidence since contact (``own_since_contact`` (3,) mm/mm/rad)."""
+    if not math.isfinite(chi2):
+        return 0.0
+    return _logistic(chi2, DISAGREE_CHI2) * motion_evidence(*motion(own_since_contact))
+
+
+class SlipMonitor:
+    """The slip model's memory over one grasp: the fused change at each step and each
+    estimator's own motion since contact, chained from its measurements (a measurement from a
+    step where its source has no own pose, e.g. a sliding window, starts from the fused one),
+    so that each estimator is tested against the fused motion over the same span, contact to
+    now (module docstring). ``reset`` at contact; ``assess`` once per step, after the
+    tracker's update."""
+
+    def __init__(self, *, threshold: float = THRESHOLD) -> None:
+        self.threshold = float(threshold)
+        self.reset()
+
+    def reset(self) -> None:
+        self._fused: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._own: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
+
+    def estimator_evidence(self, *, index: int, change: PoseEstimate,
+                           measurements: Iterable[Measurement]) -> tuple[float, float]:
+        """(chi2, evidence) of the step's healthy measurement with the strongest evidence."""
+        self._fused[int(index)] = (np.asarray(change.pose, np.float64),
+                                   np.asarray(change.covariance, np.float64))
+        best = (0.0, 0.0)
+        for m in measurements:
+            chain = self._own.setdefault(m.source, {})
+            base = chain.get(m.i0, self._fused.get(m.i0))
+            if base is None or m.i1 != index:
+                continue
+            chain[m.i1] = own = chained(base, m)   # lost steps too: their covariance says so
+            if not healthy(m):
+                continue
+            chi2 = since_contact_chi2(own, change)
+            piece = estimator_piece(chi2, own[0])
+            if piece > best[1] or (piece == best[1] and math.isfinite(chi2) and chi2 > best[0]):
+                best = (chi2 if math.isfinite(chi2) else 0.0, piece)
+        return best
+
+    def assess(self, *, index: int, change: PoseEstimate, history: Iterable[tuple[float, np.ndarray]],
+               measurements: Sequence[Measurement] = (), disagreement: bool = False) -> SlipState:
+        """The step's :class:`SlipState` (:func:`assess` with the estimator evidence)."""
+        ev = self.estimator_evidence(index=index, change=change, measurements=measurements)
+        return assess(change=change.pose, history=history, measurements=measurements,
+                      disagreement=disagreement, estimator=ev, threshold=self.threshold)

@@ -14,13 +14,17 @@ from eval.cli import main
 from eval.importers.mapping import load_mapping
 from eval.importers.rosbag_streams import sensor_meta
 from eval.sequence import Sequence
-from eval.slip import SlipError, auc, own_motion, read_labels
+from eval.commands.slip import SHIPPED, default_checkpoint
+from eval.slip import CLASSICAL, SlipError, auc, own_motion, read_labels
 from eval.store import Dataset
 from fusion import se2
 from fusion.frames import pose_changes
 from fusion.types import Measurement
 
 LENGTH = 12
+# the default tracker of `inhand slip`: the classical estimators and the shipped DGML (when
+# this build has torch and the shipped file; else classical only, with a warning)
+DEFAULT_SET = set(CLASSICAL) | ({"dgml"} if default_checkpoint(SHIPPED) is not None else set())
 
 
 def _texture(rng, shape) -> np.ndarray:
@@ -71,11 +75,11 @@ def test_cli_writes_json_and_csv_with_scores_and_auc(dataset, tmp_path, capsys):
     for g in report["grasps"].values():
         assert 0.0 <= g["final_probability"] <= g["max_probability"] <= g["score"] <= 1.0
         assert g["steps"] == LENGTH and 0.0 <= g["disagreement_share"] <= 1.0
-        assert set(g["estimators"]) == {"optical_flow", "tactile_slip", "tactile_markers", "tactile_icp"}
+        assert set(g["estimators"]) == DEFAULT_SET
         for e in g["estimators"].values():
             assert 0.0 <= e["measured_share"] <= 1.0 and e["max_motion_mm"] >= 0.0
     assert report["grasps"]["slides"]["slip_label"] is True and report["grasps"]["held"]["slip_label"] is False
-    assert set(report["auc"]) == {"score", "fused", "optical_flow", "tactile_slip", "tactile_markers", "tactile_icp"}
+    assert set(report["auc"]) == {"score", "fused"} | DEFAULT_SET
     assert all(v is None or 0.0 <= v <= 1.0 for v in report["auc"].values())
     # the sliding texture is seen: more fused in-hand motion than either held grasp
     moved = {n: g["max_motion_mm"] for n, g in report["grasps"].items()}
@@ -83,9 +87,11 @@ def test_cli_writes_json_and_csv_with_scores_and_auc(dataset, tmp_path, capsys):
     rows = (out / "slip.csv").read_text().splitlines()
     assert rows[0].startswith("name,slip_label,score,max_probability") and len(rows) == 4
     assert rows[1].split(",")[0] in report["grasps"]
-    # a second run replaces the previous result whole
-    assert main(["slip", str(ds.root), "--out", str(out)]) == 0
-    assert json.loads((out / "slip.json").read_text())["auc"] == {}
+    # a second run replaces the previous result whole; --checkpoint none: classical only
+    assert main(["slip", str(ds.root), "--out", str(out), "--checkpoint", "none"]) == 0
+    again = json.loads((out / "slip.json").read_text())
+    assert again["auc"] == {} and again["config"]["checkpoint"] is None
+    assert set(next(iter(again["grasps"].values()))["estimators"]) == set(CLASSICAL)
 
 
 def _write_tree(root, ds) -> None:
@@ -107,7 +113,8 @@ def test_image_folder_tree_is_imported_into_a_removed_temporary(dataset, tmp_pat
     labels = tmp_path / "l.csv"
     labels.write_text("obj__held,0\nobj__slides,1\n")
     assert main(["slip", str(tmp_path / "tree"), "--out", str(tmp_path / "out"), "--labels", str(labels),
-                 "--camera-prefix", "external_img", "--tactile-prefix", "gelsight_img"]) == 0, capsys.readouterr().err
+                 "--camera-prefix", "external_img", "--tactile-prefix", "gelsight_img",
+                 "--checkpoint", "none"]) == 0, capsys.readouterr().err
     report = json.loads((tmp_path / "out" / "slip.json").read_text())
     assert sorted(report["grasps"]) == ["obj__held", "obj__held_too", "obj__slides"]
     assert report["grasps"]["obj__held_too"]["slip_label"] is None  # unlabelled: no AUC vote
@@ -181,7 +188,8 @@ def test_bag_input_is_imported_with_its_mapping(dataset, tmp_path, capsys):
                            f"pose_topic: /gripper/pose\npregrasp_pose: {seq.pregrasp_pose.tolist()}\n"
                            "pregrasp_sigma: [2.0, 2.0, 0.1]\n")
         out = tmp_path / f"out_{name}"
-        assert main(["slip", str(bag), "--mapping", str(mapping), "--out", str(out)]) == 0, \
+        assert main(["slip", str(bag), "--mapping", str(mapping), "--out", str(out),
+                     "--checkpoint", "none"]) == 0, \
             capsys.readouterr().err
         report = json.loads((out / "slip.json").read_text())
         assert list(report["grasps"]) == [f"{name}_g000"]

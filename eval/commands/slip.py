@@ -10,6 +10,35 @@ from typing import Iterator, Optional
 import typer
 
 
+SHIPPED = "shipped"
+
+
+def default_checkpoint(choice: str) -> Path | None:
+    """The DGML model of ``--checkpoint``: ``"none"`` -> None (classical only); ``"shipped"``
+    -> the shipped ``dgml/pretrained/dgml.pt`` (None, with a warning, when this build has no
+    torch or no shipped file); anything else a checkpoint file or run directory.
+
+    Why DGML by default: the shipped model, trained on simulated grasps only, transfers to
+    real camera + GelSight frames (docs/slip.md), and the slip model's estimator-against-fused
+    evidence needs at least one estimator that a slip does not blind."""
+    from eval.commands.ros import _checkpoint_file
+
+    if choice.strip().lower() == "none":
+        return None
+    if choice != SHIPPED:
+        return _checkpoint_file(Path(choice))
+    import importlib.util
+
+    from dgml.pretrained import ROOT
+
+    shipped = ROOT / "dgml.pt"
+    if importlib.util.find_spec("torch") is None or not shipped.is_file():
+        typer.echo(f"inhand: warning: no shipped DGML ({shipped}, torch) in this build: classical "
+                   f"estimators only", err=True)
+        return None
+    return shipped
+
+
 def _is_bag(path: Path) -> bool:
     return (path.is_file() and path.suffix == ".bag") or (path / "metadata.yaml").is_file()
 
@@ -48,8 +77,9 @@ def slip(
     data: Path = typer.Argument(..., help="a dataset directory, an image-folder tree (imported on the "
                                 "fly, like import-folder) or a ROS bag (imported with --mapping)"),
     out: Path = typer.Option(..., help="results directory (slip.json, slip.csv), replaced whole"),
-    checkpoint: Optional[Path] = typer.Option(None, help="DGML checkpoint file or training run "
-                                              "directory: adds DGML to the classical estimators"),
+    checkpoint: str = typer.Option(SHIPPED, help="DGML checkpoint file or training run directory "
+                                   "beside the classical estimators; 'shipped' (default): "
+                                   "dgml/pretrained/dgml.pt; 'none': classical estimators only"),
     labels: Optional[Path] = typer.Option(None, help="CSV of name,slip (1 slipped, 0 stable): "
                                           "adds the AUC of the fused score and of each estimator"),
     tracker: str = typer.Option("graph", help="graph (GTSAM iSAM2) or ekf (filterpy)"),
@@ -65,17 +95,16 @@ def slip(
     own motion and health; AUCs with --labels) and slip.csv. Details and measured numbers:
     docs/slip.md.
 
-    Example: inhand slip DATA --out OUT --labels labels.csv --checkpoint dgml/pretrained/dgml.pt
+    Example: inhand slip DATA --out OUT --labels labels.csv   (--checkpoint none: classical only)
     """
     import json
 
     from common.atomic import atomic_write_text, staged_dir
-    from eval.commands.ros import _checkpoint_file
     from eval.slip import SlipError, read_labels, score_dataset, tracker_builder
 
     if tracker not in ("graph", "ekf"):
         raise typer.BadParameter(f"{tracker!r}: expected graph or ekf", param_hint="--tracker")
-    ckpt = _checkpoint_file(checkpoint)
+    ckpt = default_checkpoint(checkpoint)
     truth = read_labels(labels) if labels is not None else None
     config = {"data": str(data), "checkpoint": None if ckpt is None else str(ckpt), "tracker": tracker,
               "labels": None if labels is None else str(labels)}
