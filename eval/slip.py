@@ -126,7 +126,8 @@ def healthy(m: Any) -> bool:
 def estimator_summary(rec: Recorder, length: int) -> dict[str, Any]:
     """One estimator's own evidence in a grasp: the share of steps it measured, the healthy
     share of its measurements (None without any: DGML measures once per full window), its own
-    motion since contact, the motion score and the motion evidence of :mod:`fusion.slip`."""
+    motion since contact, the motion score, the motion evidence of :mod:`fusion.slip` and the
+    smallest standard deviation it claimed beside its floor (:func:`claimed_sd`)."""
     from fusion import slip as slip_model
 
     poses = own_motion(rec.measurements, length)
@@ -135,7 +136,19 @@ def estimator_summary(rec: Recorder, length: int) -> dict[str, Any]:
     return {"measured_share": n / max(1, length - 1),
             "healthy_share": sum(healthy(m) for m in rec.measurements) / n if n else None,
             "max_motion_mm": mm, "max_motion_deg": deg, "motion_score": motion_score(poses),
-            "motion_probability": slip_model.probability(motion_mm=mm, motion_deg=deg)}
+            "motion_probability": slip_model.probability(motion_mm=mm, motion_deg=deg),
+            **claimed_sd(rec.measurements)}
+
+
+def claimed_sd(measurements: Seq[Any]) -> dict[str, float | None]:
+    """The smallest translation standard deviation an estimator claimed (mm, over both axes of
+    every measurement) and the largest physical floor it reported (``extras["floor_mm"]``;
+    None when it reports none): a claim below the floor is a bug (issue 16)."""
+    if not measurements:
+        return {"min_sd_mm": None, "floor_mm": None}
+    sd = min(float(np.sqrt(min(m.covariance[0, 0], m.covariance[1, 1]))) for m in measurements)
+    floors = [float(m.extras["floor_mm"]) for m in measurements if "floor_mm" in m.extras]
+    return {"min_sd_mm": sd, "floor_mm": max(floors) if floors else None}
 
 
 def decision_score(fused: float, estimators: Mapping[str, Mapping[str, Any]]) -> float:

@@ -5,8 +5,9 @@ slipping; the imprint estimator must follow it, with opposite signs on the two f
 (one gel sees the other's rotation mirrored). ``..._slip``: reported, see the README. Plots and
 JSON go to ``out/real/``.
 
-``inhand slip`` on the 9 ``gelsight_camera_slip`` grasps (4 stable, 5 slip), default settings,
-the tree imported on the fly; labels from ``object002_result.dat`` (docs/slip.md).
+``inhand slip`` on the 9 ``gelsight_camera_slip`` grasps (4 stable, 5 slip), default settings
+(the shipped DGML beside the classical estimators) and classical only, the tree imported on
+the fly; labels from ``object002_result.dat`` (docs/slip.md).
 """
 
 from __future__ import annotations
@@ -106,31 +107,58 @@ def _slip_report(real_data, tmp_path, *extra: str) -> dict:
     return json.loads((out / "slip.json").read_text())
 
 
+@pytest.fixture(scope="module")
+def camera_slip(tmp_path_factory):
+    """``inhand slip`` with default settings (the shipped DGML beside the classical estimators)
+    and with ``--checkpoint none`` (classical only), written to ``out/real/``."""
+    from conftest import real_data_dir
+
+    real_data = real_data_dir()
+    if real_data is None:
+        pytest.skip("real data folder absent (set INHAND_REAL_DATA or provide ../shared/data/real)")
+    tmp = tmp_path_factory.mktemp("camera_slip")
+    reports = {"default": _slip_report(real_data, tmp), "classical": _slip_report(real_data, tmp, "--checkpoint", "none")}
+    (results_dir() / "camera_slip_scores.json").write_text(json.dumps(reports, indent=1))
+    return reports
+
+
 @pytest.mark.real
 @pytest.mark.slow
-def test_slip_command_ranks_the_camera_slip_grasps(real_data, tmp_path):
-    """Measured (docs/slip.md): classical only, fused AUC 0.55 and the decision score 0.55; with
-    the shipped DGML, DGML's own motion and the decision score 1.0 while the fused tracker's
-    probability stays at 0.50 (the precise markers and camera outvote DGML's one window)."""
-    from pathlib import Path
+def test_slip_command_reports_every_estimator_on_the_camera_slip_grasps(camera_slip):
+    """Measured (docs/slip.md): every estimator's AUC is reported; no claimed sd below its
+    physical floor; classical only, the fused AUC is 0.50 (no classical estimator sees the
+    slip of ``065_90``) and the decision score 0.55."""
+    from eval.commands.slip import SHIPPED, default_checkpoint
 
-    ckpt = Path(__file__).resolve().parents[1] / "dgml" / "pretrained" / "dgml.pt"
-    classical = _slip_report(real_data, tmp_path)
-    with_dgml = _slip_report(real_data, tmp_path, "--checkpoint", str(ckpt)) if ckpt.is_file() else None
-    (results_dir() / "camera_slip_scores.json").write_text(json.dumps(
-        {"classical": classical, "dgml": with_dgml}, indent=1))
-    for report in filter(None, (classical, with_dgml)):
+    for report in camera_slip.values():
         assert len(report["grasps"]) == 9
         assert sum(g["slip_label"] for g in report["grasps"].values()) == 5
         assert all(v is not None for v in report["auc"].values())
         assert report["auc"]["score"] >= report["auc"]["fused"]  # the OR never ranks worse here
-    if with_dgml is not None:
-        assert with_dgml["auc"]["dgml"] == 1.0 and with_dgml["auc"]["score"] == 1.0
+        for g in report["grasps"].values():
+            for e in g["estimators"].values():
+                assert e["floor_mm"] is None or e["min_sd_mm"] >= e["floor_mm"] * (1 - 1e-9)
+    classical = camera_slip["classical"]
+    assert set(classical["auc"]) == {"score", "fused", "optical_flow", "tactile_slip", "tactile_markers",
+                                     "tactile_icp"}
+    assert classical["auc"]["fused"] < 1.0   # measured 0.50
+    if default_checkpoint(SHIPPED) is not None:
+        assert camera_slip["default"]["auc"]["dgml"] == 1.0
 
 
 @pytest.mark.real
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured: the fused TrackState.slip ranks the 9 grasps with "
-                                       "AUC 0.55 (0.50 with DGML); see docs/slip.md")
-def test_fused_tracker_slip_probability_ranks_every_slip_above_every_stable(real_data, tmp_path):
-    assert _slip_report(real_data, tmp_path)["auc"]["fused"] == 1.0
+def test_fused_tracker_slip_probability_ranks_every_slip_above_every_stable(camera_slip):
+    """Default settings: the fused TrackState.slip ranks every slipping grasp above every stable
+    one (measured: slip 0.39-0.89, stable 0.13-0.23), through the estimator-against-fused
+    evidence of fusion.slip (DGML's own motion since contact, which the precise markers and
+    camera outvote in the fused mean, is beyond its calibrated covariance on slips only)."""
+    from eval.commands.slip import SHIPPED, default_checkpoint
+
+    if default_checkpoint(SHIPPED) is None:
+        pytest.skip("no torch or no shipped DGML in this build: the default tracker is classical")
+    report = camera_slip["default"]
+    assert report["auc"]["fused"] == 1.0
+    slips = [g["max_probability"] for g in report["grasps"].values() if g["slip_label"]]
+    stable = [g["max_probability"] for g in report["grasps"].values() if not g["slip_label"]]
+    assert min(slips) - max(stable) > 0.1   # measured margin 0.16

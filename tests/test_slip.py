@@ -10,11 +10,11 @@ from hypothesis import strategies as st
 from fusion import slip
 from fusion.api import InHandTracker
 from fusion.protocols import Frame
-from fusion.types import Measurement
+from fusion.types import Measurement, PoseEstimate
 
 evidence = dict(motion_mm=st.floats(0, 50), motion_deg=st.floats(0, 90), rate_mm_s=st.floats(0, 50),
                 rate_deg_s=st.floats(0, 90), contact_fade=st.floats(0, 1), contact_lost=st.booleans(),
-                disagreement=st.booleans())
+                disagreement=st.booleans(), estimator_evidence=st.floats(0, 1))
 
 
 @settings(max_examples=80, deadline=None)
@@ -27,6 +27,7 @@ def test_probability_is_in_range_and_monotone_in_every_piece_of_evidence(more, *
     assert slip.probability(**{**ev, "contact_fade": min(1.0, ev["contact_fade"] + more / 20)}) >= p
     assert slip.probability(**{**ev, "contact_lost": True}) >= p
     assert slip.probability(**{**ev, "disagreement": True}) >= p
+    assert slip.probability(**{**ev, "estimator_evidence": min(1.0, ev["estimator_evidence"] + more / 20)}) >= p
 
 
 def test_thresholds_are_where_the_documented_evidence_says():
@@ -85,3 +86,63 @@ def test_flag_rises_with_a_synthetic_slip_and_not_before(backend):
     assert np.all(np.diff(p[30:]) >= -1e-9) or p[30:].min() > 0.99
     assert states[-1].slip.motion_mm == pytest.approx(0.5 * 30, rel=0.05)
     assert states[-1].to_dict()["slip"]["flag"] is True
+
+
+def _m(source, mean, sd, i0, i1, **kw):
+    return Measurement(mean=mean, covariance=np.diag(np.square(sd)), i0=i0, i1=i1, t0=i0 / 15.0,
+                       t1=i1 / 15.0, source=source, **kw)
+
+
+def _feed(steps):
+    """Run a SlipMonitor over ``steps`` = [(fused pose (3,), fused sd (3,), measurements)]."""
+    mon = slip.SlipMonitor()
+    out = []
+    for i, (pose, sd, ms) in enumerate(steps):
+        change = PoseEstimate(pose=pose, covariance=np.diag(np.square(sd)), stamp=i / 15.0)
+        out.append(mon.assess(index=i, change=change, history=[], measurements=ms))
+    return out
+
+
+def test_estimator_seeing_motion_the_fused_estimate_cannot_explain_is_slip_evidence():
+    """A precise estimator holds the fused change at zero; a wide, calibrated one sees 6 mm
+    since contact (sd 1.3 mm: chi2 ~21): its own motion counts. Within its sd it adds nothing."""
+    zero, still = np.zeros(3), (0.15, 0.15, 0.01)
+    wide = (1.3, 1.3, 0.04)
+    far = _feed([(zero, (1e-6,) * 3, []), (zero, still, [_m("markers", zero, still, 0, 1)]),
+                 (zero, still, [_m("markers", zero, still, 0, 2), _m("dgml", [6.0, 0, 0], wide, 0, 2)])])
+    assert far[-1].estimator_chi2 == pytest.approx(36.0 / (1.3**2 + 0.15**2), rel=1e-6)
+    assert far[-1].estimator_evidence > 0.95 and far[-1].flag
+    near = _feed([(zero, (1e-6,) * 3, []), (zero, still, [_m("markers", zero, still, 0, 1)]),
+                  (zero, still, [_m("markers", zero, still, 0, 2), _m("dgml", [2.5, 0, 0], wide, 0, 2)])])
+    assert near[-1].estimator_chi2 < 4.0 and near[-1].estimator_evidence < 0.05 and not near[-1].flag
+    # a flagged measurement is not tested; a chained keyframe accumulates since contact
+    flagged = _feed([(zero, (1e-6,) * 3, []),
+                     (zero, still, [_m("dgml", [6.0, 0, 0], wide, 0, 1, health=("camera_noise",))])])
+    assert flagged[-1].estimator_evidence == 0.0
+    chain = _feed([(zero, (1e-6,) * 3, []), (zero, still, [_m("cam", [3.0, 0, 0], (0.3, 0.3, 0.01), 0, 1)]),
+                   (zero, still, [_m("cam", [3.0, 0, 0], (0.3, 0.3, 0.01), 1, 2)])])
+    assert chain[-1].estimator_chi2 == pytest.approx(36.0 / (2 * 0.3**2 + 0.15**2), rel=1e-6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(chi2=st.floats(0, 100), more=st.floats(0, 50), mm=st.floats(0, 20))
+def test_estimator_piece_is_monotone_and_bounded(chi2, more, mm):
+    own = np.array([mm, 0.0, 0.0])
+    p = slip.estimator_piece(chi2, own)
+    assert 0.0 <= p <= 1.0
+    assert slip.estimator_piece(chi2 + more, own) >= p
+    assert slip.estimator_piece(chi2, own + [more, 0.0, 0.0]) >= p
+    assert slip.estimator_piece(float("inf"), own) == 0.0
+    assert slip.estimator_piece(slip.DISAGREE_CHI2, np.array([50.0, 0, 0])) == pytest.approx(0.49, abs=0.01)
+
+
+@pytest.mark.parametrize("backend", ["graph", "ekf"])
+def test_one_estimator_gives_no_estimator_evidence(backend):
+    """The fused estimate of a single estimator is that estimator: it cannot disagree with it,
+    so a fast slip raises the flag through motion and rate, never through this term."""
+    tr = InHandTracker(estimators=[Slider(slip_from=5)], backend=backend)
+    tac = np.zeros((4, 4), np.uint8)
+    tr.start(pre_grasp_pose=np.zeros(3), covariance=np.eye(3), tactile=tac)
+    states = [tr.step(tactile=tac, stamp=t / 15.0) for t in range(1, 30)]
+    assert max(s.slip.estimator_chi2 for s in states) < 1.0
+    assert max(s.slip.estimator_evidence for s in states) < 1e-3 and states[-1].slip.flag
