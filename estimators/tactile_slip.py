@@ -264,12 +264,14 @@ class TactileSlipEstimator:
         d = np.linalg.norm(guess[:, None, :] - cur_pts[None, :, :], axis=2)
         j = np.argmin(d, axis=1)
         near = d[np.arange(n_ref), j] < 0.5 * self._spacing  # markers move less than half a spacing
+        inner = (_interior(ref_pts, self.shape, 0.5 * self._spacing)
+                 & _interior(cur_pts[j], self.shape, 0.5 * self._spacing))[near]
         p, q = geo.to_hand(self.affine, ref_pts[near]), geo.to_hand(self.affine, cur_pts[j[near]])
         # markers outside the contact stay put and say nothing about the object: when enough
         # markers moved, the object's motion is the rigid motion of those (the stick region)
         moved = np.linalg.norm(q - p, axis=1) > cfg.contact_motion_px * self.scale
         if moved.sum() >= max(cfg.min_inliers, 0.1 * len(p)):
-            p, q = p[moved], q[moved]
+            p, q, inner = p[moved], q[moved], inner[moved]
         fit = geo.ransac_rigid(p, q, threshold=cfg.ransac_threshold_px * self.scale)
         if fit is None or fit[1].sum() < cfg.min_inliers:
             return _lost({"markers": float(n_ref)})
@@ -277,10 +279,13 @@ class TactileSlipEstimator:
         res = q[inl] - geo.apply(motion, p[inl])
         cov = geo.rigid_fit_covariance(q[inl], res, floor_mm=cfg.floor_px * self.scale,
                                        max_std=cfg.max_std)
-        nonrigid, radius = marker_nonrigid(p, q, motion, bound_mm=0.5 * self._spacing * self.scale)
+        nonrigid, radius = marker_nonrigid(p[inner], q[inner], motion,
+                                           bound_mm=0.5 * self._spacing * self.scale)
         # the field's departure from one rigid motion (shear of the gel, a sliding annulus
         # around a sticking centre) is systematic, shared by all markers: it does not average
-        # down over N markers, so it bounds the rigid motion's precision by itself
+        # down over N markers, so it bounds the rigid motion's precision by itself (markers
+        # within half a spacing of the image border are left out: a blob the border cuts has
+        # a shifted centroid, which is the image's edge, not the gel's shear)
         cov = cov + np.diag([nonrigid ** 2, nonrigid ** 2, (nonrigid / max(radius, 1e-6)) ** 2])
         return Observation(motion=motion, covariance=cov, ok=True,
                            overlap=float(inl.sum()) / n_ref,
@@ -299,6 +304,13 @@ def marker_nonrigid(p: np.ndarray, q: np.ndarray, motion: np.ndarray, *,
     r = np.linalg.norm(q - geo.apply(motion, p), axis=1)
     rms = float(np.sqrt(np.mean(np.minimum(r, bound_mm) ** 2)))
     return rms, float(np.sqrt(np.mean(np.sum((p - p.mean(0)) ** 2, axis=1))))
+
+
+def _interior(pts: np.ndarray, shape: tuple[int, int], margin: float) -> np.ndarray:
+    """(N,) bool: (u, v) px points at least ``margin`` px inside an image of ``shape`` (H, W)."""
+    h, w = shape
+    return ((pts[:, 0] >= margin) & (pts[:, 1] >= margin)
+            & (pts[:, 0] <= w - 1 - margin) & (pts[:, 1] <= h - 1 - margin))
 
 
 def _try_ecc(ref, cur, warp, cfg) -> tuple[np.ndarray | None, float]:

@@ -38,7 +38,7 @@ HEALTHY_SHARE = 0.5     # an estimator counts in the decision score when most of
 CSV_FIELDS = ("name", "slip_label", "score", "max_probability", "final_probability", "flag", "motion_mm",
               "motion_deg", "max_motion_mm", "max_motion_deg", "max_rate_mm_s", "max_rate_deg_s",
               "max_contact_fade", "contact_lost_share", "disagreement_share", "max_estimator_chi2",
-              "max_estimator_evidence")
+              "max_estimator_evidence", "estimator_evidence_source")
 
 
 class SlipError(EvalError):
@@ -177,7 +177,8 @@ def summarise(states: Seq[Any]) -> dict[str, Any]:
             "max_motion_deg": top("motion_deg"), "max_rate_mm_s": top("rate_mm_s"),
             "max_rate_deg_s": top("rate_deg_s"), "max_contact_fade": top("contact_fade"),
             "contact_lost_share": share("contact_lost"), "disagreement_share": share("disagreement"),
-            "max_estimator_chi2": top("estimator_chi2"), "max_estimator_evidence": top("estimator_evidence")}
+            "max_estimator_chi2": top("estimator_chi2"), "max_estimator_evidence": top("estimator_evidence"),
+            "estimator_evidence_source": max(slips, key=lambda s: s.estimator_evidence).estimator_source}
 
 
 def score_grasp(seq: Any, make_tracker: Callable[[Any], Any]) -> dict[str, Any]:

@@ -65,7 +65,8 @@ class SlipState:
     the evidence: in-hand motion since contact (``motion_mm``, ``motion_deg``), its recent rate
     (``rate_mm_s``, ``rate_deg_s``), ``contact_fade`` in [0, 1], ``contact_lost``,
     ``disagreement`` (the tracker's flag), and the strongest estimator-against-fused evidence:
-    its chi-square ``estimator_chi2`` and ``estimator_evidence`` in [0, 1] (:class:`SlipMonitor`)."""
+    its chi-square ``estimator_chi2``, ``estimator_evidence`` in [0, 1] and the estimator's name
+    ``estimator_source`` ("" without any: :class:`SlipMonitor`)."""
 
     probability: float = 0.0
     flag: bool = False
@@ -78,9 +79,10 @@ class SlipState:
     disagreement: bool = False
     estimator_chi2: float = 0.0
     estimator_evidence: float = 0.0
+    estimator_source: str = ""
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: (bool(v) if isinstance(v, bool) else float(v)) for k, v in self.__dict__.items()}
+        return {k: (v if isinstance(v, (bool, str)) else float(v)) for k, v in self.__dict__.items()}
 
 
 def _sigmoid(x: float) -> float:
@@ -143,10 +145,10 @@ def probability(*, motion_mm: float, motion_deg: float, rate_mm_s: float = 0.0,
 
 def assess(*, change: np.ndarray, history: Iterable[tuple[float, np.ndarray]],
            measurements: Iterable[Measurement] = (), disagreement: bool = False,
-           estimator: tuple[float, float] = (0.0, 0.0), threshold: float = THRESHOLD) -> SlipState:
+           estimator: tuple[float, float, str] = (0.0, 0.0, ""), threshold: float = THRESHOLD) -> SlipState:
     """The :class:`SlipState` of one step from the fused ``change`` (3,), the recent
     ``(stamp, change)`` history (over ``RATE_WINDOW_S``), the step's measurements, the
-    tracker's disagreement flag and ``estimator`` = (chi2, evidence) of
+    tracker's disagreement flag and ``estimator`` = (chi2, evidence, source) of
     :meth:`SlipMonitor.estimator_evidence` (none by default)."""
     mm, deg = motion(change)
     v_mm, v_deg = rate(history)
@@ -157,7 +159,7 @@ def assess(*, change: np.ndarray, history: Iterable[tuple[float, np.ndarray]],
     return SlipState(probability=p, flag=p >= threshold, motion_mm=mm, motion_deg=deg,
                      rate_mm_s=v_mm, rate_deg_s=v_deg, contact_fade=fade, contact_lost=lost,
                      disagreement=disagreement, estimator_chi2=float(estimator[0]),
-                     estimator_evidence=float(estimator[1]))
+                     estimator_evidence=float(estimator[1]), estimator_source=str(estimator[2]))
 
 
 def healthy(m: Measurement) -> bool:
@@ -205,11 +207,11 @@ class SlipMonitor:
         self._own: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
 
     def estimator_evidence(self, *, index: int, change: PoseEstimate,
-                           measurements: Iterable[Measurement]) -> tuple[float, float]:
-        """(chi2, evidence) of the step's healthy measurement with the strongest evidence."""
+                           measurements: Iterable[Measurement]) -> tuple[float, float, str]:
+        """(chi2, evidence, source) of the step's healthy measurement with the strongest evidence."""
         self._fused[int(index)] = (np.asarray(change.pose, np.float64),
                                    np.asarray(change.covariance, np.float64))
-        best = (0.0, 0.0)
+        best = (0.0, 0.0, "")
         for m in measurements:
             chain = self._own.setdefault(m.source, {})
             base = chain.get(m.i0, self._fused.get(m.i0))
@@ -221,7 +223,7 @@ class SlipMonitor:
             chi2 = since_contact_chi2(own, change)
             piece = estimator_piece(chi2, own[0])
             if piece > best[1] or (piece == best[1] and math.isfinite(chi2) and chi2 > best[0]):
-                best = (chi2 if math.isfinite(chi2) else 0.0, piece)
+                best = (chi2 if math.isfinite(chi2) else 0.0, piece, m.source)
         return best
 
     def assess(self, *, index: int, change: PoseEstimate, history: Iterable[tuple[float, np.ndarray]],

@@ -192,3 +192,49 @@ def test_foreshortened_object_inflates_the_flow_covariance(frames):
     # (reported whether the rigid fit still holds or the squeeze cost it its inliers)
     assert m is not None and m.extras["stretch"] > 0.1 and m.extras["nonrigid_mm"] > 0.3
     assert np.trace(m.covariance[:2, :2]) > 10 * np.trace(flat.covariance[:2, :2])
+
+
+def test_marker_nonrigid_is_zero_for_a_rigid_field_and_measures_shear():
+    """The markers' rigid fit reports the field's non-rigid RMS residual (each marker's
+    residual clipped at the matching radius) and its RMS radius; a rigid field gives 0."""
+    from estimators.tactile_slip import marker_nonrigid
+
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-6, 6, (80, 2))
+    motion = np.array([0.4, -0.2, 0.05])
+    q = se2.compose(motion, np.c_[p, np.zeros(len(p))])[:, :2]
+    rms, radius = marker_nonrigid(p, q, motion, bound_mm=0.6)
+    assert rms < 1e-9 and radius == pytest.approx(np.sqrt(np.mean(np.sum((p - p.mean(0)) ** 2, 1))))
+    # partial slip: the annulus beyond 4 mm lags by 0.3 mm along x (the centre sticks)
+    lag = np.where(np.linalg.norm(p, axis=1) > 4.0, 0.3, 0.0)
+    sheared = q - np.c_[lag, np.zeros(len(p))]
+    rms, _ = marker_nonrigid(p, sheared, motion, bound_mm=0.6)
+    assert rms == pytest.approx(np.sqrt(np.mean(lag**2)), rel=1e-9)
+    # a mismatched marker counts at most the matching radius
+    wild = sheared.copy()
+    wild[0] += 50.0
+    assert marker_nonrigid(p, wild, motion, bound_mm=0.6)[0] <= np.sqrt(rms**2 + 0.6**2 / len(p)) + 1e-9
+
+
+def test_sheared_marker_field_inflates_the_markers_covariance():
+    """A marker field whose outer part lags the centre (partial slip) cannot be one rigid
+    motion: the claimed covariance grows by the non-rigid residual, which the rigid fit's own
+    Gauss-Newton covariance (residuals inside the RANSAC threshold) would average away."""
+    import cv2
+
+    gel = S.marker_frames(np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]]), seed=3)  # rigid: 0.5 mm
+    still = gel[0]
+    h, w = still.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    r = np.hypot(u - w / 2, v - h / 2) / (0.5 * np.hypot(w, h))
+    sheared = cv2.remap(still, (u - 8.0 + 6.0 * r).astype(np.float32), v, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=170)   # 8 px at the centre, 2 outside
+    out = {}
+    for name, moved in (("rigid", gel[1]), ("shear", sheared)):
+        est = _markers()
+        est.reset(first_frame=Frame(index=0, stamp=0.0, tactile=still))
+        out[name] = est.update(frame=Frame(index=1, stamp=0.1, tactile=moved))
+    rigid, shear = out["rigid"], out["shear"]
+    assert rigid.health == () and shear.health == ()
+    assert rigid.extras["nonrigid_mm"] < 0.5 * shear.extras["nonrigid_mm"]
+    assert shear.covariance[0, 0] > 1.5 * rigid.covariance[0, 0]
