@@ -95,7 +95,9 @@ def slip(
     own motion and health; AUCs with --labels) and slip.csv. Details and measured numbers:
     docs/slip.md.
 
-    Example: inhand slip DATA --out OUT --labels labels.csv   (--checkpoint none: classical only)
+    The shipped DGML runs beside the classical estimators by default; --checkpoint none drops it.
+
+    Example: inhand slip DATA --out OUT --labels labels.csv
     """
     import json
 
