@@ -60,7 +60,7 @@ def _measure(root: str) -> dict:
 def _out_of_plane(ms) -> dict:
     """Largest stretch, and the non-rigid motion (mm) accumulated over keyframes: the largest
     ``nonrigid_mm`` of each keyframe's measurements, summed (a renewal restarts it at zero)."""
-    if not ms or "nonrigid_mm" not in ms[0].extras:
+    if not ms or "stretch" not in ms[0].extras:   # the camera's (markers report nonrigid_mm too)
         return {}
     per_key: dict[int, float] = {}
     for m in ms:
