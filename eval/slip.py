@@ -34,7 +34,10 @@ import numpy as np
 from eval.errors import EvalError
 
 CLASSICAL = ("optical_flow", "tactile_slip", "tactile_markers", "tactile_icp")
-NEEDS = {"optical_flow": "camera", "tactile_slip": "tactile", "tactile_markers": "tactile", "tactile_icp": "tactile"}
+# streams each estimator reads; DGML is a two-modality network (paper Fig. 2) and is left out of a
+# grasp that lacks either stream (e.g. a tactile-only video tree)
+NEEDS = {"optical_flow": ("camera",), "tactile_slip": ("tactile",), "tactile_markers": ("tactile",),
+         "tactile_icp": ("tactile",), "dgml": ("camera", "tactile")}
 HEALTHY_SHARE = 0.5     # an estimator counts in the decision score when most of its measurements are healthy
 CSV_FIELDS = ("name", "slip_label", "score", "max_probability", "final_probability", "flag", "motion_mm",
               "motion_deg", "max_motion_mm", "max_motion_deg", "max_rate_mm_s", "max_rate_deg_s",
@@ -92,7 +95,7 @@ def tracker_builder(*, checkpoint: Path | None, backend: str = "graph") -> Calla
     def make_tracker(seq: Any) -> tuple[Any, list[Recorder]]:
         recorders.clear()
         sensor = dict(seq.meta.get("sensor", {}))  # a stream the grasp lacks: its estimators are left out
-        keep = [e for e in cfg.estimators if e.name not in NEEDS or NEEDS[e.name] in sensor]
+        keep = [e for e in cfg.estimators if all(s in sensor for s in NEEDS.get(e.name, ()))]
         own = cfg.model_copy(update={"estimators": keep})
         tracker = build(own, sensor=sensor, registry={n: wrapped(n) for n in names})
         return tracker, [recorders[n] for n in names if n in recorders]
