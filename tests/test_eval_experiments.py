@@ -226,13 +226,13 @@ def test_long_grasp_finding():
     from eval.experiments.runner import tracking_findings
 
     row = lambda ate: {"long": {"ate_trans_mm": ate}}  # noqa: E731
-    tracking = {"dead_reckoning/dgml": row(30.0), "factor_graph/dgml+optical_flow": row(4.0),
+    tracking = {"dead_reckoning/dgml": row(30.0), "graph/dgml+optical_flow": row(4.0),
                 "ekf/dgml": row(20.0)}
     (claim,) = tracking_findings(tracking, {})
-    assert claim[1] is True and "factor_graph/dgml+optical_flow 4" in claim[2]
+    assert claim[1] is True and "graph/dgml+optical_flow 4" in claim[2]
     tracking["hold/prior"] = row(0.5)  # the null tracker is never "the best tracker"
     assert tracking_findings(tracking, {})[0][1] is True
-    tracking["factor_graph/dgml+optical_flow"] = row(25.0)
+    tracking["graph/dgml+optical_flow"] = row(25.0)
     assert tracking_findings(tracking, {})[0][1] is False
     assert tracking_findings({"ekf/dgml": row(1.0)}, {}) == []
 

@@ -70,13 +70,13 @@ def test_available_trackers_are_the_factory_backends():
     from fusion.trackers import DeadReckoning, EKFTracker, FactorGraphTracker
 
     found, notes = available_trackers()
-    assert set(found) == {"dead_reckoning", "ekf", "factor_graph"} and notes == []
+    assert set(found) == {"dead_reckoning", "ekf", "graph"} and notes == []
     from eval.experiments.tracker_adapters import TRACKERS
     from estimators.factory import TrackerConfig, build_tracker
 
     kinds = {k: type(build_tracker(TrackerConfig(backend=b))) for k, b in TRACKERS.items()}
     assert kinds == {"dead_reckoning": DeadReckoning, "ekf": EKFTracker,
-                     "factor_graph": FactorGraphTracker}
+                     "graph": FactorGraphTracker}
 
 
 def test_cached_predictor_runs_each_sequence_once(tmp_path):

@@ -84,7 +84,7 @@ def chain(*, prior, measurements, stamps) -> Track:
 
 SOURCES = {"dgml": truth_source("dgml", "", 0.2), "optical_flow": truth_source("optical_flow", "camera", 0.1),
            "tactile_slip": truth_source("tactile_slip", "tactile", 0.05)}
-TRACKERS = {"dead_reckoning": chain, "factor_graph": chain, "ekf": chain}
+TRACKERS = {"dead_reckoning": chain, "graph": chain, "ekf": chain}
 
 
 def test_new_corruptions_start_mid_grasp_and_keep_shape(sequence):
@@ -124,17 +124,17 @@ def test_shared_cache_runs_a_source_once_per_visible_corruption(dataset):
 def test_setups_and_summary():
     setups = rb.robustness_setups(SOURCES, TRACKERS)
     names = [s.name for s in setups]
-    assert names == ["factor_graph/dgml", "factor_graph/optical_flow", "factor_graph/tactile_slip",
-                     "factor_graph/optical_flow+tactile_slip", "factor_graph/dgml+optical_flow+tactile_slip",
+    assert names == ["graph/dgml", "graph/optical_flow", "graph/tactile_slip",
+                     "graph/optical_flow+tactile_slip", "graph/dgml+optical_flow+tactile_slip",
                      "ekf/dgml+optical_flow+tactile_slip"]
     rows = {"normal": {n: {"ate_trans_mm": v, "ate_rot_deg": 0.0, "anees": 3.0, "coverage95": 0.95}
                        for n, v in zip(names, (3.0, 2.0, 1.0, 1.5, 1.2, 1.1))}}
     s = rb.summarise(rows, setups)["normal"]
-    assert s["best_single"] == "factor_graph/tactile_slip" and s["best_single_ate_trans_mm"] == 1.0
+    assert s["best_single"] == "graph/tactile_slip" and s["best_single_ate_trans_mm"] == 1.0
     assert s["fused_ate_trans_mm"] == 1.2 and s["ratio"] == pytest.approx(1.2)
     assert s["classical_graph_ate_trans_mm"] == 1.5
-    assert [x.name for x in rb.robustness_setups(["optical_flow"], ["factor_graph"])] == \
-        ["factor_graph/optical_flow"]
+    assert [x.name for x in rb.robustness_setups(["optical_flow"], ["graph"])] == \
+        ["graph/optical_flow"]
 
 
 def test_change_nees_takes_the_prior_out_and_is_chi2_3_for_an_honest_track():
@@ -179,7 +179,7 @@ def test_summary_carries_the_bootstrap_and_the_report_row():
     names = [s.name for s in setups]
     rows = {"normal": {n: {"ate_trans_mm": 1.0, "ate_rot_deg": 1.0, "anees": 3.0, "coverage95": 0.95}
                        for n in names}}
-    fused, classical = "factor_graph/dgml+optical_flow+tactile_slip", "factor_graph/optical_flow+tactile_slip"
+    fused, classical = "graph/dgml+optical_flow+tactile_slip", "graph/optical_flow+tactile_slip"
     per = {"normal": {classical: {"a": 2.0, "b": 2.1, "c": 1.9}, fused: {"a": 1.0, "b": 1.2, "c": 1.1}}}
     s = rb.summarise(rows, setups, per)["normal"]
     assert s["paired_bootstrap"]["excludes_zero"] and s["paired_bootstrap"]["grasps"] == 3
@@ -197,10 +197,10 @@ def test_run_robustness_matrix(dataset):
     rob, summ = res["robustness"], res["robustness_summary"]
     assert set(rob) == {"normal", "camera_noise", "tactile_dropout30", "drift_tactile_slip", "long"}
     assert all(set(m) == set(rb.KEYS) for rows in rob.values() for m in rows.values())
-    flow = "factor_graph/optical_flow"
+    flow = "graph/optical_flow"
     assert rob["camera_noise"][flow]["ate_trans_mm"] > 3 * rob["normal"][flow]["ate_trans_mm"]
     assert "hold/prior" in rob["normal"]
-    slip = "factor_graph/tactile_slip"
+    slip = "graph/tactile_slip"
     assert rob["drift_tactile_slip"][slip]["ate_trans_mm"] > 3 * rob["normal"][slip]["ate_trans_mm"]
     assert rob["drift_tactile_slip"][flow] == rob["normal"][flow]  # the others are untouched
     for v in summ.values():
@@ -247,13 +247,13 @@ def test_fault_matrix_with_real_estimators_on_tiny_sim(small_dataset):
     names = ds.split("eval_unknown")[:2]
     sources, _ = components.classical_sources(("optical_flow", "tactile_slip"))
     trackers, _ = components.trackers()
-    if not sources or "factor_graph" not in trackers:
+    if not sources or "graph" not in trackers:
         pytest.skip("classical estimators or the factor graph not available")
     res = rb.run_robustness(ds, names, sources, trackers, inputs=components.SOURCE_INPUTS,
                             scenarios=("normal", "camera_noise"))
     rob = res["robustness"]
     assert set(rob) == {"normal", "camera_noise", "drift_tactile_slip"}
-    slip = "factor_graph/tactile_slip"
+    slip = "graph/tactile_slip"
     assert rob["drift_tactile_slip"][slip]["ate_trans_mm"] > rob["normal"][slip]["ate_trans_mm"]
     assert all(np.isfinite(m["ate_trans_mm"]) for rows in rob.values() for m in rows.values())
 

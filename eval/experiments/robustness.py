@@ -60,7 +60,7 @@ DRIFT_PER_STEP = (0.1, 0.0, float(np.radians(0.1)))
 KEYS = ("ate_trans_mm", "ate_rot_deg", "anees", "coverage95")
 #: a single estimator is tracked by the same factor graph as the fused setups, so the summary's
 #: comparison isolates what fusing adds, not a difference of back-ends
-SINGLE_TRACKER, GRAPH, EKF = "factor_graph", "factor_graph", "ekf"
+SINGLE_TRACKER, GRAPH, EKF = "graph", "graph", "ekf"
 LEARNED = "dgml"
 
 

@@ -18,8 +18,8 @@ from fusion import se2
 from fusion.types import Measurement, PoseEstimate
 
 #: result label -> back-end name of the one factory (:data:`estimators.factory.Backend`); the
-#: labels are the committed results' row names (``factor_graph`` is the ``graph`` back-end)
-TRACKERS = {"dead_reckoning": "dead_reckoning", "ekf": "ekf", "factor_graph": "graph"}
+#: result row labels: the back-end names of ``estimators.factory`` (one name set everywhere)
+TRACKERS = {"dead_reckoning": "dead_reckoning", "ekf": "ekf", "graph": "graph"}
 
 
 def compose_prior(dp: np.ndarray, dp_cov: np.ndarray, prior: PoseEstimate) -> tuple[np.ndarray, np.ndarray]:
