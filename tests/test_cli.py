@@ -36,6 +36,13 @@ BAD_CHOICES = [  # every Enum option: a value outside the choice is a usage erro
     ["simulate", "--out", "O", "--gel", "moon"],
     ["sim-preview", "--out", "O.png", "--motion", "spin"],
     ["sim-preview", "--out", "O.png", "--shader-lights", "sun"],
+    ["train", "D", "--out", "O", "--preset", "huge"],
+    ["train", "D", "--out", "O", "--variant", "lidar"],
+    ["train", "D", "--out", "O", "--mode", "online"],
+    ["train", "D", "--out", "O", "--lr-schedule", "step"],
+    ["train", "D", "--out", "O", "--device", "tpu"],
+    ["calibrate", "R", "--data", "D", "--out", "O.pt", "--kind", "spline"],
+    ["calibrate", "R", "--data", "D", "--out", "O.pt", "--target", "mse"],
 ]
 
 
@@ -86,3 +93,27 @@ def test_a_missing_extra_is_refused_at_the_start(tmp_path, monkeypatch, capsys):
     assert main(["export", str(tmp_path), "--out", str(out), "--formats", "tum,bag"]) == 1
     assert "inhand[ros]" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_train_choices_are_the_tables_they_name():
+    from dgml.presets import PRESETS
+    from dgml.train import TrainConfig
+    from eval.commands import options
+    from fusion.gate_covariance import KINDS
+
+    assert [p.value for p in options.NetPreset] == list(PRESETS)
+    literal = {name: set(TrainConfig.model_fields[name].annotation.__args__)
+               for name in ("variant", "mode", "device", "lr_schedule")}
+    assert {v.value for v in options.Variant} == literal["variant"]
+    assert {v.value for v in options.TrainMode} == literal["mode"]
+    assert {v.value for v in options.Device} == literal["device"]
+    assert {v.value for v in options.LrSchedule} == literal["lr_schedule"]
+    assert [k.value for k in options.CalibrationKind] == ["auto", *KINDS]
+
+
+def test_train_threads_keeps_its_documented_default(tmp_path, capsys):
+    from dgml.train import TrainConfig
+
+    assert TrainConfig.model_fields["threads"].default == 2  # the recorded training timings' setting
+    assert main(["train", str(tmp_path), "--out", str(tmp_path / "o"), "--threads", "0"]) == 2
+    assert "--threads" in capsys.readouterr().err and not (tmp_path / "o").exists()

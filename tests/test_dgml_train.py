@@ -163,10 +163,10 @@ def test_cli_train_smoke(dataset, tmp_path, capsys):
     assert cfg["val_split"] == "eval"  # this dataset has no eval_known split
     bad_schedule = ["train", "--data", str(dataset), "--preset", "tiny", "--out",
                     str(tmp_path / "sched"), "--lr-schedule", "step", "--no-progress"]
-    assert main(bad_schedule) == 1
+    assert main(bad_schedule) == 2  # a usage error (an Enum choice)
     assert "--lr-schedule" in capsys.readouterr().err and not (tmp_path / "sched").exists()
     bad = ["train", "--data", str(dataset), "--variant", "both", "--out", str(tmp_path / "x")]
-    assert main(bad) == 1
+    assert main(bad) == 2
     assert "variant" in capsys.readouterr().err
     assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "y")]) == 1
 

@@ -83,6 +83,66 @@ class Motion(str, Enum):
     long = "long"
 
 
+class NetPreset(str, Enum):
+    """DGML network preset (``dgml.presets.PRESETS``; a test keeps the two lists equal)."""
+
+    paper = "paper"
+    half = "half"
+    half_lite = "half-lite"
+    quarter = "quarter"
+    quarter_motion = "quarter-motion"
+    tiny = "tiny"
+    tiny_motion = "tiny-motion"
+
+
+class Variant(str, Enum):
+    """DGML variant: one modality, both without the gate, or both gated (the paper's DGML)."""
+
+    image = "image"
+    tactile = "tactile"
+    nogate = "nogate"
+    dgml = "dgml"
+
+
+class TrainMode(str, Enum):
+    """``paper``: LSTM state carried, truncated BPTT; ``windowed``: state reset every W steps."""
+
+    paper = "paper"
+    windowed = "windowed"
+
+
+class LrSchedule(str, Enum):
+    """Learning rate over the epochs: constant, or cosine down to ``--lr-min``."""
+
+    constant = "constant"
+    cosine = "cosine"
+
+
+class Device(str, Enum):
+    """Torch device: ``auto`` (cuda when torch sees one, else cpu), ``cpu`` or ``cuda``."""
+
+    auto = "auto"
+    cpu = "cpu"
+    cuda = "cuda"
+
+
+class CalibrationKind(str, Enum):
+    """Gate -> covariance model of ``inhand calibrate`` (``fusion.gate_covariance.KINDS``; auto:
+    the best held-out fit)."""
+
+    auto = "auto"
+    logit_quadratic = "logit_quadratic"
+    binned = "binned"
+    constant = "constant"
+
+
+class CalibrationTarget(str, Enum):
+    """What the final inflation matches: 95 % coverage of the 95 % ellipse, or mean NEES 3."""
+
+    coverage = "coverage"
+    nees = "nees"
+
+
 def out_option(help: str = "results directory (written in a temporary sibling, swapped in whole)",
                default: Any = ...) -> Any:
     return typer.Option(default, "--out", help=help)

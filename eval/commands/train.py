@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import List, Optional
 
@@ -14,23 +15,25 @@ Opt = typer.Option
 
 def train(
     data: Optional[Path] = opt.input_argument("Dataset directory (manifest splits train / eval)."),
-    preset: str = Opt("half", help="Network preset: paper | half | half-lite | tiny."),
-    variant: str = Opt("dgml", help="image | tactile | nogate | dgml."),
+    preset: opt.NetPreset = Opt(opt.NetPreset.half, help="Network preset (dgml/presets.py)."),
+    variant: opt.Variant = Opt(opt.Variant.dgml, help="image | tactile (one modality), nogate "
+                               "(both, no gate) | dgml (both, gated)."),
     out: Path = Opt(..., "--out", help="Run directory (config, metrics, curves, checkpoints)."),
-    mode: str = Opt("windowed", help="paper (state carried, TBPTT) | windowed (reset every W)."),
+    mode: opt.TrainMode = Opt(opt.TrainMode.windowed, help="paper (state carried, TBPTT) | windowed (reset every W)."),
     window: int = Opt(20, help="W: state reset (windowed) or TBPTT length (paper), steps."),
     seq_len: int = Opt(150, help="paper mode: steps per training sequence from grasp start."),
     epochs: int = Opt(10, help="Epochs (upper bound; --max-minutes may end the run earlier)."),
     windows_per_epoch: int = Opt(256, help="Windows (sequences in paper mode) per epoch."),
     batch_size: int = Opt(8, help="Windows per batch."),
     lr: float = Opt(1e-3, help="Adam learning rate (first epoch's under --lr-schedule cosine)."),
-    lr_schedule: str = Opt("constant", help="constant | cosine (lr -> --lr-min over --epochs)."),
+    lr_schedule: opt.LrSchedule = Opt(opt.LrSchedule.constant, help="constant | cosine (lr -> "
+                                      "--lr-min over --epochs)."),
     lr_min: float = Opt(1e-5, help="cosine: learning rate of the last epoch."),
     init_from: Optional[List[Path]] = Opt(None, "--init-from", help="Checkpoint whose tensors "
                                           "of equal name and shape initialise the model "
                                           "(repeatable; later ones win)."),
     seed: int = Opt(0, help="Seed of every RNG (reproducible on CPU)."),
-    device: str = Opt("auto", help="auto | cpu | cuda."),
+    device: opt.Device = Opt(opt.Device.auto, help="auto (cuda when torch sees one) | cpu | cuda."),
     resume: bool = Opt(False, "--resume", help="Continue from RUN/last.pt."),
     modality_dropout: float = Opt(0.0, help="P of replacing a window's modality by noise."),
     corrupt_augment: float = Opt(0.0, help="P of corrupting a window's camera or tactile "
@@ -43,7 +46,11 @@ def train(
     bf16: bool = Opt(False, "--bf16", help="bfloat16 autocast (fast on AVX512-BF16/AMX CPUs)."),
     channels_last: bool = Opt(False, "--channels-last", help="channels_last CNN memory format."),
     max_minutes: Optional[float] = Opt(None, help="Stop training after this many minutes."),
-    threads: int = Opt(2, help="torch CPU threads."),
+    # 2, not opt.THREADS (1) of the inference commands: training is one process using the
+    # cores, and the throughputs recorded in dgml/presets.py (MEASURED_FPS) and the committed
+    # training results were measured with 2 threads; a new default would change them
+    threads: int = Opt(2, min=1, help="torch CPU threads (2, unlike the inference commands' 1: "
+                       "the recorded training throughputs and results used 2)."),
     val_split: str = Opt("auto", help="Validation split, picks best.pt (auto: eval_known if "
                          "the manifest has it, else eval; unknown objects stay held out)."),
     val_max_sequences: int = Opt(16, help="Validate on at most this many sequences."),
@@ -60,7 +67,7 @@ def train(
     from dgml.train import TrainConfig
     from eval.pipelines.train_data import train as run_training
 
-    options = dict(locals())
+    options = {k: v.value if isinstance(v, Enum) else v for k, v in locals().items()}
     fields = {k: options[k] for k in TrainConfig.model_fields if k in options}
     fields.update(data=str(data), out=str(out),
                   init_from=tuple(str(p) for p in (init_from or ())))
@@ -87,9 +94,11 @@ def calibrate(
     report: str = Opt("eval_unknown", help="Comma-separated splits to report NEES on."),
     out: Optional[Path] = Opt(None, help="Calibrated checkpoint (default RUN/calibrated.pt)."),
     max_sequences: Optional[int] = Opt(None, help="Use at most this many sequences per split."),
-    kind: str = Opt("auto", help="auto | logit_quadratic | binned."),
-    target: str = Opt("coverage", help="coverage (95% of rows in their 95% ellipse) | nees (mean 3)."),
-    threads: int = Opt(1, help="torch CPU threads."),
+    kind: opt.CalibrationKind = Opt(opt.CalibrationKind.auto, help="auto (best held-out fit) | "
+                                    "logit_quadratic | binned | constant."),
+    target: opt.CalibrationTarget = Opt(opt.CalibrationTarget.coverage, help="coverage (95% of "
+                                        "rows in their 95% ellipse) | nees (mean 3)."),
+    threads: int = opt.threads_option(),
     no_progress: bool = Opt(False, "--no-progress", help="Hide the progress bars."),
 ) -> None:
     """Fit DGML's gate -> covariance model on held-out sequences; write a calibrated checkpoint.
@@ -105,7 +114,7 @@ def calibrate(
     set_threads(threads)
     splits = tuple(s for s in report.split(",") if s)
     rep = run_calibration(run, data, split=split, report_splits=splits, out=out,
-                          max_sequences=max_sequences, kind=kind, target=target,
+                          max_sequences=max_sequences, kind=kind.value, target=target.value,
                           progress=not no_progress)
     dest = Path(rep["out"])
     atomic_write_text(dest.with_suffix(".json"), json.dumps(rep, indent=1) + "\n")
