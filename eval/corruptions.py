@@ -29,11 +29,19 @@ Registry (``CORRUPTIONS``):
 
 Spec strings (CLI): ``"tactile:gaussian_noise(variance=400)"``, ``"camera:uniform_noise"``,
 several joined by ``+``.
+
+Every parameter has a valid range (:data:`PARAMETERS`, checked when a spec is made, so before
+any work): probabilities and fractions in [0, 1], a variance in [0, 255**2], pixel values
+integers in [0, 255], step counts integers bounded by ``max_steps`` (:mod:`common.bounds`),
+blur widths positive and bounded. An unknown, missing, non-finite or out-of-range parameter is
+one :class:`EvalError` naming the corruption, the parameter and its range; ``dropout(p=1e300)``
+is refused, not run as ``p=1``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import zlib
 from dataclasses import dataclass, field
@@ -138,6 +146,78 @@ CORRUPTIONS: dict[str, Corrupt] = {
 
 
 @dataclass(frozen=True)
+class Param:
+    """Valid range of one corruption parameter: ``lo`` <= value <= ``hi`` (``lo`` excluded
+    when ``open_lo``), an integer when ``integer``; ``hi`` a number or the name of a bound of
+    :mod:`common.bounds` (read when checked, so ``INHAND_<NAME>`` raises it); ``required``: no
+    default in the corruption's function."""
+
+    lo: float
+    hi: float | str
+    what: str
+    integer: bool = False
+    open_lo: bool = False
+    required: bool = False
+
+    def upper(self) -> float:
+        from common.bounds import limit
+
+        return limit(self.hi) if isinstance(self.hi, str) else self.hi
+
+    def expected(self) -> str:
+        kind = "an integer" if self.integer else "a number"
+        return f"{kind} in {'(' if self.open_lo else '['}{self.lo:g}, {self.upper():g}] ({self.what})"
+
+    def holds(self, value: float) -> bool:
+        if not math.isfinite(value) or (self.integer and value != int(value)):
+            return False
+        return (value > self.lo if self.open_lo else value >= self.lo) and value <= self.upper()
+
+
+_PROB = Param(0.0, 1.0, "a probability")
+_AT = Param(0.0, 1.0, "a fraction of the sequence")
+_PIXEL = Param(0.0, 255.0, "a pixel value", integer=True)
+#: kind -> parameter -> valid range (the functions' keywords; a test keeps the two equal)
+PARAMETERS: dict[str, dict[str, Param]] = {
+    "uniform_noise": {},
+    # 255**2: a standard deviation of the whole 0..255 scale; more only saturates the clipping
+    "gaussian_noise": {"variance": Param(0.0, 255.0 ** 2, "on the 0..255 scale", required=True)},
+    "dead": {"value": Param(-1.0, 255.0, "a pixel value, -1: freeze the frame", integer=True),
+             "start": Param(0.0, "max_steps", "a step", integer=True)},
+    "dropout": {"p": _PROB, "value": _PIXEL},
+    "occlusion": {"rate": _PROB, "length": Param(1.0, "max_steps", "steps", integer=True),
+                  "size": Param(0.0, 1.0, "a fraction of the image sides", open_lo=True),
+                  "value": _PIXEL},
+    "blackout": {"at": _AT, "value": _PIXEL},
+    # sigma x the shorter side: at 10 the low-passed frame is uniform on any aspect ratio
+    "contact_lost": {"at": _AT, "sigma": Param(0.0, 10.0, "times the shorter image side",
+                                               open_lo=True)},
+    # cv2's kernel grows as ~6 sigma taps; 256 px already blurs a 4096-px frame to its mean
+    "defocus": {"sigma": Param(0.0, 256.0, "pixels", open_lo=True)},
+}
+
+
+def check_params(kind: str, params: Mapping[str, float], *, where: str) -> None:
+    """Refuse a parameter of ``kind`` that is unknown, missing, non-finite or out of its range
+    (:data:`PARAMETERS`), with one line naming ``where`` (the spec), the parameter and the range."""
+    table = PARAMETERS[kind]
+    for key, value in params.items():
+        if key not in table:
+            takes = ", ".join(table) or "no parameters"
+            raise EvalError(f"corruption {where}: unknown parameter {key!r} ({kind} takes {takes})")
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise EvalError(f"corruption {where}: parameter {key}={value!r} is not a number, "
+                            f"expected {table[key].expected()}")
+        if not table[key].holds(float(value)):
+            raise EvalError(f"corruption {where}: parameter {key}={float(value):g} is out of range, "
+                            f"expected {table[key].expected()}")
+    for key, param in table.items():
+        if param.required and key not in params:
+            raise EvalError(f"corruption {where}: parameter {key} is required, expected "
+                            f"{param.expected()}")
+
+
+@dataclass(frozen=True)
 class CorruptionSpec:
     """One corruption of one modality: ``kind`` in :data:`CORRUPTIONS` with ``params``."""
 
@@ -151,6 +231,7 @@ class CorruptionSpec:
         if self.kind not in CORRUPTIONS:
             raise EvalError(f"corruption: unknown kind {self.kind!r} (known: {sorted(CORRUPTIONS)})")
         object.__setattr__(self, "params", dict(self.params))
+        check_params(self.kind, self.params, where=f"{self.modality}:{self.kind}")
 
     def label(self) -> str:
         args = ",".join(f"{k}={v:g}" for k, v in sorted(self.params.items()))

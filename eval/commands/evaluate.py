@@ -69,7 +69,10 @@ def evaluate(
         name, sep, spec = item.partition("=")
         if not sep or not name.strip():
             raise EvalError(f"--scenario {item!r}: expected NAME=SPEC, e.g. drop=tactile:dropout(p=0.3)")
-        parse(spec)  # fail before any work on a bad spec
+        try:
+            parse(spec)  # fail before any work on a bad spec
+        except EvalError as exc:
+            raise EvalError(f"--scenario {name.strip()!r}: {exc}") from None
         scenarios[name.strip()] = spec
     from common.atomic import staged_dir
     from eval.store import Dataset, atomic_write_text
