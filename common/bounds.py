@@ -42,6 +42,13 @@ BOUNDS: dict[str, Bound] = {b.name: b for b in (
     Bound("max_model_params", 100_000_000, "parameters",
           "DGML preset size, estimated before building (400 MB of float32 weights); the paper "
           "preset has 2.50 M"),
+    Bound("max_batch_size", 4096, "windows", "train --batch-size (samples of one batch)"),
+    Bound("max_sample_steps", 10_000, "steps",
+          "train --window and --seq-len (steps of one training sample; the defaults are 20, 150)"),
+    Bound("max_batch_frames", 4096, "frames",
+          "train --batch-size x steps per sample (--window, --seq-len in paper mode; the "
+          "defaults give 160 and 1200): the paper preset's input alone is 115 KB a frame as "
+          "float32, 0.47 GB at the bound, its activations many times that"),
 )}
 
 

@@ -28,6 +28,17 @@ def check(name: str, value: float, *, field: str) -> None:
         raise BoundError(msg)
 
 
+def check_training_sizes(*, batch_size: int, window: int, seq_len: int, mode: str) -> None:
+    """Refuse training sizes past their bounds before anything is loaded or allocated
+    (``--batch-size 1000000000`` is one line naming the option, not an out-of-memory error)."""
+    check("max_batch_size", float(batch_size), field=f"--batch-size {batch_size}")
+    check("max_sample_steps", float(window), field=f"--window {window}")
+    check("max_sample_steps", float(seq_len), field=f"--seq-len {seq_len}")
+    steps, name = (seq_len, "--seq-len") if mode == "paper" else (window, "--window")
+    check("max_batch_frames", float(batch_size) * steps,
+          field=f"--batch-size {batch_size} x {name} {steps}")
+
+
 def image_size(head: bytes) -> tuple[int, int] | None:
     """(width, height) from the first bytes of a PNG, JPEG, BMP or TIFF-less file, or None
     when the format is not recognised (the decoder's own limit then applies)."""

@@ -65,6 +65,7 @@ def train(
 
     from dgml.errors import DGMLError
     from dgml.train import TrainConfig
+    from eval.bounds import check_training_sizes
     from eval.pipelines.train_data import train as run_training
 
     options = {k: v.value if isinstance(v, Enum) else v for k, v in locals().items()}
@@ -77,6 +78,8 @@ def train(
         err = exc.errors()[0]
         name = "-".join(map(str, err["loc"])).replace("_", "-")
         raise DGMLError(f"--{name}: {err['msg']}") from None
+    check_training_sizes(batch_size=cfg.batch_size, window=cfg.window, seq_len=cfg.seq_len,
+                         mode=cfg.mode)  # before any data is loaded
     metrics = run_training(cfg, resume=resume, progress=not no_progress)
     if "best" not in metrics:  # a non-zero rank of a torchrun job: rank 0 reports
         return

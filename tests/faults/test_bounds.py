@@ -120,3 +120,37 @@ def test_upscaled_tiny_frames_bounded(tmp_path, monkeypatch):
     opts = FolderOptions(camera_prefix="c_", camera_size=(100, 100), fit=False)
     with pytest.raises(BoundError, match="max_stream_bytes"):
         import_folders(tmp_path / "g", tmp_path / "ds", opts, progress=False)
+
+
+@pytest.mark.parametrize("argv,option,bound", [
+    (["--batch-size", "1000000000"], "--batch-size 1000000000", "max_batch_size"),
+    (["--window", "1000000000"], "--window 1000000000", "max_sample_steps"),
+    (["--seq-len", "1000000000"], "--seq-len 1000000000", "max_sample_steps"),
+    (["--batch-size", "1000", "--window", "100"], "--batch-size 1000 x --window 100", "max_batch_frames"),
+    (["--mode", "paper", "--batch-size", "100"], "--batch-size 100 x --seq-len 150", "max_batch_frames"),
+], ids=["batch", "window", "seq_len", "windowed_product", "paper_product"])
+def test_training_sizes_are_refused_before_any_allocation(argv, option, bound, tmp_path, monkeypatch,
+                                                          capsys):
+    """The issue's ``train --batch-size 1000000000``: one line naming the option and the bound,
+    exit 1, before the dataset is even opened (it does not exist here) and nothing written."""
+    from eval.pipelines import train_data
+
+    monkeypatch.setattr(train_data, "load_split", lambda *a, **k: pytest.fail("data loaded"))
+    out = tmp_path / "run"
+    assert main(["train", str(tmp_path / "no-data"), "--out", str(out), *argv]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"inhand: error: {option}: ")
+    assert f"exceeds the bound {bound} = " in err[0] and BOUNDS[bound].env in err[0]
+    assert not out.exists() and not any(tmp_path.iterdir())
+
+
+def test_training_size_bounds_can_be_raised(monkeypatch):
+    from eval.bounds import check_training_sizes
+
+    sizes = dict(batch_size=8, window=20, seq_len=150, mode="paper")
+    check_training_sizes(**sizes)  # the defaults pass
+    with pytest.raises(BoundError, match="max_batch_frames"):
+        check_training_sizes(**{**sizes, "batch_size": 64})
+    monkeypatch.setenv("INHAND_MAX_BATCH_FRAMES", "10000")
+    check_training_sizes(**{**sizes, "batch_size": 64})
+    check_training_sizes(**{**sizes, "batch_size": 64, "mode": "windowed"})  # 64 x 20
