@@ -70,6 +70,8 @@ class OpticalFlowConfig(BaseModel):
     static_px: float = Field(0.3, gt=0, description="a feature moving less is static ...")
     moving_px: float = Field(1.5, gt=0, description="... while the others' median motion exceeds this")
     occluder_cell: float = Field(0.05, gt=0, lt=1, description="mask cell side, share of the image width")
+    min_moving: int = Field(4, ge=3, description="features of a coherent moving set beside a static "
+                            "one: two define a rigid motion, two more confirm it")
 
 
 class OpticalFlowEstimator:
@@ -123,7 +125,7 @@ class OpticalFlowEstimator:
                                  previous=self._prev)
         self._prev = img
         health = q.flags + (() if obs.ok else (ql.TOO_FEW_FEATURES if obs.extras["features"]
-                                               < self.config.min_inliers else ql.LOST,))
+                                               < self._min_fit() else ql.LOST,))
         meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp, health=health)
         self._last_motion = np.zeros(3) if self.chain.renewed else obs.motion
         if self.chain.renewed:
@@ -186,7 +188,7 @@ class OpticalFlowEstimator:
         p, q = geo.to_hand(self.affine, p_px), geo.to_hand(self.affine, q_px)
         stretch, nonrigid = out_of_plane(p, q)
         fit = geo.ransac_rigid(p, q, threshold=cfg.ransac_threshold_px * self.scale)
-        if fit is None or fit[1].sum() < cfg.min_inliers:
+        if fit is None or fit[1].sum() < self._min_fit():
             return _lost(n_ref, 0 if fit is None else int(fit[1].sum()), stretch, nonrigid)
         motion, inl = fit
         res = q[inl] - geo.apply(motion, p[inl])
@@ -204,7 +206,7 @@ class OpticalFlowEstimator:
 
     def _track(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Forward-backward LK from the reference; (N, 2) pairs of pixels or None."""
-        if len(self.ref_pts) < self.config.min_inliers:
+        if len(self.ref_pts) < self._min_fit():
             return None
         p0 = self.ref_pts.reshape(-1, 1, 2)
         guess = self._predict(self.ref_pts).reshape(-1, 1, 2).astype(np.float32)
@@ -224,20 +226,47 @@ class OpticalFlowEstimator:
         return self.ref_pts[good][keep].astype(np.float64), q[good][keep].astype(np.float64)
 
     def _drop_static(self, p_px: np.ndarray, q_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Static occluders (the fingers, seen from a camera on the gripper): while enough
-        features move clearly, those that stay put belong to something that does not move with
-        the scene; drop them and mask their cells from then on. A still scene masks nothing."""
+        """Static occluders (the fingers, seen from a camera on the gripper), decided by a
+        two-motion model: the identity explains the features within ``static_px`` of their
+        reference; a RANSAC rigid fit of those that moved beyond ``moving_px`` explains a
+        moving set when at least ``min_moving`` of them agree on one motion. Both present: the
+        static features belong to something that does not move with the object, however many
+        they are (a static majority would otherwise win the rigid fit); drop them and mask
+        their cells from then on. A still scene, or incoherent motion (noise), masks nothing."""
         if not self.auto_occluders:
             return p_px, q_px
         cfg = self.config
         d = np.linalg.norm(q_px - p_px, axis=1)
-        static, moving = d < cfg.static_px, d > cfg.moving_px
-        if moving.sum() < cfg.min_inliers or not static.any():
+        static = d < cfg.static_px
+        moving = d > cfg.moving_px
+        motion = self._coherent_motion(p_px[moving], q_px[moving]) if static.any() else None
+        if motion is None:
             return p_px, q_px
+        # a feature both motions explain (near the moving part's rotation centre) is no evidence
+        static &= np.linalg.norm(geo.apply(motion, p_px) - q_px, axis=1) > cfg.ransac_threshold_px
         cell = max(int(round(cfg.occluder_cell * self.shape[1])), 2)
         for u, v in p_px[static].astype(int):
             self.static_mask[max(v - cell, 0):v + cell + 1, max(u - cell, 0):u + cell + 1] = True
         return p_px[~static], q_px[~static]
+
+    def _coherent_motion(self, p_px: np.ndarray, q_px: np.ndarray) -> np.ndarray | None:
+        """The rigid motion (3,) in pixels that at least ``min_moving`` of the (N, 2) pixel
+        pairs (each moved beyond ``moving_px``) follow (RANSAC, ``ransac_threshold_px``) and
+        that moves them by more than ``moving_px`` (median); None when there is no such motion
+        (moving features that disagree: noise, not an object)."""
+        cfg = self.config
+        fit = geo.ransac_rigid(p_px, q_px, threshold=cfg.ransac_threshold_px) if len(p_px) >= cfg.min_moving else None
+        if fit is None or fit[1].sum() < cfg.min_moving:
+            return None
+        motion, inl = fit
+        shift = np.linalg.norm(geo.apply(motion, p_px[inl]) - p_px[inl], axis=1)
+        return motion if np.median(shift) > cfg.moving_px else None
+
+    def _min_fit(self) -> int:
+        """Inliers a fit needs: ``min_inliers``; ``min_moving`` once static occluders are
+        masked (the object's share of the view is what is left, and the identity-explained
+        occluders already confirm that the frame was tracked)."""
+        return self.config.min_moving if self.static_mask.any() else self.config.min_inliers
 
     def _predict(self, pts: np.ndarray) -> np.ndarray:
         """Reference pixels moved by the last motion (an initial guess for LK)."""
