@@ -109,6 +109,7 @@ class OpticalFlowEstimator:
         img = self._image(first_frame)
         self.quality.reset(first=img)
         self.static_mask = np.zeros(self.shape, bool)
+        self._carry = np.zeros((0, 2), np.float32)  # the last fit's inliers, (N, 2) px
         self.bg = self._background(img)
         self.chain.reset(index=first_frame.index, stamp=first_frame.stamp)
         self._prev = img
@@ -175,8 +176,23 @@ class OpticalFlowEstimator:
             eig = cv2.cornerMinEigenVal(img, 5, 3)
             pts = pts[eig[pts[:, 1].astype(int), pts[:, 0].astype(int)] >= cfg.min_corner_eig]
         self.ref_img = img
-        self.ref_pts = pts
+        self.ref_pts = self._with_carried(pts, img.shape[1])
+        self._carry = np.zeros((0, 2), np.float32)
         self._last_motion = np.zeros(3)
+
+    def _with_carried(self, pts: np.ndarray, width: int) -> np.ndarray:
+        """Once occluders are masked the object may show fewer corners than a fresh detection
+        keeps (a plain face): the last fit's inliers, where they now are, stay features of the
+        new keyframe (standard KLT practice), unless a fresh corner lies within the spacing."""
+        carry = self._carry
+        if not self.static_mask.any() or not len(carry):
+            return pts
+        uv = np.clip(carry.astype(int), 0, [self.shape[1] - 1, self.shape[0] - 1])
+        carry = carry[~self.static_mask[uv[:, 1], uv[:, 0]]]  # never an occluder back in
+        if len(pts):
+            gap = np.linalg.norm(carry[:, None] - pts[None], axis=2).min(axis=1)
+            carry = carry[gap >= max(self.config.corner_distance * width, 1.0)]
+        return np.vstack([pts, carry]).astype(np.float32)
 
     def _observe(self, img: np.ndarray) -> Observation:
         cfg = self.config
@@ -191,6 +207,7 @@ class OpticalFlowEstimator:
         if fit is None or fit[1].sum() < self._min_fit():
             return _lost(n_ref, 0 if fit is None else int(fit[1].sum()), stretch, nonrigid)
         motion, inl = fit
+        self._carry = q_px[inl].astype(np.float32)
         res = q[inl] - geo.apply(motion, p[inl])
         cov = geo.rigid_fit_covariance(q[inl], res, floor_mm=cfg.floor_px * self.scale,
                                        max_std=cfg.max_std, max_independent=cfg.max_independent)

@@ -83,7 +83,7 @@ def _few_object_corners(n=16, *, seed=0, dots=2, step_px=0.8):
 @pytest.mark.parametrize("dots,seed", ((1, 0), (2, 0), (2, 1)))
 def test_a_static_majority_does_not_win_the_fit(dots, seed):
     """About 100 static corners on the fingers against 4-8 on the object: the two-motion
-    model masks the fingers and the object's motion is recovered (measured error 0.28 / 0.25 /
+    model masks the fingers and the object's motion is recovered (measured error 0.29 / 0.26 /
     0.26 mm of 3.6 mm; the one-motion rule that needed ``min_inliers`` moving features: 3.10 /
     1.36 / 2.65 mm)."""
     truth, frames = _few_object_corners(dots=dots, seed=seed)
