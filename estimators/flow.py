@@ -68,7 +68,7 @@ class OpticalFlowConfig(BaseModel):
     auto_occluders: bool = Field(True, description="mask static features (fingers) found while the "
                                  "scene moves; off when finger_rects are given")
     static_px: float = Field(0.3, gt=0, description="a feature moving less is static ...")
-    moving_px: float = Field(1.5, gt=0, description="... while the others' median motion exceeds this")
+    moving_px: float = Field(1.5, gt=0, description="... one that moved more may be on the moving object")
     occluder_cell: float = Field(0.05, gt=0, lt=1, description="mask cell side, share of the image width")
     min_moving: int = Field(4, ge=3, description="features of a coherent moving set beside a static "
                             "one: two define a rigid motion, two more confirm it")

@@ -108,3 +108,27 @@ def test_camera_sees_clearly_more_out_of_plane_motion_when_slipping(real_data):
 def test_camera_planar_motion_is_clearly_more_when_slipping(real_data):
     report = _measure(str(real_data))
     assert _clearly_more(report, "optical_flow")
+
+
+@pytest.mark.real
+@pytest.mark.slow
+def test_automatic_occluders_rank_every_slip_above_every_stable_grasp(real_data, tmp_path):
+    """Importer defaults (240x320, no finger boxes): the two-motion occluder rule masks the
+    static gripper, so optical flow's largest in-hand motion is above every stable grasp's
+    in every slipping grasp (measured: slipping 3.83-10.73 mm, stable 1.73-2.48 mm;
+    docs/estimators.md "Static occluders (flow)"), healthy on every step."""
+    root = real_data / "gelsight_camera_slip"
+    names = import_folders(root, tmp_path / "ds", FolderOptions(camera_prefix="external_img",
+                                                               tactile_prefix="gelsight_img"),
+                           progress=False)
+    labels = {f"object002_{r[6]}": 1 - int(r[2]) for r in
+              (line.split() for line in (root / "object002_result.dat").read_text().splitlines() if line.strip())}
+    ds, motion = Dataset.open(tmp_path / "ds"), {0: [], 1: []}
+    for name in names:
+        seq = ds.load(name)
+        assert "finger_rects" not in seq.meta["sensor"]["camera"] or not seq.meta["sensor"]["camera"]["finger_rects"]
+        poses, ms = run(build_classical("optical_flow", seq.meta["sensor"]), stamps=seq.stamps, camera=seq.camera)
+        assert np.mean([m.extras["health_ok"] for m in ms]) == 1.0
+        motion[labels[Path(name).name]].append(float(np.linalg.norm(poses[:, :2], axis=1).max()))
+    assert len(motion[1]) == 5 and len(motion[0]) == 4
+    assert min(motion[1]) > max(motion[0])

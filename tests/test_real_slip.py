@@ -126,8 +126,8 @@ def camera_slip(tmp_path_factory):
 @pytest.mark.slow
 def test_slip_command_reports_every_estimator_on_the_camera_slip_grasps(camera_slip):
     """Measured (docs/slip.md): every estimator's AUC is reported; no claimed sd below its
-    physical floor; classical only, the fused AUC is 0.50 (no classical estimator sees the
-    slip of ``065_90``) and the decision score 0.55."""
+    physical floor; classical only, the fused AUC is 0.85 and the decision score 1.00 (optical
+    flow 1.00 with the two-motion occluder rule, docs/estimators.md)."""
     from eval.commands.slip import SHIPPED, default_checkpoint
 
     for report in camera_slip.values():
@@ -141,7 +141,7 @@ def test_slip_command_reports_every_estimator_on_the_camera_slip_grasps(camera_s
     classical = camera_slip["classical"]
     assert set(classical["auc"]) == {"score", "fused", "optical_flow", "tactile_slip", "tactile_markers",
                                      "tactile_icp"}
-    assert classical["auc"]["fused"] < 1.0   # measured 0.50
+    assert classical["auc"]["fused"] < 1.0   # measured 0.85
     if default_checkpoint(SHIPPED) is not None:
         assert camera_slip["default"]["auc"]["dgml"] == 1.0
 
