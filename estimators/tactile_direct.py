@@ -9,7 +9,8 @@ direct-alignment covariance (``geo.direct_fit``). Here the depth maps are aligne
    basin of the blurred high-pass depth): inverse-compositional steps (Jacobian once per
    keyframe), then ``polish`` forward steps, which end at the least-squares optimum that
    ``geo.direct_refine`` gives the ICP path;
-2. if the depth residual is still high (fast motion, a new keyframe far from the guess): a global
+2. if the depth residual is still high (fast motion, a new keyframe far from the guess; from
+   ``retry``, below ``accept``, since a neighbouring minimum ends there too): a global
    restart, rotation from Fourier-Mellin (phase correlation of the log-polar magnitude spectra,
    which do not change with translation; Reddy & Chatterji 1996), translation from phase
    correlation at that rotation, then Gauss-Newton again;
@@ -25,7 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import cv2
 import numpy as np
@@ -53,17 +54,21 @@ class DirectRegistration:
 
     ``affine``: (2, 3) hand-from-pixel map; ``iterations``: inverse-compositional Gauss-Newton
     steps per attempt; ``polish``: forward steps after them (:func:`forward_refine`: the exact
-    least-squares optimum, the one the ICP path ends at); ``accept``: residual ratio below which a result is trusted; ``restart``: whether the global
-    restart is tried; the remaining fields are :func:`estimators.geometry.direct_fit`'s."""
+    least-squares optimum, the one the ICP path ends at); ``accept``: residual ratio below which a
+    result is trusted; ``restart``: whether the global restart is tried, and ``retry`` (at most
+    ``accept``; default ``accept``) the residual ratio from which it is (the better result is
+    kept: a result between ``retry`` and ``accept`` may be a neighbouring minimum); the remaining fields are :func:`estimators.geometry.direct_fit`'s."""
 
     def __init__(self, *, affine: np.ndarray, iterations: int, accept: float, restart: bool,
-                 polish: int = 2, floor_mm: float, max_std: Sequence[float], max_independent: float,
+                 retry: float | None = None, polish: int = 2, floor_mm: float, max_std: Sequence[float], max_independent: float,
                  min_std_px: float):
         self.affine = np.asarray(affine, np.float64)
         self.iterations, self.accept, self.restart = int(iterations), float(accept), bool(restart)
+        self.retry = self.accept if retry is None else min(float(retry), self.accept)
         self.polish = int(polish)
-        self.fit_args = dict(floor=floor_mm, max_std=tuple(max_std), max_independent=max_independent,
-                             min_std_px=min_std_px, fit_gain=False)
+        self.fit_args: dict[str, Any] = dict(floor=floor_mm, max_std=tuple(max_std),
+                                             max_independent=max_independent,
+                                             min_std_px=min_std_px, fit_gain=False)
 
     def register(self, samples, ref: np.ndarray, cur: np.ndarray, *, guess: np.ndarray) -> DirectResult:
         """Align (H, W) float32 depth ``cur`` to ``ref`` (``samples``: ``geo.grid_samples(ref)``)
@@ -71,7 +76,7 @@ class DirectRegistration:
         jac = self.steepest(samples)
         motion, cov, rel = self._refine(samples, jac, cur, np.asarray(guess, np.float64))
         peak, restarted = float("nan"), False
-        if rel >= self.accept and self.restart:
+        if rel >= self.retry and self.restart:
             warp, peak = global_warp(ref, cur, predicted=float(guess[2]))
             p_px, p_hand = samples[0], samples[1]
             start = geo.fit_rigid(p_hand, geo.to_hand(self.affine, p_px @ warp[:, :2].T + warp[:, 2]))
@@ -224,11 +229,12 @@ def global_warp(ref: np.ndarray, cur: np.ndarray, *, predicted: float) -> tuple[
     h, w = ref.shape
     center = ((w - 1) / 2.0, (h - 1) / 2.0)
     win = cv2.createHanningWindow((w, h), cv2.CV_32F)
-    best = None
+    best: tuple[np.ndarray, float] | None = None
     for ang in (fourier_mellin_rotation(ref, cur, predicted=predicted)[0], predicted):
         rot = cv2.getRotationMatrix2D(center, -np.rad2deg(ang), 1.0)  # cv2: degrees, y down
         back = cv2.warpAffine(cur, rot, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
         (dx, dy), resp = cv2.phaseCorrelate(ref, back, win)
         if best is None or resp > best[1]:
             best = (np.vstack([rot, [0, 0, 1]]) @ np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1]]), resp)
+    assert best is not None  # the loop runs twice
     return best[0][:2].astype(np.float32), float(best[1])

@@ -53,6 +53,10 @@ class TactileICPConfig(BaseModel):
     registration: Literal["direct", "icp"] = "direct"
     direct_iterations: int = Field(8, ge=1, description="Gauss-Newton steps of the direct path")
     direct_accept: float = Field(0.6, gt=0, description="direct residual ratio below this: taken")
+    # a converged alignment of simulated gel ends at residual ratio 0.10 median, 0.22 max (599
+    # steps of 6 grasps); above 0.25 Gauss-Newton may sit in a neighbouring minimum (seen from a
+    # far guess: 0.28, 0.08 mm / 0.5 deg off with a 0.01 mm sd), so the global restart is tried
+    direct_retry: float = Field(0.25, gt=0, description="direct residual ratio above this: restart tried, better kept")
     direct_polish: int = Field(2, ge=0, description="forward Gauss-Newton steps after them")
     min_overlap: float = Field(0.6, ge=0, le=1)
     max_rotation: float = Field(0.15, gt=0, description="renew the keyframe beyond this rotation, rad")
@@ -122,7 +126,7 @@ class TactileICPEstimator:
                                          convergence_criterion=cfg.convergence, max_num_threads=1)
         self.direct = None if cfg.registration == "icp" else DirectRegistration(
             affine=self.affine, iterations=cfg.direct_iterations, accept=cfg.direct_accept,
-            polish=cfg.direct_polish,
+            retry=min(cfg.direct_retry, cfg.direct_accept), polish=cfg.direct_polish,
             restart=cfg.search_rotation > 0, floor_mm=cfg.floor_mm, max_std=cfg.max_std,
             max_independent=cfg.max_independent, min_std_px=cfg.min_std_px)
         self.chain = ReferenceChain(source=self.name, reference=cfg.reference,

@@ -6,7 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import estimators_synth as S
@@ -36,7 +36,7 @@ def moved(z: np.ndarray, motion) -> np.ndarray:
 
 
 def registration(**kw) -> td.DirectRegistration:
-    args = dict(affine=AFFINE, iterations=8, accept=0.6, restart=True, floor_mm=0.002,
+    args = dict(affine=AFFINE, iterations=8, accept=0.6, retry=0.25, restart=True, floor_mm=0.002,
                 max_std=(30.0, 30.0, 1.0), max_independent=200.0, min_std_px=0.03)
     return td.DirectRegistration(**{**args, **kw})
 
@@ -48,6 +48,8 @@ def _err(a, b) -> np.ndarray:
 @settings(max_examples=25, deadline=None)
 @given(x=st.floats(-2.5, 2.5), y=st.floats(-2.5, 2.5), theta=st.floats(-0.6, 0.6),
        seed=st.integers(0, 3))
+@example(x=0.9375, y=0.0, theta=-0.0703, seed=2)  # found by hypothesis: Gauss-Newton stops at
+# residual 0.28 in a neighbouring minimum (0.08 mm / 0.5 deg off) unless the restart is tried
 def test_recovers_known_motion_from_zero_guess(x, y, theta, seed):
     z = depth_map(seed)
     truth = np.array([x, y, theta])
@@ -153,3 +155,14 @@ def test_registration_config_is_validated():
         _est("fourier")
     with pytest.raises(EstimatorError, match="direct_accept"):
         _est("direct", direct_accept=0.0)
+
+
+def test_a_neighbouring_minimum_below_accept_is_left_by_the_retry():
+    z = depth_map(2)
+    truth = np.array([0.9375, 0.0, -0.0703])
+    samples = geo.grid_samples(z, AFFINE, 3)
+    stuck = registration(retry=None).register(samples, z, moved(z, truth), guess=np.zeros(3))
+    fixed = registration().register(samples, z, moved(z, truth), guess=np.zeros(3))
+    assert not stuck.restarted and 0.25 < stuck.residual_ratio < 0.6 and _err(stuck.motion, truth)[0] > 0.05
+    assert fixed.restarted and fixed.residual_ratio < stuck.residual_ratio
+    assert np.all(_err(fixed.motion, truth) < [0.02, 0.02, 0.002])
