@@ -126,7 +126,7 @@ class TactileICPEstimator:
                                          convergence_criterion=cfg.convergence, max_num_threads=1)
         self.direct = None if cfg.registration == "icp" else DirectRegistration(
             affine=self.affine, iterations=cfg.direct_iterations, accept=cfg.direct_accept,
-            retry=min(cfg.direct_retry, cfg.direct_accept), polish=cfg.direct_polish,
+            retry=cfg.direct_retry, polish=cfg.direct_polish,
             restart=cfg.search_rotation > 0, floor_mm=cfg.floor_mm, max_std=cfg.max_std,
             max_independent=cfg.max_independent, min_std_px=cfg.min_std_px)
         self.chain = ReferenceChain(source=self.name, reference=cfg.reference,
