@@ -31,6 +31,7 @@ from estimators import calibration as cal
 from estimators import geometry as geo
 from estimators import quality as ql
 from estimators.keyframe import Observation, Reference, ReferenceChain
+from estimators.marker_field import nonrigid_chi2
 from fusion.protocols import Frame
 from fusion.types import Measurement
 
@@ -287,10 +288,14 @@ class TactileSlipEstimator:
         # within half a spacing of the image border are left out: a blob the border cuts has
         # a shifted centroid, which is the image's edge, not the gel's shear)
         cov = cov + np.diag([nonrigid ** 2, nonrigid ** 2, (nonrigid / max(radius, 1e-6)) ** 2])
+        # the same residuals as slip evidence: a chi-square against the per-marker floor
+        chi2, dof = nonrigid_chi2(p[inner], q[inner], motion, sigma_mm=self.floor.std[0],
+                                  bound_mm=0.5 * self._spacing * self.scale)
         return Observation(motion=motion, covariance=cov, ok=True,
                            overlap=float(inl.sum()) / n_ref,
                            extras={"markers": float(n_ref), "inliers": float(inl.sum()),
-                                   "moved": float(len(p)), "nonrigid_mm": nonrigid})
+                                   "moved": float(len(p)), "nonrigid_mm": nonrigid,
+                                   "nonrigid_chi2": chi2, "nonrigid_dof": dof})
 
 
 def marker_nonrigid(p: np.ndarray, q: np.ndarray, motion: np.ndarray, *,

@@ -42,7 +42,8 @@ HEALTHY_SHARE = 0.5     # an estimator counts in the decision score when most of
 CSV_FIELDS = ("name", "slip_label", "score", "max_probability", "final_probability", "flag", "motion_mm",
               "motion_deg", "max_motion_mm", "max_motion_deg", "max_rate_mm_s", "max_rate_deg_s",
               "max_contact_fade", "contact_lost_share", "disagreement_share", "max_estimator_chi2",
-              "max_estimator_evidence", "estimator_evidence_source")
+              "max_estimator_evidence", "estimator_evidence_source", "max_nonrigid_evidence",
+              "nonrigid_chi2", "nonrigid_dof")
 
 
 class SlipError(EvalError):
@@ -184,7 +185,16 @@ def summarise(states: Seq[Any]) -> dict[str, Any]:
             "max_rate_deg_s": top("rate_deg_s"), "max_contact_fade": top("contact_fade"),
             "contact_lost_share": share("contact_lost"), "disagreement_share": share("disagreement"),
             "max_estimator_chi2": top("estimator_chi2"), "max_estimator_evidence": top("estimator_evidence"),
-            "estimator_evidence_source": max(slips, key=lambda s: s.estimator_evidence).estimator_source}
+            "estimator_evidence_source": max(slips, key=lambda s: s.estimator_evidence).estimator_source,
+            **_nonrigid(slips)}
+
+
+def _nonrigid(slips: Seq[Any]) -> dict[str, float]:
+    """The grasp's least rigid marker field: its evidence and the chi2 / dof behind it (the
+    step with the largest evidence; with none, the largest chi2 relative to its dof)."""
+    top = max(slips, key=lambda s: (s.nonrigid_evidence, s.nonrigid_chi2 / max(s.nonrigid_dof, 1.0)))
+    return {"max_nonrigid_evidence": float(top.nonrigid_evidence), "nonrigid_chi2": float(top.nonrigid_chi2),
+            "nonrigid_dof": float(top.nonrigid_dof)}
 
 
 def score_grasp(seq: Any, make_tracker: Callable[[Any], Any]) -> dict[str, Any]:

@@ -27,6 +27,16 @@ Probability: a noisy-OR of independent pieces of evidence, each a logistic (or a
   the fused one cannot explain (1 % chance for an honest covariance) and that amounts to a
   slip-sized displacement is slip evidence; an estimator consistent with the fused motion adds
   nothing however far it moved, and with one estimator the term is zero (it is the fused one).
+* a non-rigid marker field (:func:`field`): a marker estimator reports the chi-square of its
+  contact markers' residuals about their rigid fit (``extras["nonrigid_chi2"]``, with
+  ``extras["nonrigid_dof"]`` = 2N - 3, each residual against the estimator's physical floor per
+  marker, :mod:`estimators.marker_field`); the piece is a logistic in chi2 that is 0.5 at the
+  chi-square(dof) 99 % quantile and 0.99 at its 99.9 % quantile (:func:`nonrigid_evidence`).
+  Why: while the contact sticks, the gel under it moves with the object as one rigid patch; a
+  slip (the periphery first: incipient slip) leaves part of the patch behind, so the field stops
+  being one rigid motion (Yuan et al. 2015, Dong et al. 2017: marker displacement fields under
+  partial slip). The threshold is the chi-square quantile at the floor, not fitted to any
+  recording; a rigid field (every simulated one) gives chi2 far below its dof and the piece 0.
 
 ``p = 1 - prod(1 - p_k)`` is monotone in every piece of evidence; the flag is ``p >= THRESHOLD``
 (0.5: the point where slipping is more likely than not; a planner wanting fewer false regrasps
@@ -54,6 +64,8 @@ RATE_DEG_S = 10.0        # recent rotation rate, same
 CONTACT_LOST_P = 0.9     # evidence of a "contact_lost" health flag
 DISAGREEMENT_P = 0.25    # evidence of estimator disagreement
 DISAGREE_CHI2 = 11.345   # chi-square(3) 99 % quantile: an estimator's disagreement gives half its motion evidence
+NONRIGID_Z = 2.3263      # standard-normal 99 % quantile: a non-rigid field gives p = 0.5 at chi-square(dof) 99 %
+NONRIGID_SURE_Z = 3.0902  # 99.9 % quantile, where the non-rigid piece reaches 0.99
 THRESHOLD = 0.5          # flag: p >= THRESHOLD
 RATE_WINDOW_S = 0.5      # the rate is measured over the last half second
 CONTACT_LOST = "contact_lost"
@@ -66,7 +78,9 @@ class SlipState:
     (``rate_mm_s``, ``rate_deg_s``), ``contact_fade`` in [0, 1], ``contact_lost``,
     ``disagreement`` (the tracker's flag), and the strongest estimator-against-fused evidence:
     its chi-square ``estimator_chi2``, ``estimator_evidence`` in [0, 1] and the estimator's name
-    ``estimator_source`` ("" without any: :class:`SlipMonitor`)."""
+    ``estimator_source`` ("" without any: :class:`SlipMonitor`); the strongest non-rigid marker
+    field of the step (:func:`field`): ``nonrigid_chi2``, its ``nonrigid_dof`` and
+    ``nonrigid_evidence`` in [0, 1]."""
 
     probability: float = 0.0
     flag: bool = False
@@ -80,6 +94,9 @@ class SlipState:
     estimator_chi2: float = 0.0
     estimator_evidence: float = 0.0
     estimator_source: str = ""
+    nonrigid_chi2: float = 0.0
+    nonrigid_dof: float = 0.0
+    nonrigid_evidence: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (v if isinstance(v, (bool, str)) else float(v)) for k, v in self.__dict__.items()}
@@ -131,15 +148,50 @@ def contact(measurements: Iterable[Measurement]) -> tuple[float, bool]:
     return fade, lost
 
 
+def chi2_quantile(dof: float, z: float) -> float:
+    """Chi-square(``dof``) quantile at the standard-normal quantile ``z`` (Wilson-Hilferty:
+    within 0.3 % of the exact value from dof 3 at the 99 % quantile, 11.37 against 11.345, and
+    within 2 % at the 99.9 % quantile, which only sets the width of the non-rigid piece)."""
+    a = 2.0 / (9.0 * dof)
+    return float(dof * (1.0 - a + z * math.sqrt(a)) ** 3)
+
+
+def nonrigid_evidence(chi2: float, dof: float) -> float:
+    """The non-rigid field piece: logistic in ``chi2`` at 0.5 on the chi-square(``dof``) 99 %
+    quantile and 0.99 on its 99.9 % quantile, rescaled to 0 at chi2 0; 0 without dof."""
+    if not (dof >= 1 and math.isfinite(chi2) and math.isfinite(dof)):
+        return 0.0
+    q99, q999 = chi2_quantile(dof, NONRIGID_Z), chi2_quantile(dof, NONRIGID_SURE_Z)
+    width = (q999 - q99) / math.log(99.0)
+    base = _sigmoid(-q99 / width)
+    return max(0.0, (_sigmoid((chi2 - q99) / width) - base) / (1.0 - base))
+
+
+def field(measurements: Iterable[Measurement]) -> tuple[float, float, float]:
+    """(chi2, dof, evidence) of the step's healthy measurement whose marker field is the least
+    rigid (``extras["nonrigid_chi2"]``, ``extras["nonrigid_dof"]``); zeros without any."""
+    best = (0.0, 0.0, 0.0)
+    for m in measurements:
+        chi2, dof = m.extras.get("nonrigid_chi2"), m.extras.get("nonrigid_dof")
+        if chi2 is None or dof is None or not healthy(m):
+            continue
+        ev = nonrigid_evidence(float(chi2), float(dof))
+        if ev > best[2] or (ev == best[2] and math.isfinite(float(chi2)) and float(chi2) > best[0]):
+            best = (float(chi2), float(dof), ev)
+    return best
+
+
 def probability(*, motion_mm: float, motion_deg: float, rate_mm_s: float = 0.0,
                 rate_deg_s: float = 0.0, contact_fade: float = 0.0, contact_lost: bool = False,
-                disagreement: bool = False, estimator_evidence: float = 0.0) -> float:
+                disagreement: bool = False, estimator_evidence: float = 0.0,
+                nonrigid_evidence: float = 0.0) -> float:
     """Noisy-OR slip probability from the evidence (module docstring); monotone in each."""
     pieces = [motion_evidence(motion_mm, motion_deg),
               max(_logistic(rate_mm_s, RATE_MM_S), _logistic(rate_deg_s, RATE_DEG_S)),
               max(min(1.0, max(0.0, contact_fade)), CONTACT_LOST_P if contact_lost else 0.0),
               DISAGREEMENT_P if disagreement else 0.0,
-              min(1.0, max(0.0, estimator_evidence))]
+              min(1.0, max(0.0, estimator_evidence)),
+              min(1.0, max(0.0, nonrigid_evidence))]
     return float(1.0 - np.prod([1.0 - p for p in pieces]))
 
 
@@ -149,17 +201,21 @@ def assess(*, change: np.ndarray, history: Iterable[tuple[float, np.ndarray]],
     """The :class:`SlipState` of one step from the fused ``change`` (3,), the recent
     ``(stamp, change)`` history (over ``RATE_WINDOW_S``), the step's measurements, the
     tracker's disagreement flag and ``estimator`` = (chi2, evidence, source) of
-    :meth:`SlipMonitor.estimator_evidence` (none by default)."""
+    :meth:`SlipMonitor.estimator_evidence` (none by default); the non-rigid marker field
+    evidence comes from the measurements (:func:`field`)."""
+    measurements = list(measurements)
     mm, deg = motion(change)
     v_mm, v_deg = rate(history)
     fade, lost = contact(measurements)
+    nr_chi2, nr_dof, nr_ev = field(measurements)
     p = probability(motion_mm=mm, motion_deg=deg, rate_mm_s=v_mm, rate_deg_s=v_deg,
                     contact_fade=fade, contact_lost=lost, disagreement=disagreement,
-                    estimator_evidence=estimator[1])
+                    estimator_evidence=estimator[1], nonrigid_evidence=nr_ev)
     return SlipState(probability=p, flag=p >= threshold, motion_mm=mm, motion_deg=deg,
                      rate_mm_s=v_mm, rate_deg_s=v_deg, contact_fade=fade, contact_lost=lost,
                      disagreement=disagreement, estimator_chi2=float(estimator[0]),
-                     estimator_evidence=float(estimator[1]), estimator_source=str(estimator[2]))
+                     estimator_evidence=float(estimator[1]), estimator_source=str(estimator[2]),
+                     nonrigid_chi2=nr_chi2, nonrigid_dof=nr_dof, nonrigid_evidence=nr_ev)
 
 
 def healthy(m: Measurement) -> bool:

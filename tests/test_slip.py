@@ -14,7 +14,8 @@ from fusion.types import Measurement, PoseEstimate
 
 evidence = dict(motion_mm=st.floats(0, 50), motion_deg=st.floats(0, 90), rate_mm_s=st.floats(0, 50),
                 rate_deg_s=st.floats(0, 90), contact_fade=st.floats(0, 1), contact_lost=st.booleans(),
-                disagreement=st.booleans(), estimator_evidence=st.floats(0, 1))
+                disagreement=st.booleans(), estimator_evidence=st.floats(0, 1),
+                nonrigid_evidence=st.floats(0, 1))
 
 
 @settings(max_examples=80, deadline=None)
@@ -28,6 +29,7 @@ def test_probability_is_in_range_and_monotone_in_every_piece_of_evidence(more, *
     assert slip.probability(**{**ev, "contact_lost": True}) >= p
     assert slip.probability(**{**ev, "disagreement": True}) >= p
     assert slip.probability(**{**ev, "estimator_evidence": min(1.0, ev["estimator_evidence"] + more / 20)}) >= p
+    assert slip.probability(**{**ev, "nonrigid_evidence": min(1.0, ev["nonrigid_evidence"] + more / 20)}) >= p
 
 
 def test_thresholds_are_where_the_documented_evidence_says():
