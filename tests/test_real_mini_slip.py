@@ -5,10 +5,12 @@ One finger (``camera_0``) is imported as the tactile stream; the grasps have no 
 so the camera estimator is absent ("no camera") and the tracker runs on the three tactile
 estimators. What is measured (docs/importing.md): the markers estimator is healthy on every
 step; the imprint and ICP estimators call the gel flat on most steps and say so. The fused slip
-score is motion since contact, and the wiggle's large in-plane rotation of the imprint (no
-slip: markers and imprint turn together, about 16-22 deg) is the largest motion of the three
-videos, so the wiggle scores at least as high as both slips; the issue's check that both slips
-score above the wiggle is kept as a strict xfail.
+score reads motion since contact and its rate, and the wiggle's large, fast in-plane rotation
+(no gross slip: markers and imprint turn together, 13-22 deg, up to 83 deg/s) is the largest
+motion of the three videos; its marker field is also the least rigid (a contact twisted this
+far micro-slips at its periphery), so the non-rigid marker piece does not separate it either,
+and the mug gives no evidence above any floor. The issue's check that both slips score above
+the wiggle is kept as a strict xfail (measured in docs/importing.md).
 """
 
 from __future__ import annotations
@@ -79,8 +81,9 @@ def test_slip_scores_each_estimator_without_a_camera(scores):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the fused slip score is motion since contact: the wiggle's "
-                   "stick rotation (~16 deg fused) is larger than either slip (see docs/importing.md)")
+@pytest.mark.xfail(strict=True, reason="the wiggle's rotation (13 deg fused, 83 deg/s) saturates the "
+                   "motion and rate pieces and its marker field is the least rigid; the mug slip shows "
+                   "no evidence above any floor (docs/importing.md)")
 def test_slip_videos_score_above_the_wiggle(scores):
     assert all(scores[n]["score"] > scores[WIGGLE]["score"] for n in GRASPS if n != WIGGLE)
 
@@ -94,3 +97,17 @@ def test_health_pass_says_why_the_imprint_estimators_are_lost(real_data):
     assert health.healthy["tactile_icp"] < 0.5 and health.flags["tactile_icp"].get("flat_surface", 0) > 0.5
     warning = next(ln for ln in health.lines() if "tactile_icp would be lost" in ln)
     assert "dominant health flags: flat_surface" in warning
+
+
+@pytest.mark.slow
+def test_non_rigid_marker_field_piece_on_the_videos(scores):
+    """The non-rigid marker field piece (fusion.slip, chi-square at the per-marker floor): the
+    mug's field is rigid on every step (measured chi2 / dof <= 0.23, piece 0.00); the
+    screwdriver slip's field breaks when the new contact enters at the end (measured 0.92);
+    the wiggle's fast twist is non-rigid too (measured 1.00 on 15 steps), which is why this
+    piece does not separate the wiggle from the slips."""
+    assert scores["blue_mug_exp_num_6_slip"]["max_nonrigid_evidence"] < 0.01
+    assert scores["screw_driver_blue_gray_exp_num_3_slip"]["max_nonrigid_evidence"] > 0.5
+    assert scores[WIGGLE]["max_nonrigid_evidence"] > 0.5
+    for g in scores.values():
+        assert g["nonrigid_dof"] >= 1 and g["nonrigid_chi2"] >= 0

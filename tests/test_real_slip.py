@@ -150,7 +150,7 @@ def test_slip_command_reports_every_estimator_on_the_camera_slip_grasps(camera_s
 @pytest.mark.slow
 def test_fused_tracker_slip_probability_ranks_every_slip_above_every_stable(camera_slip):
     """Default settings: the fused TrackState.slip ranks every slipping grasp above every stable
-    one (measured: slip 0.39-0.89, stable 0.13-0.23), through the estimator-against-fused
+    one (measured: slip 0.36-1.00, stable 0.11-0.20), through the estimator-against-fused
     evidence of fusion.slip (DGML's own motion since contact, which the precise markers and
     camera outvote in the fused mean, is beyond its calibrated covariance on slips only)."""
     from eval.commands.slip import SHIPPED, default_checkpoint
@@ -162,3 +162,16 @@ def test_fused_tracker_slip_probability_ranks_every_slip_above_every_stable(came
     slips = [g["max_probability"] for g in report["grasps"].values() if g["slip_label"]]
     stable = [g["max_probability"] for g in report["grasps"].values() if not g["slip_label"]]
     assert min(slips) - max(stable) > 0.1   # measured margin 0.16
+
+
+@pytest.mark.real
+@pytest.mark.slow
+def test_non_rigid_marker_field_is_evidence_on_slips_only(camera_slip):
+    """The markers' field about its rigid fit, against the per-marker floor (fusion.slip's
+    non-rigid piece at the chi-square 99 % quantile): no evidence on any stable grasp (measured
+    chi2 / dof at most 0.88), evidence on the two slips whose contact loses its rigidity
+    (measured 065_70 0.89, 065_90 0.96); never tuned on these grasps."""
+    for report in camera_slip.values():
+        grasps = report["grasps"].values()
+        assert all(g["max_nonrigid_evidence"] < 0.01 for g in grasps if not g["slip_label"])
+        assert sum(g["max_nonrigid_evidence"] > 0.5 for g in grasps if g["slip_label"]) >= 2
