@@ -75,6 +75,7 @@ def test_cli_writes_json_and_csv_with_scores_and_auc(dataset, tmp_path, capsys):
     for g in report["grasps"].values():
         assert 0.0 <= g["final_probability"] <= g["max_probability"] <= g["score"] <= 1.0
         assert g["steps"] == LENGTH and 0.0 <= g["disagreement_share"] <= 1.0
+        assert 0.0 <= g["max_nonrigid_evidence"] <= 1.0 and g["nonrigid_chi2"] >= 0.0 and g["nonrigid_dof"] >= 0.0
         assert set(g["estimators"]) == DEFAULT_SET
         for e in g["estimators"].values():
             assert 0.0 <= e["measured_share"] <= 1.0 and e["max_motion_mm"] >= 0.0
@@ -87,6 +88,7 @@ def test_cli_writes_json_and_csv_with_scores_and_auc(dataset, tmp_path, capsys):
     rows = (out / "slip.csv").read_text().splitlines()
     assert rows[0].startswith("name,slip_label,score,max_probability") and len(rows) == 4
     assert rows[1].split(",")[0] in report["grasps"]
+    assert {"max_nonrigid_evidence", "nonrigid_chi2", "nonrigid_dof"} <= set(rows[0].split(","))
     # a second run replaces the previous result whole; --checkpoint none: classical only
     assert main(["slip", str(ds.root), "--out", str(out), "--checkpoint", "none"]) == 0
     again = json.loads((out / "slip.json").read_text())
