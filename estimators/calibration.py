@@ -31,12 +31,17 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from estimators.chain_calibration import ChainTerm
 from estimators.errors import EstimatorError
 from fusion.types import Measurement
 
 LOG_CHI2_1 = -1.2703628454614782  # E[log chi2_1] = digamma(1/2) + log 2
 AXES = ("x", "y", "theta")
 CHI2_3_95 = 7.814727903251178
+#: the covariance of a withheld measurement (std mm, mm, rad): the estimators' "cannot tell"
+WITHHELD_STD = (1000.0, 1000.0, 3.0)
+#: health flag of a withheld measurement: the fit itself is not to be trusted
+WITHHELD_FLAG = "lost"
 
 
 @dataclass(frozen=True)
@@ -48,7 +53,11 @@ class CovarianceModel:
     theta) of ``1 + len(signals)`` numbers. ``floor_px``: translation floor in pixels of the
     sensor; ``marker_floor``: share of the marker spacing (0 without markers). ``flag_inflation``:
     variance factor for a measurement that carries a non-blinding health flag. ``fitted_on``:
-    where the numbers came from (free text, for the record).
+    where the numbers came from (free text, for the record). ``withhold_below``: pairs
+    ``(signal, value)``: a healthy measurement whose signal is below the value is withheld
+    (covariance :data:`WITHHELD_STD`, flag :data:`WITHHELD_FLAG`): on the fit split, such
+    measurements were confidently wrong (:func:`fit_withhold`). ``chain``: the source's chained
+    error model (:mod:`estimators.chain_calibration`), passed on in every measurement's extras.
     """
 
     estimator: str
@@ -58,6 +67,8 @@ class CovarianceModel:
     marker_floor: float = 0.0
     flag_inflation: float = 9.0
     fitted_on: str = "not fitted: the estimator's own covariance"
+    withhold_below: tuple[tuple[str, float], ...] = ()
+    chain: ChainTerm | None = None
 
     def __post_init__(self) -> None:
         coef = tuple(tuple(float(c) for c in row) for row in self.coef)
@@ -71,10 +82,22 @@ class CovarianceModel:
                                  f"must be >= 0 and flag_inflation >= 1")
         object.__setattr__(self, "coef", coef)
         object.__setattr__(self, "signals", tuple(str(s) for s in self.signals))
+        pairs = dict(self.withhold_below).items() if isinstance(self.withhold_below, Mapping) \
+            else self.withhold_below
+        try:
+            pairs = tuple((str(k), float(v)) for k, v in pairs)
+        except (TypeError, ValueError):
+            raise EstimatorError(f"CovarianceModel({self.estimator}).withhold_below: expected "
+                                 f"{{signal: value}}, got {self.withhold_below!r}") from None
+        object.__setattr__(self, "withhold_below", pairs)
+        if isinstance(self.chain, Mapping):
+            object.__setattr__(self, "chain", ChainTerm.from_dict(self.chain))
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["signals"], d["coef"] = list(self.signals), [list(r) for r in self.coef]
+        d["withhold_below"] = dict(self.withhold_below)
+        d["chain"] = None if self.chain is None else self.chain.to_dict()
         return d
 
     @classmethod
@@ -120,8 +143,13 @@ def calibrate(meas: Measurement, model: CovarianceModel, floor: Floor, *,
               healthy: bool) -> Measurement:
     """``meas`` with the calibrated covariance: scaled by the model when ``healthy`` (the lost
     covariance of an unhealthy step is already "cannot tell"), inflated by ``flag_inflation``
-    when it carries health flags, plus the floor. Extras gain ``floor_mm``."""
+    when it carries health flags, plus the floor; withheld (``model.withhold_below``) when a
+    quality signal says the fit cannot be trusted. Extras gain ``floor_mm`` and the model's
+    chain terms."""
     cov = np.asarray(meas.covariance)
+    if healthy and withheld(meas, model):
+        healthy, cov = False, np.diag(np.square(WITHHELD_STD))
+        meas = dataclasses.replace(meas, health=tuple(dict.fromkeys(meas.health + (WITHHELD_FLAG,))))
     if healthy:
         sig = dict(meas.extras, span=float(meas.i1 - meas.i0))
         s = model.scale(sig)
@@ -130,7 +158,34 @@ def calibrate(meas: Measurement, model: CovarianceModel, floor: Floor, *,
             cov = cov * model.flag_inflation
     cov = cov + np.diag(np.square(floor.std))
     extras = dict(meas.extras, floor_mm=float(floor.std[0]))
+    if model.chain is not None:
+        extras.update(model.chain.extras())
     return dataclasses.replace(meas, covariance=0.5 * (cov + cov.T), extras=extras)
+
+
+def withheld(meas: Measurement, model: CovarianceModel) -> bool:
+    """True when one of ``model.withhold_below``'s signals of ``meas`` is below its value."""
+    return any(float(meas.extras.get(k, math.inf)) < v for k, v in model.withhold_below)
+
+
+def fit_withhold(values: np.ndarray, nees: np.ndarray, *, limit: float = 30.0, window: int = 15,
+                 lowest: float = 0.2) -> float | None:
+    """The value of one quality signal below which measurements are confidently wrong: sorted
+    by the signal, the centre of the last run of ``window`` neighbours whose median NEES exceeds
+    ``limit`` (10x the chi-square(3) mean), searched in the ``lowest`` share of the values; None
+    when there is no such run (nothing to withhold). ``values``, ``nees``: (N,) per measurement
+    of the fit split (its calibrated NEES)."""
+    v, n = np.asarray(values, float), np.asarray(nees, float)
+    order = np.argsort(v)
+    v, n = v[order], n[order]
+    stop = max(window, int(lowest * len(v)))
+    last = None
+    for k in range(0, min(stop, len(v) - window + 1)):
+        if np.median(n[k:k + window]) > limit:
+            last = k + window // 2 + 1
+    if last is None or last >= len(v):
+        return None
+    return float(0.5 * (v[last - 1] + v[last]))
 
 
 def fit(residuals: np.ndarray, variances: np.ndarray, signals: Sequence[Mapping[str, float]], *,

@@ -73,3 +73,35 @@ def summarize(errors: np.ndarray, covariances: np.ndarray, *, level: float = 0.9
     return Consistency(n=len(v), mean_nees=float(np.mean(v)),
                        interval=nees_interval(len(v), dof=d, level=level),
                        coverage95=coverage(v, dof=d, level=0.95))
+
+
+# --------------------------------------------------------------------------- chained errors
+#: Measurement.extras keys of a source's chained-error model (estimators.chain_calibration):
+#: per axis, the j-th hop of a source's chain has its variance scaled by ``a + 2 b j``
+CHAIN_A = ("chain_a_x", "chain_a_y", "chain_a_theta")
+CHAIN_B = ("chain_b_x", "chain_b_y", "chain_b_theta")
+#: correlation of a source's chained errors with the other sources of its input group
+SHARED_RHO = "shared_rho"
+#: sources that read the same sensor image; their errors are correlated with each other
+INPUT_GROUP = {"tactile_slip": "tactile", "tactile_icp": "tactile", "tactile_markers": "tactile"}
+#: a measurement claiming more than this std (mm, mm, rad) says "cannot tell" (lost / blind)
+UNINFORMATIVE_STD = (100.0, 100.0, 1.0)
+
+
+def informative(m) -> bool:
+    """False for a lost or blind measurement (its std above :data:`UNINFORMATIVE_STD`)."""
+    return not np.any(np.sqrt(np.diag(m.covariance)) > UNINFORMATIVE_STD)
+
+
+def chain_factor(extras, hop: int) -> np.ndarray:
+    """(3,) variance factors ``a + 2 b hop`` of a measurement's chained-error model (ones when
+    the measurement carries none)."""
+    a = np.array([float(extras.get(k, 1.0)) for k in CHAIN_A])
+    b = np.array([float(extras.get(k, 0.0)) for k in CHAIN_B])
+    return np.maximum(a + 2.0 * b * max(int(hop), 0), 1.0)
+
+
+def chain_scaled(cov: np.ndarray, factor: np.ndarray) -> np.ndarray:
+    """``S cov S`` with ``S = diag(sqrt(factor))`` (per-axis variance factors)."""
+    s = np.sqrt(np.asarray(factor, np.float64))
+    return np.asarray(cov, np.float64) * np.outer(s, s)

@@ -80,6 +80,23 @@ def drifted(source: Source, per_step: tuple[float, float, float] = DRIFT_PER_STE
     return run
 
 
+def with_learned_chain(sources: Mapping[str, Source], name: str = LEARNED) -> dict[str, Source]:
+    """``sources`` with the learned source's measurements carrying its chained-error term from
+    the sequence's shipped calibration (:func:`estimators.chain_calibration.learned_chain`):
+    the classical estimators attach theirs themselves (``estimators.calibration.calibrate``)."""
+    if name not in sources:
+        return dict(sources)
+    from estimators.chain_calibration import learned_chain, with_chain
+
+    src = sources[name]
+
+    def run(seq: Sequence) -> list[Measurement]:
+        term = learned_chain(seq.meta, name)
+        return [with_chain(m, term) for m in src(seq)]
+
+    return {**sources, name: run}
+
+
 def shared_cache(sources: Mapping[str, Source], inputs: Mapping[str, frozenset[str]]
                  ) -> dict[str, Source]:
     """Sources memoised on (name, sequence, the corruptions of the modalities it reads), so the
@@ -162,7 +179,7 @@ def run_robustness(ds: Dataset, names: list[str], sources: Mapping[str, Source],
                    progress: Callable | None = None, notes: list[str] | None = None) -> dict:
     """``{"robustness": ..., "robustness_summary": ...}`` over ``names`` of ``ds`` (plus the
     drift scenario when ``drift_source`` is a source, and ``long`` over ``long_names``)."""
-    shared = shared_cache(sources, inputs)
+    shared = shared_cache(with_learned_chain(sources), inputs)
     setups = robustness_setups(shared, trackers) + [HOLD]
     trackers = {**trackers, HOLD.tracker: hold}
     kw = dict(seed=seed, progress=progress, notes=notes, inputs=inputs)

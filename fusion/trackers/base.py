@@ -18,6 +18,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from fusion.consistency import chain_factor, chain_scaled, informative
 from fusion.errors import FusionError
 from fusion.health import TrackerHealth
 
@@ -126,6 +127,7 @@ class BaseTracker(Tracker):
         self._stamps = {self._index: prior.stamp}
         self._pending = []
         self._anchors: dict[str, tuple[int, int, bool]] = {}   # source -> (i0, i1, sliding)
+        self._hops: dict[str, tuple[int, int]] = {}   # source -> (anchor, hop index): chain terms
         self.fusion = RobustStep(self)
         self._start(prior)
 
@@ -171,6 +173,7 @@ class BaseTracker(Tracker):
             self.health.reject("stale")
             return False
         self._note_anchor(m)
+        m = self._chained(m)
         if not self._has(m.i0):
             c = self._reanchor_to(m.i0)
             if c is None:
@@ -189,6 +192,21 @@ class BaseTracker(Tracker):
         prev = self._anchors.get(m.source)
         sliding = prev is not None and m.i1 - m.i0 > 1 and m.i0 - prev[0] == m.i1 - prev[1] > 0
         self._anchors[m.source] = (m.i0, m.i1, sliding)
+
+    def _chained(self, m: Measurement) -> Measurement:
+        """``m`` with its source's chained-error model applied (``extras`` from
+        :mod:`estimators.chain_calibration`): the covariance of the source's ``j``-th hop (anchor
+        change) since start scaled by ``a + 2 b j`` per axis, so that the chain of independent
+        factors claims the variance its correlated errors have. Lost measurements are left as
+        they are and do not count as hops."""
+        if not informative(m):
+            return m
+        anchor, hop = self._hops.get(m.source, (m.i0, 0))
+        if m.i0 != anchor:
+            hop += 1
+        self._hops[m.source] = (m.i0, hop)
+        f = chain_factor(m.extras, hop)
+        return m if np.all(f == 1.0) else dataclasses.replace(m, covariance=chain_scaled(m.covariance, f))
 
     def _reanchor_to(self, i: int) -> int | None:
         """A step to re-anchor a measurement from the no longer held step ``i`` onto (None:

@@ -23,12 +23,32 @@ import dataclasses
 import numpy as np
 
 from fusion import robust
+from fusion.consistency import INPUT_GROUP, SHARED_RHO, informative
 from fusion.robust import RELIABILITY_FLOOR
 from fusion.types import Measurement
 
 REJECT_INFLATION = 1e3   # DCS inflation beyond which a measurement carries < 0.1 % of its information
 MINORITY_PHI = 1.0       # DCS parameter for a minority already known inconsistent with the majority
 #                          (Agarwal et al.'s default): chi2 49 -> covariance x625, not x4 as with the gate
+
+
+def shared_input_scaled(group: list[Measurement]) -> list[Measurement]:
+    """Sources that read the same sensor image (:data:`fusion.consistency.INPUT_GROUP`) have
+    correlated errors: with ``k`` informative ones over one step and their correlation ``rho``
+    (``extras["shared_rho"]``, the largest of them), each covariance is scaled by
+    ``1 + rho (k - 1)``, so that fusing them claims what ``k`` correlated inputs carry (equal
+    variances: ``C (1 + rho (k - 1)) / k``) and not ``C / k``."""
+    members: dict[str, list[int]] = {}
+    for k, m in enumerate(group):
+        g = INPUT_GROUP.get(m.source)
+        if g is not None and informative(m):
+            members.setdefault(g, []).append(k)
+    out = list(group)
+    for idx in (v for v in members.values() if len(v) > 1):
+        rho = max(float(group[k].extras.get(SHARED_RHO, 0.0)) for k in idx)
+        for k in idx:
+            out[k] = _scaled(group[k], 1.0 + rho * (len(idx) - 1))
+    return out
 
 
 def _scaled(m: Measurement, factor: float) -> Measurement:
@@ -45,6 +65,7 @@ class RobustStep:
 
     def fuse(self, group: list[Measurement]) -> None:
         tr, phi = self.tracker, self.tracker.gate_chi2
+        group = shared_input_scaled(group)
         c = max(m.i0 for m in group)
         props = [self._project(m, c) for m in group]
         chi = robust.pair_matrix(props)

@@ -1,0 +1,170 @@
+"""Fit the chained (grasp-span) terms of a calibration file on held-out grasps of a simulated store.
+
+The per-measurement models (:mod:`eval.pipelines.calibrate_classical`) make every measurement
+honest on its own span; this second pass runs the *calibrated* estimators over whole grasps of
+the fit splits (known objects: ``train`` and ``eval_known``, never the unknown objects the
+evaluation uses) and fits, per estimator,
+
+1. ``withhold_below``: a quality signal below which the calibrated measurements are confidently
+   wrong (:func:`estimators.calibration.fit_withhold`; tactile ICP's ``relief_mm``: a nearly
+   flat imprint gives ICP a wrong basin with a tiny covariance, NEES in the thousands), and
+2. ``chain``: the chained-error model (:mod:`estimators.chain_calibration`) on the chains of the
+   estimator's own measurements, with ``rho`` for the estimators that read the same image.
+
+DGML's chain term is fitted the same way on its windows (``--checkpoint``), on
+``--learned-splits`` only (``eval_known``: DGML trained on ``train``, so its errors there are
+too small), and stored under the model name ``dgml`` (DGML's per-window covariance is its own gate law; the entry carries only
+the chain term, which :func:`estimators.chain_calibration.with_chain` attaches).
+
+    python -m eval.pipelines.calibrate_chain DATA --calibration estimators/calibration/sim.json \
+        --fit-splits train,eval_known --sequences 32 --checkpoint dgml/pretrained/dgml.pt \
+        --target 0.99 \
+        --out estimators/calibration/sim.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Callable, Iterable, Mapping
+
+import numpy as np
+
+from estimators import calibration as cal
+from estimators import chain_calibration as chain
+from fusion import se2
+from fusion.consistency import INPUT_GROUP, informative
+
+#: the quality signals searched for a withholding threshold, per estimator
+WITHHOLD_SIGNALS: Mapping[str, tuple[str, ...]] = {"tactile_icp": ("relief_mm",)}
+KINDS = ("optical_flow", "tactile_slip", "tactile_icp")
+LEARNED = "dgml"
+
+
+def grasp_measurements(seqs: Iterable, sources: Mapping[str, Callable]) -> list[dict]:
+    """Per grasp: ``{"truth": (T, 3) motion since contact, "meas": {source: [Measurement]}}``."""
+    from eval.experiments.tracking import reference_poses
+
+    out = []
+    for seq in seqs:
+        ref = reference_poses(seq)
+        out.append({"truth": se2.compose(ref, se2.inverse(ref[0])[None]),
+                    "meas": {k: src(seq) for k, src in sources.items()}})
+    return out
+
+
+def _nees(grasps: list[dict], kind: str, signal: str) -> tuple[np.ndarray, np.ndarray]:
+    vals, nees = [], []
+    for g in grasps:
+        for m in g["meas"].get(kind, []):
+            if informative(m) and signal in m.extras:
+                e = se2.log(se2.between(se2.between(g["truth"][m.i0], g["truth"][m.i1]), m.mean))
+                vals.append(float(m.extras[signal]))
+                nees.append(float(e @ np.linalg.solve(m.covariance, e)))
+    return np.array(vals), np.array(nees)
+
+
+def _withheld(ms: list, model: cal.CovarianceModel) -> list:
+    lost = np.diag(np.square(cal.WITHHELD_STD))
+    return [dataclasses.replace(m, covariance=lost) if informative(m) and cal.withheld(m, model)
+            else m for m in ms]
+
+
+def fit_terms(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
+              target: float = chain.COVERAGE_TARGET) -> tuple[dict[str, cal.CovarianceModel], dict]:
+    """Models with ``withhold_below`` and ``chain`` fitted on ``grasps`` (see the module), and a
+    record of what was fitted."""
+    models, record = dict(models), {}
+    for kind, signals in WITHHOLD_SIGNALS.items():
+        if kind not in models or not any(kind in g["meas"] for g in grasps):
+            continue
+        pairs = {}
+        for s in signals:
+            t = cal.fit_withhold(*_nees(grasps, kind, s))
+            if t is not None:
+                pairs[s] = t
+        models[kind] = dataclasses.replace(models[kind], withhold_below=tuple(pairs.items()))
+        record.setdefault(kind, {})["withhold_below"] = pairs
+    kinds = sorted({k for g in grasps for k in g["meas"]})
+    rows = {k: chain.stack(chain.chain_rows(_withheld(g["meas"].get(k, []), models.get(
+        k, cal.CovarianceModel(estimator=k))), g["truth"], grasp=i) for i, g in enumerate(grasps))
+        for k in kinds}
+    terms = {k: chain.fit_chain(rows[k], target=target) for k in kinds if len(rows[k].e)}
+    for group in set(INPUT_GROUP.values()):
+        members = [k for k in terms if INPUT_GROUP.get(k) == group]
+        rhos = [chain.shared_rho(rows[a], rows[b], terms[a], terms[b])
+                for i, a in enumerate(members) for b in members[i + 1:]]
+        for k in members if rhos else ():
+            terms[k] = dataclasses.replace(terms[k], rho=float(max(rhos)))
+    for k, term in terms.items():
+        base = models.get(k, cal.CovarianceModel(estimator=k, fitted_on="chain term only"))
+        models[k] = dataclasses.replace(base, chain=term)
+        record.setdefault(k, {}).update(chain=term.to_dict(), chain_rows=int(len(rows[k].e)))
+    return models, record
+
+
+def sources_for(models: Mapping[str, cal.CovarianceModel], kinds: Iterable[str],
+                checkpoint: Path | None) -> dict[str, Callable]:
+    """The calibrated classical estimators (``models``) and DGML (``checkpoint``) as sources."""
+    from estimators.runner import build_classical
+    from eval.experiments.tracking import source_from_estimator
+
+    def make(kind):
+        return lambda seq: build_classical(kind, seq.meta["sensor"], calibration=dict(models))
+
+    out = {k: source_from_estimator(make(k)) for k in kinds}
+    if checkpoint is not None:
+        from estimators.dgml import DGMLEstimator
+
+        est = DGMLEstimator.from_checkpoint(checkpoint)
+        out[LEARNED] = source_from_estimator(lambda seq: est)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from common.atomic import atomic_write_text
+    from dgml.data import evenly_spaced
+    from eval.store import Dataset
+
+    ap = argparse.ArgumentParser(prog="python -m eval.pipelines.calibrate_chain",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--calibration", type=Path, required=True, help="calibration JSON to extend")
+    ap.add_argument("--fit-splits", default="train,eval_known")
+    ap.add_argument("--sequences", type=int, default=32, help="per split, evenly spaced")
+    ap.add_argument("--checkpoint", type=Path, help="DGML checkpoint: fit its chain term too")
+    ap.add_argument("--learned-splits", default="eval_known", help="DGML's fit splits")
+    ap.add_argument("--target", type=float, default=chain.COVERAGE_TARGET)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    splits = [s for s in args.fit_splits.split(",") if s]
+    learned = [s for s in args.learned_splits.split(",") if s]
+    if any("unknown" in s for s in splits + learned):
+        raise SystemExit("--fit-splits: fit on known objects; the unknown objects are the test set")
+    text = args.calibration.read_text()
+    models = cal.models_from_json(text, where=str(args.calibration))
+    ds = Dataset.open(args.dataset)
+    names = [n for s in splits for n in evenly_spaced(ds.split(s), args.sequences)]
+    bare = {k: dataclasses.replace(m, chain=None, withhold_below=()) for k, m in models.items()}
+    srcs = sources_for(bare, [k for k in KINDS if k in models], None)
+    grasps = grasp_measurements((ds.load(n) for n in names), srcs)
+    dgml_names = [n for s in learned for n in evenly_spaced(ds.split(s), args.sequences)]
+    if args.checkpoint is not None:
+        grasps += grasp_measurements((ds.load(n) for n in dgml_names),
+                                     {LEARNED: sources_for(bare, (), args.checkpoint)[LEARNED]})
+    models, record = fit_terms(grasps, models, target=args.target)
+    data = json.loads(text)
+    data["chain_fit"] = {"splits": splits, "sequences": len(names), "target": args.target,
+                         "learned_splits": learned if args.checkpoint else [],
+                         "learned_sequences": len(dgml_names) if args.checkpoint else 0,
+                         "estimators": record}
+    data.pop("models", None)
+    atomic_write_text(args.out, cal.models_to_json(models, **data))
+    print(json.dumps(record, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,183 @@
+"""Chained (grasp-span) calibration: a biased estimator with correlated errors is honest over
+its chain after the fit, its single measurements stay as they were; shared-input correlation;
+withholding a confidently wrong measurement by a quality signal; the file round trip."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from estimators import calibration as cal
+from estimators import chain_calibration as chain
+from fusion.consistency import chain_factor, informative
+from fusion.types import Measurement
+
+SD = np.array([0.02, 0.02, 0.002])   # per-step claimed std (mm, mm, rad), honest per step
+
+
+def _grasp(rng, steps: int = 60, rho: float = 0.7, bias: float = 0.5):
+    """True motion (T, 3) and 1-step measurements whose errors are AR(1) (``rho``) plus a
+    per-grasp bias of ``bias`` sigma per step, each claiming the honest per-step ``SD``: every
+    single measurement is right on average (NEES ~3 over many grasps), the chain is not."""
+    step = rng.normal(0, [0.3, 0.3, 0.01], (steps, 3))
+    truth = np.vstack([np.zeros(3), np.cumsum(step, axis=0)])   # small angles: additive
+    b = rng.normal(0, bias, 3) * SD
+    white = np.sqrt(1 - rho**2) * np.sqrt(np.maximum(SD**2 - b**2, 1e-12))
+    e, ms = np.zeros(3), []
+    for i in range(steps):
+        e = rho * e + rng.normal(0, 1, 3) * white
+        mean = step[i] + b + e
+        ms.append(Measurement(mean=mean, covariance=np.diag(SD**2), i0=i, i1=i + 1, t0=i,
+                              t1=i + 1, source="tactile_slip"))
+    return truth, ms
+
+
+def _motion(truth):
+    from fusion import se2
+
+    # the synthetic "truth" is additive; re-express it as SE(2) poses consistent with the means
+    out = np.zeros_like(truth)
+    for i in range(1, len(truth)):
+        out[i] = se2.compose(out[i - 1], truth[i] - truth[i - 1])
+    return out
+
+
+def _chained_nees(grasps, term=None):
+    """Mean NEES of the graph tracker's motion since contact, and of the single measurements."""
+    from eval.experiments.tracker_adapters import available_trackers
+    from eval.experiments.robustness_stats import change_nees
+    from fusion.types import PoseEstimate
+
+    graph = available_trackers()[0]["graph"]
+    prior = PoseEstimate(np.zeros(3), np.diag([1e-6, 1e-6, 1e-10]), 0.0)
+    chained = []
+    for truth, ms in grasps:
+        ms = [chain.with_chain(m, term) for m in ms]
+        track = graph(prior=prior, measurements=ms, stamps=np.arange(len(truth), dtype=float))
+        chained.append(change_nees(track, truth))
+    return float(np.mean(np.concatenate(chained)))
+
+
+def _grasps(seed, n):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        step_truth, ms = _grasp(rng)
+        out.append((_motion(step_truth), ms))
+    return out
+
+
+@pytest.mark.slow
+def test_biased_correlated_estimator_is_honest_over_its_chain_after_the_fit():
+    fit = _grasps(0, 24)
+    rows = chain.stack(chain.chain_rows(ms, truth, grasp=k) for k, (truth, ms) in enumerate(fit))
+    term = chain.fit_chain(rows, target=0.95)
+    test = _grasps(1, 10)
+    before, after = _chained_nees(test), _chained_nees(test, term)
+    assert before > 10.0                       # chained: over-confident many times
+    assert 1.5 <= after <= 6.0, (term, after)  # ~3 once calibrated
+    # the single measurements are left as they were (the term lives in the tracker)
+    from fusion import se2
+
+    e = np.array([m.mean - se2.between(t[m.i0], t[m.i1]) for t, ms in test for m in ms])
+    assert 2.0 < float(np.mean(np.sum((e / SD) ** 2, axis=1))) < 4.0
+
+
+def test_chain_rows_add_up_a_chain_and_restart_after_a_gap():
+    truth = np.zeros((6, 3))
+    ms = [Measurement(mean=np.array([0.1, 0, 0]), covariance=np.eye(3) * 0.01, i0=i0, i1=i1,
+                      t0=i0, t1=i1, source="s") for i0, i1 in ((0, 1), (0, 2), (2, 3), (4, 5))]
+    rows = chain.chain_rows(ms, truth)
+    # keyframe 0 -> 1, 0 -> 2 (one hop), then 2 -> 3 closes the 0 -> 2 segment, then a gap
+    assert np.allclose(rows.e[:, 0], [0.1, 0.1, 0.2, 0.1])
+    assert np.allclose(rows.s0[:, 0], [0.01, 0.01, 0.02, 0.01])
+    assert np.allclose(rows.s1[:, 0], [0.0, 0.0, 0.01, 0.0])   # hop index 1 for 2 -> 3
+
+
+@settings(max_examples=30, deadline=None)
+@given(a=st.floats(1.0, 20.0), b=st.floats(0.0, 2.0), n=st.integers(1, 200))
+def test_hop_factors_give_the_white_plus_bias_growth(a, b, n):
+    extras = chain.ChainTerm(a=(a,) * 3, b=(b,) * 3).extras()
+    total = sum(chain_factor(extras, j)[0] for j in range(n))
+    assert total == pytest.approx(n * (a + b * (n - 1)), rel=1e-9)
+
+
+def test_tracker_scales_each_hop_and_leaves_lost_measurements():
+    from fusion.trackers.graph import FactorGraphTracker
+    from fusion.trackers.base import exact_start
+
+    tr = FactorGraphTracker()
+    tr.start(prior=exact_start(0.0), index=0)
+    term = chain.ChainTerm(a=(2.0, 2.0, 2.0), b=(0.5, 0.5, 0.5))
+    seen = []
+    tr._commit = lambda m, originals, nis: seen.append(m.covariance[0, 0])  # noqa: E731
+    for i in range(1, 4):
+        tr.advance(index=i, stamp=float(i))
+        m = Measurement(mean=np.zeros(3), covariance=np.eye(3) * 0.01, i0=i - 1, i1=i,
+                        t0=i - 1, t1=i, source="tactile_slip")
+        tr.add(measurement=chain.with_chain(m, term))
+        tr._resolve()
+    assert seen == pytest.approx([0.02, 0.03, 0.04])   # (2 + 2 * 0.5 * j) * 0.01, j = 0, 1, 2
+    lost = Measurement(mean=np.zeros(3), covariance=np.diag([1e6, 1e6, 9.0]), i0=0, i1=1, t0=0,
+                       t1=1, source="x", extras=term.extras())
+    assert tr._chained(lost) is lost and not informative(lost)
+
+
+def test_sources_reading_the_same_image_share_their_information():
+    from fusion.trackers.robust_step import shared_input_scaled
+
+    def m(source, rho):
+        return Measurement(mean=np.zeros(3), covariance=np.eye(3), i0=0, i1=1, t0=0, t1=1,
+                           source=source, extras={"shared_rho": rho})
+
+    out = shared_input_scaled([m("tactile_slip", 0.6), m("tactile_icp", 0.6), m("optical_flow", 0.6)])
+    assert [o.covariance[0, 0] for o in out] == pytest.approx([1.6, 1.6, 1.0])
+    # two fully correlated copies then claim what one of them does
+    full = shared_input_scaled([m("tactile_slip", 1.0), m("tactile_icp", 1.0)])
+    info = sum(np.linalg.inv(o.covariance) for o in full)
+    assert np.allclose(np.linalg.inv(info), np.eye(3))
+
+
+def test_withholding_flags_and_drops_the_confidently_wrong_measurements():
+    rng = np.random.default_rng(0)
+    relief = rng.uniform(0.01, 0.1, 400)
+    nees = np.where(relief < 0.02, rng.uniform(200, 3000, 400), rng.chisquare(3, 400))
+    t = cal.fit_withhold(relief, nees)
+    assert t is not None and 0.018 < t < 0.022
+    assert cal.fit_withhold(relief, rng.chisquare(3, 400)) is None
+    model = cal.CovarianceModel(estimator="tactile_icp", withhold_below={"relief_mm": t})
+    floor = cal.Floor(std=(0.001, 0.001, 1e-5))
+    base = Measurement(mean=np.ones(3) * 0.1, covariance=np.eye(3) * 1e-6, i0=0, i1=1, t0=0,
+                       t1=1, source="tactile_icp", extras={"relief_mm": 0.012})
+    out = cal.calibrate(base, model, floor, healthy=True)
+    assert not informative(out) and cal.WITHHELD_FLAG in out.health
+    import dataclasses
+
+    ok = cal.calibrate(dataclasses.replace(base, extras={"relief_mm": 0.05}), model, floor,
+                       healthy=True)
+    assert informative(ok) and not ok.health
+
+
+def test_chain_and_withholding_round_trip_through_the_calibration_file():
+    term = chain.ChainTerm(a=(1.5, 1.0, 2.0), b=(0.1, 0.0, 0.3), rho=0.6)
+    model = cal.CovarianceModel(estimator="tactile_icp", signals=("residual_ratio",),
+                                coef=((0.1, 0.2), (0.3, 0.4), (0.5, 0.6)),
+                                withhold_below={"relief_mm": 0.015}, chain=term)
+    back = cal.models_from_json(cal.models_to_json({"tactile_icp": model}), where="test")
+    assert back["tactile_icp"] == model
+    m = Measurement(mean=np.zeros(3), covariance=np.eye(3) * 1e-4, i0=0, i1=1, t0=0, t1=1,
+                    source="tactile_icp", extras={"residual_ratio": 0.2, "relief_mm": 0.05})
+    extras = cal.calibrate(m, back["tactile_icp"], cal.Floor(std=(0, 0, 0)), healthy=True).extras
+    assert {k: extras[k] for k in chain.EXTRA_KEYS} == term.extras()
+    with pytest.raises(Exception, match="ChainTerm"):
+        chain.ChainTerm(a=(0.5, 1, 1))
+
+
+def test_shipped_sim_calibration_carries_chain_terms_and_icp_withholding():
+    models = cal.load_models("sim")
+    assert dict(models["tactile_icp"].withhold_below).get("relief_mm", 0) > 0.01
+    for k in ("optical_flow", "tactile_slip", "tactile_icp"):
+        assert models[k].chain is not None
+    assert models["tactile_slip"].chain.rho == models["tactile_icp"].chain.rho > 0
