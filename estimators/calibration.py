@@ -291,3 +291,20 @@ def sensor_with_default(meta: Mapping[str, Any]) -> dict[str, Any]:
             if isinstance(v, dict):
                 v.setdefault("covariance_calibration", "sim")
     return sensor
+
+
+def learned_chain(meta: Mapping, name: str = "dgml") -> ChainTerm | None:
+    """The chain term of learned estimator ``name`` from the shipped calibration a stored
+    sequence's sensor asks for (:func:`estimators.calibration.sensor_with_default`; the tactile
+    section's, else the camera's), or None. DGML's covariance is its own gate law, so its chain
+    term is attached with :func:`estimators.chain_calibration.with_chain`, not by
+    :func:`calibrate`."""
+    sensor = sensor_with_default(meta)
+    section = sensor.get("tactile") or sensor.get("camera")
+    if not isinstance(section, Mapping):
+        return None
+    try:
+        model = load_models(default_for(section)).get(name)
+    except EstimatorError:
+        return None
+    return None if model is None else model.chain

@@ -3,7 +3,7 @@
 Per-measurement calibration (:mod:`estimators.calibration`) makes each measurement honest on
 its own span, yet a tracker chains them, and on the simulator their errors are not independent:
 tactile slip's per-step errors have a lag-1 autocorrelation of 0.3-0.9 and a per-grasp mean of
-up to 1.3 claimed sigma (docs/robustness.md, section 3.6), so the motion since contact was
+up to 1.3 claimed sigma (docs/robustness.md, section 4), so the motion since contact was
 over-confident about 5x. Model, per source and axis: the chain's ``j``-th hop (``j = 0, 1, ...``
 counts the anchor changes of the source: every step for a step-to-step tracker, every keyframe
 for a keyframe one, every window for DGML) has its variance scaled by
@@ -22,6 +22,7 @@ on the evaluation grasps; the terms travel in ``Measurement.extras`` (:data:`EXT
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Iterable, Mapping, Sequence
 
@@ -78,8 +79,6 @@ def with_chain(meas: Measurement, term: ChainTerm | None) -> Measurement:
     """``meas`` carrying ``term`` in its extras (unchanged when ``term`` is None)."""
     if term is None:
         return meas
-    import dataclasses
-
     return dataclasses.replace(meas, extras={**meas.extras, **term.extras()})
 
 
@@ -207,20 +206,3 @@ def shared_rho(a: ChainRows, b: ChainRows, term_a: ChainTerm, term_b: ChainTerm)
     r = float(np.sum(x * y) / np.sqrt(max(np.sum(x * x) * np.sum(y * y), 1e-300)))
     return float(np.clip(r, 0.0, 1.0))
 
-
-def learned_chain(meta: Mapping, name: str = "dgml") -> ChainTerm | None:
-    """The chain term of learned estimator ``name`` from the shipped calibration a stored
-    sequence's sensor asks for (:func:`estimators.calibration.sensor_with_default`; the tactile
-    section's, else the camera's), or None. DGML's covariance is its own gate law, so its chain
-    term is attached here (:func:`with_chain`), not by :func:`estimators.calibration.calibrate`."""
-    from estimators.calibration import default_for, load_models, sensor_with_default
-
-    sensor = sensor_with_default(meta)
-    section = sensor.get("tactile") or sensor.get("camera")
-    if not isinstance(section, Mapping):
-        return None
-    try:
-        model = load_models(default_for(section)).get(name)
-    except EstimatorError:
-        return None
-    return None if model is None else model.chain

@@ -181,3 +181,35 @@ def test_shipped_sim_calibration_carries_chain_terms_and_icp_withholding():
     for k in ("optical_flow", "tactile_slip", "tactile_icp"):
         assert models[k].chain is not None
     assert models["tactile_slip"].chain.rho == models["tactile_icp"].chain.rho > 0
+
+
+def test_fit_terms_withholds_fits_chains_and_the_shared_rho():
+    import dataclasses
+
+    from eval.pipelines.calibrate_chain import fit_terms
+
+    rng = np.random.default_rng(3)
+    grasps = []
+    for truth, ms in _grasps(4, 8):
+        slip = [dataclasses.replace(m, extras={"relief_mm": 0.05}) for m in ms]
+        # ICP: the same errors plus its own, and a few flat-imprint steps far off
+        icp = []
+        for m in ms:
+            flat = rng.random() < 0.1
+            mean = m.mean + (rng.normal(0, 50, 3) * SD if flat else rng.normal(0, 0.3, 3) * SD)
+            icp.append(dataclasses.replace(m, mean=mean, source="tactile_icp",
+                                           extras={"relief_mm": 0.012 if flat else 0.05}))
+        grasps.append({"truth": truth, "meas": {"tactile_slip": slip, "tactile_icp": icp}})
+    models = {k: cal.CovarianceModel(estimator=k) for k in ("tactile_slip", "tactile_icp")}
+    out, record = fit_terms(grasps, models, target=0.95)
+    assert 0.012 < dict(out["tactile_icp"].withhold_below)["relief_mm"] < 0.05
+    assert out["tactile_slip"].chain.rho == out["tactile_icp"].chain.rho > 0.5
+    assert max(out["tactile_slip"].chain.a + out["tactile_slip"].chain.b) > 1.0  # correlated: inflated
+    assert record["tactile_icp"]["chain_rows"] > 0
+
+
+def test_learned_chain_comes_from_the_sequences_shipped_calibration():
+    sim = cal.learned_chain({"source": "sim", "sensor": {"tactile": {}, "camera": {}}})
+    assert sim is not None and max(sim.b) > 0
+    assert cal.learned_chain({"sensor": {"tactile": {}}}) is None   # real: gelsight.json, none
+    assert cal.learned_chain({}) is None

@@ -82,11 +82,12 @@ def drifted(source: Source, per_step: tuple[float, float, float] = DRIFT_PER_STE
 
 def with_learned_chain(sources: Mapping[str, Source], name: str = LEARNED) -> dict[str, Source]:
     """``sources`` with the learned source's measurements carrying its chained-error term from
-    the sequence's shipped calibration (:func:`estimators.chain_calibration.learned_chain`):
+    the sequence's shipped calibration (:func:`estimators.calibration.learned_chain`):
     the classical estimators attach theirs themselves (``estimators.calibration.calibrate``)."""
     if name not in sources:
         return dict(sources)
-    from estimators.chain_calibration import learned_chain, with_chain
+    from estimators.calibration import learned_chain
+    from estimators.chain_calibration import with_chain
 
     src = sources[name]
 

@@ -15,10 +15,11 @@ import numpy as np
 from eval.experiments.tracking import HOLD, Source
 from eval.store import Dataset
 from fusion import se2
-
 #: a measurement claiming more than this std (mm, mm, rad) says "cannot tell" (a lost or blind
-#: step: 1 m / 3 rad, DGML's blind window x100): left out of the per-estimator NEES
-UNINFORMATIVE_STD = (100.0, 100.0, 1.0)
+#: step: 1 m / 3 rad, DGML's blind window x100): left out of the per-estimator NEES; one
+#: definition, shared with the trackers' chain terms
+from fusion.consistency import UNINFORMATIVE_STD
+
 #: a long grasp's ATE is compared with the same setup's over its first steps (a paper grasp)
 LONG_EARLY_STEPS = 150
 #: paired bootstrap over grasps (DGML + classical against classical-only): resamples and seed
