@@ -82,10 +82,10 @@ class CovarianceModel:
                                  f"must be >= 0 and flag_inflation >= 1")
         object.__setattr__(self, "coef", coef)
         object.__setattr__(self, "signals", tuple(str(s) for s in self.signals))
-        pairs = dict(self.withhold_below).items() if isinstance(self.withhold_below, Mapping) \
-            else self.withhold_below
+        raw: Any = self.withhold_below
+        items = list(raw.items()) if isinstance(raw, Mapping) else list(raw)
         try:
-            pairs = tuple((str(k), float(v)) for k, v in pairs)
+            pairs = tuple((str(k), float(v)) for k, v in items)
         except (TypeError, ValueError):
             raise EstimatorError(f"CovarianceModel({self.estimator}).withhold_below: expected "
                                  f"{{signal: value}}, got {self.withhold_below!r}") from None

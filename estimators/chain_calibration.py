@@ -187,8 +187,8 @@ def fit_chain(rows: ChainRows, *, target: float = COVERAGE_TARGET) -> ChainTerm:
     if len(np.unique(rows.grasp)) < 2:
         raise EstimatorError(f"fit_chain: chained residuals of at least 2 grasps needed, got "
                              f"{len(np.unique(rows.grasp))}")
-    ab = [fit_axis(rows, k, target=target) for k in range(3)]
-    return ChainTerm(a=tuple(x[0] for x in ab), b=tuple(x[1] for x in ab))
+    (ax, bx), (ay, by), (at, bt) = (fit_axis(rows, k, target=target) for k in range(3))
+    return ChainTerm(a=(ax, ay, at), b=(bx, by, bt))
 
 
 def shared_rho(a: ChainRows, b: ChainRows, term_a: ChainTerm, term_b: ChainTerm) -> float:

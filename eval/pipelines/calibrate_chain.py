@@ -76,19 +76,20 @@ def fit_terms(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
               target: float = chain.COVERAGE_TARGET) -> tuple[dict[str, cal.CovarianceModel], dict]:
     """Models with ``withhold_below`` and ``chain`` fitted on ``grasps`` (see the module), and a
     record of what was fitted."""
-    models, record = dict(models), {}
+    out: dict[str, cal.CovarianceModel] = dict(models)
+    record: dict[str, dict] = {}
     for kind, signals in WITHHOLD_SIGNALS.items():
-        if kind not in models or not any(kind in g["meas"] for g in grasps):
+        if kind not in out or not any(kind in g["meas"] for g in grasps):
             continue
         pairs = {}
         for s in signals:
             t = cal.fit_withhold(*_nees(grasps, kind, s))
             if t is not None:
                 pairs[s] = t
-        models[kind] = dataclasses.replace(models[kind], withhold_below=tuple(pairs.items()))
+        out[kind] = dataclasses.replace(out[kind], withhold_below=tuple(pairs.items()))
         record.setdefault(kind, {})["withhold_below"] = pairs
     kinds = sorted({k for g in grasps for k in g["meas"]})
-    rows = {k: chain.stack(chain.chain_rows(_withheld(g["meas"].get(k, []), models.get(
+    rows = {k: chain.stack(chain.chain_rows(_withheld(g["meas"].get(k, []), out.get(
         k, cal.CovarianceModel(estimator=k))), g["truth"], grasp=i) for i, g in enumerate(grasps))
         for k in kinds}
     terms = {k: chain.fit_chain(rows[k], target=target) for k in kinds if len(rows[k].e)}
@@ -99,10 +100,10 @@ def fit_terms(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
         for k in members if rhos else ():
             terms[k] = dataclasses.replace(terms[k], rho=float(max(rhos)))
     for k, term in terms.items():
-        base = models.get(k, cal.CovarianceModel(estimator=k, fitted_on="chain term only"))
-        models[k] = dataclasses.replace(base, chain=term)
+        base = out.get(k, cal.CovarianceModel(estimator=k, fitted_on="chain term only"))
+        out[k] = dataclasses.replace(base, chain=term)
         record.setdefault(k, {}).update(chain=term.to_dict(), chain_rows=int(len(rows[k].e)))
-    return models, record
+    return out, record
 
 
 def sources_for(models: Mapping[str, cal.CovarianceModel], kinds: Iterable[str],
