@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-PIPELINES = ("baseline", "new_icp", "new")
+PIPELINES = ("baseline", "new_icp", "new", "new_seq")
 PRESETS = ("shipped", "paper")
 COMPONENTS = ("dgml", "optical_flow", "tactile_slip", "tactile_icp", "tracker")
 GOALS = {"total_cpu_median_ms": 8.0, "total_cpu_p99_ms": 15.0, "speedup": 2.0,
@@ -83,7 +83,7 @@ def build_pipeline(preset: str, pipeline: str, sensor: dict, only: list[str] | N
     ests = [{"name": "dgml", "params": params}, {"name": "optical_flow"},
             {"name": "tactile_slip"}, {"name": "tactile_icp", "params": tactile}]
     cfg = {"estimators": [e for e in ests if not only or e["name"] in only],
-           "parallel": pipeline != "baseline"}
+           "parallel": pipeline in ("new_icp", "new")}
     return build(cfg, sensor=sensor, registry=registry)
 
 

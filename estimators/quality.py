@@ -25,6 +25,7 @@ the input carries no information at all, returns its "lost" covariance.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -75,18 +76,85 @@ def spectral_flatness(g: np.ndarray) -> float:
     return float(np.exp(np.mean(np.log(p + 1e-12 * mean))) / mean)
 
 
+def _edges(n: int, blocks: int) -> np.ndarray:
+    """Start of each of ``blocks`` regular blocks along an axis of ``n`` pixels."""
+    return np.linspace(0, n, blocks + 1).astype(int)[:-1]
+
+
+def block_means(g: np.ndarray, blocks: int) -> np.ndarray:
+    """(blocks, blocks) means of an (H, W) image on a regular grid (a block at least 1 px).
+
+    Two ``np.add.reduceat`` passes instead of a loop over blocks (the loop cost ~1 ms per frame,
+    64 small reductions): ``reduceat`` gives a one-row block where two starts coincide, as the
+    loop did. On integer-valued images (any uint8 frame) every partial sum is exact, so the
+    means equal the loop's bit for bit."""
+    h, w = g.shape
+    vs, us = _edges(h, blocks), _edges(w, blocks)
+    rows = np.diff(np.append(vs, h)).clip(min=1)
+    cols = np.diff(np.append(us, w)).clip(min=1)
+    sums = np.add.reduceat(np.add.reduceat(g, vs, axis=0), us, axis=1)
+    return sums / (rows[:, None] * cols[None, :])
+
+
 def block_stats(g: np.ndarray, blocks: int) -> tuple[np.ndarray, np.ndarray]:
     """(blocks, blocks) means and standard deviations of an (H, W) image on a regular grid."""
     h, w = g.shape
-    vs = np.linspace(0, h, blocks + 1).astype(int)
-    us = np.linspace(0, w, blocks + 1).astype(int)
-    mean = np.zeros((blocks, blocks))
-    std = np.zeros((blocks, blocks))
-    for i in range(blocks):
-        for j in range(blocks):
-            b = g[vs[i]:max(vs[i + 1], vs[i] + 1), us[j]:max(us[j + 1], us[j] + 1)]
-            mean[i, j], std[i, j] = b.mean(), b.std()
-    return mean, std
+    vs, us = _edges(h, blocks), _edges(w, blocks)
+    mean = block_means(g, blocks)
+    rows = np.diff(np.append(vs, h)).clip(min=1)
+    cols = np.diff(np.append(us, w)).clip(min=1)
+    sq = np.add.reduceat(np.add.reduceat(g * g, vs, axis=0), us, axis=1)
+    var = sq / (rows[:, None] * cols[None, :]) - mean * mean
+    return mean, np.sqrt(np.maximum(var, 0.0))
+
+
+@dataclass(frozen=True)
+class FrameStats:
+    """The reference-free statistics of one frame (a pure function of its pixels and the grid):
+    grey-level std, lag-1 correlation, spectral flatness, (blocks, blocks) block means."""
+
+    std: float
+    correlation: float
+    flatness: float
+    means: np.ndarray
+
+
+class _StatsMemo:
+    """The last few frames' :class:`FrameStats`, looked up by content: several estimators check
+    the same frame in one step (tactile slip and tactile ICP read the same gel image), and a
+    hit is verified pixel for pixel against a private copy, so a caller that reuses or mutates a
+    buffer never gets another frame's statistics. Thread-safe (parallel estimators)."""
+
+    def __init__(self, size: int = 8):
+        self.size = size
+        self._items: list[tuple[np.ndarray, int, FrameStats]] = []
+        self._lock = threading.Lock()
+
+    def get(self, raw: np.ndarray, blocks: int) -> FrameStats:
+        with self._lock:
+            for img, b, st in self._items:
+                if b == blocks and img.shape == raw.shape and img.dtype == raw.dtype \
+                        and np.array_equal(img, raw):
+                    return st
+        st = _frame_stats(gray(raw), blocks)
+        with self._lock:
+            self._items = [(raw.copy(), blocks, st)] + self._items[:self.size - 1]
+        return st
+
+
+def _frame_stats(g: np.ndarray, blocks: int) -> FrameStats:
+    means = block_means(g, blocks)
+    means.flags.writeable = False  # shared between detectors
+    return FrameStats(std=float(g.std()), correlation=lag1_correlation(g),
+                      flatness=spectral_flatness(g), means=means)
+
+
+_MEMO = _StatsMemo()
+
+
+def frame_stats(img: np.ndarray, blocks: int) -> FrameStats:
+    """:class:`FrameStats` of an (H, W[, C]) frame, computed once per distinct frame."""
+    return _MEMO.get(np.asarray(img), int(blocks))
 
 
 @dataclass(frozen=True)
@@ -132,16 +200,15 @@ class FrameQuality:
         lo, hi = np.percentile(g, [2, 98])
         self._range = max(float(hi - lo), 8.0)
         self._prev = np.asarray(first).copy()
-        self._clean = block_stats(g, self.config.blocks)[0]
+        self._clean = frame_stats(first, self.config.blocks).means
         self._occluded_for = 0
         return self.check(first, update=False)
 
     def check(self, img: np.ndarray, *, update: bool = True) -> QualityReport:
         """Flags and signals of one frame (and, with ``update``, remember it)."""
         cfg, raw = self.config, np.asarray(img)
-        g = gray(raw)
-        std = float(g.std())
-        corr, flat = lag1_correlation(g), spectral_flatness(g)
+        st = frame_stats(raw, cfg.blocks)
+        std, corr, flat = st.std, st.correlation, st.flatness
         signals = {"correlation": corr, "flatness": flat,
                    "contrast_ratio": std / max(self._ref_std, 1e-6)}
         flags: list[str] = []
@@ -153,7 +220,7 @@ class FrameQuality:
         elif update and raw.shape == self._prev.shape and np.array_equal(raw, self._prev):
             flags.append(flag(self.modality, FROZEN))
         if not flags:
-            share = self._occlusion(g, update=update)
+            share = self._occlusion(st.means, update=update)
             signals["changed_share"] = share
             if self._occluded_for:
                 flags.append(flag(self.modality, OCCLUDED))
@@ -161,10 +228,10 @@ class FrameQuality:
             self._prev = raw.copy()
         return QualityReport(flags=tuple(flags), signals=signals)
 
-    def _occlusion(self, g: np.ndarray, *, update: bool) -> float:
-        """Share of blocks changed against the last clean frame; tracks the occluded state."""
+    def _occlusion(self, mean: np.ndarray, *, update: bool) -> float:
+        """Share of blocks changed against the last clean frame (``mean``: the frame's block
+        means); tracks the occluded state."""
         cfg = self.config
-        mean, _ = block_stats(g, cfg.blocks)
         changed = np.abs(mean - self._clean) > cfg.occlusion_change * self._range
         share = float(changed.mean())
         occluded = cfg.occlusion_share <= share <= cfg.occlusion_global
