@@ -92,6 +92,16 @@ def point_jacobian(x: np.ndarray) -> np.ndarray:
     return j
 
 
+def value_jacobian(g_hand: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(N, 3) ``g^T J(x)``: the change of a sampled value per motion ``xi`` (gtsam order), from
+    its (N, 2) gradient per hand mm ``g_hand`` at the (N, 2) hand points ``x`` (mm); the product
+    with :func:`point_jacobian` written out (no (N, 2, 3) temporary: it runs every step)."""
+    out = np.empty((len(g_hand), 3))
+    out[:, :2] = g_hand
+    out[:, 2] = g_hand[:, 1] * x[:, 0] - g_hand[:, 0] * x[:, 1]
+    return out
+
+
 def information_covariance(info: np.ndarray, *, max_std: Sequence[float]) -> np.ndarray:
     """Invert a (3, 3) information matrix; directions it does not constrain get at most
     ``max_std`` = (mm, mm, rad) standard deviations (large: "this estimator cannot tell")."""
@@ -128,7 +138,7 @@ def image_alignment_covariance(grad: np.ndarray, x_hand: np.ndarray, residual: n
     affine's 2x2 part). Flat images have small gradients, hence a large covariance.
     """
     sigma2 = max(float(np.mean(residual**2)) if residual.size else 0.0, floor**2)
-    g = np.einsum("ni,ij,njk->nk", grad, lin_inv, point_jacobian(x_hand))
+    g = value_jacobian(grad @ lin_inv, x_hand)
     info = g.T @ g / sigma2
     return information_covariance(info, max_std=max_std)
 

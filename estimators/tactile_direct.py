@@ -24,6 +24,7 @@ hand points to current ones; covariances are (3, 3) in the left tangent space.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -33,6 +34,9 @@ import numpy as np
 
 from estimators import geometry as geo
 from fusion import se2
+
+
+BINS = 360  # angle bins of the polar spectra (1 degree)
 
 
 @dataclass(frozen=True)
@@ -77,7 +81,9 @@ class DirectRegistration:
         motion, cov, rel = self._refine(samples, jac, cur, np.asarray(guess, np.float64))
         peak, restarted = float("nan"), False
         if rel >= self.retry and self.restart:
-            warp, peak = global_warp(ref, cur, predicted=float(guess[2]))
+            if getattr(self, "_spectrum_of", None) is not ref:  # once per keyframe
+                self._spectrum, self._spectrum_of = _polar_spectrum(ref, BINS), ref
+            warp, peak = global_warp(ref, cur, predicted=float(guess[2]), ref_spectrum=self._spectrum)
             p_px, p_hand = samples[0], samples[1]
             start = geo.fit_rigid(p_hand, geo.to_hand(self.affine, p_px @ warp[:, :2].T + warp[:, 2]))
             second = self._refine(samples, jac, cur, start)
@@ -113,30 +119,33 @@ def inverse_compositional(samples, jac: np.ndarray, cur: np.ndarray, motion: np.
     once per keyframe, so an iteration is one bilinear lookup of ``cur`` at N points and a 3x3
     solve; the update is ``M <- M . exp(xi)^-1``. ``samples``: ``geo.grid_samples(ref)``;
     ``cur``: (H, W) float32; ``motion``: (3,) start, mm/mm/rad; ``tol``: stop when every
-    component of the step is below it (mm, rad). Returns the (3,) motion."""
+    component of the step is below it (mm, rad). Returns the (3,) motion.
+
+    Samples that the motion takes off ``cur`` drop out: the full Hessian is computed once and
+    the few outside samples' share subtracted, their residual set to 0 (no (N, 3) copies per
+    iteration: in-hand motion takes some border samples out on most steps)."""
     p_px, _, _, ref_vals = samples
     h, w = cur.shape
     a = np.vstack([affine, [0.0, 0.0, 1.0]])
     a_inv = np.linalg.inv(a)
     m = se2.to_matrix(np.asarray(motion, np.float64))
-    hess_all = None
+    hess_all = jac.T @ jac
     for _ in range(iterations):
         warp = a_inv @ m @ a
         q = p_px @ warp[:2, :2].T + warp[:2, 2]
-        inside = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] <= h - 1)
-        if inside.all():  # the usual case: no masking, the Hessian once
-            j, r_ref, qi = jac, ref_vals, q.astype(np.float32)
-            hess_all = jac.T @ jac if hess_all is None else hess_all
-            hess = hess_all
-        elif inside.sum() >= 10:
-            j, r_ref, qi = jac[inside], ref_vals[inside], q[inside].astype(np.float32)
-            hess = j.T @ j
-        else:
+        out = (q[:, 0] < 0) | (q[:, 1] < 0) | (q[:, 0] > w - 1) | (q[:, 1] > h - 1)
+        n_out = int(np.count_nonzero(out))
+        if len(q) - n_out < 10:
             break
-        val = cv2.remap(cur, qi[None, :, 0], qi[None, :, 1], cv2.INTER_LINEAR)[0]
-        xi = np.linalg.solve(hess + 1e-9 * np.trace(hess) * np.eye(3), j.T @ (val - r_ref))
+        qi = q.astype(np.float32)
+        r = cv2.remap(cur, qi[None, :, 0], qi[None, :, 1], cv2.INTER_LINEAR)[0] - ref_vals
+        hess = hess_all
+        if n_out:
+            j_out = jac[out]
+            hess, r[out] = hess_all - j_out.T @ j_out, 0.0
+        xi = _solve3(hess, jac.T @ r)
         m = m @ _exp_matrix(-xi)
-        if np.max(np.abs(xi)) < tol:
+        if max(abs(xi[0]), abs(xi[1]), abs(xi[2])) < tol:
             break
     return se2.from_matrix(m)
 
@@ -146,14 +155,14 @@ def forward_refine(samples, cur: np.ndarray, motion: np.ndarray, affine: np.ndar
     """Gauss-Newton on ``sum_p [cur(M x_p) - ref(x_p)]^2`` with the left update
     ``M <- exp(xi) . M``: the least-squares condition of ``geo.direct_refine`` (which polishes
     KISS-ICP's result, so both paths end at the same optimum), written for the inner loop:
-    ``cur``'s gradients once per frame, per iteration three bilinear lookups at the N samples
-    and the Jacobian from them without (N, 2, 3) temporaries.
+    ``cur`` and its gradients as one 3-channel image once per frame, per iteration one bilinear
+    lookup of it at the N samples and the Jacobian from them without (N, 2, 3) temporaries.
     ``samples``: ``geo.grid_samples(ref)``; ``cur``: (H, W) float32; ``motion``: (3,) start,
     mm/mm/rad; ``tol``: stop when every component of the step is below it (mm, rad)."""
     p_px, p_hand, _, ref_vals = samples
     h, w = cur.shape
-    images = (cur, cv2.Sobel(cur, cv2.CV_32F, 1, 0, ksize=3, scale=0.125),
-              cv2.Sobel(cur, cv2.CV_32F, 0, 1, ksize=3, scale=0.125))
+    stack = cv2.merge([cur, cv2.Sobel(cur, cv2.CV_32F, 1, 0, ksize=3, scale=0.125),
+                       cv2.Sobel(cur, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)])
     a = np.vstack([affine, [0.0, 0.0, 1.0]])
     a_inv, lin_inv = np.linalg.inv(a), np.linalg.inv(affine[:, :2])
     m = se2.to_matrix(np.asarray(motion, np.float64))
@@ -161,20 +170,34 @@ def forward_refine(samples, cur: np.ndarray, motion: np.ndarray, affine: np.ndar
         warp = a_inv @ m @ a
         q = p_px @ warp[:2, :2].T + warp[:2, 2]
         inside = (q[:, 0] >= 1) & (q[:, 1] >= 1) & (q[:, 0] <= w - 2) & (q[:, 1] <= h - 2)
-        if inside.sum() < 10:
+        if np.count_nonzero(inside) < 10:
             break
         qi = q[inside].astype(np.float32)
-        val, gx, gy = (cv2.remap(img, qi[None, :, 0], qi[None, :, 1], cv2.INTER_LINEAR)[0]
-                       .astype(np.float64) for img in images)
-        g = np.stack([gx, gy], 1) @ lin_inv  # d cur / d hand (x, y) at the moved points
+        vals = cv2.remap(stack, qi[None, :, 0], qi[None, :, 1], cv2.INTER_LINEAR)[0].astype(np.float64)
         x = p_hand[inside] @ m[:2, :2].T + m[:2, 2]
-        jac = np.column_stack([g, g[:, 1] * x[:, 0] - g[:, 0] * x[:, 1]])
-        hess = jac.T @ jac
-        xi = -np.linalg.solve(hess + 1e-9 * np.trace(hess) * np.eye(3), jac.T @ (val - ref_vals[inside]))
+        jac = geo.value_jacobian(vals[:, 1:] @ lin_inv, x)  # d cur / d xi at the moved points
+        xi = -_solve3(jac.T @ jac, jac.T @ (vals[:, 0] - ref_vals[inside]))
         m = _exp_matrix(xi) @ m
-        if np.max(np.abs(xi)) < tol:
+        if max(abs(xi[0]), abs(xi[1]), abs(xi[2])) < tol:
             break
     return se2.from_matrix(m)
+
+
+def _solve3(hess: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(hess + 1e-9 tr(hess) I)^-1 b`` for a (3, 3) symmetric ``hess`` by the adjugate: the
+    damped Gauss-Newton step, without LAPACK's per-call overhead (about 3x the arithmetic
+    here); a singular system gives a zero step."""
+    d = 1e-9 * (hess[0, 0] + hess[1, 1] + hess[2, 2])
+    (a, b_, c), (_, e, f), (_, _, i) = hess.tolist()
+    a, e, i = a + d, e + d, i + d
+    ca, cb, cc = e * i - f * f, c * f - b_ * i, b_ * f - c * e
+    ce, cf, ci = a * i - c * c, b_ * c - a * f, a * e - b_ * b_
+    det = a * ca + b_ * cb + c * cc
+    if not det or not math.isfinite(det):
+        return np.zeros(3)
+    x, y, z = b.tolist()
+    return np.array([ca * x + cb * y + cc * z, cb * x + ce * y + cf * z,
+                     cc * x + cf * y + ci * z]) / det
 
 
 def _exp_matrix(xi: np.ndarray) -> np.ndarray:
@@ -188,14 +211,17 @@ def _exp_matrix(xi: np.ndarray) -> np.ndarray:
 
 
 def fourier_mellin_rotation(ref: np.ndarray, cur: np.ndarray, *, predicted: float = 0.0,
-                            bins: int = 360) -> tuple[float, float]:
+                            bins: int = BINS, ref_spectrum: np.ndarray | None = None
+                            ) -> tuple[float, float]:
     """Rotation (rad, the sign of :func:`global_warp`'s) that turns (H, W) ``ref`` into ``cur``
     and the phase-correlation peak (0..1) of their polar magnitude spectra. Magnitude spectra
     do not change with translation, and a rotation of the image is a cyclic shift along the
     angle axis of its polar spectrum (the Fourier-Mellin idea without the scale axis: the gel
     does not change scale). The spectra are symmetric, so the angle is known modulo pi: the
-    candidate nearest ``predicted`` is returned."""
-    (_, dy), resp = cv2.phaseCorrelate(_polar_spectrum(ref, bins), _polar_spectrum(cur, bins))
+    candidate nearest ``predicted`` is returned. ``ref_spectrum``: ``_polar_spectrum(ref, bins)``
+    when the caller keeps it (a keyframe is the reference of many steps)."""
+    spec = _polar_spectrum(ref, bins) if ref_spectrum is None else ref_spectrum
+    (_, dy), resp = cv2.phaseCorrelate(spec, _polar_spectrum(cur, bins))
     angle = dy * 2.0 * np.pi / bins
     angle = predicted + (angle - predicted + np.pi / 2) % np.pi - np.pi / 2  # nearest mod pi
     return float(angle), float(resp)
@@ -209,28 +235,38 @@ def _polar_spectrum(img: np.ndarray, bins: int) -> np.ndarray:
     s = min(h, w)
     y0, x0 = (h - s) // 2, (w - s) // 2
     sq = img[y0:y0 + s, x0:x0 + s].astype(np.float32)
-    yy, xx = np.mgrid[:s, :s]
-    r = np.minimum(np.hypot(yy - (s - 1) / 2, xx - (s - 1) / 2) / (s / 2), 1.0)
-    win = (0.5 + 0.5 * np.cos(np.pi * r)).astype(np.float32)
-    spec = np.log1p(np.fft.fftshift(np.abs(np.fft.fft2((sq - sq.mean()) * win)))).astype(np.float32)
+    spec = np.log1p(np.fft.fftshift(np.abs(np.fft.fft2((sq - sq.mean()) * _disc_window(s))))).astype(np.float32)
     polar = cv2.warpPolar(spec, (s // 2, bins), (s / 2, s / 2), s / 2,
                           cv2.INTER_LINEAR | cv2.WARP_POLAR_LINEAR)
     return np.ascontiguousarray(polar[:, int(0.08 * s / 2):int(0.6 * s / 2)])
 
 
-def global_warp(ref: np.ndarray, cur: np.ndarray, *, predicted: float) -> tuple[np.ndarray, float]:
+@functools.lru_cache(maxsize=8)
+def _disc_window(s: int) -> np.ndarray:
+    """(s, s) float32 circular Hann window (read-only; built once per size)."""
+    yy, xx = np.mgrid[:s, :s]
+    r = np.minimum(np.hypot(yy - (s - 1) / 2, xx - (s - 1) / 2) / (s / 2), 1.0)
+    win = (0.5 + 0.5 * np.cos(np.pi * r)).astype(np.float32)
+    win.setflags(write=False)
+    return win
+
+
+def global_warp(ref: np.ndarray, cur: np.ndarray, *, predicted: float,
+                ref_spectrum: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """(2, 3) float32 pixel warp ref -> cur (``x -> R(a) (x + d)`` about the image centre) and
     the translation phase-correlation peak (0..1). Rotation candidates: Fourier-Mellin's
     (:func:`fourier_mellin_rotation`) and ``predicted`` (rad): below about 3 degrees the polar
     spectra's peak merges with their non-rotating part (pixel grid, borders), and then the
     prediction is the better start. Translation by phase correlation of ``cur`` rotated back
-    by each candidate; the higher peak wins."""
+    by each candidate; the higher peak wins. ``ref_spectrum``: see
+    :func:`fourier_mellin_rotation`."""
     ref, cur = ref.astype(np.float32), cur.astype(np.float32)
     h, w = ref.shape
     center = ((w - 1) / 2.0, (h - 1) / 2.0)
     win = cv2.createHanningWindow((w, h), cv2.CV_32F)
     best: tuple[np.ndarray, float] | None = None
-    for ang in (fourier_mellin_rotation(ref, cur, predicted=predicted)[0], predicted):
+    fm = fourier_mellin_rotation(ref, cur, predicted=predicted, ref_spectrum=ref_spectrum)[0]
+    for ang in (fm, predicted):
         rot = cv2.getRotationMatrix2D(center, -np.rad2deg(ang), 1.0)  # cv2: degrees, y down
         back = cv2.warpAffine(cur, rot, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
         (dx, dy), resp = cv2.phaseCorrelate(ref, back, win)
