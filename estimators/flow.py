@@ -120,18 +120,20 @@ class OpticalFlowEstimator:
         q = self.quality.check(img)
         if q.blind or ql.CAMERA_FROZEN in q.flags:  # no information: keep the keyframe
             meas = self.chain.measurement(_lost(len(self.ref_pts), 0), index=frame.index,
-                                          stamp=frame.stamp, health=q.flags, hold=True)
-            return cal.calibrate(_with(meas, q), self.cov_model, self.floor, healthy=False)
+                                          stamp=frame.stamp, health=q.flags, hold=True,
+                                          extras=_q_extras(q))
+            return cal.calibrate(meas, self.cov_model, self.floor, healthy=False)
         obs = self.chain.observe(img, observe=self._observe, set_reference=self._set_reference,
                                  previous=self._prev)
         self._prev = img
         health = q.flags + (() if obs.ok else (ql.TOO_FEW_FEATURES if obs.extras["features"]
                                                < self._min_fit() else ql.LOST,))
-        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp, health=health)
+        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp, health=health,
+                                      extras=_q_extras(q))
         self._last_motion = np.zeros(3) if self.chain.renewed else obs.motion
         if self.chain.renewed:
             self._set_reference(img)
-        return cal.calibrate(_with(meas, q), self.cov_model, self.floor, healthy=obs.ok)
+        return cal.calibrate(meas, self.cov_model, self.floor, healthy=obs.ok)
 
     # -- pieces -----------------------------------------------------------------------
     def _image(self, frame: Frame) -> np.ndarray:
@@ -306,11 +308,9 @@ def out_of_plane(p: np.ndarray, q: np.ndarray) -> tuple[float, float]:
     return float(np.max(np.abs(sv - 1.0))), float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
-def _with(meas: Measurement, q: ql.QualityReport) -> Measurement:
-    """``meas`` with the frame-quality statistics in its extras."""
-    import dataclasses
-
-    return dataclasses.replace(meas, extras={**meas.extras, **{f"q_{k}": float(v) for k, v in q.signals.items()}})
+def _q_extras(q: ql.QualityReport) -> dict[str, float]:
+    """The frame-quality statistics as measurement extras (``q_correlation``, ...)."""
+    return {f"q_{k}": float(v) for k, v in q.signals.items()}
 
 
 def _lost(n_ref: int, n_inliers: int, stretch: float = 0.0, nonrigid: float = 0.0) -> Observation:

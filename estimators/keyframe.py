@@ -94,21 +94,23 @@ class ReferenceChain:
         return self.ref_index, self.ref_stamp, self.ref_pose
 
     def measurement(self, obs: Observation, *, index: int, stamp: float,
-                    health: tuple[str, ...] = (), hold: bool = False) -> Measurement:
+                    health: tuple[str, ...] = (), hold: bool = False,
+                    extras: dict | None = None) -> Measurement:
         """The measurement from the reference to ``index``; then renew the reference if due.
 
         ``health``: flags for :attr:`Measurement.health`. ``hold``: a frame without information
         (noise, blackout, frozen) must not become the reference: the keyframe is kept, so the
         next good frame is measured against it. Returns ``renew`` through :attr:`renewed` so
-        the estimator re-captures its reference."""
+        the estimator re-captures its reference. ``extras``: more entries for
+        :attr:`Measurement.extras` (after the observation's; one Measurement built, not two)."""
         motion = obs.motion if obs.ok else np.zeros(3)
         cov_left = obs.covariance if obs.ok else self.lost_cov
         mean = se2.compose(se2.compose(se2.inverse(self.ref_pose), motion), self.ref_pose)
         # M = exp(xi) M_hat  =>  m = m_hat exp(Ad(inv(M_hat . gt_k)) xi)   (right tangent)
         jac = se2.adjoint(se2.inverse(se2.compose(motion, self.ref_pose)))
         cov = jac @ cov_left @ jac.T
-        extras = dict(obs.extras, health_ok=float(obs.ok), overlap=float(obs.overlap),
-                      keyframe=float(self.ref_index))
+        extras = {**obs.extras, "health_ok": float(obs.ok), "overlap": float(obs.overlap),
+                  "keyframe": float(self.ref_index), **(extras or {})}
         meas = Measurement(mean=mean, covariance=0.5 * (cov + cov.T), i0=self.ref_index,
                            i1=index, t0=self.ref_stamp, t1=stamp, source=self.source,
                            extras=extras, health=tuple(health))

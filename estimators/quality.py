@@ -25,6 +25,7 @@ the input carries no information at all, returns its "lost" covariance.
 
 from __future__ import annotations
 
+import functools
 import threading
 from dataclasses import dataclass, field
 
@@ -51,24 +52,27 @@ def flag(modality: str, kind: str) -> str:
 
 def gray(img: np.ndarray) -> np.ndarray:
     """(H, W) float64 of an (H, W[, C]) image; NaN and inf become 0."""
-    g = np.nan_to_num(np.asarray(img, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    a = np.asarray(img)
+    g = a.astype(np.float64) if a.dtype.kind in "biu" else np.nan_to_num(  # integers: all finite
+        np.asarray(a, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
     return g.mean(axis=2) if g.ndim == 3 else g
 
 
-def lag1_correlation(g: np.ndarray) -> float:
+def lag1_correlation(g: np.ndarray, *, centred: np.ndarray | None = None) -> float:
     """Mean of the horizontal and vertical lag-1 autocorrelation of an (H, W) image; 0 for a
-    constant image (no structure to correlate)."""
-    a = g - g.mean()
+    constant image (no structure to correlate). ``centred``: ``g - g.mean()`` if known."""
+    a = g - g.mean() if centred is None else centred
     var = float(np.mean(a * a))
     if var < 1e-9 or min(a.shape) < 2:
         return 0.0
     return 0.5 * float(np.mean(a[:, 1:] * a[:, :-1]) + np.mean(a[1:] * a[:-1])) / var
 
 
-def spectral_flatness(g: np.ndarray) -> float:
+def spectral_flatness(g: np.ndarray, *, centred: np.ndarray | None = None) -> float:
     """Geometric / arithmetic mean of the power spectrum (DC left out), in (0, 1]: about 0.56
-    for white noise (the periodogram is exponentially distributed), near 0 for images."""
-    p = np.abs(np.fft.rfft2(g - g.mean())) ** 2
+    for white noise (the periodogram is exponentially distributed), near 0 for images.
+    ``centred``: ``g - g.mean()`` if known."""
+    p = np.abs(np.fft.rfft2(g - g.mean() if centred is None else centred)) ** 2
     p = p.ravel()[1:]
     mean = float(p.mean()) if p.size else 0.0
     if mean <= 1e-12:
@@ -76,9 +80,18 @@ def spectral_flatness(g: np.ndarray) -> float:
     return float(np.exp(np.mean(np.log(p + 1e-12 * mean))) / mean)
 
 
-def _edges(n: int, blocks: int) -> np.ndarray:
-    """Start of each of ``blocks`` regular blocks along an axis of ``n`` pixels."""
-    return np.linspace(0, n, blocks + 1).astype(int)[:-1]
+@functools.lru_cache(maxsize=32)
+def _grid(h: int, w: int, blocks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row starts, column starts and (blocks, blocks) pixel counts of a regular grid of an
+    (h, w) image (a block at least 1 px); built once per size (read-only)."""
+    vs = np.linspace(0, h, blocks + 1).astype(int)[:-1]
+    us = np.linspace(0, w, blocks + 1).astype(int)[:-1]
+    rows = np.diff(np.append(vs, h)).clip(min=1)
+    cols = np.diff(np.append(us, w)).clip(min=1)
+    count = (rows[:, None] * cols[None, :]).astype(np.float64)
+    for a in (vs, us, count):
+        a.setflags(write=False)
+    return vs, us, count
 
 
 def block_means(g: np.ndarray, blocks: int) -> np.ndarray:
@@ -88,24 +101,16 @@ def block_means(g: np.ndarray, blocks: int) -> np.ndarray:
     64 small reductions): ``reduceat`` gives a one-row block where two starts coincide, as the
     loop did. On integer-valued images (any uint8 frame) every partial sum is exact, so the
     means equal the loop's bit for bit."""
-    h, w = g.shape
-    vs, us = _edges(h, blocks), _edges(w, blocks)
-    rows = np.diff(np.append(vs, h)).clip(min=1)
-    cols = np.diff(np.append(us, w)).clip(min=1)
-    sums = np.add.reduceat(np.add.reduceat(g, vs, axis=0), us, axis=1)
-    return sums / (rows[:, None] * cols[None, :])
+    vs, us, count = _grid(*g.shape, blocks)
+    return np.add.reduceat(np.add.reduceat(g, vs, axis=0), us, axis=1) / count
 
 
 def block_stats(g: np.ndarray, blocks: int) -> tuple[np.ndarray, np.ndarray]:
     """(blocks, blocks) means and standard deviations of an (H, W) image on a regular grid."""
-    h, w = g.shape
-    vs, us = _edges(h, blocks), _edges(w, blocks)
+    vs, us, count = _grid(*g.shape, blocks)
     mean = block_means(g, blocks)
-    rows = np.diff(np.append(vs, h)).clip(min=1)
-    cols = np.diff(np.append(us, w)).clip(min=1)
-    sq = np.add.reduceat(np.add.reduceat(g * g, vs, axis=0), us, axis=1)
-    var = sq / (rows[:, None] * cols[None, :]) - mean * mean
-    return mean, np.sqrt(np.maximum(var, 0.0))
+    sq = np.add.reduceat(np.add.reduceat(g * g, vs, axis=0), us, axis=1) / count
+    return mean, np.sqrt(np.maximum(sq - mean * mean, 0.0))
 
 
 @dataclass(frozen=True)
@@ -145,8 +150,9 @@ class _StatsMemo:
 def _frame_stats(g: np.ndarray, blocks: int) -> FrameStats:
     means = block_means(g, blocks)
     means.flags.writeable = False  # shared between detectors
-    return FrameStats(std=float(g.std()), correlation=lag1_correlation(g),
-                      flatness=spectral_flatness(g), means=means)
+    a = g - g.mean()  # what np.std, the correlation and the spectrum each computed first
+    return FrameStats(std=float(np.sqrt(np.mean(a * a))), correlation=lag1_correlation(g, centred=a),
+                      flatness=spectral_flatness(g, centred=a), means=means)
 
 
 _MEMO = _StatsMemo()

@@ -147,8 +147,8 @@ class TactileICPEstimator:
         extras = {"contact_fade": fade, **{f"q_{k}": float(v) for k, v in q.signals.items()}}
         if q.blind or ql.TACTILE_FROZEN in q.flags:  # no information: keep the keyframe
             meas = self.chain.measurement(_lost(0.0, 0), index=frame.index, stamp=frame.stamp,
-                                          health=q.flags, hold=True)
-            return self._finish(meas, extras, healthy=False)
+                                          health=q.flags, hold=True, extras=extras)
+            return cal.calibrate(meas, self.cov_model, self.floor, healthy=False)
         obs = self.chain.observe(z, observe=self._observe, set_reference=self._set_reference,
                                  previous=self._prev)
         self._prev = z
@@ -156,17 +156,12 @@ class TactileICPEstimator:
         if not obs.ok:
             flat = obs.extras.get("relief_mm", 1e9) < self.config.min_relief_mm
             flags += (ql.FLAT_SURFACE if flat else ql.LOST,)
-        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp, health=q.flags + flags)
+        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp,
+                                      health=q.flags + flags, extras=extras)
         self._last_motion = obs.motion if obs.ok else self._last_motion
         if self.chain.renewed:
             self._set_reference(z)
-        return self._finish(meas, extras, healthy=obs.ok)
-
-    def _finish(self, meas: Measurement, extras: dict, *, healthy: bool) -> Measurement:
-        import dataclasses
-
-        meas = dataclasses.replace(meas, extras={**meas.extras, **extras})
-        return cal.calibrate(meas, self.cov_model, self.floor, healthy=healthy)
+        return cal.calibrate(meas, self.cov_model, self.floor, healthy=obs.ok)
 
     # -- depth and clouds -------------------------------------------------------------
     def depth(self, frame: Frame) -> np.ndarray:

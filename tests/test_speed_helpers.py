@@ -1,0 +1,121 @@
+"""The streaming step's fast helpers against the straightforward code they replaced
+(issue 13: the speed work must not change outputs): block means, the frame-statistics memo,
+the closed-form damped 3x3 solve, the value Jacobian, the partition median."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from estimators import geometry as geo
+from estimators import quality as ql
+from estimators.tactile_direct import _solve3
+from estimators.tactile_slip import _median
+
+
+def _loop_block_means(g: np.ndarray, blocks: int) -> np.ndarray:
+    """The loop over blocks that ``quality.block_means`` replaced."""
+    h, w = g.shape
+    vs = np.linspace(0, h, blocks + 1).astype(int)
+    us = np.linspace(0, w, blocks + 1).astype(int)
+    out = np.zeros((blocks, blocks))
+    for i in range(blocks):
+        for j in range(blocks):
+            out[i, j] = g[vs[i]:max(vs[i + 1], vs[i] + 1), us[j]:max(us[j + 1], us[j] + 1)].mean()
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(h=st.integers(1, 70), w=st.integers(1, 70), blocks=st.integers(1, 10), seed=st.integers(0, 2**31))
+def test_block_means_equal_the_loop_bit_for_bit_on_integer_images(h, w, blocks, seed):
+    g = np.random.default_rng(seed).integers(0, 256, (h, w)).astype(np.float64)
+    assert np.array_equal(ql.block_means(g, blocks), _loop_block_means(g, blocks))
+    f = np.random.default_rng(seed).normal(size=(h, w))
+    np.testing.assert_allclose(ql.block_means(f, blocks), _loop_block_means(f, blocks), rtol=0, atol=1e-12)
+    _, std = ql.block_stats(f, blocks)
+    assert std.shape == (blocks, blocks) and np.all(std >= 0)
+
+
+def _direct_stats(img: np.ndarray, blocks: int) -> tuple:
+    g = ql.gray(img)
+    return (float(g.std()), ql.lag1_correlation(g), ql.spectral_flatness(g),
+            _loop_block_means(g, blocks))
+
+
+def test_frame_stats_are_the_direct_statistics_and_follow_the_content():
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (40, 60), dtype=np.uint8)
+    first = ql.frame_stats(img, 8)
+    assert ql.frame_stats(img, 8) is first  # the same frame again: computed once
+    assert ql.frame_stats(img.copy(), 8) is first  # same content, another buffer
+    std, corr, flat, means = _direct_stats(img, 8)
+    assert (first.std, first.correlation, first.flatness) == (std, corr, flat)
+    assert np.array_equal(first.means, means) and not first.means.flags.writeable
+    img[:20] = 0  # a caller reusing its buffer for the next frame gets that frame's statistics
+    again = ql.frame_stats(img, 8)
+    assert again is not first and again.std == float(ql.gray(img).std())
+    assert ql.frame_stats(img, 4).means.shape == (4, 4)  # another grid: its own entry
+
+
+def test_shared_statistics_leave_each_detector_its_own_state():
+    """Two detectors on one stream (tactile slip and tactile ICP) report what one alone does."""
+    import cv2
+
+    rng = np.random.default_rng(1)
+    base = cv2.GaussianBlur(rng.normal(128, 40, (48, 64)), (0, 0), 3)
+    frames = np.stack([np.clip(base + rng.normal(0, 2, base.shape), 0, 255) for _ in range(6)]).astype(np.uint8)
+    frames[3, 10:30, 10:30] = 0  # an occluder
+    frames[5] = frames[4]  # frozen
+    one, a, b = (ql.FrameQuality(modality="tactile") for _ in range(3))
+    alone = [one.reset(first=frames[0])] + [one.check(f) for f in frames[1:]]
+    ra, rb = [a.reset(first=frames[0])], [b.reset(first=frames[0])]
+    for f in frames[1:]:
+        ra.append(a.check(f))
+        rb.append(b.check(f))
+    assert [r.flags for r in ra] == [r.flags for r in rb] == [r.flags for r in alone]
+    assert [r.signals for r in ra] == [r.signals for r in alone]
+    assert alone[3].flags == (ql.TACTILE_OCCLUDED,) and alone[5].flags == (ql.TACTILE_FROZEN,)
+
+
+finite = st.floats(-1e3, 1e3, allow_nan=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(j=arrays(np.float64, (6, 3), elements=finite), b=arrays(np.float64, 3, elements=finite))
+def test_solve3_is_the_damped_lapack_solve(j, b):
+    hess = j.T @ j
+    damped = hess + 1e-9 * np.trace(hess) * np.eye(3)
+    if np.linalg.cond(damped) > 1e8:
+        return  # near-singular: both are ill-posed; _solve3 only has to stay finite
+    ref = np.linalg.solve(damped, b)
+    np.testing.assert_allclose(_solve3(hess, b), ref, rtol=1e-6,
+                               atol=1e-9 * max(1.0, float(np.abs(ref).max())))
+
+
+def test_solve3_of_a_singular_system_is_a_zero_step():
+    assert np.array_equal(_solve3(np.zeros((3, 3)), np.ones(3)), np.zeros(3))
+
+
+def test_value_jacobian_is_the_einsum_with_the_point_jacobian():
+    rng = np.random.default_rng(2)
+    g, x, lin_inv = rng.normal(size=(50, 2)), rng.normal(size=(50, 2)) * 10, rng.normal(size=(2, 2))
+    ref = np.einsum("ni,ij,njk->nk", g, lin_inv, geo.point_jacobian(x))
+    np.testing.assert_allclose(geo.value_jacobian(g @ lin_inv, x), ref, rtol=1e-12, atol=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(a=arrays(st.sampled_from([np.float32, np.float64]), st.integers(1, 300),
+                elements=st.floats(-1e4, 1e4, allow_nan=False, width=32)))
+def test_partition_median_is_numpy_median(a):
+    assert _median(a) == float(np.median(a))
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int32])
+def test_gray_of_integer_frames_is_the_float_conversion(dtype):
+    img = np.random.default_rng(3).integers(0, 200, (5, 7, 3)).astype(dtype)
+    assert np.array_equal(ql.gray(img), img.astype(np.float64).mean(axis=2))
+    bad = np.full((4, 4), np.nan)
+    assert np.array_equal(ql.gray(bad), np.zeros((4, 4)))
