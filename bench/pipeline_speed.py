@@ -15,20 +15,28 @@ Pipelines, each grasp run in a fresh process (glibc allocator settings are proce
 
 * ``baseline``: the sequential loop with DGML on the fused TorchScript step (``fast=True``),
   glibc's default allocator and tactile ICP on KISS-ICP every step (``registration="icp"``):
-  the pipeline as it was before this bench (the old defaults);
+  the pipeline as it was before this bench (the old defaults). With ``--baseline-src BASE``
+  (a checkout of the commit before the speed work) it also runs that commit's code, so that
+  code changes shared by every pipeline (frame-quality checks, the keyframe chain) count in the
+  ratio too; without it the baseline runs today's code in the old configuration;
 * ``new_icp``: the estimators in worker threads (``InHandConfig.parallel``, no deadline: the
   same output as sequential), DGML on onnxruntime with one intra-op thread and the allocator
   tuned (``dgml.fast.tune_allocator``), tactile ICP still on KISS-ICP every step;
 * ``new``: ``new_icp`` with tactile ICP's default direct registration (Gauss-Newton on depth,
   KISS-ICP only as fallback, :mod:`estimators.tactile_direct`), i.e. the current defaults plus
-  ``parallel=True``. ``--pipelines`` picks some (baseline and new always).
+  ``parallel=True``;
+* ``new_seq``: the factory's default configuration as it is built today (``parallel=False``:
+  the estimators one after another; onnxruntime DGML, direct tactile path): what a planner gets
+  without asking for threads, and the pipeline the goals are judged on (``DEFAULT``) when it
+  runs. ``--pipelines`` picks some (baseline and one other at least).
 
 All run with one core per stream: OpenCV and torch on one thread. Clocks: ``cpu_ms`` of the
 whole step is ``time.process_time`` (every thread of the process, workers included); of a
 component it is ``time.thread_time`` in the thread that ran it (the worker's, in parallel);
 ``wall_ms`` beside them (on a shared machine wall time includes the queue: the load average is
 recorded). ``minflt_per_step``: minor page faults (``getrusage``) per step. ``ratio``: baseline /
-new of the median and p99; ``ratio_tactile``: new_icp / new (the direct tactile path alone). ``--rounds N`` runs each pipeline N times per grasp in alternating
+new of the median and p99; ``ratio_seq``: baseline / new_seq; ``ratio_tactile``: new_icp / new
+(the direct tactile path alone). ``--rounds N`` runs each pipeline N times per grasp in alternating
 order (B N, N B, ...) and pools the steps, so that load drift on a shared machine falls on both.
 ``flat``: median step CPU over the last 150 steps / the first 150.
 Prints JSON; ``--out FILE`` also writes it (atomically).
@@ -49,6 +57,7 @@ from pathlib import Path
 import numpy as np
 
 PIPELINES = ("baseline", "new_icp", "new", "new_seq")
+DEFAULT = "new_seq"  # the factory default: the goals are judged on it where it runs
 PRESETS = ("shipped", "paper")
 COMPONENTS = ("dgml", "optical_flow", "tactile_slip", "tactile_icp", "tracker")
 GOALS = {"total_cpu_median_ms": 8.0, "total_cpu_p99_ms": 15.0, "speedup": 2.0,
@@ -185,14 +194,25 @@ def pooled(raws: list[dict]) -> dict:
     return out
 
 
-def in_child(spec: dict) -> dict:
-    """:func:`run_grasp` in a fresh interpreter with this one's import path."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+def in_child(spec: dict, *, src: Path | None = None) -> dict:
+    """:func:`run_grasp` in a fresh interpreter with this one's import path (``src`` first: the
+    source tree whose packages the child imports, e.g. the code before the speed work)."""
+    path = ([str(src)] if src else []) + [p for p in sys.path if p]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
     out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker",
                           json.dumps(spec)], capture_output=True, text=True, env=env, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"pipeline_speed worker {spec} failed:\n{out.stderr[-4000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _describe(src: Path | None) -> str | None:
+    """``src`` as its git commit (``git rev-parse HEAD``) where it is a checkout, else its path."""
+    if src is None:
+        return None
+    out = subprocess.run(["git", "-C", str(src), "rev-parse", "HEAD"], capture_output=True,
+                         text=True, check=False)
+    return out.stdout.strip() if out.returncode == 0 else str(src)
 
 
 def pick(data: Path, obj: str) -> str:
@@ -219,6 +239,13 @@ def compare(runs: dict) -> dict:
     path alone); ``same_final_pose``: baseline and new_icp agree (threads and onnxruntime change
     no result); ``final_pose_diff``: new vs baseline (the direct tactile path's effect, mm / rad)."""
     out = {}
+    if "baseline" in runs and DEFAULT in runs:
+        out["ratio_seq"] = ratios(runs["baseline"], runs[DEFAULT])
+        out["final_pose_diff_seq"] = (np.asarray(runs[DEFAULT]["final_pose"])
+                                      - np.asarray(runs["baseline"]["final_pose"])).tolist()
+    if "new" in runs and DEFAULT in runs:  # threads change no result
+        out["same_final_pose_seq"] = bool(np.allclose(runs["new"]["final_pose"],
+                                                      runs[DEFAULT]["final_pose"], atol=1e-6))
     if "baseline" in runs and "new" in runs:
         out["ratio"] = ratios(runs["baseline"], runs["new"])
         out["final_pose_diff"] = (np.asarray(runs["new"]["final_pose"])
@@ -246,17 +273,21 @@ def cases(args) -> list[tuple[str, dict]]:
 
 
 def goals(res: dict) -> dict:
+    """The issue's targets on the default pipeline (``new_seq`` where it ran, else ``new``)."""
     g = {}
     for key, case in res.items():
-        new = case["new"]["total"]["cpu_ms"]
-        whole = len(case["new"]["components"]) == len(COMPONENTS)  # not --only
+        name = DEFAULT if DEFAULT in case else "new"
+        ratio = case["ratio_seq"] if name == DEFAULT else case["ratio"]
+        new = case[name]["total"]["cpu_ms"]
+        whole = len(case[name]["components"]) == len(COMPONENTS)  # not --only
+        key = f"{key} ({name})"
         if key.startswith("shipped/") and whole:
             med, p99, sp = (GOALS[k] for k in ("total_cpu_median_ms", "total_cpu_p99_ms", "speedup"))
             g[f"{key}: cpu median <= {med} ms"] = new["median"] <= med
             g[f"{key}: cpu p99 <= {p99} ms"] = new["p99"] <= p99
-            g[f"{key}: cpu median >= {sp}x baseline"] = case["ratio"]["total_cpu_median"] >= sp
+            g[f"{key}: cpu median >= {sp}x baseline"] = ratio["total_cpu_median"] >= sp
         if key.startswith("paper/"):
-            d = case["new"]["components"].get("dgml", {}).get("cpu_ms", {}).get("median", np.inf)
+            d = case[name]["components"].get("dgml", {}).get("cpu_ms", {}).get("median", np.inf)
             lim = GOALS["paper_dgml_cpu_median_ms"]
             g[f"{key}: dgml cpu median <= {lim} ms"] = d <= lim
     return g
@@ -264,14 +295,16 @@ def goals(res: dict) -> dict:
 
 def markdown(res: dict) -> str:
     """Tables of a result (``--markdown FILE``): per case, CPU median / p99 (wall median / p99)
-    per component and in total, baseline vs new, and the median ratio."""
+    per component and in total, baseline vs the default pipeline (``new_seq`` where it ran, else
+    ``new``), and the median ratio."""
     lines = []
     for key, case in res["cases"].items():
-        b, n = case["baseline"], case["new"]
+        name = DEFAULT if DEFAULT in case else "new"
+        b, n = case["baseline"], case[name]
         lines += [f"**{key}** ({case['grasp']}, {n['steps']} steps; minor faults per step "
                   f"{b['minflt_per_step']:.0f} -> {n['minflt_per_step']:.0f})", "",
-                  "| part | baseline CPU med / p99 ms | new CPU med / p99 ms | CPU ratio | "
-                  "baseline wall med / p99 ms | new wall med / p99 ms | wall ratio |",
+                  f"| part | baseline CPU med / p99 ms | {name} CPU med / p99 ms | CPU ratio | "
+                  f"baseline wall med / p99 ms | {name} wall med / p99 ms | wall ratio |",
                   "|---|---|---|---|---|---|---|"]
         rows = [(c, b["components"][c], n["components"][c]) for c in b["components"]]
         for name, x, y in rows + [("**total**", b["total"], n["total"])]:
@@ -297,9 +330,13 @@ def parse(argv=None):
     ap.add_argument("--only", type=lambda s: s.split(","), default=None,
                     help="a subset of the estimators (e.g. dgml: its own path and page faults)")
     ap.add_argument("--pipelines", type=lambda s: s.split(","), default=list(PIPELINES),
-                    help="some of baseline, new_icp, new (in this order)")
+                    help=f"baseline and some of {', '.join(PIPELINES[1:])}")
     ap.add_argument("--rounds", type=int, default=1,
                     help="runs of each pipeline per grasp, in alternating order, pooled")
+    ap.add_argument("--baseline-src", type=Path, default=None,
+                    help="a source tree (repository root) the baseline pipeline imports its "
+                         "packages from, e.g. a checkout of the commit before the speed work "
+                         "(default: this one's, so the baseline shares every code change)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--markdown", type=Path, default=None, help="print tables of a result file")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -307,8 +344,9 @@ def parse(argv=None):
     bad = set(args.presets) - set(PRESETS)
     if bad:
         ap.error(f"--presets: unknown {sorted(bad)}; expected some of {PRESETS}")
-    if set(args.pipelines) - set(PIPELINES) or not {"baseline", "new"} <= set(args.pipelines):
-        ap.error(f"--pipelines: expected baseline, new and optionally new_icp, got {args.pipelines}")
+    if set(args.pipelines) - set(PIPELINES) or "baseline" not in args.pipelines \
+            or len(set(args.pipelines)) < 2:
+        ap.error(f"--pipelines: expected baseline and some of {PIPELINES[1:]}, got {args.pipelines}")
     return args
 
 
@@ -325,12 +363,14 @@ def main(argv=None) -> None:
         raws = {p: [] for p in args.pipelines}
         for r in range(args.rounds):  # alternate the order: load drift falls on both alike
             for p in args.pipelines[::1 if r % 2 == 0 else -1]:
-                raws[p].append(in_child({**spec, "pipeline": p}))
+                src = args.baseline_src if p == "baseline" else None
+                raws[p].append(in_child({**spec, "pipeline": p}, src=src))
         runs = {p: pooled(raws[p]) for p in args.pipelines}
         res[key] = {"grasp": spec["name"], **runs, **compare(runs)}
     out = {"cases": res, "goals": goals(res),
            "config": {"argv": sys.argv[1:] if argv is None else list(argv), "data": str(args.data),
                       "long_data": None if args.long_data is None else str(args.long_data),
+                      "baseline_src": _describe(args.baseline_src),
                       "threads": "OpenCV 1, torch 1, onnxruntime 1 intra-op",
                       "paper_preset_weights": "random (seed 0)",
                       "load_average_before": list(load0), "load_average_after": list(os.getloadavg()),

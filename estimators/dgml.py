@@ -198,11 +198,12 @@ class DGMLEstimator:
         if q is None:
             q = self._quality[k] = ql.FrameQuality(modality=("camera", "tactile")[k])
             report = q.reset(first=img)
-        else:
-            report = q.check(img)
-        self._flags.update(f for f in report.flags if report.blind)
-        self._blind_steps += int(report.blind)
-        return report.blind
+            flags = report.flags if report.blind else ()
+        else:  # only blindness matters here: the cheap test (same decision as check)
+            flags = q.blind_flags(img)
+        self._flags.update(flags)
+        self._blind_steps += int(bool(flags))
+        return bool(flags)
 
     # -- protocol ---------------------------------------------------------------------------
     def reset(self, *, first_frame: Frame) -> None:

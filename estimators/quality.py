@@ -72,8 +72,8 @@ def spectral_flatness(g: np.ndarray, *, centred: np.ndarray | None = None) -> fl
     """Geometric / arithmetic mean of the power spectrum (DC left out), in (0, 1]: about 0.56
     for white noise (the periodogram is exponentially distributed), near 0 for images.
     ``centred``: ``g - g.mean()`` if known."""
-    p = np.abs(np.fft.rfft2(g - g.mean() if centred is None else centred)) ** 2
-    p = p.ravel()[1:]
+    p = np.abs(np.fft.rfft2(g - g.mean() if centred is None else centred))
+    p = np.square(p, out=p).ravel()[1:]  # in place: the same values as ``** 2``
     mean = float(p.mean()) if p.size else 0.0
     if mean <= 1e-12:
         return 0.0
@@ -233,6 +233,22 @@ class FrameQuality:
         if update:
             self._prev = raw.copy()
         return QualityReport(flags=tuple(flags), signals=signals)
+
+    def blind_flags(self, img: np.ndarray) -> tuple[str, ...]:
+        """The flags of :meth:`check` that make a frame blind (blackout, noise), or ``()``; for
+        a consumer that needs only those (DGML): the same decision without the occlusion grid,
+        the frozen test or, unless the correlation is low, the spectrum. Remembers nothing."""
+        cfg = self.config
+        g = gray(img)
+        a = g - g.mean()
+        std = float(np.sqrt(np.mean(a * a)))
+        if std < cfg.blank_std or (self._ref_std >= cfg.blank_std
+                                   and std < cfg.blackout_contrast * self._ref_std):
+            return (flag(self.modality, BLACKOUT),)
+        if lag1_correlation(g, centred=a) < cfg.noise_correlation \
+                and spectral_flatness(g, centred=a) > cfg.noise_flatness:
+            return (flag(self.modality, NOISE),)
+        return ()
 
     def _occlusion(self, mean: np.ndarray, *, update: bool) -> float:
         """Share of blocks changed against the last clean frame (``mean``: the frame's block

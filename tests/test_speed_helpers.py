@@ -119,3 +119,27 @@ def test_gray_of_integer_frames_is_the_float_conversion(dtype):
     assert np.array_equal(ql.gray(img), img.astype(np.float64).mean(axis=2))
     bad = np.full((4, 4), np.nan)
     assert np.array_equal(ql.gray(bad), np.zeros((4, 4)))
+
+
+def test_blind_flags_are_the_blind_part_of_check():
+    """DGML's cheap blindness test decides as the full check on clean, noise, blackout, dim,
+    frozen and occluded frames."""
+    import cv2
+
+    rng = np.random.default_rng(4)
+    base = cv2.GaussianBlur(rng.normal(128, 40, (20, 30)), (0, 0), 1.5)
+    frames = [np.clip(base + rng.normal(0, 2, base.shape), 0, 255).astype(np.uint8) for _ in range(8)]
+    frames[2] = rng.integers(0, 256, base.shape, dtype=np.uint8)  # noise
+    frames[3] = np.zeros(base.shape, np.uint8)  # blackout
+    frames[4] = (frames[1] * 0.05).astype(np.uint8)  # dim
+    frames[5] = frames[1].copy()
+    frames[5][5:12, 5:15] = 0  # occluder
+    frames[6] = frames[5]  # frozen
+    full, cheap = ql.FrameQuality(modality="camera"), ql.FrameQuality(modality="camera")
+    full.reset(first=frames[0])
+    cheap.reset(first=frames[0])
+    for f in frames[1:]:
+        report = full.check(f)
+        assert cheap.blind_flags(f) == (report.flags if report.blind else ())
+    assert cheap.blind_flags(frames[2]) == (ql.CAMERA_NOISE,)
+    assert cheap.blind_flags(frames[3]) == cheap.blind_flags(frames[4]) == (ql.CAMERA_BLACKOUT,)
