@@ -196,7 +196,7 @@ class TactileICPEstimator:
         # the map samples every map_step_px: point-to-point ICP between two equally sparse
         # samplings of one surface is biased towards zero motion by the sample spacing. Its
         # relief points also measure the overlap (both paths: the same keyframes)
-        self._ref_cloud, self.map = None, None
+        self._ref_cloud, self._ref_xy, self.map = None, None, None
         if self.direct is None:  # the direct path builds the cloud on use, the KISS map on fallback
             self._build_map()
         self._last_motion = np.zeros(3)
@@ -246,7 +246,9 @@ class TactileICPEstimator:
     def _observation(self, motion, cov, rel: float, relief: float, *, points: int,
                      fallback: float) -> Observation:
         """The observation of a registration; ``fallback`` 1: KISS-ICP after the direct path."""
-        moved = geo.apply(motion, self.ref_cloud[:, :2])
+        if self._ref_xy is None:  # contiguous once per keyframe (a strided copy every step)
+            self._ref_xy = np.ascontiguousarray(self.ref_cloud[:, :2])
+        moved = geo.apply(motion, self._ref_xy)
         lo, hi = self._hand_box()
         overlap = float(np.mean(np.all((moved >= lo) & (moved <= hi), axis=1)))
         # a registration in a wrong basin leaves the depth maps disagreeing under its motion
