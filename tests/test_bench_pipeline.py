@@ -36,7 +36,7 @@ def test_one_grasp_in_process_the_pipelines_agree(tiny):
     try:
         runs = {p: bench["summarise"](bench["run_grasp"](
             {"data": str(tiny), "name": "tape_a_combined_00", "steps": 4, "preset": "shipped",
-             "pipeline": p})) for p in ("baseline", "new_icp", "new")}
+             "pipeline": p})) for p in ("baseline", "new_icp", "new", "new_seq")}
     finally:
         torch.set_num_threads(threads[0])
         cv2.setNumThreads(threads[1])
@@ -45,6 +45,10 @@ def test_one_grasp_in_process_the_pipelines_agree(tiny):
     assert runs["baseline"]["final_pose"] == pytest.approx(runs["new"]["final_pose"], abs=0.1)
     cmp = bench["compare"](runs)
     assert cmp["same_final_pose"] and cmp["ratio_tactile"]["tactile_icp_cpu_median"] > 0
+    # the factory default (sequential) gives what the threads give
+    assert cmp["same_final_pose_seq"] and cmp["ratio_seq"]["total_cpu_median"] > 0
+    goals = bench["goals"]({"shipped/short/textured": {"grasp": "tape_a_combined_00", **runs, **cmp}})
+    assert all("(new_seq)" in g for g in goals) and len(goals) == 3
     for run in runs.values():
         assert run["steps"] == 4 and run["counters"]["estimator_errors"] == 0
         comp = run["components"]
@@ -68,7 +72,8 @@ def test_pipeline_bench_reports_components_and_ratios(tiny, tmp_path, capsys):
         assert case["grasp"].startswith("tape_a" if key.endswith("textured") else "box_a")
         assert case["same_final_pose"]  # parallel + onnxruntime change no result
         assert case["ratio_tactile"]["total_cpu_median"] > 0
-        for p in ("baseline", "new_icp", "new"):
+        assert case["same_final_pose_seq"]  # threads change no result
+        for p in ("baseline", "new_icp", "new", "new_seq"):
             run = case[p]
             assert run["steps"] == (3 if "/short/" in key else 5)
             assert set(run["components"]) == {"dgml", "optical_flow", "tactile_slip",
@@ -93,3 +98,29 @@ def test_rounds_pool_alternating_runs(tiny, capsys):
         for p in ("baseline", "new"):
             assert case[p]["rounds"] == 2 and case[p]["steps"] == 3
             assert case[p]["total"]["cpu_ms"]["max"] > 0
+
+
+def test_baseline_src_goes_first_on_the_child_import_path(monkeypatch, tmp_path):
+    """``--baseline-src``: the baseline's child imports the packages of that tree."""
+    import subprocess
+
+    bench = runpy.run_path(str(BENCH))
+    seen = {}
+
+    class Done:
+        returncode, stdout, stderr = 0, '{"ok": 1}\n', ""
+
+    def fake_run(cmd, env=None, **kw):
+        if env is not None:  # the worker; git rev-parse (``_describe``) has no env
+            seen["path"] = env["PYTHONPATH"].split(__import__("os").pathsep)
+        Done.returncode = 0 if env is not None else 128
+        return Done()
+
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    assert bench["in_child"]({"pipeline": "baseline"}, src=tmp_path) == {"ok": 1}
+    assert seen["path"][0] == str(tmp_path)
+    bench["in_child"]({"pipeline": "new_seq"})
+    assert str(tmp_path) not in seen["path"]
+    assert bench["_describe"](None) is None and bench["_describe"](tmp_path) == str(tmp_path)
+    with pytest.raises(SystemExit):
+        bench["parse"](["--pipelines", "new_seq"])  # the baseline is always run
