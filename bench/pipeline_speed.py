@@ -28,7 +28,14 @@ Pipelines, each grasp run in a fresh process (glibc allocator settings are proce
 * ``new_seq``: the factory's default configuration as it is built today (``parallel=False``:
   the estimators one after another; onnxruntime DGML, direct tactile path): what a planner gets
   without asking for threads, and the pipeline the goals are judged on (``DEFAULT``) when it
-  runs. ``--pipelines`` picks some (baseline and one other at least).
+  runs;
+* ``base_seq``: ``new_seq``'s configuration on the ``--baseline-src`` tree: the factory default
+  before this round of speed work, so that ``same_trajectory`` (the largest difference of the
+  fused pose change over every step, new_seq vs base_seq) shows what the code changes did to
+  the output. ``--pipelines`` picks some (baseline and one other at least).
+
+Accuracy: where the grasp has ground truth, each run reports the paper's error of its fused
+pose changes (``accuracy``: mean |dx| + |dy| mm, mean |dtheta| deg, ``eval.metrics``).
 
 All run with one core per stream: OpenCV and torch on one thread. Clocks: ``cpu_ms`` of the
 whole step is ``time.process_time`` (every thread of the process, workers included); of a
@@ -56,7 +63,7 @@ from pathlib import Path
 
 import numpy as np
 
-PIPELINES = ("baseline", "new_icp", "new", "new_seq")
+PIPELINES = ("baseline", "new_icp", "new", "new_seq", "base_seq")
 DEFAULT = "new_seq"  # the factory default: the goals are judged on it where it runs
 PRESETS = ("shipped", "paper")
 COMPONENTS = ("dgml", "optical_flow", "tactile_slip", "tactile_icp", "tracker")
@@ -92,7 +99,7 @@ def build_pipeline(preset: str, pipeline: str, sensor: dict, only: list[str] | N
     ests = [{"name": "dgml", "params": params}, {"name": "optical_flow"},
             {"name": "tactile_slip"}, {"name": "tactile_icp", "params": tactile}]
     cfg = {"estimators": [e for e in ests if not only or e["name"] in only],
-           "parallel": pipeline in ("new_icp", "new")}
+           "parallel": pipeline in ("new_icp", "new")}  # new_seq, base_seq: the factory default
     return build(cfg, sensor=sensor, registry=registry)
 
 
@@ -144,7 +151,7 @@ def run_grasp(spec: dict) -> dict:
              camera=seq.camera[0], tactile=seq.tactile[0], stamp=float(seq.stamps[0]))
     for v in logs.values():  # reset() is not a step
         v[0].clear(), v[1].clear()
-    cpu, wall, tracker_cpu = [], [], []
+    cpu, wall, tracker_cpu, poses = [], [], [], [np.zeros(3)]
     flt0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for t in range(1, n):
         k = len(logs["tracker"][0])
@@ -154,11 +161,23 @@ def run_grasp(spec: dict) -> dict:
         cpu.append(time.process_time() - c)
         wall.append(time.perf_counter() - w)
         tracker_cpu.append([sum(x[k:]) for x in logs["tracker"]])
+        poses.append(np.asarray(state.change.pose, np.float64))
     flt = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - flt0
     comp = {k: v for k, v in logs.items() if k != "tracker"}
     comp["tracker"] = tuple(list(x) for x in zip(*tracker_cpu))  # per step, not per call
     return {"cpu": cpu, "wall": wall, "components": comp, "minflt": flt,
-            "counters": state.counters.to_dict(), "final_pose": state.change.pose.tolist()}
+            "counters": state.counters.to_dict(), "final_pose": state.change.pose.tolist(),
+            "poses": np.asarray(poses).tolist(), "accuracy": _accuracy(seq, np.asarray(poses))}
+
+
+def _accuracy(seq, poses: np.ndarray) -> dict | None:
+    """The paper's error (mm, deg) of the (T, 3) fused pose changes, None without ground truth."""
+    if seq.ground_truth is None:
+        return None
+    from eval.metrics import paper_accuracy
+
+    acc = paper_accuracy([(poses, np.asarray(seq.ground_truth)[:len(poses)])])
+    return {"acc_trans_mm": float(acc.trans_mm), "acc_rot_deg": float(acc.rot_deg)}
 
 
 # -- statistics and the driver ---------------------------------------------------------------------
@@ -177,7 +196,8 @@ def summarise(raw: dict) -> dict:
                            for name, (c, w) in raw["components"].items()},
             "minflt_per_step": raw["minflt"] / max(len(cpu), 1),
             "flat_last_vs_first_150": float(np.median(cpu[-k:]) / np.median(cpu[:k])),
-            "counters": raw["counters"], "final_pose": raw["final_pose"]}
+            "counters": raw["counters"], "final_pose": raw["final_pose"],
+            "accuracy": raw.get("accuracy")}
 
 
 def pooled(raws: list[dict]) -> dict:
@@ -187,7 +207,8 @@ def pooled(raws: list[dict]) -> dict:
               "components": {k: tuple([x for r in raws for x in r["components"][k][i]] for i in (0, 1))
                              for k in raws[0]["components"]},
               "minflt": sum(r["minflt"] for r in raws) / len(raws),
-              "counters": raws[-1]["counters"], "final_pose": raws[-1]["final_pose"]}
+              "counters": raws[-1]["counters"], "final_pose": raws[-1]["final_pose"],
+              "accuracy": raws[-1].get("accuracy")}
     out = summarise(merged)
     out.update(steps=first["steps"], rounds=len(raws), minflt_per_step=first["minflt_per_step"],
                flat_last_vs_first_150=first["flat_last_vs_first_150"])
@@ -204,6 +225,16 @@ def in_child(spec: dict, *, src: Path | None = None) -> dict:
     if out.returncode != 0:
         raise RuntimeError(f"pipeline_speed worker {spec} failed:\n{out.stderr[-4000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def trajectories(raws: dict) -> dict:
+    """``same_trajectory``: the largest |difference| of the fused pose change over every step and
+    round, new_seq vs base_seq (mm, mm, rad), and whether it stays below 1e-3 mm / rad."""
+    if DEFAULT not in raws or "base_seq" not in raws:
+        return {}
+    diff = max((np.abs(np.asarray(a["poses"]) - np.asarray(b["poses"])).max(axis=0)
+                for a, b in zip(raws[DEFAULT], raws["base_seq"])), key=lambda d: float(d.max()))
+    return {"max_pose_diff_base_seq": diff.tolist(), "same_trajectory": bool(np.all(diff < 1e-3))}
 
 
 def _describe(src: Path | None) -> str | None:
@@ -347,6 +378,8 @@ def parse(argv=None):
     if set(args.pipelines) - set(PIPELINES) or "baseline" not in args.pipelines \
             or len(set(args.pipelines)) < 2:
         ap.error(f"--pipelines: expected baseline and some of {PIPELINES[1:]}, got {args.pipelines}")
+    if "base_seq" in args.pipelines and args.baseline_src is None:
+        ap.error("--pipelines base_seq needs --baseline-src (the tree it runs)")
     return args
 
 
@@ -363,10 +396,10 @@ def main(argv=None) -> None:
         raws = {p: [] for p in args.pipelines}
         for r in range(args.rounds):  # alternate the order: load drift falls on both alike
             for p in args.pipelines[::1 if r % 2 == 0 else -1]:
-                src = args.baseline_src if p == "baseline" else None
+                src = args.baseline_src if p in ("baseline", "base_seq") else None
                 raws[p].append(in_child({**spec, "pipeline": p}, src=src))
         runs = {p: pooled(raws[p]) for p in args.pipelines}
-        res[key] = {"grasp": spec["name"], **runs, **compare(runs)}
+        res[key] = {"grasp": spec["name"], **runs, **compare(runs), **trajectories(raws)}
     out = {"cases": res, "goals": goals(res),
            "config": {"argv": sys.argv[1:] if argv is None else list(argv), "data": str(args.data),
                       "long_data": None if args.long_data is None else str(args.long_data),

@@ -49,6 +49,8 @@ def test_one_grasp_in_process_the_pipelines_agree(tiny):
     assert cmp["same_final_pose_seq"] and cmp["ratio_seq"]["total_cpu_median"] > 0
     goals = bench["goals"]({"shipped/short/textured": {"grasp": "tape_a_combined_00", **runs, **cmp}})
     assert all("(new_seq)" in g for g in goals) and len(goals) == 3
+    acc = runs["new_seq"]["accuracy"]  # the simulated grasp has ground truth
+    assert acc["acc_trans_mm"] >= 0 and acc["acc_rot_deg"] >= 0
     for run in runs.values():
         assert run["steps"] == 4 and run["counters"]["estimator_errors"] == 0
         comp = run["components"]
@@ -124,3 +126,11 @@ def test_baseline_src_goes_first_on_the_child_import_path(monkeypatch, tmp_path)
     assert bench["_describe"](None) is None and bench["_describe"](tmp_path) == str(tmp_path)
     with pytest.raises(SystemExit):
         bench["parse"](["--pipelines", "new_seq"])  # the baseline is always run
+    with pytest.raises(SystemExit):
+        bench["parse"](["--pipelines", "baseline,base_seq"])  # base_seq needs --baseline-src
+    same = {"poses": [[0, 0, 0], [1.0, 2.0, 0.1]]}
+    moved = {"poses": [[0, 0, 0], [1.0, 2.002, 0.1]]}
+    out = bench["trajectories"]({"new_seq": [same], "base_seq": [same]})
+    assert out["same_trajectory"] and out["max_pose_diff_base_seq"] == [0, 0, 0]
+    out = bench["trajectories"]({"new_seq": [same, moved], "base_seq": [same, same]})
+    assert not out["same_trajectory"] and out["max_pose_diff_base_seq"][1] == pytest.approx(0.002)
