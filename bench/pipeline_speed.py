@@ -360,7 +360,7 @@ def parse(argv=None):
     ap.add_argument("--long-steps", type=int, default=3000)
     ap.add_argument("--only", type=lambda s: s.split(","), default=None,
                     help="a subset of the estimators (e.g. dgml: its own path and page faults)")
-    ap.add_argument("--pipelines", type=lambda s: s.split(","), default=list(PIPELINES),
+    ap.add_argument("--pipelines", type=lambda s: s.split(","), default=list(PIPELINES[:4]),
                     help=f"baseline and some of {', '.join(PIPELINES[1:])}")
     ap.add_argument("--rounds", type=int, default=1,
                     help="runs of each pipeline per grasp, in alternating order, pooled")
