@@ -267,6 +267,16 @@ class FrameQuality:
         return share
 
 
+def median(a: np.ndarray) -> float:
+    """``float(np.median(a))`` of a finite array, by one partition (np.median's own steps
+    without its copies and NaN checks; the same value)."""
+    flat = np.asarray(a).ravel()
+    k = flat.size // 2
+    if flat.size % 2:
+        return float(np.partition(flat, k)[k])
+    return float(np.mean(np.partition(flat, [k - 1, k])[k - 1:k + 1]))
+
+
 def imprint_strength(imprint: np.ndarray, noise: float) -> float:
     """Contrast of a gel's imprint above its pixel noise: ``sqrt(max(var - noise^2, 0))`` of an
     (H, W) high-pass image (grey levels)."""

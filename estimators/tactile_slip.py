@@ -203,7 +203,7 @@ class TactileSlipEstimator:
         hp = marker_hp if img is gray else img - lowpass(img, sigma)  # one-channel, no markers: the same
         imprint = hp if hp.ndim == 2 else np.sqrt(np.sum(hp**2, axis=2))
         fine = gray[::2, ::2] - cv2.GaussianBlur(gray, (0, 0), 1.0)[::2, ::2]  # mostly pixel noise
-        noise = 1.4826 * _median(np.abs(fine - _median(fine)))  # robust: texture edges
+        noise = 1.4826 * ql.median(np.abs(fine - ql.median(fine)))  # robust: texture edges
         return cv2.GaussianBlur(imprint, (0, 0), 1.0), marker_hp, noise
 
     def _set_reference(self, img: tuple[np.ndarray, np.ndarray]) -> None:
@@ -318,18 +318,6 @@ def _try_ecc(ref, cur, warp, cfg) -> tuple[np.ndarray | None, float]:
         return _ecc_pyramid(ref, cur, warp, cfg)
     except cv2.error:  # OpenCV raises when ECC diverges
         return None, 0.0
-
-
-def _median(a: np.ndarray) -> float:
-    """``float(np.median(a))`` of a finite array, by one partition (np.median's own steps
-    without its copies and NaN checks; the same value)."""
-    flat = a.ravel()
-    n = flat.size
-    k = n // 2
-    if n % 2:
-        return float(np.partition(flat, k)[k])
-    part = np.partition(flat, [k - 1, k])
-    return float(np.mean(part[k - 1:k + 1]))
 
 
 def lowpass(img: np.ndarray, sigma: float) -> np.ndarray:

@@ -13,7 +13,6 @@ from hypothesis.extra.numpy import arrays
 from estimators import geometry as geo
 from estimators import quality as ql
 from estimators.tactile_direct import _solve3
-from estimators.tactile_slip import _median
 
 
 def _loop_block_means(g: np.ndarray, blocks: int) -> np.ndarray:
@@ -110,7 +109,7 @@ def test_value_jacobian_is_the_einsum_with_the_point_jacobian():
 @given(a=arrays(st.sampled_from([np.float32, np.float64]), st.integers(1, 300),
                 elements=st.floats(-1e4, 1e4, allow_nan=False, width=32)))
 def test_partition_median_is_numpy_median(a):
-    assert _median(a) == float(np.median(a))
+    assert ql.median(a) == float(np.median(a))
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int32])
