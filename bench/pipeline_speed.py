@@ -15,20 +15,35 @@ Pipelines, each grasp run in a fresh process (glibc allocator settings are proce
 
 * ``baseline``: the sequential loop with DGML on the fused TorchScript step (``fast=True``),
   glibc's default allocator and tactile ICP on KISS-ICP every step (``registration="icp"``):
-  the pipeline as it was before this bench (the old defaults);
+  the pipeline as it was before this bench (the old defaults). With ``--baseline-src BASE``
+  (a checkout of the commit before the speed work) it also runs that commit's code, so that
+  code changes shared by every pipeline (frame-quality checks, the keyframe chain) count in the
+  ratio too; without it the baseline runs today's code in the old configuration;
 * ``new_icp``: the estimators in worker threads (``InHandConfig.parallel``, no deadline: the
   same output as sequential), DGML on onnxruntime with one intra-op thread and the allocator
   tuned (``dgml.fast.tune_allocator``), tactile ICP still on KISS-ICP every step;
 * ``new``: ``new_icp`` with tactile ICP's default direct registration (Gauss-Newton on depth,
   KISS-ICP only as fallback, :mod:`estimators.tactile_direct`), i.e. the current defaults plus
-  ``parallel=True``. ``--pipelines`` picks some (baseline and new always).
+  ``parallel=True``;
+* ``new_seq``: the factory's default configuration as it is built today (``parallel=False``:
+  the estimators one after another; onnxruntime DGML, direct tactile path): what a planner gets
+  without asking for threads, and the pipeline the goals are judged on (``DEFAULT``) when it
+  runs;
+* ``base_seq``: ``new_seq``'s configuration on the ``--baseline-src`` tree: the factory default
+  before this round of speed work, so that ``same_trajectory`` (the largest difference of the
+  fused pose change over every step, new_seq vs base_seq) shows what the code changes did to
+  the output. ``--pipelines`` picks some (baseline and one other at least).
+
+Accuracy: where the grasp has ground truth, each run reports the paper's error of its fused
+pose changes (``accuracy``: mean |dx| + |dy| mm, mean |dtheta| deg, ``eval.metrics``).
 
 All run with one core per stream: OpenCV and torch on one thread. Clocks: ``cpu_ms`` of the
 whole step is ``time.process_time`` (every thread of the process, workers included); of a
 component it is ``time.thread_time`` in the thread that ran it (the worker's, in parallel);
 ``wall_ms`` beside them (on a shared machine wall time includes the queue: the load average is
 recorded). ``minflt_per_step``: minor page faults (``getrusage``) per step. ``ratio``: baseline /
-new of the median and p99; ``ratio_tactile``: new_icp / new (the direct tactile path alone). ``--rounds N`` runs each pipeline N times per grasp in alternating
+new of the median and p99; ``ratio_seq``: baseline / new_seq; ``ratio_tactile``: new_icp / new
+(the direct tactile path alone). ``--rounds N`` runs each pipeline N times per grasp in alternating
 order (B N, N B, ...) and pools the steps, so that load drift on a shared machine falls on both.
 ``flat``: median step CPU over the last 150 steps / the first 150.
 Prints JSON; ``--out FILE`` also writes it (atomically).
@@ -48,7 +63,8 @@ from pathlib import Path
 
 import numpy as np
 
-PIPELINES = ("baseline", "new_icp", "new")
+PIPELINES = ("baseline", "new_icp", "new", "new_seq", "base_seq")
+DEFAULT = "new_seq"  # the factory default: the goals are judged on it where it runs
 PRESETS = ("shipped", "paper")
 COMPONENTS = ("dgml", "optical_flow", "tactile_slip", "tactile_icp", "tracker")
 GOALS = {"total_cpu_median_ms": 8.0, "total_cpu_p99_ms": 15.0, "speedup": 2.0,
@@ -83,7 +99,7 @@ def build_pipeline(preset: str, pipeline: str, sensor: dict, only: list[str] | N
     ests = [{"name": "dgml", "params": params}, {"name": "optical_flow"},
             {"name": "tactile_slip"}, {"name": "tactile_icp", "params": tactile}]
     cfg = {"estimators": [e for e in ests if not only or e["name"] in only],
-           "parallel": pipeline != "baseline"}
+           "parallel": pipeline in ("new_icp", "new")}  # new_seq, base_seq: the factory default
     return build(cfg, sensor=sensor, registry=registry)
 
 
@@ -135,7 +151,7 @@ def run_grasp(spec: dict) -> dict:
              camera=seq.camera[0], tactile=seq.tactile[0], stamp=float(seq.stamps[0]))
     for v in logs.values():  # reset() is not a step
         v[0].clear(), v[1].clear()
-    cpu, wall, tracker_cpu = [], [], []
+    cpu, wall, tracker_cpu, poses = [], [], [], [np.zeros(3)]
     flt0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for t in range(1, n):
         k = len(logs["tracker"][0])
@@ -145,11 +161,23 @@ def run_grasp(spec: dict) -> dict:
         cpu.append(time.process_time() - c)
         wall.append(time.perf_counter() - w)
         tracker_cpu.append([sum(x[k:]) for x in logs["tracker"]])
+        poses.append(np.asarray(state.change.pose, np.float64))
     flt = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - flt0
     comp = {k: v for k, v in logs.items() if k != "tracker"}
     comp["tracker"] = tuple(list(x) for x in zip(*tracker_cpu))  # per step, not per call
     return {"cpu": cpu, "wall": wall, "components": comp, "minflt": flt,
-            "counters": state.counters.to_dict(), "final_pose": state.change.pose.tolist()}
+            "counters": state.counters.to_dict(), "final_pose": state.change.pose.tolist(),
+            "poses": np.asarray(poses).tolist(), "accuracy": _accuracy(seq, np.asarray(poses))}
+
+
+def _accuracy(seq, poses: np.ndarray) -> dict | None:
+    """The paper's error (mm, deg) of the (T, 3) fused pose changes, None without ground truth."""
+    if seq.ground_truth is None:
+        return None
+    from eval.metrics import paper_accuracy
+
+    acc = paper_accuracy([(poses, np.asarray(seq.ground_truth)[:len(poses)])])
+    return {"acc_trans_mm": float(acc.trans_mm), "acc_rot_deg": float(acc.rot_deg)}
 
 
 # -- statistics and the driver ---------------------------------------------------------------------
@@ -168,7 +196,8 @@ def summarise(raw: dict) -> dict:
                            for name, (c, w) in raw["components"].items()},
             "minflt_per_step": raw["minflt"] / max(len(cpu), 1),
             "flat_last_vs_first_150": float(np.median(cpu[-k:]) / np.median(cpu[:k])),
-            "counters": raw["counters"], "final_pose": raw["final_pose"]}
+            "counters": raw["counters"], "final_pose": raw["final_pose"],
+            "accuracy": raw.get("accuracy")}
 
 
 def pooled(raws: list[dict]) -> dict:
@@ -178,21 +207,43 @@ def pooled(raws: list[dict]) -> dict:
               "components": {k: tuple([x for r in raws for x in r["components"][k][i]] for i in (0, 1))
                              for k in raws[0]["components"]},
               "minflt": sum(r["minflt"] for r in raws) / len(raws),
-              "counters": raws[-1]["counters"], "final_pose": raws[-1]["final_pose"]}
+              "counters": raws[-1]["counters"], "final_pose": raws[-1]["final_pose"],
+              "accuracy": raws[-1].get("accuracy")}
     out = summarise(merged)
     out.update(steps=first["steps"], rounds=len(raws), minflt_per_step=first["minflt_per_step"],
                flat_last_vs_first_150=first["flat_last_vs_first_150"])
     return out
 
 
-def in_child(spec: dict) -> dict:
-    """:func:`run_grasp` in a fresh interpreter with this one's import path."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+def in_child(spec: dict, *, src: Path | None = None) -> dict:
+    """:func:`run_grasp` in a fresh interpreter with this one's import path (``src`` first: the
+    source tree whose packages the child imports, e.g. the code before the speed work)."""
+    path = ([str(src)] if src else []) + [p for p in sys.path if p]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
     out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker",
                           json.dumps(spec)], capture_output=True, text=True, env=env, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"pipeline_speed worker {spec} failed:\n{out.stderr[-4000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def trajectories(raws: dict) -> dict:
+    """``same_trajectory``: the largest |difference| of the fused pose change over every step and
+    round, new_seq vs base_seq (mm, mm, rad), and whether it stays below 1e-3 mm / rad."""
+    if DEFAULT not in raws or "base_seq" not in raws:
+        return {}
+    diff = max((np.abs(np.asarray(a["poses"]) - np.asarray(b["poses"])).max(axis=0)
+                for a, b in zip(raws[DEFAULT], raws["base_seq"])), key=lambda d: float(d.max()))
+    return {"max_pose_diff_base_seq": diff.tolist(), "same_trajectory": bool(np.all(diff < 1e-3))}
+
+
+def _describe(src: Path | None) -> str | None:
+    """``src`` as its git commit (``git rev-parse HEAD``) where it is a checkout, else its path."""
+    if src is None:
+        return None
+    out = subprocess.run(["git", "-C", str(src), "rev-parse", "HEAD"], capture_output=True,
+                         text=True, check=False)
+    return out.stdout.strip() if out.returncode == 0 else str(src)
 
 
 def pick(data: Path, obj: str) -> str:
@@ -219,6 +270,13 @@ def compare(runs: dict) -> dict:
     path alone); ``same_final_pose``: baseline and new_icp agree (threads and onnxruntime change
     no result); ``final_pose_diff``: new vs baseline (the direct tactile path's effect, mm / rad)."""
     out = {}
+    if "baseline" in runs and DEFAULT in runs:
+        out["ratio_seq"] = ratios(runs["baseline"], runs[DEFAULT])
+        out["final_pose_diff_seq"] = (np.asarray(runs[DEFAULT]["final_pose"])
+                                      - np.asarray(runs["baseline"]["final_pose"])).tolist()
+    if "new" in runs and DEFAULT in runs:  # threads change no result
+        out["same_final_pose_seq"] = bool(np.allclose(runs["new"]["final_pose"],
+                                                      runs[DEFAULT]["final_pose"], atol=1e-6))
     if "baseline" in runs and "new" in runs:
         out["ratio"] = ratios(runs["baseline"], runs["new"])
         out["final_pose_diff"] = (np.asarray(runs["new"]["final_pose"])
@@ -246,17 +304,21 @@ def cases(args) -> list[tuple[str, dict]]:
 
 
 def goals(res: dict) -> dict:
+    """The issue's targets on the default pipeline (``new_seq`` where it ran, else ``new``)."""
     g = {}
     for key, case in res.items():
-        new = case["new"]["total"]["cpu_ms"]
-        whole = len(case["new"]["components"]) == len(COMPONENTS)  # not --only
+        name = DEFAULT if DEFAULT in case else "new"
+        ratio = case["ratio_seq"] if name == DEFAULT else case["ratio"]
+        new = case[name]["total"]["cpu_ms"]
+        whole = len(case[name]["components"]) == len(COMPONENTS)  # not --only
+        key = f"{key} ({name})"
         if key.startswith("shipped/") and whole:
             med, p99, sp = (GOALS[k] for k in ("total_cpu_median_ms", "total_cpu_p99_ms", "speedup"))
             g[f"{key}: cpu median <= {med} ms"] = new["median"] <= med
             g[f"{key}: cpu p99 <= {p99} ms"] = new["p99"] <= p99
-            g[f"{key}: cpu median >= {sp}x baseline"] = case["ratio"]["total_cpu_median"] >= sp
+            g[f"{key}: cpu median >= {sp}x baseline"] = ratio["total_cpu_median"] >= sp
         if key.startswith("paper/"):
-            d = case["new"]["components"].get("dgml", {}).get("cpu_ms", {}).get("median", np.inf)
+            d = case[name]["components"].get("dgml", {}).get("cpu_ms", {}).get("median", np.inf)
             lim = GOALS["paper_dgml_cpu_median_ms"]
             g[f"{key}: dgml cpu median <= {lim} ms"] = d <= lim
     return g
@@ -264,14 +326,16 @@ def goals(res: dict) -> dict:
 
 def markdown(res: dict) -> str:
     """Tables of a result (``--markdown FILE``): per case, CPU median / p99 (wall median / p99)
-    per component and in total, baseline vs new, and the median ratio."""
+    per component and in total, baseline vs the default pipeline (``new_seq`` where it ran, else
+    ``new``), and the median ratio."""
     lines = []
     for key, case in res["cases"].items():
-        b, n = case["baseline"], case["new"]
+        name = DEFAULT if DEFAULT in case else "new"
+        b, n = case["baseline"], case[name]
         lines += [f"**{key}** ({case['grasp']}, {n['steps']} steps; minor faults per step "
                   f"{b['minflt_per_step']:.0f} -> {n['minflt_per_step']:.0f})", "",
-                  "| part | baseline CPU med / p99 ms | new CPU med / p99 ms | CPU ratio | "
-                  "baseline wall med / p99 ms | new wall med / p99 ms | wall ratio |",
+                  f"| part | baseline CPU med / p99 ms | {name} CPU med / p99 ms | CPU ratio | "
+                  f"baseline wall med / p99 ms | {name} wall med / p99 ms | wall ratio |",
                   "|---|---|---|---|---|---|---|"]
         rows = [(c, b["components"][c], n["components"][c]) for c in b["components"]]
         for name, x, y in rows + [("**total**", b["total"], n["total"])]:
@@ -296,10 +360,14 @@ def parse(argv=None):
     ap.add_argument("--long-steps", type=int, default=3000)
     ap.add_argument("--only", type=lambda s: s.split(","), default=None,
                     help="a subset of the estimators (e.g. dgml: its own path and page faults)")
-    ap.add_argument("--pipelines", type=lambda s: s.split(","), default=list(PIPELINES),
-                    help="some of baseline, new_icp, new (in this order)")
+    ap.add_argument("--pipelines", type=lambda s: s.split(","), default=list(PIPELINES[:4]),
+                    help=f"baseline and some of {', '.join(PIPELINES[1:])}")
     ap.add_argument("--rounds", type=int, default=1,
                     help="runs of each pipeline per grasp, in alternating order, pooled")
+    ap.add_argument("--baseline-src", type=Path, default=None,
+                    help="a source tree (repository root) the baseline pipeline imports its "
+                         "packages from, e.g. a checkout of the commit before the speed work "
+                         "(default: this one's, so the baseline shares every code change)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--markdown", type=Path, default=None, help="print tables of a result file")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -307,8 +375,11 @@ def parse(argv=None):
     bad = set(args.presets) - set(PRESETS)
     if bad:
         ap.error(f"--presets: unknown {sorted(bad)}; expected some of {PRESETS}")
-    if set(args.pipelines) - set(PIPELINES) or not {"baseline", "new"} <= set(args.pipelines):
-        ap.error(f"--pipelines: expected baseline, new and optionally new_icp, got {args.pipelines}")
+    if set(args.pipelines) - set(PIPELINES) or "baseline" not in args.pipelines \
+            or len(set(args.pipelines)) < 2:
+        ap.error(f"--pipelines: expected baseline and some of {PIPELINES[1:]}, got {args.pipelines}")
+    if "base_seq" in args.pipelines and args.baseline_src is None:
+        ap.error("--pipelines base_seq needs --baseline-src (the tree it runs)")
     return args
 
 
@@ -325,12 +396,14 @@ def main(argv=None) -> None:
         raws = {p: [] for p in args.pipelines}
         for r in range(args.rounds):  # alternate the order: load drift falls on both alike
             for p in args.pipelines[::1 if r % 2 == 0 else -1]:
-                raws[p].append(in_child({**spec, "pipeline": p}))
+                src = args.baseline_src if p in ("baseline", "base_seq") else None
+                raws[p].append(in_child({**spec, "pipeline": p}, src=src))
         runs = {p: pooled(raws[p]) for p in args.pipelines}
-        res[key] = {"grasp": spec["name"], **runs, **compare(runs)}
+        res[key] = {"grasp": spec["name"], **runs, **compare(runs), **trajectories(raws)}
     out = {"cases": res, "goals": goals(res),
            "config": {"argv": sys.argv[1:] if argv is None else list(argv), "data": str(args.data),
                       "long_data": None if args.long_data is None else str(args.long_data),
+                      "baseline_src": _describe(args.baseline_src),
                       "threads": "OpenCV 1, torch 1, onnxruntime 1 intra-op",
                       "paper_preset_weights": "random (seed 0)",
                       "load_average_before": list(load0), "load_average_after": list(os.getloadavg()),

@@ -25,6 +25,8 @@ the input carries no information at all, returns its "lost" covariance.
 
 from __future__ import annotations
 
+import functools
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,43 +52,115 @@ def flag(modality: str, kind: str) -> str:
 
 def gray(img: np.ndarray) -> np.ndarray:
     """(H, W) float64 of an (H, W[, C]) image; NaN and inf become 0."""
-    g = np.nan_to_num(np.asarray(img, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    a = np.asarray(img)
+    g = a.astype(np.float64) if a.dtype.kind in "biu" else np.nan_to_num(  # integers: all finite
+        np.asarray(a, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
     return g.mean(axis=2) if g.ndim == 3 else g
 
 
-def lag1_correlation(g: np.ndarray) -> float:
+def lag1_correlation(g: np.ndarray, *, centred: np.ndarray | None = None) -> float:
     """Mean of the horizontal and vertical lag-1 autocorrelation of an (H, W) image; 0 for a
-    constant image (no structure to correlate)."""
-    a = g - g.mean()
+    constant image (no structure to correlate). ``centred``: ``g - g.mean()`` if known."""
+    a = g - g.mean() if centred is None else centred
     var = float(np.mean(a * a))
     if var < 1e-9 or min(a.shape) < 2:
         return 0.0
     return 0.5 * float(np.mean(a[:, 1:] * a[:, :-1]) + np.mean(a[1:] * a[:-1])) / var
 
 
-def spectral_flatness(g: np.ndarray) -> float:
+def spectral_flatness(g: np.ndarray, *, centred: np.ndarray | None = None) -> float:
     """Geometric / arithmetic mean of the power spectrum (DC left out), in (0, 1]: about 0.56
-    for white noise (the periodogram is exponentially distributed), near 0 for images."""
-    p = np.abs(np.fft.rfft2(g - g.mean())) ** 2
-    p = p.ravel()[1:]
+    for white noise (the periodogram is exponentially distributed), near 0 for images.
+    ``centred``: ``g - g.mean()`` if known."""
+    p = np.abs(np.fft.rfft2(g - g.mean() if centred is None else centred))
+    p = np.square(p, out=p).ravel()[1:]  # in place: the same values as ``** 2``
     mean = float(p.mean()) if p.size else 0.0
     if mean <= 1e-12:
         return 0.0
     return float(np.exp(np.mean(np.log(p + 1e-12 * mean))) / mean)
 
 
+@functools.lru_cache(maxsize=32)
+def _grid(h: int, w: int, blocks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row starts, column starts and (blocks, blocks) pixel counts of a regular grid of an
+    (h, w) image (a block at least 1 px); built once per size (read-only)."""
+    vs = np.linspace(0, h, blocks + 1).astype(int)[:-1]
+    us = np.linspace(0, w, blocks + 1).astype(int)[:-1]
+    rows = np.diff(np.append(vs, h)).clip(min=1)
+    cols = np.diff(np.append(us, w)).clip(min=1)
+    count = (rows[:, None] * cols[None, :]).astype(np.float64)
+    for a in (vs, us, count):
+        a.setflags(write=False)
+    return vs, us, count
+
+
+def block_means(g: np.ndarray, blocks: int) -> np.ndarray:
+    """(blocks, blocks) means of an (H, W) image on a regular grid (a block at least 1 px).
+
+    Two ``np.add.reduceat`` passes instead of a loop over blocks (the loop cost ~1 ms per frame,
+    64 small reductions): ``reduceat`` gives a one-row block where two starts coincide, as the
+    loop did. On integer-valued images (any uint8 frame) every partial sum is exact, so the
+    means equal the loop's bit for bit."""
+    vs, us, count = _grid(*g.shape, blocks)
+    return np.add.reduceat(np.add.reduceat(g, vs, axis=0), us, axis=1) / count
+
+
 def block_stats(g: np.ndarray, blocks: int) -> tuple[np.ndarray, np.ndarray]:
     """(blocks, blocks) means and standard deviations of an (H, W) image on a regular grid."""
-    h, w = g.shape
-    vs = np.linspace(0, h, blocks + 1).astype(int)
-    us = np.linspace(0, w, blocks + 1).astype(int)
-    mean = np.zeros((blocks, blocks))
-    std = np.zeros((blocks, blocks))
-    for i in range(blocks):
-        for j in range(blocks):
-            b = g[vs[i]:max(vs[i + 1], vs[i] + 1), us[j]:max(us[j + 1], us[j] + 1)]
-            mean[i, j], std[i, j] = b.mean(), b.std()
-    return mean, std
+    vs, us, count = _grid(*g.shape, blocks)
+    mean = block_means(g, blocks)
+    sq = np.add.reduceat(np.add.reduceat(g * g, vs, axis=0), us, axis=1) / count
+    return mean, np.sqrt(np.maximum(sq - mean * mean, 0.0))
+
+
+@dataclass(frozen=True)
+class FrameStats:
+    """The reference-free statistics of one frame (a pure function of its pixels and the grid):
+    grey-level std, lag-1 correlation, spectral flatness, (blocks, blocks) block means."""
+
+    std: float
+    correlation: float
+    flatness: float
+    means: np.ndarray
+
+
+class _StatsMemo:
+    """The last few frames' :class:`FrameStats`, looked up by content: several estimators check
+    the same frame in one step (tactile slip and tactile ICP read the same gel image), and a
+    hit is verified pixel for pixel against a private copy, so a caller that reuses or mutates a
+    buffer never gets another frame's statistics. Thread-safe (parallel estimators)."""
+
+    def __init__(self, size: int = 8):
+        self.size = size
+        self._items: list[tuple[np.ndarray, int, FrameStats]] = []
+        self._lock = threading.Lock()
+
+    def get(self, raw: np.ndarray, blocks: int) -> FrameStats:
+        with self._lock:
+            for img, b, st in self._items:
+                if b == blocks and img.shape == raw.shape and img.dtype == raw.dtype \
+                        and np.array_equal(img, raw):
+                    return st
+        st = _frame_stats(gray(raw), blocks)
+        with self._lock:
+            self._items = [(raw.copy(), blocks, st)] + self._items[:self.size - 1]
+        return st
+
+
+def _frame_stats(g: np.ndarray, blocks: int) -> FrameStats:
+    means = block_means(g, blocks)
+    means.flags.writeable = False  # shared between detectors
+    a = g - g.mean()  # what np.std, the correlation and the spectrum each computed first
+    return FrameStats(std=float(np.sqrt(np.mean(a * a))), correlation=lag1_correlation(g, centred=a),
+                      flatness=spectral_flatness(g, centred=a), means=means)
+
+
+_MEMO = _StatsMemo()
+
+
+def frame_stats(img: np.ndarray, blocks: int) -> FrameStats:
+    """:class:`FrameStats` of an (H, W[, C]) frame, computed once per distinct frame."""
+    return _MEMO.get(np.asarray(img), int(blocks))
 
 
 @dataclass(frozen=True)
@@ -132,16 +206,15 @@ class FrameQuality:
         lo, hi = np.percentile(g, [2, 98])
         self._range = max(float(hi - lo), 8.0)
         self._prev = np.asarray(first).copy()
-        self._clean = block_stats(g, self.config.blocks)[0]
+        self._clean = frame_stats(first, self.config.blocks).means
         self._occluded_for = 0
         return self.check(first, update=False)
 
     def check(self, img: np.ndarray, *, update: bool = True) -> QualityReport:
         """Flags and signals of one frame (and, with ``update``, remember it)."""
         cfg, raw = self.config, np.asarray(img)
-        g = gray(raw)
-        std = float(g.std())
-        corr, flat = lag1_correlation(g), spectral_flatness(g)
+        st = frame_stats(raw, cfg.blocks)
+        std, corr, flat = st.std, st.correlation, st.flatness
         signals = {"correlation": corr, "flatness": flat,
                    "contrast_ratio": std / max(self._ref_std, 1e-6)}
         flags: list[str] = []
@@ -153,7 +226,7 @@ class FrameQuality:
         elif update and raw.shape == self._prev.shape and np.array_equal(raw, self._prev):
             flags.append(flag(self.modality, FROZEN))
         if not flags:
-            share = self._occlusion(g, update=update)
+            share = self._occlusion(st.means, update=update)
             signals["changed_share"] = share
             if self._occluded_for:
                 flags.append(flag(self.modality, OCCLUDED))
@@ -161,10 +234,26 @@ class FrameQuality:
             self._prev = raw.copy()
         return QualityReport(flags=tuple(flags), signals=signals)
 
-    def _occlusion(self, g: np.ndarray, *, update: bool) -> float:
-        """Share of blocks changed against the last clean frame; tracks the occluded state."""
+    def blind_flags(self, img: np.ndarray) -> tuple[str, ...]:
+        """The flags of :meth:`check` that make a frame blind (blackout, noise), or ``()``; for
+        a consumer that needs only those (DGML): the same decision without the occlusion grid,
+        the frozen test or, unless the correlation is low, the spectrum. Remembers nothing."""
         cfg = self.config
-        mean, _ = block_stats(g, cfg.blocks)
+        g = gray(img)
+        a = g - g.mean()
+        std = float(np.sqrt(np.mean(a * a)))
+        if std < cfg.blank_std or (self._ref_std >= cfg.blank_std
+                                   and std < cfg.blackout_contrast * self._ref_std):
+            return (flag(self.modality, BLACKOUT),)
+        if lag1_correlation(g, centred=a) < cfg.noise_correlation \
+                and spectral_flatness(g, centred=a) > cfg.noise_flatness:
+            return (flag(self.modality, NOISE),)
+        return ()
+
+    def _occlusion(self, mean: np.ndarray, *, update: bool) -> float:
+        """Share of blocks changed against the last clean frame (``mean``: the frame's block
+        means); tracks the occluded state."""
+        cfg = self.config
         changed = np.abs(mean - self._clean) > cfg.occlusion_change * self._range
         share = float(changed.mean())
         occluded = cfg.occlusion_share <= share <= cfg.occlusion_global
@@ -176,6 +265,16 @@ class FrameQuality:
             self._occluded_for = 0
             self._clean = mean  # clean (or a lasting change): the new baseline
         return share
+
+
+def median(a: np.ndarray) -> float:
+    """``float(np.median(a))`` of a finite array, by one partition (np.median's own steps
+    without its copies and NaN checks; the same value)."""
+    flat = np.asarray(a).ravel()
+    k = flat.size // 2
+    if flat.size % 2:
+        return float(np.partition(flat, k)[k])
+    return float(np.mean(np.partition(flat, [k - 1, k])[k - 1:k + 1]))
 
 
 def imprint_strength(imprint: np.ndarray, noise: float) -> float:

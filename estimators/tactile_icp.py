@@ -147,8 +147,8 @@ class TactileICPEstimator:
         extras = {"contact_fade": fade, **{f"q_{k}": float(v) for k, v in q.signals.items()}}
         if q.blind or ql.TACTILE_FROZEN in q.flags:  # no information: keep the keyframe
             meas = self.chain.measurement(_lost(0.0, 0), index=frame.index, stamp=frame.stamp,
-                                          health=q.flags, hold=True)
-            return self._finish(meas, extras, healthy=False)
+                                          health=q.flags, hold=True, extras=extras)
+            return cal.calibrate(meas, self.cov_model, self.floor, healthy=False)
         obs = self.chain.observe(z, observe=self._observe, set_reference=self._set_reference,
                                  previous=self._prev)
         self._prev = z
@@ -156,17 +156,12 @@ class TactileICPEstimator:
         if not obs.ok:
             flat = obs.extras.get("relief_mm", 1e9) < self.config.min_relief_mm
             flags += (ql.FLAT_SURFACE if flat else ql.LOST,)
-        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp, health=q.flags + flags)
+        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp,
+                                      health=q.flags + flags, extras=extras)
         self._last_motion = obs.motion if obs.ok else self._last_motion
         if self.chain.renewed:
             self._set_reference(z)
-        return self._finish(meas, extras, healthy=obs.ok)
-
-    def _finish(self, meas: Measurement, extras: dict, *, healthy: bool) -> Measurement:
-        import dataclasses
-
-        meas = dataclasses.replace(meas, extras={**meas.extras, **extras})
-        return cal.calibrate(meas, self.cov_model, self.floor, healthy=healthy)
+        return cal.calibrate(meas, self.cov_model, self.floor, healthy=obs.ok)
 
     # -- depth and clouds -------------------------------------------------------------
     def depth(self, frame: Frame) -> np.ndarray:
@@ -201,7 +196,7 @@ class TactileICPEstimator:
         # the map samples every map_step_px: point-to-point ICP between two equally sparse
         # samplings of one surface is biased towards zero motion by the sample spacing. Its
         # relief points also measure the overlap (both paths: the same keyframes)
-        self._ref_cloud, self.map = None, None
+        self._ref_cloud, self._ref_xy, self.map = None, None, None
         if self.direct is None:  # the direct path builds the cloud on use, the KISS map on fallback
             self._build_map()
         self._last_motion = np.zeros(3)
@@ -251,7 +246,9 @@ class TactileICPEstimator:
     def _observation(self, motion, cov, rel: float, relief: float, *, points: int,
                      fallback: float) -> Observation:
         """The observation of a registration; ``fallback`` 1: KISS-ICP after the direct path."""
-        moved = geo.apply(motion, self.ref_cloud[:, :2])
+        if self._ref_xy is None:  # contiguous once per keyframe (a strided copy every step)
+            self._ref_xy = np.ascontiguousarray(self.ref_cloud[:, :2])
+        moved = geo.apply(motion, self._ref_xy)
         lo, hi = self._hand_box()
         overlap = float(np.mean(np.all((moved >= lo) & (moved <= hi), axis=1)))
         # a registration in a wrong basin leaves the depth maps disagreeing under its motion
