@@ -41,6 +41,7 @@ import torch
 
 from common.preprocess import resize, to_gray
 from estimators import quality as ql
+from estimators.chain_calibration import ChainTerm
 from estimators.errors import EstimatorError
 from fusion import se2
 from fusion.gate_covariance import GateCovarianceModel
@@ -122,12 +123,16 @@ class DGMLEstimator:
     (about 3x faster on AVX512-BF16/AMX CPUs, outputs change by ~1e-3 of their scale; see
     ``bench/dgml_speed.py``); ``False``: eager ``model.step``. On CPU, construction also sets
     glibc's allocator thresholds (:func:`dgml.fast.tune_allocator`, process-wide) so that the
-    activation buffers are not mapped and unmapped every step."""
+    activation buffers are not mapped and unmapped every step. ``chain``: the model's
+    chained-error term (:class:`estimators.chain_calibration.ChainTerm`, fitted on chained
+    residuals of known objects), carried in every measurement's extras so that the trackers
+    widen a chain of windows as its errors grow; None: per-window calibration only."""
 
     def __init__(self, *, model: Any, gate_model: GateCovarianceModel | None = None,
                  emit: str = "window", name: str = "dgml", device: str = "cpu",
                  history: list[dict[str, Any]] | None = None, step_fn: Any = None,
-                 fast: bool | str | None = None, blind_inflation: float = BLIND_INFLATION):
+                 fast: bool | str | None = None, blind_inflation: float = BLIND_INFLATION,
+                 chain: ChainTerm | None = None):
         if emit not in EMITS:
             raise EstimatorError(f"emit: expected one of {EMITS}, got {emit!r}")
         self.model = model.eval().to(device)
@@ -139,6 +144,7 @@ class DGMLEstimator:
         if not (np.isfinite(blind_inflation) and blind_inflation >= 0):
             raise EstimatorError(f"blind_inflation: expected a finite number >= 0, got {blind_inflation!r}")
         self.blind_inflation = float(blind_inflation)
+        self.chain = chain
         self.gate_model = gate_model or default_gate_model(history, self.window)
         self.emit, self.name, self.device = emit, name, torch.device(device)
         self.inputs: FrozenSet[str] = frozenset(
@@ -291,6 +297,8 @@ class DGMLEstimator:
                      + self.blind_inflation * min(self._blind_steps, n_steps) / n_steps)
         extras = {"alpha": alpha, "beta": beta, "span": float(span), "bad_steps": float(self._bad),
                   "calibrated": float(self.calibrated)}
+        if self.chain is not None:  # chained-error model (estimators.chain_calibration)
+            extras.update(self.chain.extras())
         y = y.copy()
         y[2] = float(se2.wrap_angle(y[2]))
         return Measurement(y, cov, self._i0, int(frame.index), self._t0, float(frame.stamp),

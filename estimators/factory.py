@@ -12,6 +12,8 @@ Example::
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
 from typing import Any, Callable, Literal, Mapping
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -85,8 +87,33 @@ def _dgml(sensor: Mapping[str, Any], params: Mapping[str, Any]) -> Estimator:
 
     params = dict(params)
     if "checkpoint" in params:
-        return DGMLEstimator.from_checkpoint(params.pop("checkpoint"), **params)
+        file = params.pop("checkpoint")
+        if is_shipped(file):
+            params.setdefault("chain", shipped_chain(sensor))
+        return DGMLEstimator.from_checkpoint(file, **params)
     return DGMLEstimator(**params)
+
+
+def is_shipped(checkpoint: Any) -> bool:
+    """Whether ``checkpoint`` is the shipped model ``dgml/pretrained/dgml.pt`` (same file)."""
+    from dgml.checkpoint import resolve_checkpoint
+    from dgml.errors import DGMLError
+
+    shipped = Path(importlib.util.find_spec("dgml").origin).parent / "pretrained" / "dgml.pt"
+    try:
+        return shipped.is_file() and resolve_checkpoint(checkpoint).resolve() == shipped.resolve()
+    except (DGMLError, OSError):  # an unreadable path is the loader's error to report, not ours
+        return False
+
+
+def shipped_chain(sensor: Mapping[str, Any]) -> Any:
+    """The shipped DGML's chained-error term from the calibration the sensor asks for
+    (``sim.json`` on simulated sensors; None for real sensors, which have no pose truth to fit
+    it on). Only the shipped model gets it: the term was fitted on that model's residuals
+    (``eval.pipelines.calibrate_chain``); another checkpoint keeps its per-window calibration."""
+    from estimators.calibration import learned_chain
+
+    return learned_chain({"sensor": sensor})
 
 
 def _classical(kind: Classical) -> Callable[[Mapping[str, Any], Mapping[str, Any]], Estimator]:

@@ -186,7 +186,8 @@ def forward_refine(samples, cur: np.ndarray, motion: np.ndarray, affine: np.ndar
 def _solve3(hess: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``(hess + 1e-9 tr(hess) I)^-1 b`` for a (3, 3) symmetric ``hess`` by the adjugate: the
     damped Gauss-Newton step, without LAPACK's per-call overhead (about 3x the arithmetic
-    here); a singular system gives a zero step."""
+    here); a singular system gives a zero step, as does one whose entries are so small
+    (below ~1e-100, never a depth map's Hessian) that the cofactors underflow."""
     d = 1e-9 * (hess[0, 0] + hess[1, 1] + hess[2, 2])
     (a, b_, c), (_, e, f), (_, _, i) = hess.tolist()
     a, e, i = a + d, e + d, i + d

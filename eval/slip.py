@@ -79,6 +79,7 @@ def estimator_names(*, checkpoint: Path | None) -> list[str]:
 def tracker_builder(*, checkpoint: Path | None, backend: str = "graph") -> Callable[[Any], Any]:
     """``seq -> (InHandTracker, [Recorder])``: the factory's default configuration
     (:func:`estimators.factory.build`) with each estimator wrapped in a :class:`Recorder`."""
+    from estimators.calibration import sensor_with_default
     from estimators.factory import ESTIMATORS, EstimatorConfig, InHandConfig, TrackerConfig, build
 
     names = estimator_names(checkpoint=checkpoint)
@@ -95,7 +96,7 @@ def tracker_builder(*, checkpoint: Path | None, backend: str = "graph") -> Calla
 
     def make_tracker(seq: Any) -> tuple[Any, list[Recorder]]:
         recorders.clear()
-        sensor = dict(seq.meta.get("sensor", {}))  # a stream the grasp lacks: its estimators are left out
+        sensor = sensor_with_default(seq.meta)  # a stream the grasp lacks: its estimators are left out
         keep = [e for e in cfg.estimators if all(s in sensor for s in NEEDS.get(e.name, ()))]
         own = cfg.model_copy(update={"estimators": keep})
         tracker = build(own, sensor=sensor, registry={n: wrapped(n) for n in names})

@@ -275,3 +275,40 @@ def test_blind_modality_makes_the_window_uninformative_and_is_flagged(dataset, r
     assert ratio == pytest.approx(np.full(3, expected), rel=1e-6)
     with pytest.raises(EstimatorError, match="blind_inflation"):
         DGMLEstimator.from_checkpoint(run, blind_inflation=float("nan"))
+
+
+def test_chain_term_rides_on_every_window_and_changes_nothing_else(dataset, run):
+    from estimators.chain_calibration import CHAIN_A, CHAIN_B, SHARED_RHO, ChainTerm
+
+    seq = Dataset.open(dataset).load("s06")
+    term = ChainTerm(a=(1.5, 2.0, 1.2), b=(0.1, 0.3, 0.0), rho=0.0)
+    plain = _stream(DGMLEstimator.from_checkpoint(run), _frames(seq))
+    chained = _stream(DGMLEstimator.from_checkpoint(run, chain=term), _frames(seq))
+    assert len(chained) == len(plain) > 1
+    for p, c in zip(plain, chained):
+        np.testing.assert_array_equal(p.mean, c.mean)
+        np.testing.assert_array_equal(p.covariance, c.covariance)
+        assert [c.extras[k] for k in CHAIN_A] == [1.5, 2.0, 1.2]
+        assert [c.extras[k] for k in CHAIN_B] == [0.1, 0.3, 0.0] and c.extras[SHARED_RHO] == 0.0
+        assert not set(CHAIN_A) & set(p.extras)
+
+
+def test_factory_gives_the_chain_term_to_the_shipped_model_on_simulated_sensors_only(tmp_path):
+    import shutil
+
+    from estimators.calibration import learned_chain, sensor_with_default
+    from estimators.factory import ESTIMATORS, is_shipped
+
+    shipped = __import__("pathlib").Path(__import__("dgml").__file__).parent / "pretrained" / "dgml.pt"
+    if not shipped.is_file():
+        pytest.skip("no shipped model in this build")
+    meta = {"source": "sim", "sensor": {"camera": {}, "tactile": {}}}
+    sim = sensor_with_default(meta)
+    term = learned_chain(meta)
+    assert term is not None and max(term.b) > 0  # sim.json carries the fitted term
+    assert is_shipped(shipped) and not is_shipped(tmp_path / "missing.pt")
+    assert ESTIMATORS["dgml"](sim, {"checkpoint": str(shipped)}).chain == term
+    assert ESTIMATORS["dgml"]({"camera": {}, "tactile": {}}, {"checkpoint": str(shipped)}).chain is None  # real
+    copy = tmp_path / "mine.pt"
+    shutil.copy(shipped, copy)  # same weights, but a model of the user's: its residuals were not fitted
+    assert not is_shipped(copy) and ESTIMATORS["dgml"](sim, {"checkpoint": str(copy)}).chain is None

@@ -89,6 +89,10 @@ def test_solve3_is_the_damped_lapack_solve(j, b):
     damped = hess + 1e-9 * np.trace(hess) * np.eye(3)
     if np.linalg.cond(damped) > 1e8:
         return  # near-singular: both are ill-posed; _solve3 only has to stay finite
+    if np.abs(hess).max() < 1e-100:  # found by hypothesis: entries ~1e-310 (subnormal), the
+        # cofactors underflow, _solve3 gives the singular system's zero step, LAPACK inf / nan
+        assert np.all(np.isfinite(_solve3(hess, b)))
+        return
     ref = np.linalg.solve(damped, b)
     np.testing.assert_allclose(_solve3(hess, b), ref, rtol=1e-6,
                                atol=1e-9 * max(1.0, float(np.abs(ref).max())))

@@ -61,6 +61,7 @@ def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, esti
     """``seq -> fusion.api.InHandTracker`` with fresh estimators per grasp, built by the one
     factory (:func:`estimators.factory.build`) from a typed :class:`InHandConfig`; names are
     checked here, before any grasp is read."""
+    from estimators.calibration import sensor_with_default
     from estimators.factory import ESTIMATORS, EstimatorConfig, InHandConfig, TrackerConfig, build
     from eval.offline import TrackError
 
@@ -77,7 +78,9 @@ def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, esti
     cfg = InHandConfig(tracker=TrackerConfig(backend=tracker), estimators=[
         EstimatorConfig(name=n, params={"checkpoint": str(checkpoint)} if n == "dgml" else {})
         for n in estimators])
-    return lambda seq: build(cfg, sensor=dict(seq.meta.get("sensor", {})))
+    # each section's shipped calibration made explicit (sim.json on simulated grasps), as
+    # `inhand eval` and the experiments build them: one way to build
+    return lambda seq: build(cfg, sensor=sensor_with_default(seq.meta))
 
 
 def track(
