@@ -13,6 +13,10 @@ first frame, at the frames' size):
 - ``/camera/finger_rects``: one ``sensor_msgs/RegionOfInterest`` per static finger box of the
   camera (``x_offset, y_offset, width, height`` in pixels of the frames).
 - ``/tactile/markers``: ``std_msgs/Bool``, whether the gel carries markers.
+- ``/camera/covariance_calibration`` and ``/tactile/covariance_calibration``: ``std_msgs/String``,
+  the covariance calibration each sensor asks for (``covariance_calibration`` of its section,
+  made explicit by :func:`estimators.calibration.sensor_with_default`: ``"sim"`` for simulated
+  grasps), so that a bag tracked back is calibrated as its store was.
 
 Lets a ROS pipeline be exercised with simulated grasps (``inhand export DATA --formats
 sensorbag``) and is what the import tests read back. Built on :class:`eval.export.BagWriter`.
@@ -32,7 +36,8 @@ TOPICS = {"camera": "/camera/image_raw", "tactile": "/tactile/image_raw", "pose"
           "closed": "/gripper/closed", "pregrasp": "/object/pregrasp",
           "camera_info": "/camera/camera_info", "camera_plane": "/camera/plane_info",
           "tactile_info": "/tactile/camera_info", "finger_rects": "/camera/finger_rects",
-          "markers": "/tactile/markers"}
+          "markers": "/tactile/markers", "camera_calibration": "/camera/covariance_calibration",
+          "tactile_calibration": "/tactile/covariance_calibration"}
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 
 
@@ -62,7 +67,9 @@ def camera_info(bag: BagWriter, t_ns: int, *, k: np.ndarray, height: int, width:
 
 def _infos(bag: BagWriter, seq: Any, t_ns: int) -> dict[str, Any]:
     """The CameraInfo messages of ``seq``'s sensor metadata (those it has)."""
-    sensor = seq.meta.get("sensor", {}) if isinstance(seq.meta, dict) else {}
+    from estimators.calibration import default_for, sensor_with_default
+
+    sensor = sensor_with_default(seq.meta) if isinstance(seq.meta, dict) else {}
     cam, tac = sensor.get("camera", {}), sensor.get("tactile", {})
     out = {}
     if {"fx", "fy", "cx", "cy"} <= set(cam) and seq.camera is not None:
@@ -78,6 +85,9 @@ def _infos(bag: BagWriter, seq: Any, t_ns: int) -> dict[str, Any]:
         for u0, v0, u1, v1 in cam.get("finger_rects", [])]
     if "markers" in tac:
         out["markers"] = bag.types["std_msgs/msg/Bool"](data=bool(tac["markers"]))
+    for name, sec, frames in (("camera", cam, seq.camera), ("tactile", tac, seq.tactile)):
+        if frames is not None:  # the calibration the section asks for, explicit even when it is the default
+            out[f"{name}_calibration"] = bag.types["std_msgs/msg/String"](data=default_for(sec))
     if "hand_from_image" in tac and seq.tactile is not None:
         out["tactile_info"] = camera_info(bag, t_ns, k=planar_k(tac["hand_from_image"]),
                                           height=seq.tactile.shape[1], width=seq.tactile.shape[2],
@@ -159,7 +169,8 @@ def write_dataset_bag(path: Path | str, sequences: Iterable[Any], *, ros: Litera
     types = {"camera": image, "tactile": image, "pose": "geometry_msgs/msg/PoseStamped",
              "closed": "std_msgs/msg/Bool", "pregrasp": "geometry_msgs/msg/PoseWithCovarianceStamped",
              "camera_info": INFO_TYPE, "camera_plane": INFO_TYPE, "tactile_info": INFO_TYPE,
-             "finger_rects": "sensor_msgs/msg/RegionOfInterest", "markers": "std_msgs/msg/Bool"}
+             "finger_rects": "sensor_msgs/msg/RegionOfInterest", "markers": "std_msgs/msg/Bool",
+             "camera_calibration": "std_msgs/msg/String", "tactile_calibration": "std_msgs/msg/String"}
     with BagWriter(path, ros=ros, storage=storage) as bag:
         conns = {k: bag.connection(names[k], types[k]) for k in types}
         t = int(start_ns)

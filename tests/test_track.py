@@ -227,6 +227,7 @@ def test_simulated_grasps_through_a_sensor_bag_track_identically(tmp_path, capsy
     pytest.importorskip("rosbags")
     import yaml
 
+    from estimators.calibration import sensor_with_default
     from eval.sim.config import preset
     from eval.sim.generate import generate
 
@@ -239,7 +240,10 @@ def test_simulated_grasps_through_a_sensor_bag_track_identically(tmp_path, capsy
                  "--bag-format", "mcap"]) == 0
     mapping = {"camera_topic": "/camera/image_raw", "tactile_topic": "/tactile/image_raw",
                "pose_topic": "/gripper/pose", "grasp_topic": "/gripper/closed",
-               "pregrasp_topic": "/object/pregrasp", "sensor": ds.meta(ds.names[0])["sensor"]}
+               "pregrasp_topic": "/object/pregrasp",
+               # the store's sensor as its grasps are calibrated (a mapping section replaces the
+               # bag's whole section, covariance_calibration included: "sim" here)
+               "sensor": sensor_with_default(ds.meta(ds.names[0]))}
     (tmp_path / "m.yaml").write_text(yaml.safe_dump(mapping))
     args = ["--tracker", "graph", "--estimators", "tactile_slip", "--bag-format", "none"]
     assert main(["track", "--data", str(ds.root), "--out", str(tmp_path / "direct"), *args]) == 0

@@ -84,6 +84,10 @@ class BagMapping(BaseModel):
     #: carries markers (``std_msgs/Bool``), as ``eval.export_sensors`` writes them
     finger_rects_topic: str | None = "/camera/finger_rects"
     markers_topic: str | None = "/tactile/markers"
+    #: the covariance calibration each sensor asks for (``std_msgs/String``: "sim", "gelsight"
+    #: or a calibration file), as ``eval.export_sensors`` writes it
+    camera_calibration_topic: str | None = "/camera/covariance_calibration"
+    tactile_calibration_topic: str | None = "/tactile/covariance_calibration"
     plane_distance_mm: float | None = Field(None, gt=0)
     camera_mm_per_px: float = Field(0.25, gt=0)
     tactile_mm_per_px: float = Field(0.0295, gt=0)

@@ -113,9 +113,15 @@ DEFAULTS_USED = {
     "tactile_info_topic": "tactile_mm_per_px per recorded pixel, centred (or sensor.tactile)",
     "pregrasp_topic": "the mapping's pregrasp_pose, else the gripper pose at contact",
     "finger_rects_topic": "no finger boxes (or sensor.camera.finger_rects)",
-    "markers_topic": "markers: true (or sensor.tactile.markers)"}
+    "markers_topic": "markers: true (or sensor.tactile.markers)",
+    "camera_calibration_topic": "covariance calibration 'gelsight' (a real sensor's one-pixel floor; "
+                                "or sensor.camera.covariance_calibration)",
+    "tactile_calibration_topic": "covariance calibration 'gelsight' (a real sensor's one-pixel floor; "
+                                 "or sensor.tactile.covariance_calibration)"}
 EXTRA_ROLES = {"finger_rects": ("finger_rects_topic", "sensor_msgs/msg/RegionOfInterest"),
-               "markers": ("markers_topic", "std_msgs/msg/Bool")}
+               "markers": ("markers_topic", "std_msgs/msg/Bool"),
+               "camera_calibration": ("camera_calibration_topic", "std_msgs/msg/String"),
+               "tactile_calibration": ("tactile_calibration_topic", "std_msgs/msg/String")}
 
 
 def _wanted(reader: Any, m: BagMapping, key: str) -> bool:
@@ -130,7 +136,8 @@ def _missing_calibration(reader: Any, bag: Path, m: BagMapping) -> list[str]:
     """Warnings for calibration topics at their defaults that the bag does not have and the
     mapping does not replace (never a silent fallback)."""
     given = {"camera_info_topic": "camera", "camera_plane_topic": "camera", "tactile_info_topic": "tactile",
-             "finger_rects_topic": "camera", "markers_topic": "tactile"}
+             "finger_rects_topic": "camera", "markers_topic": "tactile",
+             "camera_calibration_topic": "camera", "tactile_calibration_topic": "tactile"}
     notes = []
     for key, what in DEFAULTS_USED.items():
         replaced = (given.get(key) in m.sensor) or (key == "pregrasp_topic" and m.pregrasp_pose)
@@ -316,6 +323,9 @@ def _finish_streams(bag: Path, start_ns: int, collectors: dict, m: BagMapping,
                                    for r in infos["finger_rects"].first()], streams["camera"].raw_shape[:2])
     if "markers" in infos and infos["markers"].first():
         planar["markers"] = bool(infos["markers"].first()[0].data)
+    for role in ("camera_calibration", "tactile_calibration"):
+        if role in infos and infos[role].first():
+            planar[role] = str(infos[role].first()[0].data)
     pregrasp = by_role["pregrasp"][1] if "pregrasp" in by_role else None
     return BagStreams(bag, start_ns, streams["camera"], streams["tactile"], pose_ns, poses,
                       grasps, notes, camera_k=info, pregrasp=pregrasp, planar=planar, mapping=m)

@@ -385,6 +385,9 @@ def sensor_meta(mapping: Any, camera_hw: tuple[int, ...], tactile_hw: tuple[int,
         sensor["camera"]["finger_rects"] = [[r[0] * su, r[1] * sv, r[2] * su, r[3] * sv] for r in rects]
     if "markers" in planar:
         sensor["tactile"]["markers"] = planar["markers"]
+    for name in ("camera", "tactile"):
+        if f"{name}_calibration" in planar:
+            sensor[name]["covariance_calibration"] = planar[f"{name}_calibration"]
     sensor.update({k: dict(v) if isinstance(v, dict) else v for k, v in mapping.sensor.items()})
     return sensor
 
