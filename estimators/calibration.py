@@ -222,8 +222,24 @@ def consistency(residuals: np.ndarray, covariances: np.ndarray) -> dict[str, flo
 
 
 def load_models(name: str) -> dict[str, CovarianceModel]:
-    """The shipped calibration ``estimators/calibration/<name>.json`` (``"sim"`` or
-    ``"gelsight"``): estimator name -> model."""
+    """The calibration ``name`` names: a shipped one, ``estimators/calibration/<name>.json``
+    (``"sim"`` or ``"gelsight"``), or a path to a calibration file (``name`` ends in ``.json``
+    or contains a path separator; written by ``inhand calibrate-estimators``): estimator name
+    -> model."""
+    if name.endswith(".json") or "/" in name or "\\" in name:
+        from pathlib import Path
+
+        try:
+            text = Path(name).read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise EstimatorError(f"{name}: covariance_calibration file cannot be read "
+                                 f"({getattr(exc, 'strerror', None) or exc}); expected a "
+                                 f"calibration JSON ({{'models': {{estimator: model}}}})") from None
+        where = f"{name} (covariance_calibration)"
+        try:
+            return models_from_json(text, where=where)
+        except EstimatorError as exc:  # a model's own check: say which file it came from
+            raise EstimatorError(str(exc) if where in str(exc) else f"{where}: {exc}") from None
     try:
         text = (resources.files("estimators") / "calibration" / f"{name}.json").read_text()
     except (FileNotFoundError, OSError):
@@ -236,7 +252,7 @@ def models_from_json(text: str, *, where: str) -> dict[str, CovarianceModel]:
     try:
         data = json.loads(text)
         return {k: CovarianceModel.from_dict(v) for k, v in data["models"].items()}
-    except (ValueError, KeyError, TypeError) as exc:
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
         raise EstimatorError(f"{where}: expected {{'models': {{estimator: model}}}}: {exc}") from None
 
 
