@@ -10,6 +10,7 @@ import typer
 from common.errors import InputError
 from dgml.errors import DGMLError
 from estimators.errors import EstimatorError
+from eval.commands import calibrate_estimators as calibrate_estimators_cmd
 from eval.commands import data
 from eval.commands import evaluate as eval_cmd
 from eval.commands import importers as importer_cmds
@@ -73,6 +74,7 @@ app.command("simulate")(sim_commands.simulate)
 app.command("sim-preview")(sim_commands.sim_preview)
 app.command("train")(train_cmd.train)
 app.command("calibrate")(train_cmd.calibrate)
+app.command("calibrate-estimators")(calibrate_estimators_cmd.calibrate_estimators)
 app.command("export-onnx")(train_cmd.export_onnx)
 app.command("eval")(eval_cmd.evaluate)
 app.command("demo")(eval_cmd.demo)

@@ -76,9 +76,12 @@ def estimator_names(*, checkpoint: Path | None) -> list[str]:
     return list(CLASSICAL) + (["dgml"] if checkpoint is not None else [])
 
 
-def tracker_builder(*, checkpoint: Path | None, backend: str = "graph") -> Callable[[Any], Any]:
+def tracker_builder(*, checkpoint: Path | None, backend: str = "graph",
+                    calibration: Path | None = None) -> Callable[[Any], Any]:
     """``seq -> (InHandTracker, [Recorder])``: the factory's default configuration
-    (:func:`estimators.factory.build`) with each estimator wrapped in a :class:`Recorder`."""
+    (:func:`estimators.factory.build`) with each estimator wrapped in a :class:`Recorder`.
+    ``calibration``: a calibration file (``inhand calibrate-estimators``) every sensor section
+    uses instead of its shipped default (an absolute path: never taken for a shipped name)."""
     from estimators.calibration import sensor_with_default
     from estimators.factory import ESTIMATORS, EstimatorConfig, InHandConfig, TrackerConfig, build
 
@@ -97,6 +100,10 @@ def tracker_builder(*, checkpoint: Path | None, backend: str = "graph") -> Calla
     def make_tracker(seq: Any) -> tuple[Any, list[Recorder]]:
         recorders.clear()
         sensor = sensor_with_default(seq.meta)  # a stream the grasp lacks: its estimators are left out
+        if calibration is not None:
+            where = str(Path(calibration).resolve())
+            sensor = {k: dict(v, covariance_calibration=where) if isinstance(v, dict) else v
+                      for k, v in sensor.items()}
         keep = [e for e in cfg.estimators if all(s in sensor for s in NEEDS.get(e.name, ()))]
         own = cfg.model_copy(update={"estimators": keep})
         tracker = build(own, sensor=sensor, registry={n: wrapped(n) for n in names})

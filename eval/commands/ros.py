@@ -57,10 +57,30 @@ def _checkpoint_file(path: Path | None) -> Path | None:
     return resolve_checkpoint(path)
 
 
-def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, estimators: list[str]):
+def with_calibration(sensor: dict, calibration: Path | None) -> dict:
+    """``sensor`` with every section's ``covariance_calibration`` set to the calibration file
+    ``calibration`` (an absolute path, so it is never taken for a shipped name); as it is when
+    None (the shipped defaults)."""
+    if calibration is None:
+        return sensor
+    where = str(Path(calibration).resolve())
+    return {k: (dict(v, covariance_calibration=where) if isinstance(v, dict) else v) for k, v in sensor.items()}
+
+
+def check_calibration(calibration: Path | None) -> None:
+    """Read ``--calibration`` once, before any grasp: a missing or malformed file is one line."""
+    if calibration is not None:
+        from estimators.calibration import load_models
+
+        load_models(str(Path(calibration).resolve()))
+
+
+def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, estimators: list[str],
+                    calibration: Path | None = None):
     """``seq -> fusion.api.InHandTracker`` with fresh estimators per grasp, built by the one
     factory (:func:`estimators.factory.build`) from a typed :class:`InHandConfig`; names are
-    checked here, before any grasp is read."""
+    checked here, before any grasp is read. ``calibration``: a calibration file
+    (``inhand calibrate-estimators``) every sensor section uses instead of its shipped default."""
     from estimators.calibration import sensor_with_default
     from estimators.factory import ESTIMATORS, EstimatorConfig, InHandConfig, TrackerConfig, build
     from eval.offline import TrackError
@@ -80,7 +100,8 @@ def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, esti
         for n in estimators])
     # each section's shipped calibration made explicit (sim.json on simulated grasps), as
     # `inhand eval` and the experiments build them: one way to build
-    return lambda seq: build(cfg, sensor=sensor_with_default(seq.meta))
+    check_calibration(calibration)
+    return lambda seq: build(cfg, sensor=with_calibration(sensor_with_default(seq.meta), calibration))
 
 
 def track(
@@ -94,6 +115,8 @@ def track(
     mapping: Optional[Path] = typer.Option(None, help="bag mapping file (when DATA is a bag)"),
     bag_format: opt.BagFormat = opt.bag_format_option(),
     data_flag: Optional[Path] = opt.deprecated_input_flag(),
+    calibration: Optional[Path] = typer.Option(None, help="calibration JSON (inhand calibrate-estimators) "
+                                               "for every sensor section (default: the shipped ones)"),
 ) -> None:
     """Track recorded grasps offline: TUM/CSV/bag exports, a plot per grasp, config and metrics.
 
@@ -107,12 +130,14 @@ def track(
 
     ckpt = _checkpoint_file(checkpoint)
     make = tracker_factory(tracker=tracker, checkpoint=ckpt,
-                           estimators=[e.strip() for e in estimators.split(",") if e.strip()])
+                           estimators=[e.strip() for e in estimators.split(",") if e.strip()],
+                           calibration=calibration)
     tracker, bag_format = tracker.value, bag_format.value
     if bag_format != "none":
         opt.require_extra("rosbags", extra="ros", why=f"--bag-format {bag_format} (or give --bag-format none)")
     config = {"data": str(data), "checkpoint": None if ckpt is None else str(ckpt), "tracker": tracker,
-              "estimators": estimators, "split": split, "bag_format": bag_format}
+              "estimators": estimators, "split": split, "bag_format": bag_format,
+              "calibration": None if calibration is None else str(calibration.resolve())}
     recording = open_recording(data, mapping=mapping, progress=True)  # before anything is written
     for line in recording.notes:
         typer.echo(f"inhand: warning: {line}", err=True)

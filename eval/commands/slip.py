@@ -91,6 +91,8 @@ def slip(
     rate_hz: Optional[float] = opt.rate_hz_option(None, "image folders: recording rate in Hz (default: "
                                                   "a video's own rate, else 30)"),
     sensor: Optional[Path] = typer.Option(None, help="image folders: YAML with camera/tactile sensor sections"),
+    calibration: Optional[Path] = typer.Option(None, help="calibration JSON (inhand calibrate-estimators) "
+                                               "for every sensor section (default: the shipped ones)"),
 ) -> None:
     """Per-grasp slip scores of the default tracker: slip probability, flag and evidence.
 
@@ -110,14 +112,18 @@ def slip(
     if tracker not in ("graph", "ekf"):
         raise typer.BadParameter(f"{tracker!r}: expected graph or ekf", param_hint="--tracker")
     ckpt = default_checkpoint(checkpoint)
+    from eval.commands.ros import check_calibration
+
+    check_calibration(calibration)
     truth = read_labels(labels) if labels is not None else None
     config = {"data": str(data), "checkpoint": None if ckpt is None else str(ckpt), "tracker": tracker,
-              "labels": None if labels is None else str(labels)}
+              "labels": None if labels is None else str(labels),
+              "calibration": None if calibration is None else str(calibration.resolve())}
     with _dataset(data, mapping=mapping, camera_prefix=camera_prefix, tactile_prefix=tactile_prefix,
                   rate_hz=rate_hz, sensor=sensor) as ds:
         if not len(ds.names):
             raise SlipError(f"{data}: no grasps to score")
-        make = tracker_builder(checkpoint=ckpt, backend=tracker)
+        make = tracker_builder(checkpoint=ckpt, backend=tracker, calibration=calibration)
         report = score_dataset(ds, ds.names, make, labels=truth, config=config)
     with staged_dir(out, markers=("slip.json", "slip.csv"), inputs=(data,)) as tmp:
         atomic_write_text(tmp / "slip.json", json.dumps(report.to_dict(), indent=1))
