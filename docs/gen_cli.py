@@ -168,6 +168,16 @@ Streams the split through the DGML streaming estimator, fits the gate -> covaria
 and `calibrated.json` (NEES and 95 % coverage per split) without touching the source
 checkpoint; fitting on `eval_unknown` is refused. `--target coverage` (default) rescales until
 95 % of the fitting rows lie in their 95 % ellipse (DGML residuals are heavy-tailed).""",
+    "calibrate-estimators": """\
+Fits the classical estimators' covariance models (`eval.pipelines.calibrate_classical`: a
+log-variance law on their quality signals over held-out residuals, plus the physical floor)
+on `--fit-split`, then the chained terms (`eval.pipelines.calibrate_chain`: withholding
+thresholds, chain error per source, DGML's with `--checkpoint`) on the known-object
+`--chain-splits`, and writes one calibration JSON (models plus the record: NEES / 95 %
+coverage on `--test-split` before and after). Needs pose ground truth (a simulated store, or a
+recording with a pose topic). Use it with `inhand track --calibration FILE`,
+`inhand slip --calibration FILE` or `covariance_calibration: FILE` in a sensor section;
+without it the shipped `sim.json` / `gelsight.json` apply (docs/estimators.md).""",
     "export-onnx": """\
 Exports the streaming step: inputs camera / tactile (0..255), `h`, `c` (1, B, 170) (+
 `prev_camera` / `prev_tactile` for motion presets); outputs `pose`, `alpha`, `beta`, `h_out`,
