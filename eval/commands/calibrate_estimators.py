@@ -15,7 +15,6 @@ shipped ``estimators/calibration/sim.json`` is for the paper preset.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Optional
 
