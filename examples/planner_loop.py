@@ -50,11 +50,13 @@ def main(argv: list[str] | None = None) -> int:
     estimators = [estimator_config(args.estimator)]              # e.g. [{"name": "tactile_slip"}]
 
     # --- planner loop (README) ---
+    from estimators.calibration import sensor_with_default
     from estimators.factory import build
     from fusion.health import ESTIMATOR_FAILED, INCONSISTENT, NO_MEASUREMENTS
 
+    # the sensor with its covariance calibration made explicit (sim.json for a simulated grasp)
     tracker = build({"estimators": estimators, "tracker": {"backend": "graph"}},
-                    sensor=seq.meta["sensor"])
+                    sensor=sensor_with_default(seq.meta))
     state = tracker.start(pre_grasp_pose=seq.pregrasp_pose, covariance=seq.pregrasp_cov,
                           gripper_pose=seq.gripper_poses[0], stamp=seq.stamps[0],
                           camera=seq.camera[0], tactile=seq.tactile[0])
