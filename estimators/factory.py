@@ -12,7 +12,6 @@ Example::
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 from typing import Any, Callable, Literal, Mapping
 
@@ -96,12 +95,12 @@ def _dgml(sensor: Mapping[str, Any], params: Mapping[str, Any]) -> Estimator:
 
 def is_shipped(checkpoint: Any) -> bool:
     """Whether ``checkpoint`` is the shipped model ``dgml/pretrained/dgml.pt`` (same file)."""
-    from dgml.checkpoint import resolve_checkpoint
+    from dgml import checkpoint as ck
     from dgml.errors import DGMLError
 
-    shipped = Path(importlib.util.find_spec("dgml").origin).parent / "pretrained" / "dgml.pt"
+    shipped = Path(ck.__file__).parent / "pretrained" / "dgml.pt"
     try:
-        return shipped.is_file() and resolve_checkpoint(checkpoint).resolve() == shipped.resolve()
+        return shipped.is_file() and ck.resolve_checkpoint(checkpoint).resolve() == shipped.resolve()
     except (DGMLError, OSError):  # an unreadable path is the loader's error to report, not ours
         return False
 
