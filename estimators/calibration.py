@@ -27,6 +27,7 @@ import json
 import math
 from dataclasses import dataclass
 from importlib import resources
+from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -227,8 +228,6 @@ def load_models(name: str) -> dict[str, CovarianceModel]:
     or contains a path separator; written by ``inhand calibrate-estimators``): estimator name
     -> model."""
     if name.endswith(".json") or "/" in name or "\\" in name:
-        from pathlib import Path
-
         try:
             text = Path(name).read_text()
         except (OSError, UnicodeDecodeError) as exc:
@@ -291,9 +290,11 @@ def default_for(section: Mapping[str, Any]) -> str:
     return str(section.get("covariance_calibration", "gelsight"))
 
 
-def sensor_with_default(meta: Mapping[str, Any]) -> dict[str, Any]:
-    """``meta["sensor"]`` of a stored sequence with each section's shipped calibration made
-    explicit: a section that declares ``covariance_calibration`` keeps it; on a simulated
+def sensor_with_default(meta: Mapping[str, Any], *, calibration: Any = None) -> dict[str, Any]:
+    """``meta["sensor"]`` of a stored sequence with each section's calibration made explicit.
+    ``calibration`` (a calibration file, ``inhand calibrate-estimators``): every section uses it
+    (as an absolute path, never taken for a shipped name). Otherwise the shipped default: a
+    section that declares ``covariance_calibration`` keeps it; on a simulated
     sequence (``meta["source"] == "sim"``) the others get ``"sim"``, elsewhere they keep the
     :func:`default_for` rule (``"gelsight"``). Why: with the 1-px floor the simulator's
     estimators claim 10-100x their per-step error (NEES 0.01-1, fused coverage 1.00 in the
@@ -302,10 +303,11 @@ def sensor_with_default(meta: Mapping[str, Any]) -> dict[str, Any]:
     train split and is checked on the unknown objects (docs/robustness.md)."""
     sensor = {k: (dict(v) if isinstance(v, Mapping) else v)
               for k, v in dict(meta.get("sensor", {})).items()}
-    if meta.get("source") == "sim":
-        for v in sensor.values():
-            if isinstance(v, dict):
-                v.setdefault("covariance_calibration", "sim")
+    for v in sensor.values():
+        if isinstance(v, dict) and calibration is not None:
+            v["covariance_calibration"] = str(Path(calibration).resolve())
+        elif isinstance(v, dict) and meta.get("source") == "sim":
+            v.setdefault("covariance_calibration", "sim")
     return sensor
 
 

@@ -99,11 +99,8 @@ def tracker_builder(*, checkpoint: Path | None, backend: str = "graph",
 
     def make_tracker(seq: Any) -> tuple[Any, list[Recorder]]:
         recorders.clear()
-        sensor = sensor_with_default(seq.meta)  # a stream the grasp lacks: its estimators are left out
-        if calibration is not None:
-            where = str(Path(calibration).resolve())
-            sensor = {k: dict(v, covariance_calibration=where) if isinstance(v, dict) else v
-                      for k, v in sensor.items()}
+        # a stream the grasp lacks: its estimators are left out
+        sensor = sensor_with_default(seq.meta, calibration=calibration)
         keep = [e for e in cfg.estimators if all(s in sensor for s in NEEDS.get(e.name, ()))]
         own = cfg.model_copy(update={"estimators": keep})
         tracker = build(own, sensor=sensor, registry={n: wrapped(n) for n in names})

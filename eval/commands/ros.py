@@ -57,16 +57,6 @@ def _checkpoint_file(path: Path | None) -> Path | None:
     return resolve_checkpoint(path)
 
 
-def with_calibration(sensor: dict, calibration: Path | None) -> dict:
-    """``sensor`` with every section's ``covariance_calibration`` set to the calibration file
-    ``calibration`` (an absolute path, so it is never taken for a shipped name); as it is when
-    None (the shipped defaults)."""
-    if calibration is None:
-        return sensor
-    where = str(Path(calibration).resolve())
-    return {k: (dict(v, covariance_calibration=where) if isinstance(v, dict) else v) for k, v in sensor.items()}
-
-
 def check_calibration(calibration: Path | None) -> None:
     """Read ``--calibration`` once, before any grasp: a missing or malformed file is one line."""
     if calibration is not None:
@@ -101,7 +91,7 @@ def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, esti
     # each section's shipped calibration made explicit (sim.json on simulated grasps), as
     # `inhand eval` and the experiments build them: one way to build
     check_calibration(calibration)
-    return lambda seq: build(cfg, sensor=with_calibration(sensor_with_default(seq.meta), calibration))
+    return lambda seq: build(cfg, sensor=sensor_with_default(seq.meta, calibration=calibration))
 
 
 def track(
