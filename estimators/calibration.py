@@ -34,13 +34,14 @@ import numpy as np
 
 from estimators.chain_calibration import ChainTerm
 from estimators.errors import EstimatorError
+from estimators.keyframe import LOST_STD
 from fusion.types import Measurement
 
 LOG_CHI2_1 = -1.2703628454614782  # E[log chi2_1] = digamma(1/2) + log 2
 AXES = ("x", "y", "theta")
 CHI2_3_95 = 7.814727903251178
 #: the covariance of a withheld measurement (std mm, mm, rad): the estimators' "cannot tell"
-WITHHELD_STD = (1000.0, 1000.0, 3.0)
+WITHHELD_STD = LOST_STD
 #: health flag of a withheld measurement: the fit itself is not to be trusted
 WITHHELD_FLAG = "lost"
 

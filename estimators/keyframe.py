@@ -19,6 +19,9 @@ from fusion import se2
 from fusion.types import Measurement
 
 Reference = Literal["previous", "keyframe"]
+#: std (mm, mm, rad) of a measurement that carries no information (a lost or blind step, or one
+#: withheld by its calibration): 1 m / 3 rad, uninformative for any in-hand motion
+LOST_STD = (1000.0, 1000.0, 3.0)
 
 
 @dataclass(frozen=True)

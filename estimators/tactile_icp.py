@@ -33,7 +33,7 @@ from estimators import calibration as cal
 from estimators import depth as dep
 from estimators import geometry as geo
 from estimators import quality as ql
-from estimators.keyframe import Observation, Reference, ReferenceChain
+from estimators.keyframe import LOST_STD, Observation, Reference, ReferenceChain
 from estimators.tactile_direct import DirectRegistration
 from estimators.tactile_slip import TactileSlipConfig, closing_size, lowpass
 from estimators.errors import EstimatorError
@@ -86,7 +86,7 @@ class TactileICPConfig(BaseModel):
     # 10-20 mm) said "no motion since the keyframe" on every blind step, and a tracker fusing
     # those repeated claims was pulled to zero motion (tactile replaced by noise: fused 11.2 mm
     # vs optical flow alone 8.16 mm in the fault matrix).
-    lost_std: tuple[float, float, float] = (1000.0, 1000.0, 3.0)
+    lost_std: tuple[float, float, float] = LOST_STD
     max_std: tuple[float, float, float] = (30.0, 30.0, 1.0)
 
 

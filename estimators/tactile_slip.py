@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from estimators import calibration as cal
 from estimators import geometry as geo
 from estimators import quality as ql
-from estimators.keyframe import Observation, Reference, ReferenceChain
+from estimators.keyframe import LOST_STD, Observation, Reference, ReferenceChain
 from estimators.marker_field import nonrigid_chi2
 from fusion.protocols import Frame
 from fusion.types import Measurement
@@ -73,7 +73,7 @@ class TactileSlipConfig(BaseModel):
     # 10-20 mm) said "no motion since the keyframe" on every blind step, and a tracker fusing
     # those repeated claims was pulled to zero motion (tactile replaced by noise: fused 11.2 mm
     # vs optical flow alone 8.16 mm in the fault matrix).
-    lost_std: tuple[float, float, float] = (1000.0, 1000.0, 3.0)
+    lost_std: tuple[float, float, float] = LOST_STD
     max_std: tuple[float, float, float] = (30.0, 30.0, 1.0)
 
 
