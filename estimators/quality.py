@@ -28,6 +28,7 @@ from __future__ import annotations
 import functools
 import threading
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -217,13 +218,8 @@ class FrameQuality:
         std, corr, flat = st.std, st.correlation, st.flatness
         signals = {"correlation": corr, "flatness": flat,
                    "contrast_ratio": std / max(self._ref_std, 1e-6)}
-        flags: list[str] = []
-        if std < cfg.blank_std or (self._ref_std >= cfg.blank_std
-                                   and std < cfg.blackout_contrast * self._ref_std):
-            flags.append(flag(self.modality, BLACKOUT))
-        elif corr < cfg.noise_correlation and flat > cfg.noise_flatness:
-            flags.append(flag(self.modality, NOISE))
-        elif update and raw.shape == self._prev.shape and np.array_equal(raw, self._prev):
+        flags = list(self._blind(std, lambda: corr, lambda: flat))
+        if not flags and update and raw.shape == self._prev.shape and np.array_equal(raw, self._prev):
             flags.append(flag(self.modality, FROZEN))
         if not flags:
             share = self._occlusion(st.means, update=update)
@@ -238,15 +234,21 @@ class FrameQuality:
         """The flags of :meth:`check` that make a frame blind (blackout, noise), or ``()``; for
         a consumer that needs only those (DGML): the same decision without the occlusion grid,
         the frozen test or, unless the correlation is low, the spectrum. Remembers nothing."""
-        cfg = self.config
         g = gray(img)
         a = g - g.mean()
-        std = float(np.sqrt(np.mean(a * a)))
+        return self._blind(float(np.sqrt(np.mean(a * a))), lambda: lag1_correlation(g, centred=a),
+                           lambda: spectral_flatness(g, centred=a))
+
+    def _blind(self, std: float, correlation: Callable[[], float],
+               flatness: Callable[[], float]) -> tuple[str, ...]:
+        """The blinding flag of a frame of grey-level ``std`` (blackout: no contrast, or far less
+        than the reference's; noise: no lag-1 correlation and a flat spectrum), or ``()``; the
+        correlation and flatness are asked for only when needed."""
+        cfg = self.config
         if std < cfg.blank_std or (self._ref_std >= cfg.blank_std
                                    and std < cfg.blackout_contrast * self._ref_std):
             return (flag(self.modality, BLACKOUT),)
-        if lag1_correlation(g, centred=a) < cfg.noise_correlation \
-                and spectral_flatness(g, centred=a) > cfg.noise_flatness:
+        if correlation() < cfg.noise_correlation and flatness() > cfg.noise_flatness:
             return (flag(self.modality, NOISE),)
         return ()
 
