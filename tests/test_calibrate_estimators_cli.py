@@ -113,7 +113,7 @@ def test_calibrate_estimators_file_round_trips_and_track_uses_it(small_dataset, 
     """On the simulator's small preset: the file's models are the pipeline functions' models,
     its record has held-out NEES before and after, and ``track --calibration`` changes the
     fused covariances against the shipped sim.json."""
-    from eval.commands.calibrate_estimators import fit_chain
+    from eval.pipelines.calibrate_chain import fit_dataset
     from eval.pipelines.calibrate_classical import calibrate_dataset
 
     out = tmp_path / "cal.json"
@@ -123,8 +123,8 @@ def test_calibrate_estimators_file_round_trips_and_track_uses_it(small_dataset, 
     assert "optical_flow [eval_unknown" in printed and "NEES" in printed
     loaded = cal.load_models(str(out))
     models, record = calibrate_dataset(small_dataset, sequences=1, floor_px=0.01)
-    models, chain = fit_chain(Dataset.open(small_dataset), models, splits=["train", "eval_known"],
-                              sequences=1, checkpoint=None, learned_splits=["eval_known"])
+    models, chain = fit_dataset(Dataset.open(small_dataset), models, splits=["train", "eval_known"],
+                                sequences=1, checkpoint=None, learned_splits=["eval_known"])
     assert loaded == models
     data = json.loads(out.read_text())
     assert data["floor_px"] == 0.01 and data["chain_fit"]["sequences"] == 2

@@ -6,7 +6,7 @@ Two passes, both the pipelines' own functions (nothing re-implemented here):
    (:func:`eval.pipelines.calibrate_classical.calibrate_dataset`: fit on ``--fit-split``, NEES /
    95 % coverage measured on ``--test-split``, before and after);
 2. the chained terms (``withhold_below``, ``chain``; DGML's chain term with a checkpoint) on
-   whole grasps of known objects (:func:`eval.pipelines.calibrate_chain.fit_terms`).
+   whole grasps of known objects (:func:`eval.pipelines.calibrate_chain.fit_dataset`).
 
 The file is what a sensor section's ``covariance_calibration`` may name (a path), what
 ``inhand track --calibration FILE`` and ``inhand slip --calibration FILE`` load, and what the
@@ -51,29 +51,6 @@ def check_inputs(ds, *, fit_split: str, test_split: str, chain_splits: list[str]
             raise EvalError(f"{ds.root}: sequence {bare[0]!r} of split {split!r} has no ground_truth "
                             f"(calibrate-estimators needs pose ground truth: a simulated store from "
                             f"`inhand simulate`, or a recording with a pose topic)")
-
-
-def fit_chain(ds, models: dict, *, splits: list[str], sequences: int, checkpoint: Path | None,
-              learned_splits: list[str]) -> tuple[dict, dict]:
-    """The chain pass of :mod:`eval.pipelines.calibrate_chain` on ``ds``: ``models`` with
-    ``withhold_below`` and ``chain`` fitted, and its record."""
-    import dataclasses
-
-    from dgml.data import evenly_spaced
-    from eval.pipelines import calibrate_chain as cc
-
-    names = [n for s in splits for n in evenly_spaced(ds.split(s), sequences)]
-    bare = {k: dataclasses.replace(m, chain=None, withhold_below=()) for k, m in models.items()}
-    grasps = cc.grasp_measurements((ds.load(n) for n in names),
-                                   cc.sources_for(bare, [k for k in cc.KINDS if k in models], None))
-    learned = [n for s in learned_splits for n in evenly_spaced(ds.split(s), sequences)] if checkpoint else []
-    if learned:
-        src = cc.sources_for(bare, (), checkpoint)[cc.LEARNED]
-        grasps += cc.grasp_measurements((ds.load(n) for n in learned), {cc.LEARNED: src})
-    models, record = cc.fit_terms(grasps, models)
-    return models, {"splits": splits, "sequences": len(names), "learned_splits": learned_splits if learned else [],
-                    "learned_sequences": len(learned), "checkpoint": None if checkpoint is None else str(checkpoint),
-                    "estimators": record}
 
 
 def _report(record: dict, chain: dict | None) -> list[str]:
@@ -122,6 +99,7 @@ def calibrate_estimators(
     from common.atomic import atomic_write_text
     from estimators import calibration as cal
     from eval.commands.slip import default_checkpoint
+    from eval.pipelines.calibrate_chain import fit_dataset
     from eval.pipelines.calibrate_classical import calibrate_dataset
     from eval.store import Dataset
 
@@ -137,8 +115,8 @@ def calibrate_estimators(
     record["floor_px"] = floor
     chain = None
     if not no_chain:
-        models, chain = fit_chain(ds, models, splits=chain_list, sequences=sequences,
-                                  checkpoint=ckpt, learned_splits=learned_list)
+        models, chain = fit_dataset(ds, models, splits=chain_list, sequences=sequences,
+                                    checkpoint=ckpt, learned_splits=learned_list)
         record["chain_fit"] = chain
     atomic_write_text(out, cal.models_to_json(models, **record))
     for line in _report(record, chain):

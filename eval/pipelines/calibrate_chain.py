@@ -124,9 +124,31 @@ def sources_for(models: Mapping[str, cal.CovarianceModel], kinds: Iterable[str],
     return out
 
 
+def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[str], sequences: int,
+                checkpoint: Path | None, learned_splits: list[str],
+                target: float = chain.COVERAGE_TARGET) -> tuple[dict, dict]:
+    """The chain pass on ``ds`` (a :class:`eval.store.Dataset`): the classical ``models`` run
+    without their chain terms over ``sequences`` evenly spaced grasps of each of ``splits``, DGML
+    (``checkpoint``) over those of ``learned_splits``; returns the models with ``withhold_below``
+    and ``chain`` fitted (:func:`fit_terms`) and the record of the fit."""
+    from dgml.data import evenly_spaced
+
+    names = [n for s in splits for n in evenly_spaced(ds.split(s), sequences)]
+    bare = {k: dataclasses.replace(m, chain=None, withhold_below=()) for k, m in models.items()}
+    grasps = grasp_measurements((ds.load(n) for n in names),
+                                sources_for(bare, [k for k in KINDS if k in models], None))
+    learned = [n for s in learned_splits for n in evenly_spaced(ds.split(s), sequences)] if checkpoint else []
+    if learned:
+        grasps += grasp_measurements((ds.load(n) for n in learned),
+                                     {LEARNED: sources_for(bare, (), checkpoint)[LEARNED]})
+    fitted, record = fit_terms(grasps, models, target=target)
+    return fitted, {"splits": splits, "sequences": len(names), "target": target,
+                    "learned_splits": learned_splits if learned else [], "learned_sequences": len(learned),
+                    "checkpoint": None if checkpoint is None else str(checkpoint), "estimators": record}
+
+
 def main(argv: list[str] | None = None) -> int:
     from common.atomic import atomic_write_text
-    from dgml.data import evenly_spaced
     from eval.store import Dataset
 
     ap = argparse.ArgumentParser(prog="python -m eval.pipelines.calibrate_chain",
@@ -146,24 +168,14 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("--fit-splits: fit on known objects; the unknown objects are the test set")
     text = args.calibration.read_text()
     models = cal.models_from_json(text, where=str(args.calibration))
-    ds = Dataset.open(args.dataset)
-    names = [n for s in splits for n in evenly_spaced(ds.split(s), args.sequences)]
-    bare = {k: dataclasses.replace(m, chain=None, withhold_below=()) for k, m in models.items()}
-    srcs = sources_for(bare, [k for k in KINDS if k in models], None)
-    grasps = grasp_measurements((ds.load(n) for n in names), srcs)
-    dgml_names = [n for s in learned for n in evenly_spaced(ds.split(s), args.sequences)]
-    if args.checkpoint is not None:
-        grasps += grasp_measurements((ds.load(n) for n in dgml_names),
-                                     {LEARNED: sources_for(bare, (), args.checkpoint)[LEARNED]})
-    models, record = fit_terms(grasps, models, target=args.target)
+    models, fit = fit_dataset(Dataset.open(args.dataset), models, splits=splits,
+                              sequences=args.sequences, checkpoint=args.checkpoint,
+                              learned_splits=learned, target=args.target)
     data = json.loads(text)
-    data["chain_fit"] = {"splits": splits, "sequences": len(names), "target": args.target,
-                         "learned_splits": learned if args.checkpoint else [],
-                         "learned_sequences": len(dgml_names) if args.checkpoint else 0,
-                         "estimators": record}
+    data["chain_fit"] = fit
     data.pop("models", None)
     atomic_write_text(args.out, cal.models_to_json(models, **data))
-    print(json.dumps(record, indent=1))
+    print(json.dumps(fit["estimators"], indent=1))
     return 0
 
 
