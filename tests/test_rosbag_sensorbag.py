@@ -60,6 +60,8 @@ def test_sensor_bag_round_trip_keeps_everything(tmp_path, ros, storage):
             np.testing.assert_allclose(cam[key], seq.meta["sensor"]["camera"][key], atol=1e-9, err_msg=key)
         np.testing.assert_allclose(tac["hand_from_image"], seq.meta["sensor"]["tactile"]["hand_from_image"], atol=1e-12)
         assert tac["mm_per_px"] == pytest.approx(0.15) and tac["markers"] is False
+        # the calibration each section asked for, written explicitly (undeclared: the default)
+        assert cam["covariance_calibration"] == tac["covariance_calibration"] == "gelsight"
 
 
 def test_missing_calibration_is_a_warning_naming_the_default(tmp_path):
@@ -69,8 +71,10 @@ def test_missing_calibration_is_a_warning_naming_the_default(tmp_path):
     rep = import_bag(bag, tmp_path / "ds", load_mapping(None, **{k: v for k, v in TOPICS.items()
                                                                   if k != "grasp_topic"}))
     text = " ".join(rep.warnings)
-    for topic in ("/camera/camera_info", "/tactile/camera_info", "/object/pregrasp"):
+    for topic in ("/camera/camera_info", "/tactile/camera_info", "/object/pregrasp",
+                  "/camera/covariance_calibration", "/tactile/covariance_calibration"):
         assert f"no '{topic}' in the bag" in text
+    assert "covariance calibration 'gelsight'" in text
     assert "tactile_mm_per_px" in text and "gripper pose at contact" in text
 
 
