@@ -37,9 +37,11 @@ from fusion.types import Measurement
 A_GRID = np.geomspace(1.0, 200.0, 61)
 B_GRID = np.concatenate([[0.0], np.geomspace(1e-4, 10.0, 81)])
 EXTRA_KEYS = CHAIN_A + CHAIN_B + (SHARED_RHO,)
-#: share of chained errors inside their 95 % interval on the fit split (a margin for unknown
-#: objects); the chi-square(1) 95 % quantile
-COVERAGE_TARGET, CHI2_1_95 = 0.97, 3.841458820694124
+#: share of chained errors inside their 95 % interval on the fit split: a margin for unknown
+#: objects, 0.99 chosen by a split-half check (held-out coverage 0.984 / 0.892 at 0.99 against
+#: 0.972 / 0.880 at 0.97, docs/robustness.md); the shipped sim.json was fitted with it. The
+#: chi-square(1) 95 % quantile
+COVERAGE_TARGET, CHI2_1_95 = 0.99, 3.841458820694124
 
 
 @dataclass(frozen=True)
@@ -147,8 +149,8 @@ def fit_axis(rows: ChainRows, axis: int, *, target: float = COVERAGE_TARGET) -> 
     their 95 % interval (``e^2 / claimed <= 3.84``) over the first and over the second half of
     every chain (two conditions for two parameters: the level and the growth; grid search).
     Coverage rather than the mean: the chained errors are heavy-tailed across grasps (a few
-    biased grasps), and a coverage target with a margin (0.97, as the per-measurement fit's
-    :data:`eval.pipelines.calibrate_classical.FIT_COVERAGE`) carries better to unknown objects."""
+    biased grasps), and a coverage target with a margin (:data:`COVERAGE_TARGET`) carries better
+    to unknown objects."""
     e2 = rows.e[:, axis] ** 2
     s0, s1 = rows.s0[:, axis], rows.s1[:, axis]
     w, late = _weights(rows.grasp), _late(rows.grasp)

@@ -18,7 +18,6 @@ the chain term, which :func:`estimators.chain_calibration.with_chain` attaches).
 
     python -m eval.pipelines.calibrate_chain DATA --calibration estimators/calibration/sim.json \
         --fit-splits train,eval_known --sequences 32 --checkpoint dgml/pretrained/dgml.pt \
-        --target 0.99 \
         --out estimators/calibration/sim.json
 """
 
