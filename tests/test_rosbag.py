@@ -11,7 +11,7 @@ from eval.cli import main  # noqa: E402
 from eval.export import BagWriter  # noqa: E402
 from eval.export_sensors import (compressed_message, image_message, pose_stamped,  # noqa: E402
                                  write_sequence_bag)
-from eval.importers import rosbag_streams as rs  # noqa: E402
+from eval.importers import rosbag_decode as rd  # noqa: E402
 from eval.importers.mapping import MappingError, load_mapping  # noqa: E402
 from eval.importers.rosbag import import_bag  # noqa: E402
 from eval.sequence import Sequence  # noqa: E402
@@ -159,22 +159,22 @@ def test_decode_raw_encodings(tmp_path):
     rgb = rng.integers(0, 256, (5, 7, 3), dtype=np.uint8)
     gray = rng.integers(0, 256, (5, 7), dtype=np.uint8)
     w = BagWriter(tmp_path / "unused.bag", ros=1)  # message factory only; never opened
-    np.testing.assert_array_equal(rs.decode_raw(image_message(w, 1, rgb, encoding="rgb8")), rgb)
-    np.testing.assert_array_equal(rs.decode_raw(image_message(w, 1, rgb, encoding="bgr8")), rgb)
-    np.testing.assert_array_equal(rs.decode_raw(image_message(w, 1, gray, encoding="mono16")), gray)
+    np.testing.assert_array_equal(rd.decode_raw(image_message(w, 1, rgb, encoding="rgb8")), rgb)
+    np.testing.assert_array_equal(rd.decode_raw(image_message(w, 1, rgb, encoding="bgr8")), rgb)
+    np.testing.assert_array_equal(rd.decode_raw(image_message(w, 1, gray, encoding="mono16")), gray)
     padded = image_message(w, 1, gray)  # rows padded to 8 bytes, as some drivers do
     rows = np.zeros((5, 8), np.uint8)
     rows[:, :7] = gray
     padded = type(padded)(header=padded.header, height=5, width=7, encoding="mono8", is_bigendian=0,
                           step=8, data=rows.ravel())
-    np.testing.assert_array_equal(rs.decode_raw(padded), gray)
+    np.testing.assert_array_equal(rd.decode_raw(padded), gray)
     big = type(padded)(header=padded.header, height=5, width=7, encoding="16UC1", is_bigendian=1,
                        step=14, data=(gray.astype(np.uint16) << 8).astype(">u2").view(np.uint8).ravel())
-    np.testing.assert_array_equal(rs.decode_raw(big), gray)
+    np.testing.assert_array_equal(rd.decode_raw(big), gray)
     bgra = type(padded)(header=padded.header, height=5, width=7, encoding="bgra8", is_bigendian=0,
                         step=28, data=np.dstack([rgb[..., ::-1], gray]).ravel())
-    np.testing.assert_array_equal(rs.decode_raw(bgra), rgb)
-    jpeg = rs.decode_compressed(compressed_message(w, 1, np.repeat(np.repeat(gray, 8, 0), 8, 1), fmt="jpeg"))
+    np.testing.assert_array_equal(rd.decode_raw(bgra), rgb)
+    jpeg = rd.decode_compressed(compressed_message(w, 1, np.repeat(np.repeat(gray, 8, 0), 8, 1), fmt="jpeg"))
     assert jpeg.shape == (40, 56) and np.abs(jpeg.astype(int) - np.repeat(np.repeat(gray, 8, 0), 8, 1)).mean() < 12
 
 

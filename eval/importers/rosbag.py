@@ -8,7 +8,7 @@ sync tolerance; poses interpolated between their neighbours) are attached, image
 gray and resized by ``common.preprocess``, and ground truth is the paper's formula
 ``fusion.frames.pose_changes`` (Eq. 6). ROS positions are metres; everything inside is mm.
 
-Decoding lives in :mod:`~eval.importers.rosbag_streams`, sync in :mod:`~eval.importers.rosbag_sync`
+Decoding lives in :mod:`~eval.importers.rosbag_decode`, collectors in :mod:`~eval.importers.rosbag_streams`, sync in :mod:`~eval.importers.rosbag_sync`
 and TF chains in :mod:`~eval.importers.rosbag_tf`; this module owns the bag reading and the atomic
 write: the store is built in a temporary directory beside the target and renamed at the end, so
 a failed import leaves the target untouched.
@@ -25,7 +25,9 @@ import numpy as np
 from eval.errors import EvalError
 from eval.importers.mapping import BagMapping
 from eval.importers import rosbag_streams as rs
+from eval.importers.rosbag_defaults import missing_calibration, wanted
 from eval.importers.rosbag_sync import synchronise
+from eval.importers.rosbag_tf import ChainError
 from eval.sequence import Sequence
 
 
@@ -106,56 +108,22 @@ def _connections(reader: Any, bag: Path, topic: str, allowed: tuple[str, ...], r
 
 INFO_ROLES = {"camera_info": "camera_info_topic", "camera_plane": "camera_plane_topic",
               "tactile_info": "tactile_info_topic"}
-#: what is used instead of a calibration topic the bag lacks (named in the warning)
-DEFAULTS_USED = {
-    "camera_info_topic": "camera fx = image width, centred (or the mapping's sensor.camera)",
-    "camera_plane_topic": "camera_mm_per_px per recorded pixel, centred (or sensor.camera)",
-    "tactile_info_topic": "tactile_mm_per_px per recorded pixel, centred (or sensor.tactile)",
-    "pregrasp_topic": "the mapping's pregrasp_pose, else the gripper pose at contact",
-    "finger_rects_topic": "no finger boxes (or sensor.camera.finger_rects)",
-    "markers_topic": "markers: true (or sensor.tactile.markers)",
-    "camera_calibration_topic": "covariance calibration 'gelsight' (a real sensor's one-pixel floor; "
-                                "or sensor.camera.covariance_calibration)",
-    "tactile_calibration_topic": "covariance calibration 'gelsight' (a real sensor's one-pixel floor; "
-                                 "or sensor.tactile.covariance_calibration)"}
 EXTRA_ROLES = {"finger_rects": ("finger_rects_topic", "sensor_msgs/msg/RegionOfInterest"),
                "markers": ("markers_topic", "std_msgs/msg/Bool"),
                "camera_calibration": ("camera_calibration_topic", "std_msgs/msg/String"),
                "tactile_calibration": ("tactile_calibration_topic", "std_msgs/msg/String")}
 
 
-def _wanted(reader: Any, m: BagMapping, key: str) -> bool:
-    """Whether the optional topic ``key`` is read: it is in the bag, or the mapping named it
-    explicitly (then :func:`_connections` refuses it when absent)."""
-    topic = getattr(m, key)
-    return bool(topic) and (key in m.model_fields_set or
-                            any(c.topic == topic and c.msgcount > 0 for c in reader.connections))
-
-
-def _missing_calibration(reader: Any, bag: Path, m: BagMapping) -> list[str]:
-    """Warnings for calibration topics at their defaults that the bag does not have and the
-    mapping does not replace (never a silent fallback)."""
-    given = {"camera_info_topic": "camera", "camera_plane_topic": "camera", "tactile_info_topic": "tactile",
-             "finger_rects_topic": "camera", "markers_topic": "tactile",
-             "camera_calibration_topic": "camera", "tactile_calibration_topic": "tactile"}
-    notes = []
-    for key, what in DEFAULTS_USED.items():
-        replaced = (given.get(key) in m.sensor) or (key == "pregrasp_topic" and m.pregrasp_pose)
-        if getattr(m, key) and not _wanted(reader, m, key) and not replaced:
-            notes.append(f"{bag}: no {getattr(m, key)!r} in the bag ({key}); using {what}")
-    return notes
-
-
 def _read_infos(reader: Any, bag: Path, m: BagMapping, progress: bool) -> dict[str, rs.CameraInfoCollector]:
     """The CameraInfo topics first (a few messages): they fix the frame sizes."""
-    infos = {role: rs.CameraInfoCollector() for role, key in INFO_ROLES.items() if _wanted(reader, m, key)}
+    infos = {role: rs.CameraInfoCollector() for role, key in INFO_ROLES.items() if wanted(reader, m, key)}
     conns = {}
     for role, col in infos.items():
         topic = getattr(m, INFO_ROLES[role])
         for c in _connections(reader, bag, topic, ("sensor_msgs/msg/CameraInfo",), role):
             conns[id(c)] = (f"{role} topic {topic!r}", col)
     for role, (key, typ) in EXTRA_ROLES.items():
-        if _wanted(reader, m, key):
+        if wanted(reader, m, key):
             infos[role] = rs.ListCollector()
             for c in _connections(reader, bag, getattr(m, key), (typ,), role):
                 conns[id(c)] = (f"{role} topic {getattr(m, key)!r}", infos[role])
@@ -191,7 +159,7 @@ def _collectors(reader: Any, bag: Path, m: BagMapping, images: type = rs.ImageCo
         ("pose", m.pose_topic, pose_types, rs.PoseCollector(stamp_source=m.stamp_source)),
     ]
     pose_given = m.pregrasp_pose and "pregrasp_topic" not in m.model_fields_set  # the mapping's wins
-    if m.pregrasp_topic and _wanted(reader, m, "pregrasp_topic") and not pose_given:
+    if m.pregrasp_topic and wanted(reader, m, "pregrasp_topic") and not pose_given:
         roles.append(("pregrasp", m.pregrasp_topic, POSE_TYPES[:2], rs.PregraspCollector()))
     if m.grasp_topic:
         roles.append(("grasp", m.grasp_topic, GRASP_TYPES,
@@ -258,7 +226,7 @@ def read_bag(bag: Path | str, mapping: BagMapping, *, progress: bool = False,
     try:
         infos = _read_infos(reader, bag, mapping, progress)
         mapping = _sizes(mapping, infos)
-        notes = _missing_calibration(reader, bag, mapping)
+        notes = missing_calibration(reader, bag, mapping)
         collectors = _collectors(reader, bag, mapping, images)
         start_ns = int(reader.start_time)
         _prepass_grasps(reader, bag, collectors, mapping, start_ns, progress)
@@ -303,7 +271,7 @@ def _finish_streams(bag: Path, start_ns: int, collectors: dict, m: BagMapping,
     where, pose_col = by_role["pose"]
     try:
         pose_ns, poses, more = pose_col.finish(frames=m.tf_frames, tolerance_s=m.sync_tolerance_s)
-    except (rs.StreamError, rs.ChainError) as exc:
+    except (rs.StreamError, ChainError) as exc:
         raise BagImportError(f"{bag}: {where}: {exc}") from None
     notes += [f"{bag}: {where}: {n}" for n in more]
     if len(pose_ns) == 0:

@@ -67,7 +67,7 @@ def synchronise(streams: Any, *, t0_ns: int, t1_ns: int, mapping: Any
     cam, tac = streams.camera, streams.tactile
     idx = np.flatnonzero((cam.stamps_ns >= t0_ns) & (cam.stamps_ns <= t1_ns))
     if idx.size < 2:
-        return None, 0, [f"fewer than 2 camera frames in the grasp window; skipped"]
+        return None, 0, ["fewer than 2 camera frames in the grasp window; skipped"]
     rel_s = (cam.stamps_ns[idx] - cam.stamps_ns[idx[0]]) * 1e-9
     check_stamps(rel_s, mapping.rate_hz, where=f"camera stamps of the grasp at {t0_ns * 1e-9:.3f} s")
     pick = preprocess.resample_indices(rel_s, mapping.rate_hz)

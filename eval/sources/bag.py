@@ -6,7 +6,7 @@ bag time of each image message but no pixels; the importer's synchronisation
 (:func:`eval.importers.rosbag.build_sequences`) then picks, per grasp and step, the camera and
 tactile message of that step: the choice the import makes, because it is the same code. Pass 2
 (once per grasp, when its frames are iterated) reads only that grasp's time range of the two
-image topics, decodes only the picked messages (:func:`eval.importers.rosbag_streams.decode_frame`,
+image topics, decodes only the picked messages (:func:`eval.importers.rosbag_decode.decode_frame`,
 the importer's decoding) and yields a step as soon as its camera and tactile frames are in; a
 frame is dropped once no later step needs it, so memory is bounded by the sync tolerance and
 not by the grasp length (``bench/track_memory.py``).
@@ -22,6 +22,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from eval.importers import rosbag as rb
+from eval.importers import rosbag_decode as rd
 from eval.importers import rosbag_streams as rs
 from eval.sequence import Sequence
 from eval.sources import Frame, Source, StreamedGrasp
@@ -49,7 +50,7 @@ class StampCollector(rs.ImageCollector):
         if self.windows is not None and not np.any((self.windows[:, 0] <= t_ns) & (t_ns <= self.windows[:, 1])):
             return
         if self.raw_shape is None:
-            self.raw_shape = rs.decode_frame(msg, msgtype, size=self.size, channels=self.channels)[1]
+            self.raw_shape = rd.decode_frame(msg, msgtype, size=self.size, channels=self.channels)[1]
         self.stamps.append(rs.stamp_ns(msg, t_ns, self.stamp_source))
         self.bag_ns.append(int(t_ns))
 
@@ -140,7 +141,7 @@ class BagRecording:
         size, channels = (m.camera_size, 1) if role == "camera" else (m.tactile_size, m.tactile_channels)
         where = f"{self.root}: {role} topic {getattr(m, f'{role}_topic')!r}: message {ordinal}"
         try:
-            frame, shape = rs.decode_frame(msg, msgtype, size=size, channels=channels)
+            frame, shape = rd.decode_frame(msg, msgtype, size=size, channels=channels)
         except rs.StreamError as exc:
             raise rb.BagImportError(f"{where}: {exc}") from None
         if tuple(shape[:2]) != tuple(stream.raw_shape[:2]):
