@@ -12,40 +12,29 @@ and ``paper`` (the paper's network with **random weights**, seed 0: its cost doe
 the weights; no paper-preset model is shipped).
 
 Pipelines, each grasp run in a fresh process (glibc allocator settings are process-wide):
-
-* ``baseline``: the sequential loop with DGML on the fused TorchScript step (``fast=True``),
-  glibc's default allocator and tactile ICP on KISS-ICP every step (``registration="icp"``):
-  the pipeline as it was before this bench (the old defaults). With ``--baseline-src BASE``
-  (a checkout of the commit before the speed work) it also runs that commit's code, so that
-  code changes shared by every pipeline (frame-quality checks, the keyframe chain) count in the
-  ratio too; without it the baseline runs today's code in the old configuration;
-* ``new_icp``: the estimators in worker threads (``InHandConfig.parallel``, no deadline: the
-  same output as sequential), DGML on onnxruntime with one intra-op thread and the allocator
-  tuned (``dgml.fast.tune_allocator``), tactile ICP still on KISS-ICP every step;
-* ``new``: ``new_icp`` with tactile ICP's default direct registration (Gauss-Newton on depth,
-  KISS-ICP only as fallback, :mod:`estimators.tactile_direct`), i.e. the current defaults plus
-  ``parallel=True``;
-* ``new_seq``: the factory's default configuration as it is built today (``parallel=False``:
-  the estimators one after another; onnxruntime DGML, direct tactile path): what a planner gets
-  without asking for threads, and the pipeline the goals are judged on (``DEFAULT``) when it
-  runs;
-* ``base_seq``: ``new_seq``'s configuration on the ``--baseline-src`` tree: the factory default
-  before this round of speed work, so that ``same_trajectory`` (the largest difference of the
-  fused pose change over every step, new_seq vs base_seq) shows what the code changes did to
-  the output. ``--pipelines`` picks some (baseline and one other at least).
+``baseline``, the sequential loop as before this bench (DGML on the fused TorchScript step,
+glibc's default allocator, tactile ICP on KISS-ICP every step; with ``--baseline-src BASE``, a
+checkout of the commit before the speed work, that commit's code, so shared code changes count
+in the ratio too); ``new_icp``, estimators in worker threads (``InHandConfig.parallel``, no
+deadline: same output), onnxruntime DGML on one intra-op thread with the allocator tuned
+(``dgml.fast.tune_allocator``), ICP still on KISS-ICP; ``new``, ``new_icp`` with the direct
+tactile registration (:mod:`estimators.tactile_direct`, KISS-ICP as fallback); ``new_seq``, the
+factory's default as built today (sequential, onnxruntime DGML, direct tactile path), on which
+the goals are judged (``DEFAULT``); ``base_seq``, ``new_seq``'s configuration on the
+``--baseline-src`` tree, so that ``same_trajectory`` (largest difference of the fused pose change
+over every step, new_seq vs base_seq) shows what the code changes did to the output.
+``--pipelines`` picks some (baseline and one other at least).
 
 Accuracy: where the grasp has ground truth, each run reports the paper's error of its fused
 pose changes (``accuracy``: mean |dx| + |dy| mm, mean |dtheta| deg, ``eval.metrics``).
 
-All run with one core per stream: OpenCV and torch on one thread. Clocks: ``cpu_ms`` of the
-whole step is ``time.process_time`` (every thread of the process, workers included); of a
-component it is ``time.thread_time`` in the thread that ran it (the worker's, in parallel);
-``wall_ms`` beside them (on a shared machine wall time includes the queue: the load average is
-recorded). ``minflt_per_step``: minor page faults (``getrusage``) per step. ``ratio``: baseline /
-new of the median and p99; ``ratio_seq``: baseline / new_seq; ``ratio_tactile``: new_icp / new
-(the direct tactile path alone). ``--rounds N`` runs each pipeline N times per grasp in alternating
-order (B N, N B, ...) and pools the steps, so that load drift on a shared machine falls on both.
-``flat``: median step CPU over the last 150 steps / the first 150.
+One core per stream (OpenCV and torch on one thread). ``cpu_ms`` of the whole step is
+``time.process_time`` (all threads, workers included), of a component ``time.thread_time`` in the
+thread that ran it; ``wall_ms`` beside them (it includes the queue on a shared machine: the load
+average is recorded); ``minflt_per_step``: minor page faults per step. ``ratio``: baseline / new of
+median and p99 (``ratio_seq`` against new_seq, ``ratio_tactile`` new_icp / new). ``--rounds N``
+alternates the pipelines N times per grasp (B N, N B, ...) and pools the steps, so load drift falls
+on both. ``flat``: median step CPU over the last 150 steps / the first 150.
 Prints JSON; ``--out FILE`` also writes it (atomically).
 """
 
