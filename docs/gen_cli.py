@@ -167,7 +167,11 @@ Streams the split through the DGML streaming estimator, fits the gate -> covaria
 (`fusion.gate_covariance.GateCovarianceModel`) on the residuals and writes `RUN/calibrated.pt`
 and `calibrated.json` (NEES and 95 % coverage per split) without touching the source
 checkpoint; fitting on `eval_unknown` is refused. `--target coverage` (default) rescales until
-95 % of the fitting rows lie in their 95 % ellipse (DGML residuals are heavy-tailed).""",
+95 % of the fitting rows lie in their 95 % ellipse (DGML residuals are heavy-tailed). Then the
+`calibrate-estimators` pass with the calibrated checkpoint writes `RUN/calibration.json`: the
+classical estimators' models and chain terms, and DGML's chain term recorded with the
+checkpoint's sha256 (attached to that checkpoint only; `--no-classical`: DGML's term only).
+Use it with `--calibration FILE` on `track`, `slip`, `eval` and `demo` (docs/estimators.md).""",
     "calibrate-estimators": """\
 Fits the classical estimators' covariance models (`eval.pipelines.calibrate_classical`: a
 log-variance law on their quality signals over held-out residuals, plus the physical floor)
@@ -175,8 +179,8 @@ on `--fit-split`, then the chained terms (`eval.pipelines.calibrate_chain`: with
 thresholds, chain error per source, DGML's with `--checkpoint`) on the known-object
 `--chain-splits`, and writes one calibration JSON (models plus the record: NEES / 95 %
 coverage on `--test-split` before and after). Needs pose ground truth (a simulated store, or a
-recording with a pose topic). Use it with `inhand track --calibration FILE`,
-`inhand slip --calibration FILE` or `covariance_calibration: FILE` in a sensor section;
+recording with a pose topic). Use it with `--calibration FILE` on `track`, `slip`, `eval`
+and `demo`, or `covariance_calibration: FILE` in a sensor section;
 without it the shipped `sim.json` / `gelsight.json` apply (docs/estimators.md).""",
     "export-onnx": """\
 Exports the streaming step: inputs camera / tactile (0..255), `h`, `c` (1, B, 170) (+

@@ -60,6 +60,10 @@ class CovarianceModel:
     (covariance :data:`WITHHELD_STD`, flag :data:`WITHHELD_FLAG`): on the fit split, such
     measurements were confidently wrong (:func:`fit_withhold`). ``chain``: the source's chained
     error model (:mod:`estimators.chain_calibration`), passed on in every measurement's extras.
+    ``checkpoint_sha256`` / ``checkpoint_name``: for a learned estimator (DGML), the content
+    digest and the name of the checkpoint its chain term was fitted on (:func:`checkpoint_digest`;
+    "" for the classical estimators): the term is attached only to that checkpoint
+    (:func:`estimators.learned_chain.chain_for_checkpoint`).
     """
 
     estimator: str
@@ -71,6 +75,8 @@ class CovarianceModel:
     fitted_on: str = "not fitted: the estimator's own covariance"
     withhold_below: tuple[tuple[str, float], ...] = ()
     chain: ChainTerm | None = None
+    checkpoint_sha256: str = ""
+    checkpoint_name: str = ""
 
     def __post_init__(self) -> None:
         coef = tuple(tuple(float(c) for c in row) for row in self.coef)
@@ -100,6 +106,9 @@ class CovarianceModel:
         d["signals"], d["coef"] = list(self.signals), [list(r) for r in self.coef]
         d["withhold_below"] = dict(self.withhold_below)
         d["chain"] = None if self.chain is None else self.chain.to_dict()
+        for key in ("checkpoint_sha256", "checkpoint_name"):  # classical models: not written
+            if not d[key]:
+                del d[key]
         return d
 
     @classmethod
@@ -312,18 +321,25 @@ def sensor_with_default(meta: Mapping[str, Any], *, calibration: Any = None) -> 
     return sensor
 
 
-def learned_chain(meta: Mapping, name: str = "dgml") -> ChainTerm | None:
-    """The chain term of learned estimator ``name`` from the shipped calibration a stored
-    sequence's sensor asks for (:func:`estimators.calibration.sensor_with_default`; the tactile
-    section's, else the camera's), or None. DGML's covariance is its own gate law, so its chain
-    term is attached with :func:`estimators.chain_calibration.with_chain`, not by
-    :func:`calibrate`."""
-    sensor = sensor_with_default(meta)
+def learned_model(sensor: Mapping[str, Any], name: str = "dgml") -> tuple[str, CovarianceModel | None]:
+    """The calibration a sensor asks for (``meta["sensor"]`` with its calibration made explicit,
+    :func:`sensor_with_default`: the tactile section's, else the camera's) and the entry of the
+    learned estimator ``name`` in it (None: no such entry or no section). A calibration file that
+    cannot be read is an :class:`EstimatorError` naming it."""
     section = sensor.get("tactile") or sensor.get("camera")
     if not isinstance(section, Mapping):
-        return None
+        return "", None
+    name_or_path = default_for(section)
+    return name_or_path, load_models(name_or_path).get(name)
+
+
+def learned_chain(meta: Mapping, name: str = "dgml") -> ChainTerm | None:
+    """The chain term stored for learned estimator ``name`` in the calibration a stored
+    sequence's sensor asks for, or None, *as stored*, whichever checkpoint it was fitted on:
+    estimators get it only through
+    :func:`estimators.learned_chain.chain_for_checkpoint`, which checks that."""
     try:
-        model = load_models(default_for(section)).get(name)
+        model = learned_model(sensor_with_default(meta), name)[1]
     except EstimatorError:
         return None
     return None if model is None else model.chain

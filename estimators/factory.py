@@ -12,6 +12,7 @@ Example::
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any, Callable, Literal, Mapping
 
@@ -81,38 +82,22 @@ class InHandConfig(BaseModel):
 def _dgml(sensor: Mapping[str, Any], params: Mapping[str, Any]) -> Estimator:
     """DGML (torch) is imported only when asked for; ``params["checkpoint"]`` (a .pt file or a
     run directory, :func:`dgml.checkpoint.resolve_checkpoint`) loads a checkpoint, the other
-    ``params`` go to the constructor."""
+    ``params`` go to the constructor. Its chained-error term comes from the calibration the
+    sensor asks for when that entry was fitted on this checkpoint (same content digest,
+    :func:`estimators.learned_chain.chain_for_checkpoint`: the shipped model on simulated
+    sensors, ``sim.json``; a user's model with the file ``inhand calibrate`` wrote for it);
+    otherwise DGML keeps its per-window calibration."""
+    from dgml.checkpoint import resolve_checkpoint
     from estimators.dgml import DGMLEstimator
+    from estimators.learned_chain import chain_for_checkpoint
 
     params = dict(params)
     if "checkpoint" in params:
-        file = params.pop("checkpoint")
-        if is_shipped(file):
-            params.setdefault("chain", shipped_chain(sensor))
+        file = resolve_checkpoint(params.pop("checkpoint"))
+        if "chain" not in params:
+            params["chain"] = chain_for_checkpoint(sensor, checkpoint=file)
         return DGMLEstimator.from_checkpoint(file, **params)
     return DGMLEstimator(**params)
-
-
-def is_shipped(checkpoint: Any) -> bool:
-    """Whether ``checkpoint`` is the shipped model ``dgml/pretrained/dgml.pt`` (same file)."""
-    from dgml import checkpoint as ck
-    from dgml.errors import DGMLError
-
-    shipped = Path(ck.__file__).parent / "pretrained" / "dgml.pt"
-    try:
-        return shipped.is_file() and ck.resolve_checkpoint(checkpoint).resolve() == shipped.resolve()
-    except (DGMLError, OSError):  # an unreadable path is the loader's error to report, not ours
-        return False
-
-
-def shipped_chain(sensor: Mapping[str, Any]) -> Any:
-    """The shipped DGML's chained-error term from the calibration the sensor asks for
-    (``sim.json`` on simulated sensors; None for real sensors, which have no pose truth to fit
-    it on). Only the shipped model gets it: the term was fitted on that model's residuals
-    (``eval.pipelines.calibrate_chain``); another checkpoint keeps its per-window calibration."""
-    from estimators.calibration import learned_chain
-
-    return learned_chain({"sensor": sensor})
 
 
 def _classical(kind: Classical) -> Callable[[Mapping[str, Any], Mapping[str, Any]], Estimator]:
@@ -146,9 +131,18 @@ TRACKERS: dict[str, Callable[[TrackerConfig], Tracker]] = {
 
 
 def build(cfg: InHandConfig | Mapping[str, Any], *, sensor: Mapping[str, Any] | None = None,
-          registry: Mapping[str, Callable] | None = None) -> InHandTracker:
+          registry: Mapping[str, Callable] | None = None,
+          calibration: str | os.PathLike | None = None) -> InHandTracker:
     """An :class:`InHandTracker` for ``cfg`` (a config or its dict); ``sensor`` is the
-    sequence's ``meta["sensor"]``; ``registry`` adds or overrides estimator builders."""
+    sequence's ``meta["sensor"]`` (best with its calibration made explicit,
+    :func:`estimators.calibration.sensor_with_default`); ``calibration``: a calibration file
+    (``inhand calibrate``, ``inhand calibrate-estimators``) every sensor section uses instead;
+    ``registry`` adds or overrides estimator builders."""
+    if calibration is not None:
+        from estimators.calibration import load_models, sensor_with_default
+
+        load_models(str(Path(calibration).resolve()))  # a bad file: one error naming it, first
+        sensor = sensor_with_default({"sensor": dict(sensor or {})}, calibration=calibration)
     if not isinstance(cfg, InHandConfig):
         try:
             cfg = InHandConfig.model_validate(cfg)

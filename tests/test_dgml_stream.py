@@ -139,9 +139,17 @@ def test_bad_frames_never_crash_and_grow_the_covariance(dataset, run):
 
 
 def test_calibrate_writes_a_gate_model_the_estimator_uses(dataset, run, capsys):
-    assert main(["calibrate", str(run), "--data", str(dataset), "--no-progress"]) == 0
+    assert main(["calibrate", str(run), "--data", str(dataset), "--no-progress"]) == 1
+    assert "no sensor section" in capsys.readouterr().err   # synthetic: no classical estimators
+    assert not (run / "calibrated.pt").exists()              # refused before the gate fit
+    assert main(["calibrate", str(run), "--data", str(dataset), "--no-progress", "--no-classical"]) == 0
     text = capsys.readouterr().out
     assert "eval_known [all]" in text and "eval_unknown [window_end]" in text
+    from estimators.calibration import load_models
+    from estimators.learned_chain import checkpoint_digest
+
+    dgml = load_models(str(run / "calibration.json"))["dgml"]   # DGML's chain term, for calibrated.pt
+    assert dgml.chain is not None and dgml.checkpoint_sha256 == checkpoint_digest(run / "calibrated.pt")
     ckpt = load_checkpoint(run / "calibrated.pt")
     gate = GateCovarianceModel.from_dict(dict(ckpt["gate_covariance"]))
     rep = ckpt["calibration"]
@@ -293,11 +301,16 @@ def test_chain_term_rides_on_every_window_and_changes_nothing_else(dataset, run)
         assert not set(CHAIN_A) & set(p.extras)
 
 
-def test_factory_gives_the_chain_term_to_the_shipped_model_on_simulated_sensors_only(tmp_path):
+def test_factory_gives_the_chain_term_to_the_checkpoint_it_was_fitted_on(tmp_path):
+    """sim.json records the shipped model's digest: the shipped model (or a byte-identical copy)
+    gets its term on simulated sensors, a changed checkpoint does not (warned), real sensors
+    (gelsight.json: no DGML entry) never."""
     import shutil
+    import warnings
 
     from estimators.calibration import learned_chain, sensor_with_default
-    from estimators.factory import ESTIMATORS, is_shipped
+    from estimators.factory import ESTIMATORS
+    from estimators.learned_chain import CalibrationWarning
 
     shipped = __import__("pathlib").Path(__import__("dgml").__file__).parent / "pretrained" / "dgml.pt"
     if not shipped.is_file():
@@ -306,9 +319,18 @@ def test_factory_gives_the_chain_term_to_the_shipped_model_on_simulated_sensors_
     sim = sensor_with_default(meta)
     term = learned_chain(meta)
     assert term is not None and max(term.b) > 0  # sim.json carries the fitted term
-    assert is_shipped(shipped) and not is_shipped(tmp_path / "missing.pt")
     assert ESTIMATORS["dgml"](sim, {"checkpoint": str(shipped)}).chain == term
     assert ESTIMATORS["dgml"]({"camera": {}, "tactile": {}}, {"checkpoint": str(shipped)}).chain is None  # real
-    copy = tmp_path / "mine.pt"
-    shutil.copy(shipped, copy)  # same weights, but a model of the user's: its residuals were not fitted
-    assert not is_shipped(copy) and ESTIMATORS["dgml"](sim, {"checkpoint": str(copy)}).chain is None
+    copy = tmp_path / "copy.pt"
+    shutil.copy(shipped, copy)  # the same bytes: the same model, the same residuals
+    assert ESTIMATORS["dgml"](sim, {"checkpoint": str(copy)}).chain == term
+    mine = tmp_path / "mine.pt"
+    ckpt = load_checkpoint(shipped)
+    ckpt["note"] = "retrained"
+    torch.save(ckpt, mine)  # another model of the user's: its residuals were not fitted
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert ESTIMATORS["dgml"](sim, {"checkpoint": str(mine)}).chain is None
+        assert ESTIMATORS["dgml"](sim, {"checkpoint": str(mine)}).chain is None
+    said = [str(w.message) for w in caught if issubclass(w.category, CalibrationWarning)]
+    assert len(said) == 1 and str(mine) in said[0] and "dgml/pretrained/dgml.pt" in said[0]

@@ -25,6 +25,20 @@ def _set_threads(n: int) -> None:
     set_threads(n)
 
 
+def calibration_option():
+    """``--calibration FILE``: as ``inhand track`` takes it, for every sensor section."""
+    return typer.Option(None, "--calibration", help="calibration JSON (inhand calibrate, inhand "
+                        "calibrate-estimators) for every sensor section (default: the shipped ones)")
+
+
+def _calibration(calibration: Path | None) -> Path | None:
+    """The file resolved, read once before any work (a bad one: one line naming it)."""
+    from eval.commands.ros import check_calibration
+
+    check_calibration(calibration)
+    return None if calibration is None else calibration.resolve()
+
+
 def _split_paths(values: list[Path]) -> list[Path]:
     """``--checkpoints a --checkpoints b`` and ``--checkpoints a,b`` both give [a, b]."""
     out = []
@@ -49,6 +63,7 @@ def evaluate(
                                     "(every setup under every sensor failure, unknown objects)"),
     robustness_scenarios: str = typer.Option("all", help="fault-matrix scenarios: all, or "
                                              "comma-separated names (see docs/robustness.md)"),
+    calibration: Optional[Path] = calibration_option(),
     data_flag: Optional[Path] = opt.deprecated_input_flag(),
 ) -> None:
     """Paper Tables I/II, gate under noise, gate per object, learning curves, tracking comparison.
@@ -61,6 +76,7 @@ def evaluate(
     from eval.corruptions import parse
     from eval.errors import EvalError
 
+    calibration = _calibration(calibration)
     ckpts = tuple(resolve_checkpoint(p) for p in _split_paths(checkpoints))
     if ckpts:
         _set_threads(threads)
@@ -78,10 +94,10 @@ def evaluate(
     from eval.store import Dataset, atomic_write_text
 
     Dataset.open(data)  # a missing dataset is refused before anything is written
-    inputs = (data, *ckpts, *([long_data] if long_data else []))
+    inputs = (data, *ckpts, *([long_data] if long_data else []), *([calibration] if calibration else []))
     with staged_dir(out, markers=("config.json", "metrics.json"), inputs=inputs) as tmp:  # swapped whole
         cfg = EvalConfig(data=data, out=tmp, checkpoints=ckpts, long_data=long_data, scenarios=scenarios,
-                         max_sequences=max_sequences, max_long=max_long, seed=seed,
+                         max_sequences=max_sequences, max_long=max_long, seed=seed, calibration=calibration,
                          robustness=_robustness(robustness_scenarios) if robustness else ())
         run_evaluation(cfg, echo=typer.echo)
         atomic_write_text(tmp / "config.json", cfg.model_copy(update={"out": out}).model_dump_json(indent=1))
@@ -152,6 +168,7 @@ def demo(
     threads: int = opt.threads_option(),
     robustness: bool = typer.Option(True, help="the small fault matrix (normal, camera / "
                                     "tactile noise, camera blackout mid-grasp, one drifting input)"),
+    calibration: Optional[Path] = calibration_option(),
 ) -> None:
     """The main job: simulate held-out data, load the shipped checkpoints, compare, report.
 
@@ -161,6 +178,7 @@ def demo(
     from eval.experiments.runner import EvalConfig, run_evaluation
 
     t0 = time.perf_counter()
+    calibration = _calibration(calibration)
     ckpts = [resolve_checkpoint(p) for p in _split_paths(checkpoints)] or shipped_checkpoints()
     notes = [] if ckpts else ["no shipped DGML checkpoints found (dgml/pretrained/*.pt): DGML rows are missing"]
     if ckpts:
@@ -169,6 +187,7 @@ def demo(
     from eval.experiments.robustness import DEMO_SCENARIOS
 
     cfg = EvalConfig(data=short, out=out, checkpoints=tuple(ckpts), long_data=long_, seed=seed,
-                     max_sequences=max_sequences, robustness=DEMO_SCENARIOS if robustness else ())
+                     max_sequences=max_sequences, robustness=DEMO_SCENARIOS if robustness else (),
+                     calibration=calibration)
     run_evaluation(cfg, notes=notes, echo=typer.echo)
     typer.echo(f"{out}/report.md written in {time.perf_counter() - t0:.0f} s")

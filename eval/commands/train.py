@@ -101,10 +101,21 @@ def calibrate(
                                     "logit_quadratic | binned | constant."),
     target: opt.CalibrationTarget = Opt(opt.CalibrationTarget.coverage, help="coverage (95% of "
                                         "rows in their 95% ellipse) | nees (mean 3)."),
+    calibration_out: Optional[Path] = Opt(None, help="Calibration file of every estimator "
+                                          "(default: calibration.json beside the checkpoint)."),
+    no_classical: bool = Opt(False, "--no-classical", help="Calibration file with DGML's chain "
+                             "term only (skip the classical estimators' fit)."),
+    sequences: int = Opt(12, min=1, help="Estimators' pass: at most this many sequences per split."),
     threads: int = opt.threads_option(),
     no_progress: bool = Opt(False, "--no-progress", help="Hide the progress bars."),
 ) -> None:
-    """Fit DGML's gate -> covariance model on held-out sequences; write a calibrated checkpoint.
+    """Fit DGML's gate -> covariance model and every estimator's calibration; write both.
+
+    Writes the calibrated checkpoint (RUN/calibrated.pt) and one calibration file
+    (RUN/calibration.json): the classical estimators' per-measurement models and chain terms
+    (as calibrate-estimators fits them: fit on train, NEES on eval_unknown) and DGML's chain
+    term fitted on the calibrated checkpoint (recorded with its sha256). Use both with
+    `inhand track DATA --checkpoint RUN --calibration RUN/calibration.json` (also slip, eval, demo).
 
     Example: inhand calibrate RUN --data DATA/paper
     """
@@ -112,26 +123,37 @@ def calibrate(
 
     from common.atomic import atomic_write_text
     from dgml.runtime import set_threads
+    from eval.commands.calibrate_estimators import EstimatorPass, write_calibration
     from eval.pipelines.calibrate import calibrate as run_calibration
+    from eval.store import Dataset
 
     set_threads(threads)
+    plan = EstimatorPass(learned_splits=(split,), sequences=sequences, classical=not no_classical)
+    plan.check(Dataset.open(data), learned=True)  # before the gate fit: nothing half-done
     splits = tuple(s for s in report.split(",") if s)
     rep = run_calibration(run, data, split=split, report_splits=splits, out=out,
                           max_sequences=max_sequences, kind=kind.value, target=target.value,
                           progress=not no_progress)
     dest = Path(rep["out"])
     atomic_write_text(dest.with_suffix(".json"), json.dumps(rep, indent=1) + "\n")
+    _echo_gate_report(rep, split)
+    typer.echo(f"{dest}: gate covariance model ({rep['kind']}) fitted on {split}")
+    models, record = plan.run(data, checkpoint=dest)
+    write_calibration(calibration_out or dest.with_name("calibration.json"), models,
+                      {**record, "calibrated_checkpoint": str(dest)}, echo=typer.echo)
+
+
+def _echo_gate_report(rep: dict, split: str) -> None:
     raw = rep["before_target"]["all"]
     typer.echo(f"{split} [fit, before --target]: mean NEES {raw['mean_nees']:.2f}, 95% coverage "
                f"{raw['coverage95']:.3f}; total inflation after it {rep['inflation']:.3g}")
     for name, stats in rep["splits"].items():
         for rows, s in stats.items():
             if isinstance(s, dict):
-                typer.echo(f"{name} [{rows}]: {s['rows']} rows, mean NEES {s['mean_nees']:.2f} "
+                typer.echo(f"dgml {name} [{rows}]: {s['rows']} rows, mean NEES {s['mean_nees']:.2f} "
                            f"(3 = calibrated), 95% coverage {s['coverage95']:.3f}")
             else:
-                typer.echo(f"{name}: {s}")
-    typer.echo(f"{dest}: gate covariance model ({rep['kind']}) fitted on {split}")
+                typer.echo(f"dgml {name}: {s}")
 
 
 def export_onnx(

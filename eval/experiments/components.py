@@ -38,20 +38,22 @@ def dgml_predictors(checkpoints: list[Path]) -> tuple[dict[str, Predictor], list
     return preds, notes, paths
 
 
-def _classical_factory(build, kind: str) -> Callable[[Sequence], object]:
+def _classical_factory(build, kind: str, calibration: Path | None = None) -> Callable[[Sequence], object]:
     from estimators.calibration import sensor_with_default
 
     def make(seq: Sequence):   # simulated data: the simulator's calibration (sim.json)
-        return build(kind, sensor_with_default(seq.meta))
+        return build(kind, sensor_with_default(seq.meta, calibration=calibration))
 
     return make
 
 
-def classical_sources(kinds=CLASSICAL) -> tuple[dict[str, Source], list[str]]:
-    """``{kind: Source}`` built per sequence from its ``meta["sensor"]`` by ``build_classical``."""
+def classical_sources(kinds=CLASSICAL, *, calibration: Path | None = None
+                      ) -> tuple[dict[str, Source], list[str]]:
+    """``{kind: Source}`` built per sequence from its ``meta["sensor"]`` by ``build_classical``
+    (``calibration``: a calibration file every sensor section uses instead of its default)."""
     from estimators.runner import build_classical as build
 
-    return {k: source_from_estimator(_classical_factory(build, k)) for k in kinds}, []
+    return {k: source_from_estimator(_classical_factory(build, k, calibration)) for k in kinds}, []
 
 
 def dgml_source(predictor: Predictor | None, checkpoint: Path | None, dataset=None

@@ -80,19 +80,26 @@ def drifted(source: Source, per_step: tuple[float, float, float] = DRIFT_PER_STE
     return run
 
 
-def with_learned_chain(sources: Mapping[str, Source], name: str = LEARNED) -> dict[str, Source]:
-    """``sources`` with the learned source's measurements carrying its chained-error term from
-    the sequence's shipped calibration (:func:`estimators.calibration.learned_chain`):
-    the classical estimators attach theirs themselves (``estimators.calibration.calibrate``)."""
-    if name not in sources:
+def with_learned_chain(sources: Mapping[str, Source], name: str = LEARNED, *,
+                       checkpoint: Path | None = None, calibration: Path | None = None
+                       ) -> dict[str, Source]:
+    """``sources`` with the learned source's measurements carrying its chained-error term by the
+    factory's rule (:func:`estimators.learned_chain.chain_for_checkpoint`): the term of the
+    calibration each sequence's sensor asks for (``calibration``: a file every section uses,
+    :func:`estimators.calibration.sensor_with_default`) when it was fitted on ``checkpoint``,
+    the learned source's checkpoint; none without one. The classical estimators attach theirs
+    themselves (``estimators.calibration.calibrate``)."""
+    if name not in sources or checkpoint is None:
         return dict(sources)
-    from estimators.calibration import learned_chain
+    from estimators.calibration import sensor_with_default
     from estimators.chain_calibration import with_chain
+    from estimators.learned_chain import chain_for_checkpoint
 
     src = sources[name]
 
     def run(seq: Sequence) -> list[Measurement]:
-        term = learned_chain(seq.meta, name)
+        sensor = sensor_with_default(seq.meta, calibration=calibration)
+        term = chain_for_checkpoint(sensor, checkpoint=checkpoint, name=name)
         return [with_chain(m, term) for m in src(seq)]
 
     return {**sources, name: run}
@@ -177,10 +184,13 @@ def run_robustness(ds: Dataset, names: list[str], sources: Mapping[str, Source],
                    scenarios: Iterable[str] = tuple(SCENARIOS), drift_source: str = DRIFT_SOURCE,
                    drift_per_step: tuple[float, float, float] = DRIFT_PER_STEP,
                    long_ds: Dataset | None = None, long_names: list[str] = (), seed: int = 0,
-                   progress: Callable | None = None, notes: list[str] | None = None) -> dict:
+                   progress: Callable | None = None, notes: list[str] | None = None,
+                   dgml_checkpoint: Path | None = None, calibration: Path | None = None) -> dict:
     """``{"robustness": ..., "robustness_summary": ...}`` over ``names`` of ``ds`` (plus the
-    drift scenario when ``drift_source`` is a source, and ``long`` over ``long_names``)."""
-    shared = shared_cache(with_learned_chain(sources), inputs)
+    drift scenario when ``drift_source`` is a source, and ``long`` over ``long_names``);
+    ``dgml_checkpoint`` / ``calibration``: see :func:`with_learned_chain`."""
+    learned = with_learned_chain(sources, checkpoint=dgml_checkpoint, calibration=calibration)
+    shared = shared_cache(learned, inputs)
     setups = robustness_setups(shared, trackers) + [HOLD]
     trackers = {**trackers, HOLD.tracker: hold}
     kw = dict(seed=seed, progress=progress, notes=notes, inputs=inputs)
@@ -235,7 +245,8 @@ def figure(summary: Mapping[str, Mapping], path: Path) -> Path:
 def robustness_experiment(ds: Dataset, groups: Mapping[str, list[str]], long_ds: Dataset | None,
                           sources: Mapping[str, Source], trackers: Mapping[str, TrackFn], *,
                           scenarios: Iterable[str], max_long: int | None, seed: int,
-                          fig_dir: Path, notes: list[str], progress: Callable | None = None
+                          fig_dir: Path, notes: list[str], progress: Callable | None = None,
+                          dgml_checkpoint: Path | None = None, calibration: Path | None = None
                           ) -> tuple[dict, dict]:
     """The matrix on the unknown objects (else every group given) and the long grasps:
     the ``metrics.json`` part and ``{"robustness": [(figure, caption)]}``."""
@@ -248,7 +259,7 @@ def robustness_experiment(ds: Dataset, groups: Mapping[str, list[str]], long_ds:
     long_names = evenly_spaced(long_ds.names, max_long) if long_ds is not None else []
     res = run_robustness(ds, names, sources, trackers, inputs=SOURCE_INPUTS, scenarios=scenarios,
                          long_ds=long_ds, long_names=long_names, seed=seed, progress=progress,
-                         notes=notes)
+                         notes=notes, dgml_checkpoint=dgml_checkpoint, calibration=calibration)
     fig = figure(res["robustness_summary"], Path(fig_dir) / "robustness.png")
     return res, {"robustness": [(fig, "fault matrix: everything graph vs best single input vs "
                                       "classical-only graph, per scenario")]}
@@ -308,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     res, _ = robustness_experiment(ds, {"unknown": unknown}, long_ds, sources, trackers,
                                    scenarios=[s for s in args.scenarios.split(",") if s],
                                    max_long=args.max_long, seed=0, fig_dir=args.out / "figures",
-                                   notes=notes, progress=_progress)
+                                   notes=notes, progress=_progress, dgml_checkpoint=args.checkpoint)
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "robustness.json", json.dumps({**res, "notes": notes}, indent=1))
     text = _table(res["robustness"], res["robustness_summary"])

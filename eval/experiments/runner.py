@@ -46,6 +46,8 @@ class EvalConfig(BaseModel):
                                                       "(eval.corruptions.parse), e.g. tactile:dropout(p=0.3)")
     robustness: tuple[str, ...] = Field((), description="fault-matrix scenarios "
                                         "(eval.experiments.robustness.SCENARIOS); () = none")
+    calibration: Path | None = Field(None, description="calibration file (inhand calibrate) the "
+                                     "estimators use instead of each sensor's shipped default")
 
 
 def _tqdm(desc: str):
@@ -197,7 +199,7 @@ def _components(cfg: EvalConfig, ds: Dataset, predictors, sources, trackers, not
         ckpt_variant = {p: v for v, p in paths.items()}
     predictors = {k: CachedPredictor(v) for k, v in predictors.items()}  # tracking reuses them
     if sources is None:
-        sources, n = components.classical_sources()
+        sources, n = components.classical_sources(calibration=cfg.calibration)
         dgml_ckpt = next((p for p, v in ckpt_variant.items() if v == "dgml"), None)
         d, n2 = components.dgml_source(predictors.get("dgml"), dgml_ckpt, ds)
         sources = {**d, **sources}
@@ -263,7 +265,9 @@ def run_evaluation(cfg: EvalConfig, *, predictors: Mapping[str, Predictor] | Non
         rob, rfigs = robustness_experiment(ds, track_groups, long_ds, sources, trackers,
                                            scenarios=cfg.robustness, max_long=cfg.max_long,
                                            seed=cfg.seed, fig_dir=fig_dir, notes=notes,
-                                           progress=_tqdm("robustness"))
+                                           progress=_tqdm("robustness"), calibration=cfg.calibration,
+                                           dgml_checkpoint=next((p for p, v in ckpt_variant.items()
+                                                                 if v == "dgml"), None))
         metrics.update(rob), figs.update(rfigs)
     details["findings"] = details.get("findings", []) + tracking_findings(tracking, tdetails.get("long_growth", {}))
     metrics["tracking"] = tracking

@@ -33,6 +33,7 @@ import numpy as np
 
 from estimators import calibration as cal
 from estimators import chain_calibration as chain
+from estimators.learned_chain import fitted_checkpoint
 from fusion import se2
 from fusion.consistency import INPUT_GROUP, informative
 
@@ -141,6 +142,9 @@ def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[s
         grasps += grasp_measurements((ds.load(n) for n in learned),
                                      {LEARNED: sources_for(bare, (), checkpoint)[LEARNED]})
     fitted, record = fit_terms(grasps, models, target=target)
+    if "chain" in record.get(LEARNED, {}):  # the checkpoint it was fitted on (estimators.learned_chain)
+        fitted[LEARNED] = dataclasses.replace(fitted[LEARNED], **fitted_checkpoint(checkpoint))
+        record[LEARNED].update(fitted_checkpoint(checkpoint))
     return fitted, {"splits": splits, "sequences": len(names), "target": target,
                     "learned_splits": learned_splits if learned else [], "learned_sequences": len(learned),
                     "checkpoint": None if checkpoint is None else str(checkpoint), "estimators": record}
