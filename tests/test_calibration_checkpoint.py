@@ -222,6 +222,16 @@ def test_eval_and_demo_refuse_a_bad_calibration_file_in_one_line(command, tiny_s
     assert not out.exists()
 
 
+def test_calibrate_refuses_before_the_gate_fit_when_the_pass_cannot_run(tiny_store, tmp_path, capsys):
+    out = tmp_path / "cal.pt"
+    base = ["calibrate", str(tmp_path / "run"), "--data", str(tiny_store), "--out", str(out)]
+    assert main([*base, "--no-classical"]) == 1   # eval_known holds one grasp: no chain term
+    assert "at least 2 grasps" in _one_line_error(capsys)
+    assert main(base) == 1                        # the classical pass needs a train split
+    assert "train" in _one_line_error(capsys)
+    assert not out.exists() and not (tmp_path / "calibration.json").exists()
+
+
 @pytest.mark.slow
 def test_calibrate_writes_the_checkpoint_and_one_file_that_track_uses(small_dataset, tmp_path, capsys):
     """``inhand calibrate`` on the simulator's small preset (the shipped weights refitted, one

@@ -74,13 +74,14 @@ class EstimatorPass:
     chain: bool = True
 
     def check(self, ds, *, learned: bool) -> None:
-        """:func:`check_inputs` for what this pass reads (``learned``: a DGML checkpoint is given)."""
+        """:func:`check_inputs` for what this pass reads (``learned``: a DGML checkpoint is given),
+        at least 2 grasps per chain term, and sensor sections for the classical estimators."""
+        from eval.errors import EvalError
+
         check_inputs(ds, fit_split=self.fit_split if self.classical else None,
                      test_split=self.test_split if self.classical else None,
                      chain_splits=list(self.chain_splits) if self.chain and self.classical else [],
                      learned_splits=list(self.learned_splits) if self.chain and learned else [])
-        from eval.errors import EvalError
-
         for group in ([self.chain_splits] if self.classical else []) + ([self.learned_splits] if learned else []):
             if self.chain and sum(min(self.sequences, len(ds.split(s))) for s in group) < 2:
                 raise EvalError(f"--sequences {self.sequences}: the chain terms need at least 2 "
