@@ -58,6 +58,17 @@ BAD_STEP_INFLATION = 10.0
 #: ``inhand demo``: camera replaced by noise, fused 7.1 mm with x11 vs 4.7 mm for the classical
 #: graph). A model whose gate does react (``dgml-ca``) may pass ``blind_inflation=0``.
 BLIND_INFLATION = 1e4
+#: variance factor of a window whose every tactile step had lost contact (the imprint faded,
+#: :class:`estimators.quality.ContactMonitor`; scaled by the share of such steps): the same 1e4
+#: as a blind modality, derived, not fitted. The network was trained on grasps in contact
+#: throughout; a gel without contact is outside its training data and the clean-trained gate
+#: does not react to it (alpha 0.869 vs 0.873 on the same windows with contact, 8 eval_unknown
+#: grasps), so nothing bounds its output there. Measured on 16 eval_known grasps, contact lost
+#: from mid-grasp raises its windows' x error 1.65x (rms 0.72 -> 1.19 mm, NEES 1.09 -> 1.76); on
+#: the unknown objects its error is unchanged but biased (y 2.5-6 mm per window on the green
+#: bottle, claimed 1.7-2.8) and, with the tactile estimators withheld, it pulls the fused track
+#: (docs/robustness.md, "DGML when the gel loses contact"). ``contact_inflation=0``: off.
+CONTACT_INFLATION = BLIND_INFLATION
 EMITS = ("window", "partial")
 
 
@@ -132,7 +143,7 @@ class DGMLEstimator:
                  emit: str = "window", name: str = "dgml", device: str = "cpu",
                  history: list[dict[str, Any]] | None = None, step_fn: Any = None,
                  fast: bool | str | None = None, blind_inflation: float = BLIND_INFLATION,
-                 chain: ChainTerm | None = None):
+                 chain: ChainTerm | None = None, contact_inflation: float = CONTACT_INFLATION):
         if emit not in EMITS:
             raise EstimatorError(f"emit: expected one of {EMITS}, got {emit!r}")
         self.model = model.eval().to(device)
@@ -141,9 +152,10 @@ class DGMLEstimator:
         if self.mode == "windowed" and self.window < 2:
             raise EstimatorError("windowed DGML needs window >= 2 (windows overlap by one step)")
         self.calibrated = gate_model is not None
-        if not (np.isfinite(blind_inflation) and blind_inflation >= 0):
-            raise EstimatorError(f"blind_inflation: expected a finite number >= 0, got {blind_inflation!r}")
-        self.blind_inflation = float(blind_inflation)
+        for key, v in (("blind_inflation", blind_inflation), ("contact_inflation", contact_inflation)):
+            if not (np.isfinite(v) and v >= 0):
+                raise EstimatorError(f"{key}: expected a finite number >= 0, got {v!r}")
+        self.blind_inflation, self.contact_inflation = float(blind_inflation), float(contact_inflation)
         self.chain = chain
         self.gate_model = gate_model or default_gate_model(history, self.window)
         self.emit, self.name, self.device = emit, name, torch.device(device)
@@ -151,7 +163,7 @@ class DGMLEstimator:
             m for m, used in (("camera", model.uses_camera), ("tactile", model.uses_tactile)) if used)
         self._step = step_fn or _inference_step(model, fast, device)
         self._means = (float(model.input_mean[0]), float(model.input_mean[1]))
-        self.health: dict[str, int] = {"bad_frames": 0, "bad_outputs": 0}
+        self.health: dict[str, int] = {"bad_frames": 0, "bad_outputs": 0, "contact_lost_frames": 0}
         self._state = None
 
     @classmethod
@@ -191,7 +203,10 @@ class DGMLEstimator:
         except Exception:  # None, wrong shape or dtype: a constant frame, flagged
             a, bad = np.full((1,) + tuple(hw), fill, np.uint8), True
         else:
-            bad |= self._blind(a[0], k)
+            blind = self._blind(a[0], k)
+            bad |= blind
+            if k == 1 and not blind:
+                self._contact(a[0])
         return torch.from_numpy(np.ascontiguousarray(a)).to(self.device), bad
 
     def _blind(self, img: np.ndarray, k: int) -> bool:
@@ -211,6 +226,17 @@ class DGMLEstimator:
         self._blind_steps += int(bool(flags))
         return bool(flags)
 
+    def _contact(self, img: np.ndarray) -> None:
+        """Count a tactile step whose imprint has faded (:class:`estimators.quality.ContactMonitor`,
+        the grasp's first clean gel frame as the contact reference) and raise ``contact_lost``."""
+        if self._contact_monitor is None:
+            self._contact_monitor = ql.ContactMonitor()
+            self._contact_monitor.reset(first=img)
+        elif self._contact_monitor.lost(img):
+            self._flags.add(ql.CONTACT_LOST)
+            self._lost_steps += 1
+            self.health["contact_lost_frames"] += 1
+
     # -- protocol ---------------------------------------------------------------------------
     def reset(self, *, first_frame: Frame) -> None:
         """Start a grasp: step ``first_frame.index`` is the first window's first step."""
@@ -225,6 +251,8 @@ class DGMLEstimator:
         self._quality: list = [None, None]  # per-modality frame-quality detectors
         self._flags: set[str] = set()
         self._blind_steps = 0
+        self._contact_monitor: ql.ContactMonitor | None = None
+        self._lost_steps = 0  # tactile steps of the window without contact
         self._last = first_frame
         self._feed(first_frame)
 
@@ -262,7 +290,7 @@ class DGMLEstimator:
         self._i0, self._t0 = int(frame.index), float(frame.stamp)
         self._state = self.model.initial_state(1, self.device)
         self._alphas, self._betas, self._bad, self._steps = [], [], 0, 0
-        self._flags, self._blind_steps = set(), 0
+        self._flags, self._blind_steps, self._lost_steps = set(), 0, 0
         self._feed(frame)
 
     def update(self, *, frame: Frame) -> Measurement | None:
@@ -295,8 +323,12 @@ class DGMLEstimator:
         n_steps = max(len(self._alphas), 1)
         cov = cov * (1.0 + BAD_STEP_INFLATION * min(self._bad, n_steps) / n_steps
                      + self.blind_inflation * min(self._blind_steps, n_steps) / n_steps)
+        if self._lost_steps:  # apart, so that a window in contact is computed as before, bit for bit
+            cov = cov * (1.0 + self.contact_inflation * min(self._lost_steps, n_steps) / n_steps)
         extras = {"alpha": alpha, "beta": beta, "span": float(span), "bad_steps": float(self._bad),
                   "calibrated": float(self.calibrated)}
+        if self._lost_steps:
+            extras["contact_lost_steps"] = float(self._lost_steps)
         if self.chain is not None:  # chained-error model (estimators.chain_calibration)
             extras.update(self.chain.extras())
         y = y.copy()

@@ -20,7 +20,9 @@ the input carries no information at all, returns its "lost" covariance.
   sets the scale.
 - **contact lost** (tactile): the imprint's strength (contrast of the gel's high-pass) fades
   against the contact reference; the fade is evidence (of slip or release), reported as
-  ``contact_fade`` in [0, 1].
+  ``contact_fade`` in [0, 1]. :class:`ContactMonitor` does it for a consumer without a high-pass
+  of its own (DGML): the contrast finer than a block of the occlusion grid
+  (:func:`imprint_contrast`) against the first frame's (the grasp starts in contact).
 """
 
 from __future__ import annotations
@@ -292,3 +294,45 @@ def contact_fade(strength: float, reference: float) -> float:
     if reference <= 1e-9:
         return 0.0
     return float(np.clip(1.0 - strength / reference, 0.0, 1.0))
+
+
+def imprint_contrast(g: np.ndarray, blocks: int = 8) -> float:
+    """RMS of the within-block standard deviations of an (H, W) grey image on a ``blocks`` x
+    ``blocks`` grid (grey levels): the contrast of detail finer than a block (a contact's
+    imprint), without the smooth illumination and vignetting a gel keeps without contact (they
+    vary little inside a block). Scale-free: a block is the same share of the image at any size."""
+    _, sd = block_stats(np.asarray(g, np.float64), blocks)
+    return float(np.sqrt(np.mean(sd * sd)))
+
+
+class ContactMonitor:
+    """Contact-loss detector of one tactile stream, from the frames alone: the first frame's
+    :func:`imprint_contrast` is the contact reference, each later frame's fade against it is
+    :func:`contact_fade`, and a fade above ``contact_lost_fade`` is :data:`CONTACT_LOST`. A
+    reference below ``blank_std`` (a grasp that starts without an imprint) never flags: there
+    is nothing to lose. Measured at DGML's 40x30 input on the paper preset (10 grasps each of
+    train / eval_known / eval_unknown): in-contact frames keep 0.69-1.0 of the first frame's
+    contrast, frames of the ``contact_lost`` corruption 0.10-0.33; the 9 real
+    ``gelsight_camera_slip`` grasps and the 6 GelSight Mini videos 0.93-1.40 (no flag). A real
+    gel's markers and texture stay without contact: the ``gelsight_ball_press`` no-contact frame
+    keeps 0.81-0.95 of a 2 mm ball press's contrast, so there a lost contact is not flagged
+    (the detector errs towards the estimator's unflagged behaviour)."""
+
+    def __init__(self, *, config: QualityConfig | None = None):
+        self.config = config or QualityConfig()
+        self._reference = 0.0
+
+    def reset(self, *, first: np.ndarray) -> float:
+        """Take ``first`` (H, W[, C]) as the contact reference; returns its contrast."""
+        self._reference = imprint_contrast(gray(first), self.config.blocks)
+        return self._reference
+
+    def fade(self, img: np.ndarray) -> float:
+        """``contact_fade`` in [0, 1] of an (H, W[, C]) frame against the reference."""
+        if self._reference < self.config.blank_std:
+            return 0.0
+        return contact_fade(imprint_contrast(gray(img), self.config.blocks), self._reference)
+
+    def lost(self, img: np.ndarray) -> bool:
+        """Whether the frame's imprint has faded past ``contact_lost_fade``."""
+        return self.fade(img) > self.config.contact_lost_fade
