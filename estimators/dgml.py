@@ -29,6 +29,11 @@ Bad input never raises: a missing, wrongly shaped or non-finite frame is replace
 training mean intensity (NaN pixels of a float frame are replaced alone), counted in
 ``extras["bad_steps"]``, and the covariance is multiplied by ``1 + BAD_STEP_INFLATION * bad /
 span``. A non-finite network output yields no measurement (``None``) and resets the window.
+A blind modality (noise, blackout) and a gel that has lost contact (its imprint faded against
+the grasp's first gel frame, :class:`estimators.quality.ContactMonitor`) are flagged in the
+measurement's health (``camera_noise`` ..., ``contact_lost``) and make their share of the window
+uninformative (``BLIND_INFLATION``, ``CONTACT_INFLATION``): the clean-trained gate reacts to
+neither.
 """
 
 from __future__ import annotations
