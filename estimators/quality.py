@@ -310,9 +310,9 @@ class ContactMonitor:
     :func:`imprint_contrast` is the contact reference, each later frame's fade against it is
     :func:`contact_fade`, and a fade above ``contact_lost_fade`` is :data:`CONTACT_LOST`. A
     reference below ``blank_std`` (a grasp that starts without an imprint) never flags: there
-    is nothing to lose. Measured at DGML's 40x30 input on the paper preset (10 grasps each of
-    train / eval_known / eval_unknown): in-contact frames keep 0.69-1.0 of the first frame's
-    contrast, frames of the ``contact_lost`` corruption 0.10-0.33; the 9 real
+    is nothing to lose. Measured at DGML's 40x30 input on the paper preset: in-contact frames
+    keep at least 0.49 of the first frame's contrast (all 414 grasps, none flagged), frames of
+    the ``contact_lost`` corruption at most 0.33 (median 0.10); the 9 real
     ``gelsight_camera_slip`` grasps and the 6 GelSight Mini videos 0.93-1.40 (no flag). A real
     gel's markers and texture stay without contact: the ``gelsight_ball_press`` no-contact frame
     keeps 0.81-0.95 of a 2 mm ball press's contrast, so there a lost contact is not flagged
