@@ -11,11 +11,18 @@ Reported per tracker: ``rejected_stale`` (measurements dropped; the goal is 0) a
 thread CPU time (the latter is blind to the scheduler preempting us on a shared machine); the
 trackers run in lock-step so that outside load falls on all of them alike.
 
+``--stream keyframes`` also reports ``windows``: CPU median / p99 around steps 100, 3000 and the
+last step (200 steps each where the grasp has them) and their ratios, and ``same_trajectory``:
+the largest difference of the newest pose between ``graph_lag`` and ``graph_lag_before``.
+
 Compared in the same run (``*_plain``: the same tracker with ``gate_chi2=None``, i.e. without
 the robust fusion step, so ``speedup[graph_lag_vs_graph_lag_plain_*]`` < 1 is its cost):
   graph_lag  FactorGraphTracker(lag=L) (QR, the default; ``graph_lag_cholesky`` beside it)
              vs  graph_full  FactorGraphTracker() (no marginalisation, the naive baseline: its
              cost grows with the chain; --baseline-steps N runs it on the first N steps only)
+             and graph_lag_before  the same as graph_lag was before its cost was made flat
+             (``GraphLagBefore``: iSAM2 leaves marginalised factors' slots empty, one joint
+             marginal query per measurement projected by the robust step)
   ekf        EKFTracker(backend="numpy")  vs  ekf_filterpy  EKFTracker(backend="filterpy")
 
 Usage: python bench/tracker_speed.py [--steps 10000] [--lag 30] [--baseline-steps N]
@@ -26,11 +33,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 
+import gtsam
 import numpy as np
 
+from common.atomic import atomic_write_text
 from fusion import se2
 from fusion.trackers import EKFTracker, FactorGraphTracker, exact_start
 from fusion.types import Measurement
@@ -82,6 +92,22 @@ def keyframe_grasp(steps: int, life: tuple[int, int], seed: int = 0) -> list[lis
     return out
 
 
+class GraphLagBefore(FactorGraphTracker):
+    """``FactorGraphTracker(lag=L)`` as it was before the flat-cost work, for ratios in the same
+    run: iSAM2 parameters without ``findUnusedFactorSlots`` (its factor list grows by ~7 empty
+    slots per step) and no per-step joint-marginal prefetch (one Bayes-tree query per
+    projected measurement). Same estimates up to rounding."""
+
+    def _new_smoother(self):
+        params = gtsam.ISAM2Params()
+        params.relinearizeSkip = self.relinearize_skip
+        params.setFactorization(self.factorization)
+        return gtsam.IncrementalFixedLagSmoother(float(self.lag), params)
+
+    def _prefetch_joint(self) -> None:
+        return None
+
+
 def _stats(ns: np.ndarray) -> dict:
     return {"median": float(np.median(ns) / 1e6), "p99": float(np.percentile(ns, 99) / 1e6)}
 
@@ -93,6 +119,7 @@ def run(trackers: dict, steps: list[list[Measurement]], limits: dict[str, int]) 
         tr.start(prior=exact_start(), index=0)
     wall = {k: [] for k in trackers}
     cpu = {k: [] for k in trackers}
+    poses = {k: [] for k in trackers}
     for k, ms in enumerate(steps):
         for name, tr in trackers.items():
             if k >= limits[name]:
@@ -101,26 +128,80 @@ def run(trackers: dict, steps: list[list[Measurement]], limits: dict[str, int]) 
             tr.advance(index=k + 1, stamp=float(k + 1))
             for m in ms:
                 tr.add(measurement=m)
-            tr.current()
+            pose, _ = tr.current()
             wall[name].append(time.perf_counter_ns() - w0)
             cpu[name].append(time.thread_time_ns() - c0)
-    out = {}
-    for name, tr in trackers.items():
-        c = tr.health.counters()
-        ns = np.array(cpu[name])
-        early, late = ns[50:150], ns[-100:]
-        out[name] = {"steps": len(wall[name]), "wall_ms": _stats(np.array(wall[name])),
-                     "cpu_ms": _stats(ns), "accepted": c.accepted,
-                     "rejected": c.rejected_outlier + c.rejected_stale + c.rejected_solver,
-                     "rejected_stale": c.rejected_stale, "rejected_outlier": c.rejected_outlier,
-                     "downweighted": c.downweighted, "disagreements": c.disagreements}
-        if len(ns) >= 300:
-            out[name]["flat"] = {"cpu_median_ms_steps_50_150": float(np.median(early) / 1e6),
-                                 "cpu_median_ms_last_100": float(np.median(late) / 1e6),
-                                 "ratio_last_vs_100": float(np.median(late) / np.median(early))}
-        if hasattr(tr, "slots"):
-            out[name]["slots"] = tr.slots
+            poses[name].append(pose)
+    out = {name: _summary(tr, np.array(cpu[name]), np.array(wall[name])) for name, tr in trackers.items()}
+    if "ekf" in out and "windows" in out["ekf"]:
+        _against_ekf(out)
+    if "graph_lag" in poses and "graph_lag_before" in poses:
+        a, b = np.array(poses["graph_lag"]), np.array(poses["graph_lag_before"])
+        n = min(len(a), len(b))
+        out["same_trajectory"] = {"graph_lag_vs_graph_lag_before_max_abs": np.abs(a[:n] - b[:n]).max(axis=0).tolist(),
+                                  "units": "mm, mm, rad (newest pose after every step)"}
     return out
+
+
+def _against_ekf(out: dict) -> None:
+    """Each graph window's median over the EKF's in the same steps (the EKF's cost is flat by
+    construction, fixed clone slots): a load-drift control for the flat-cost ratios on a shared
+    machine, where outside load changes over a 10 000-step run."""
+    ekf = out["ekf"]["windows"]
+    for name, res in out.items():
+        win = res.get("windows")
+        if name == "ekf" or win is None:
+            continue
+        rel = {k: win[k]["median"] / ekf[k]["median"] for k in win if k.startswith("cpu_ms_around_") and k in ekf}
+        first = rel.get("cpu_ms_around_100")
+        win["median_over_ekf"] = rel
+        win.update({f"ratio_over_ekf_{k.rsplit('_', 1)[1]}_vs_100": v / first
+                    for k, v in rel.items() if first and k != "cpu_ms_around_100"})
+
+
+def _window(ns: np.ndarray, step: int) -> np.ndarray:
+    """CPU times around ``step``: steps [step - 100, step + 100) clipped to [50, len)."""
+    lo = max(50, min(step, len(ns)) - 100)
+    return ns[lo:min(len(ns), lo + 200)]
+
+
+def _summary(tr, ns: np.ndarray, wall: np.ndarray) -> dict:
+    c = tr.health.counters()
+    out = {"steps": len(wall), "wall_ms": _stats(wall), "cpu_ms": _stats(ns), "accepted": c.accepted,
+           "rejected": c.rejected_outlier + c.rejected_stale + c.rejected_solver,
+           "rejected_stale": c.rejected_stale, "rejected_outlier": c.rejected_outlier,
+           "downweighted": c.downweighted, "disagreements": c.disagreements}
+    if len(ns) >= 300:
+        early, late = ns[50:150], ns[-100:]
+        out["flat"] = {"cpu_median_ms_steps_50_150": float(np.median(early) / 1e6),
+                       "cpu_median_ms_last_100": float(np.median(late) / 1e6),
+                       "ratio_last_vs_100": float(np.median(late) / np.median(early))}
+        marks = [s for s in (100, 3000) if s < len(ns) - 100] + [len(ns)]
+        win = {f"cpu_ms_around_{s}": _stats(_window(ns, s)) for s in marks}
+        base = win["cpu_ms_around_100"]["median"]
+        win.update({f"ratio_median_{s}_vs_100": win[f"cpu_ms_around_{s}"]["median"] / base for s in marks[1:]})
+        out["windows"] = win
+    if hasattr(tr, "slots"):
+        out["slots"] = tr.slots
+    return out
+
+
+def _goals(res: dict) -> dict:
+    goals = {f"{name}_{clock}_p99<={goal}ms": res[name][f"{clock}_ms"]["p99"] <= goal
+             for name, goal in (("graph_lag", 2.0), ("ekf", 0.1)) if name in res
+             for clock in ("wall", "cpu")}
+    for name in ("graph_lag", "ekf"):
+        if name not in res:
+            continue
+        goals[f"{name}_stale==0"] = res[name]["rejected_stale"] == 0
+        win = res[name].get("windows", {})
+        last = max((k for k in win if k.startswith("cpu_ms_around_")), key=lambda k: int(k.rsplit("_", 1)[1]),
+                   default=None)
+        if last is not None:   # issue 13: p99 <= 2 ms at the last step, step 3000 within 20 % of step 100
+            goals[f"{name}_cpu_p99_around_last<=2ms"] = win[last]["p99"] <= 2.0
+        if "ratio_median_3000_vs_100" in win:
+            goals[f"{name}_flat_3000_vs_100_within_20%"] = abs(win["ratio_median_3000_vs_100"] - 1.0) <= 0.2
+    return goals
 
 
 def main() -> None:
@@ -132,12 +213,14 @@ def main() -> None:
     ap.add_argument("--stream", choices=("simple", "keyframes"), default="simple")
     ap.add_argument("--keyframe-life", default="50,200", help="min,max steps a keyframe lives")
     ap.add_argument("--trackers", default=None, help="comma-separated subset (default: all)")
+    ap.add_argument("--out", default=None, help="also write the JSON to this file (atomically)")
     args = ap.parse_args()
     life = tuple(int(v) for v in args.keyframe_life.split(","))
     data = grasp(args.steps, args.span) if args.stream == "simple" else keyframe_grasp(args.steps, life)
     slots = max(8, args.span + 2) if args.stream == "simple" else 24   # keyframes: the default
     trackers = {
         "graph_lag": FactorGraphTracker(lag=args.lag, keep_history=False),
+        "graph_lag_before": GraphLagBefore(lag=args.lag, keep_history=False),
         "graph_lag_cholesky": FactorGraphTracker(lag=args.lag, keep_history=False, factorization="CHOLESKY"),
         "graph_full": FactorGraphTracker(keep_history=False),
         "ekf": EKFTracker(backend="numpy", slots=slots),
@@ -150,19 +233,21 @@ def main() -> None:
         trackers = {k: trackers[k] for k in args.trackers.split(",")}
     limits = {k: args.steps for k in trackers}
     limits["graph_full"] = args.baseline_steps or args.steps
+    load_before = os.getloadavg()
     res = run(trackers, data, limits)
     res["speedup"] = {f"{a}_vs_{b}_{clock}_{q}": res[b][f"{clock}_ms"][q] / res[a][f"{clock}_ms"][q]
-                      for a, b in (("graph_lag", "graph_full"), ("ekf", "ekf_filterpy"),
+                      for a, b in (("graph_lag", "graph_full"), ("graph_lag", "graph_lag_before"),
+                                   ("ekf", "ekf_filterpy"),
                                    ("graph_lag", "graph_lag_plain"), ("ekf", "ekf_plain"))
                       if a in res and b in res
                       for clock in ("wall", "cpu") for q in ("median", "p99")}
-    res["goals"] = {f"{name}_{clock}_p99<={goal}ms": res[name][f"{clock}_ms"]["p99"] <= goal
-                    for name, goal in (("graph_lag", 2.0), ("ekf", 0.1)) if name in res
-                    for clock in ("wall", "cpu")}
-    res["goals"].update({f"{name}_stale==0": res[name]["rejected_stale"] == 0
-                         for name in ("graph_lag", "ekf") if name in res})
-    res["config"] = {**vars(args), "python": platform.python_version(), "machine": platform.machine()}
-    print(json.dumps(res, indent=2))
+    res["goals"] = _goals(res)
+    res["config"] = {**vars(args), "python": platform.python_version(), "machine": platform.machine(),
+                     "load_average_1_5_15_before": load_before, "load_average_1_5_15_after": os.getloadavg()}
+    text = json.dumps(res, indent=2)
+    print(text)
+    if args.out:
+        atomic_write_text(args.out, text + "\n")
 
 
 if __name__ == "__main__":

@@ -52,8 +52,24 @@ def _vec(p: gtsam.Pose2) -> np.ndarray:
 def _floored(cov: np.ndarray) -> np.ndarray:
     """Raise tiny eigenvalues of ``cov`` (in units scaled per axis) to the floor."""
     s = np.sqrt(_MIN_VAR)
-    w, v = np.linalg.eigh(cov / np.outer(s, s))
+    scaled = cov / np.outer(s, s)
+    if _above_floor(scaled):
+        return cov   # nothing to raise (the usual case): skip the eigendecomposition
+    w, v = np.linalg.eigh(scaled)
     return np.outer(s, s) * ((v * np.maximum(w, 1.0)) @ v.T)
+
+
+def _above_floor(a: np.ndarray) -> bool:
+    """Whether every eigenvalue of the symmetric 3x3 ``a`` exceeds 1 (Sylvester's criterion on
+    ``a - I``: all leading principal minors positive, each by a margin of 1e-6 of the product
+    of its diagonal so that rounding cannot flip a sign; a nearly singular ``a - I`` fails and
+    takes the exact path)."""
+    m00, m11, m22 = a[0, 0] - 1.0, a[1, 1] - 1.0, a[2, 2] - 1.0
+    m01, m02, m12 = a[0, 1], a[0, 2], a[1, 2]
+    minor2 = m00 * m11 - m01 * m01
+    det = m00 * (m11 * m22 - m12 * m12) - m01 * (m01 * m22 - m12 * m02) + m02 * (m01 * m12 - m11 * m02)
+    return bool(m00 > 0.0 and m11 > 0.0 and m22 > 0.0 and minor2 > 1e-6 * m00 * m11
+                and det > 1e-6 * m00 * m11 * m22)
 
 
 class FactorGraphTracker(BaseTracker):
@@ -89,9 +105,15 @@ class FactorGraphTracker(BaseTracker):
         params.setFactorization(self.factorization)
         if self.lag is None:
             return gtsam.ISAM2(params)
+        # reuse the slots of marginalised factors (GTSAM's own default for this smoother, lost
+        # when the parameters are built here): without it iSAM2's factor list grows by one
+        # empty slot per factor ever added (~7 per step, 21 000 at step 3000 around 90 live
+        # ones) and the cost per step grows with the grasp's length
+        params.findUnusedFactorSlots = True
         return gtsam.IncrementalFixedLagSmoother(float(self.lag), params)
 
     def _clear_pending(self) -> None:
+        self._joint: tuple[dict[int, int], np.ndarray] | None = None   # see _prefetch_joint
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._ts = gtsam.FixedLagSmootherKeyTimestampMap()
@@ -134,6 +156,38 @@ class FactorGraphTracker(BaseTracker):
         self._rel[i] = (i - 1, np.zeros(3), self.q) if prev is None else \
             (prev[0], prev[1], prev[2] + self.q)   # still relative to the flushed anchor
 
+    def _resolve(self) -> None:
+        self._prefetch_joint()
+        super()._resolve()
+
+    def _prefetch_joint(self) -> None:
+        """One joint marginal over every step the robust step will project from (each group's
+        anchors and their common anchor ``c``, see :mod:`fusion.trackers.robust_step`), read by
+        ``_relative`` until the next update: a Bayes-tree joint query costs about the same for
+        2 or 4 steps (~0.6 ms in a 30-step window), so one query per step replaces one per
+        measurement. Only a cache: a pair it misses is queried on its own."""
+        if not self._pending:
+            return
+        keys: set[int] = set()
+        for i1 in {m.i1 for m in self._pending}:
+            anchors = {m.i0 for m in self._pending if m.i1 == i1}
+            if len(anchors) > 1:
+                keys |= anchors
+        keys = sorted(k for k in keys if self._in_smoother(k))
+        if len(keys) < 2:
+            return
+        try:
+            joint = self._isam().jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
+        except (RuntimeError, ValueError, IndexError):
+            return
+        self._joint = ({k: n for n, k in enumerate(keys)}, np.asarray(joint))
+
+    def _isam(self):
+        return self._sm if self.lag is None else self._sm.getISAM2()
+
+    def _in_smoother(self, i: int) -> bool:
+        return self._has(i) and not self._values.exists(i)
+
     def advance(self, *, index: int, stamp: float) -> None:
         if self._index >= 0 and int(index) > self._index:
             self._resolve()   # this step's measurements first, then one iSAM2 update
@@ -159,18 +213,27 @@ class FactorGraphTracker(BaseTracker):
         """Belief of step ``j`` relative to ``i`` from iSAM2's joint marginal when both are in
         the smoother (``[-Ad(inv(rel)), I] Sigma_ij [..]^T``), else the generic marginal
         difference (a fixed-lag smoother's marginals are smoothed, not a Markov chain's)."""
-        if i in self._values.keys() or j in self._values.keys() or not (self._has(i) and self._has(j)):
+        if not (self._in_smoother(i) and self._in_smoother(j)):
             return super()._relative(i, j)
-        try:
-            isam = self._sm if self.lag is None else self._sm.getISAM2()
-            joint = isam.jointMarginalCovariance(gtsam.KeyVector([i, j])).fullMatrix()
-        except (RuntimeError, ValueError, IndexError):
+        joint = self._joint_of(i, j)
+        if joint is None:
             return super()._relative(i, j)
         rel = between1(self._belief[i][0], self._belief[j][0])
         jac = np.hstack([-adjoint_inv1(rel), np.eye(3)])
         cov = jac @ joint @ jac.T
         w, v = np.linalg.eigh(0.5 * (cov + cov.T))
         return rel, (v * np.maximum(w, 1e-12)) @ v.T
+
+    def _joint_of(self, i: int, j: int) -> np.ndarray | None:
+        """Joint marginal covariance (6, 6) of steps ``i``, ``j`` (in that order) in the smoother."""
+        if self._joint is not None and i in self._joint[0] and j in self._joint[0]:
+            a, b = 3 * self._joint[0][i], 3 * self._joint[0][j]
+            idx = np.r_[a:a + 3, b:b + 3]
+            return self._joint[1][np.ix_(idx, idx)]
+        try:
+            return self._isam().jointMarginalCovariance(gtsam.KeyVector([i, j])).fullMatrix()
+        except (RuntimeError, ValueError, IndexError):
+            return None
 
     def _predict(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         return self._belief[i]
