@@ -11,7 +11,8 @@ Reported per tracker: ``rejected_stale`` (measurements dropped; the goal is 0) a
 thread CPU time (the latter is blind to the scheduler preempting us on a shared machine); the
 trackers run in lock-step so that outside load falls on all of them alike.
 
-``--stream keyframes`` also reports ``windows``: CPU median / p99 around steps 100, 3000 and the
+Fixed-lag graphs also report ``smoother_at_step``: iSAM2's variables, factor slots and live
+factors at steps 100, 1000, 3000 and the last. ``--stream keyframes`` also reports ``windows``: CPU median / p99 around steps 100, 3000 and the
 last step (200 steps each where the grasp has them) and their ratios, and ``same_trajectory``:
 the largest difference of the newest pose between ``graph_lag`` and ``graph_lag_before``.
 
@@ -120,6 +121,7 @@ def run(trackers: dict, steps: list[list[Measurement]], limits: dict[str, int]) 
     wall = {k: [] for k in trackers}
     cpu = {k: [] for k in trackers}
     poses = {k: [] for k in trackers}
+    sizes: dict[str, dict] = {}
     for k, ms in enumerate(steps):
         for name, tr in trackers.items():
             if k >= limits[name]:
@@ -132,7 +134,11 @@ def run(trackers: dict, steps: list[list[Measurement]], limits: dict[str, int]) 
             wall[name].append(time.perf_counter_ns() - w0)
             cpu[name].append(time.thread_time_ns() - c0)
             poses[name].append(pose)
+            if k + 1 in (100, 1000, 3000, len(steps)) and getattr(tr, "lag", None):
+                sizes.setdefault(name, {})[str(k + 1)] = _smoother_size(tr)
     out = {name: _summary(tr, np.array(cpu[name]), np.array(wall[name])) for name, tr in trackers.items()}
+    for name, by_step in sizes.items():
+        out[name]["smoother_at_step"] = by_step
     if "ekf" in out and "windows" in out["ekf"]:
         _against_ekf(out)
     if "graph_lag" in poses and "graph_lag_before" in poses:
@@ -141,6 +147,15 @@ def run(trackers: dict, steps: list[list[Measurement]], limits: dict[str, int]) 
         out["same_trajectory"] = {"graph_lag_vs_graph_lag_before_max_abs": np.abs(a[:n] - b[:n]).max(axis=0).tolist(),
                                   "units": "mm, mm, rad (newest pose after every step)"}
     return out
+
+
+def _smoother_size(tr) -> dict:
+    """What a fixed-lag graph's iSAM2 holds (outside the timed part): variables, factor slots
+    and the live factors among them."""
+    isam = tr._sm.getISAM2()
+    f = isam.getFactorsUnsafe()
+    return {"variables": int(isam.getLinearizationPoint().size()), "factor_slots": int(f.size()),
+            "live_factors": sum(1 for j in range(f.size()) if f.exists(j))}
 
 
 def _against_ekf(out: dict) -> None:
