@@ -28,6 +28,7 @@ the robust fusion step, so ``speedup[graph_lag_vs_graph_lag_plain_*]`` < 1 is it
 
 Usage: python bench/tracker_speed.py [--steps 10000] [--lag 30] [--baseline-steps N]
                                      [--stream simple|keyframes] [--keyframe-life 50,200]
+                                     [--trackers graph_lag,graph_lag_before,ekf] [--out FILE]
 """
 
 from __future__ import annotations
