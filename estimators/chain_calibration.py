@@ -8,16 +8,22 @@ over-confident about 5x. Model, per source and axis: the chain's ``j``-th hop (`
 counts the anchor changes of the source: every step for a step-to-step tracker, every keyframe
 for a keyframe one, every window for DGML) has its variance scaled by
 
-    f(j) = a + 2 b j          (a >= 1: short-range correlation; b >= 0: a per-grasp bias)
+    f(j) = a + 2 b g_L(j),    g_L(j) = L (1 - exp(-j / L))
 
-so that a chain of ``n`` hops of variance ``c`` claims ``sum_j f(j) c = n c (a + b (n - 1))``,
-the variance growth ``n s^2 + n^2 b'^2`` of white noise plus a constant bias: a Markov chain
-of independent factors that still has the right marginal variance at every length. Sources
+(``a >= 1``: short-range correlation; ``b >= 0``: a bias; ``L``: the bias's persistence in hops,
+its correlation decaying as ``exp(-k / L)``; ``L = inf`` gives ``g = j``, a bias constant over
+the grasp). With ``L = inf`` a chain of ``n`` hops of variance ``c`` claims ``sum_j f(j) c =
+n c (a + b (n - 1))``, the growth ``n s^2 + n^2 b'^2`` of white noise plus a constant bias; with a
+finite ``L`` the growth turns linear (slope ``a + 2 b L``) after about ``L`` hops: a bias that is
+constant within a short grasp need not stay so over a 3000-step one (docs/robustness.md, section
+5). A Markov chain of independent factors that still has the right marginal variance at every
+length. Sources
 reading the same input (tactile slip and ICP see the same gel image) are also correlated with
 each other: ``rho`` is the correlation of their chained errors, and a tracker that fuses ``k`` of
 them over one step scales each by ``1 + rho (k - 1)`` (:func:`fusion.consistency.chain_scaled`).
-Fitted on chained residuals of held-out grasps (train split for the classical estimators), never
-on the evaluation grasps; the terms travel in ``Measurement.extras`` (:data:`EXTRA_KEYS`).
+Fitted on chained residuals of held-out grasps of known objects, short and long (:func:`fit_axis`),
+never on the evaluation grasps; the terms travel in ``Measurement.extras`` (:data:`EXTRA_KEYS`;
+``L`` only where finite, so files and extras written before it mean ``L = inf``).
 """
 
 from __future__ import annotations
@@ -30,51 +36,75 @@ import numpy as np
 
 from estimators.errors import EstimatorError
 from fusion import se2
-from fusion.consistency import CHAIN_A, CHAIN_B, SHARED_RHO, informative
+from fusion.consistency import CHAIN_A, CHAIN_B, CHAIN_L, SHARED_RHO, informative, persistence
 from fusion.types import Measurement
 
-#: a-grid (log-spaced 1..200) and b-grid (0 and log-spaced 1e-4..10) searched per axis
+#: a-grid (log-spaced 1..200), b-grid (0 and log-spaced 1e-4..10) and L-grid (hops, log-spaced
+#: 2..4096 and inf: a constant bias) searched per axis
 A_GRID = np.geomspace(1.0, 200.0, 61)
 B_GRID = np.concatenate([[0.0], np.geomspace(1e-4, 10.0, 81)])
-EXTRA_KEYS = CHAIN_A + CHAIN_B + (SHARED_RHO,)
+L_GRID = np.concatenate([np.geomspace(2.0, 4096.0, 12), [np.inf]])
+EXTRA_KEYS = CHAIN_A + CHAIN_B + CHAIN_L + (SHARED_RHO,)
 #: share of chained errors inside their 95 % interval on the fit split: a margin for unknown
 #: objects, 0.99 chosen by a split-half check (held-out coverage 0.984 / 0.892 at 0.99 against
 #: 0.972 / 0.880 at 0.97, docs/robustness.md); the shipped sim.json was fitted with it. The
 #: chi-square(1) 95 % quantile
 COVERAGE_TARGET, CHI2_1_95 = 0.99, 3.841458820694124
+#: share of grasps (per hop bin, rounded down) whose coverage is left out of the target: the
+#: worst grasps are trimmed so that one grasp unlike the rest (optical flow with 8-9 inliers on
+#: one known grasp drove its x term to 37 at 99 % with every grasp counted) does not set a term
+TRIM = 0.05
+#: hop bins (left edges) in which the coverage target must hold each: the level, the growth and
+#: the persistence are set at different chain lengths; a bin with fewer than MIN_BIN_GRASPS
+#: grasps joins the one before it
+HOP_EDGES, MIN_BIN_GRASPS = (0, 4, 16, 64, 256, 1024), 3
 
 
 @dataclass(frozen=True)
 class ChainTerm:
-    """One source's chained-error model: ``a``, ``b`` (3,) per axis (x, y, theta), ``rho`` the
-    correlation with the other sources of its input group."""
+    """One source's chained-error model: ``a``, ``b``, ``length`` (``L``, hops; inf: a bias
+    constant over the grasp) (3,) per axis (x, y, theta), ``rho`` the correlation with the other
+    sources of its input group."""
 
     a: tuple[float, float, float] = (1.0, 1.0, 1.0)
     b: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rho: float = 0.0
+    length: tuple[float, float, float] = (np.inf, np.inf, np.inf)
 
     def __post_init__(self) -> None:
         a, b = tuple(float(v) for v in self.a), tuple(float(v) for v in self.b)
-        if len(a) != 3 or len(b) != 3 or min(a) < 1.0 or min(b) < 0.0 or not 0 <= self.rho <= 1:
-            raise EstimatorError(f"ChainTerm: expected a (3,) >= 1, b (3,) >= 0 and rho in [0, 1], "
-                                 f"got a={self.a}, b={self.b}, rho={self.rho}")
+        n = tuple(float(v) for v in self.length)
+        if (len(a) != 3 or len(b) != 3 or len(n) != 3 or min(a) < 1.0 or min(b) < 0.0
+                or not min(n) > 0.0 or not 0 <= self.rho <= 1):
+            raise EstimatorError(f"ChainTerm: expected a (3,) >= 1, b (3,) >= 0, length (3,) > 0 "
+                                 f"and rho in [0, 1], got a={self.a}, b={self.b}, "
+                                 f"length={self.length}, rho={self.rho}")
         object.__setattr__(self, "a", a)
         object.__setattr__(self, "b", b)
+        object.__setattr__(self, "length", n)
         object.__setattr__(self, "rho", float(self.rho))
 
     def extras(self) -> dict[str, float]:
-        return {**dict(zip(CHAIN_A, self.a)), **dict(zip(CHAIN_B, self.b)), SHARED_RHO: self.rho}
+        finite = {k: v for k, v in zip(CHAIN_L, self.length) if np.isfinite(v)}
+        return {**dict(zip(CHAIN_A, self.a)), **dict(zip(CHAIN_B, self.b)), **finite,
+                SHARED_RHO: self.rho}
 
     def to_dict(self) -> dict:
-        return {"a": list(self.a), "b": list(self.b), "rho": self.rho}
+        """JSON form; ``length`` only when an axis is finite (null = inf), so a term without a
+        persistence writes what files before it held."""
+        out = {"a": list(self.a), "b": list(self.b), "rho": self.rho}
+        if any(np.isfinite(self.length)):
+            out["length"] = [v if np.isfinite(v) else None for v in self.length]
+        return out
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "ChainTerm":
-        unknown = sorted(set(d) - {"a", "b", "rho"})
+        unknown = sorted(set(d) - {"a", "b", "rho", "length"})
         if unknown:
-            raise EstimatorError(f"ChainTerm: unknown field(s) {unknown} (expected a, b, rho)")
+            raise EstimatorError(f"ChainTerm: unknown field(s) {unknown} (expected a, b, rho, length)")
+        length = tuple(np.inf if v is None else float(v) for v in d.get("length", (None,) * 3))
         return cls(a=tuple(d.get("a", (1.0,) * 3)), b=tuple(d.get("b", (0.0,) * 3)),
-                   rho=float(d.get("rho", 0.0)))
+                   rho=float(d.get("rho", 0.0)), length=length)
 
 
 def with_chain(meas: Measurement, term: ChainTerm | None) -> Measurement:
@@ -88,18 +118,29 @@ def with_chain(meas: Measurement, term: ChainTerm | None) -> Measurement:
 class ChainRows:
     """One source's chains on some grasps: per chain prefix (one row per measurement) the
     chained error ``e`` (N, 3), and the per-hop variances ``c`` with their hop index ``j``,
-    stored as the prefix sums ``s0 = sum c`` and ``s1 = sum j c`` (N, 3), the grasp id and the
-    prefix's end step (N,)."""
+    stored as the prefix sums ``s0 = sum c``, ``s1 = sum j c`` (N, 3) and ``sg = sum g_L(j) c``
+    (N, 3, len(L_GRID)), the grasp id, the prefix's end step and its hop index (N,)."""
 
     e: np.ndarray
     s0: np.ndarray
     s1: np.ndarray
     grasp: np.ndarray
     i1: np.ndarray
+    sg: np.ndarray
+    hop: np.ndarray
 
-    def claimed(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """(N, 3) chained variance under per-axis ``a``, ``b``: ``sum_j (a + 2 b j) c_j``."""
-        return a * self.s0 + 2.0 * b * self.s1
+    def claimed(self, a: np.ndarray, b: np.ndarray, length=np.inf) -> np.ndarray:
+        """(N, 3) chained variance under per-axis ``a``, ``b``, ``length`` (the L_GRID column
+        nearest in log, inf exactly): ``sum_j (a + 2 b g_L(j)) c_j``."""
+        cols = [_l_column(v) for v in np.broadcast_to(np.asarray(length, np.float64), (3,))]
+        sg = np.stack([self.sg[:, k, c] for k, c in enumerate(cols)], axis=1)
+        return np.asarray(a) * self.s0 + 2.0 * np.asarray(b) * sg
+
+
+def _l_column(length: float) -> int:
+    if not np.isfinite(length):
+        return len(L_GRID) - 1
+    return int(np.argmin(np.abs(np.log(L_GRID[:-1]) - np.log(length))))
 
 
 def chain_rows(measurements: Sequence[Measurement], truth: np.ndarray, grasp: int = 0) -> ChainRows:
@@ -107,27 +148,30 @@ def chain_rows(measurements: Sequence[Measurement], truth: np.ndarray, grasp: in
     contact (mm, mm, rad). Informative measurements only, sorted by end step; a hop closes when
     the anchor moves to the previous measurement's end (else the chain restarts there)."""
     ms = sorted((m for m in measurements if informative(m)), key=lambda m: (m.i1, m.i0))
-    rows_e, rows_0, rows_1 = [], [], []
-    closed_e, closed_0, closed_1 = np.zeros(3), np.zeros(3), np.zeros(3)
+    rows_e, rows_g, hops = [], [], []
+    closed_e, closed_g = np.zeros(3), np.zeros((3, len(L_GRID) + 1))
     anchor, hop, last = None, 0, None
     for m in ms:
         if anchor is not None and m.i0 != anchor:
             if last is not None and m.i0 == last.i1:      # the previous segment is closed
-                e_last, c_last = _err(last, truth), np.diag(last.covariance)
-                closed_e, closed_0 = closed_e + e_last, closed_0 + c_last
-                closed_1 = closed_1 + hop * c_last
+                closed_e = closed_e + _err(last, truth)
+                closed_g = closed_g + _hop_sums(np.diag(last.covariance), hop)
                 hop += 1
             else:                                         # a gap: the chain restarts
-                closed_e, closed_0, closed_1, hop = np.zeros(3), np.zeros(3), np.zeros(3), 0
+                closed_e, closed_g, hop = np.zeros(3), np.zeros_like(closed_g), 0
         anchor, last = m.i0, m
-        c = np.diag(m.covariance)
         rows_e.append(closed_e + _err(m, truth))
-        rows_0.append(closed_0 + c)
-        rows_1.append(closed_1 + hop * c)
+        rows_g.append(closed_g + _hop_sums(np.diag(m.covariance), hop))
+        hops.append(hop)
     n = len(rows_e)
-    return ChainRows(np.reshape(rows_e, (n, 3)), np.reshape(rows_0, (n, 3)),
-                     np.reshape(rows_1, (n, 3)), np.full(n, grasp),
-                     np.array([m.i1 for m in ms], int))
+    g = np.reshape(rows_g, (n, 3, len(L_GRID) + 1))
+    return ChainRows(np.reshape(rows_e, (n, 3)), g[:, :, 0], g[:, :, -1], np.full(n, grasp),
+                     np.array([m.i1 for m in ms], int), g[:, :, 1:], np.array(hops, int))
+
+
+def _hop_sums(c: np.ndarray, hop: int) -> np.ndarray:
+    """(3, 1 + len(L_GRID)) one hop's share of the prefix sums: ``c`` and ``g_L(hop) c``."""
+    return c[:, None] * np.concatenate([[1.0], persistence(hop, L_GRID)])[None]
 
 
 def _err(m: Measurement, truth: np.ndarray) -> np.ndarray:
@@ -136,37 +180,88 @@ def _err(m: Measurement, truth: np.ndarray) -> np.ndarray:
 
 def stack(rows: Iterable[ChainRows]) -> ChainRows:
     rows = [r for r in rows if len(r.e)]
+    fields = [f.name for f in dataclasses.fields(ChainRows)]
     if not rows:
-        return ChainRows(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, int),
-                         np.zeros(0, int))
-    return ChainRows(*(np.concatenate([getattr(r, f) for r in rows])
-                       for f in ("e", "s0", "s1", "grasp", "i1")))
+        z = np.zeros((0, 3))
+        return ChainRows(z, z, z, np.zeros(0, int), np.zeros(0, int),
+                         np.zeros((0, 3, len(L_GRID))), np.zeros(0, int))
+    return ChainRows(*(np.concatenate([getattr(r, f) for r in rows]) for f in fields))
 
 
-def fit_axis(rows: ChainRows, axis: int, *, target: float = COVERAGE_TARGET) -> tuple[float, float]:
-    """``(a, b)`` of one axis: the least inflation (smallest mean log claimed variance) for
-    which, each grasp weighing the same, a share ``target`` of the chained errors lies inside
-    their 95 % interval (``e^2 / claimed <= 3.84``) over the first and over the second half of
-    every chain (two conditions for two parameters: the level and the growth; grid search).
-    Coverage rather than the mean: the chained errors are heavy-tailed across grasps (a few
-    biased grasps), and a coverage target with a margin (:data:`COVERAGE_TARGET`) carries better
-    to unknown objects."""
-    e2 = rows.e[:, axis] ** 2
-    s0, s1 = rows.s0[:, axis], rows.s1[:, axis]
-    w, late = _weights(rows.grasp), _late(rows.grasp)
-    best, best_cost, fallback = None, np.inf, (float(A_GRID[-1]), float(B_GRID[-1]))
-    for a in A_GRID:
+def fit_axis(rows: ChainRows, axis: int, *, target: float = COVERAGE_TARGET,
+             trim: float = TRIM) -> tuple[float, float, float]:
+    """``(a, b, L)`` of one axis: the least inflation (mean log claimed variance, each grasp
+    weighing the same) for which in every hop bin (:data:`HOP_EDGES`: the level, the growth and
+    the persistence show at different chain lengths) the grasps' shares of chained errors inside
+    their 95 % interval (``e^2 / claimed <= 3.84``) average at least ``target``, the worst
+    ``floor(trim x grasps)`` of the bin left out (:data:`TRIM`). Grid search over ``b`` and
+    ``L``, the least ``a`` by bisection (coverage grows with ``a``). A finite ``L`` must lie
+    inside the hop range of at least :data:`MIN_BIN_GRASPS` grasps (beyond it the data cannot
+    tell a lasting bias from a fading one: ``inf``, the cautious reading). Coverage rather than
+    the mean: the chained errors are heavy-tailed across grasps, and a coverage target with a
+    margin (:data:`COVERAGE_TARGET`) carries better to unknown objects."""
+    e2, s0, sg = rows.e[:, axis] ** 2, rows.s0[:, axis], rows.sg[:, axis, :]
+    gid, gbin = _groups(rows.grasp, rows.hop)
+    w, reach = _weights(rows.grasp), _reach(rows.grasp, rows.hop)
+    best, best_cost = (float(A_GRID[-1]), float(B_GRID[-1]), np.inf), np.inf
+    for col, length in enumerate(L_GRID):
+        if np.isfinite(length) and length >= reach:
+            continue
         for b in B_GRID:
-            claimed = np.maximum(a * s0 + 2 * b * s1, 1e-300)
-            inside = (e2 / claimed) <= CHI2_1_95
-            early_cov = np.sum(w * inside * ~late) / max(np.sum(w * ~late), 1e-300)
-            late_cov = np.sum(w * inside * late) / max(np.sum(w * late), 1e-300)
-            if min(early_cov, late_cov) < target:
+            if b == 0.0 and np.isfinite(length):
+                continue                                   # L means nothing without a bias
+            extra = 2.0 * b * sg[:, col]
+            k = _least_a(e2, s0, extra, gid, gbin, target=target, trim=trim)
+            if k is None:
                 continue
-            cost = float(np.mean(np.log(claimed)))
+            cost = float(np.sum(w * np.log(np.maximum(A_GRID[k] * s0 + extra, 1e-300))) / np.sum(w))
             if cost < best_cost:
-                best, best_cost = (float(a), float(b)), cost
-    return fallback if best is None else best
+                best, best_cost = (float(A_GRID[k]), float(b), float(length)), cost
+    return best
+
+
+def _least_a(e2, s0, extra, gid, gbin, *, target: float, trim: float) -> int | None:
+    """Index of the least ``a`` on :data:`A_GRID` meeting the target (None: none does)."""
+    def ok(k: int) -> bool:
+        inside = e2 <= CHI2_1_95 * np.maximum(A_GRID[k] * s0 + extra, 1e-300)
+        return _trimmed_coverage(inside, gid, gbin, trim) >= target
+
+    lo, hi = 0, len(A_GRID) - 1
+    if not ok(hi):
+        return None
+    if ok(lo):
+        return lo
+    while hi - lo > 1:                                     # ok(hi), not ok(lo)
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if ok(mid) else (mid, hi)
+    return hi
+
+
+def _trimmed_coverage(inside: np.ndarray, gid: np.ndarray, gbin: np.ndarray, trim: float) -> float:
+    """The least over hop bins of the trimmed mean over grasps of their coverage in the bin."""
+    cov = np.bincount(gid, weights=inside, minlength=len(gbin)) / np.bincount(gid, minlength=len(gbin))
+    worst = np.inf
+    for b in np.unique(gbin):
+        c = np.sort(cov[gbin == b])
+        worst = min(worst, float(np.mean(c[int(np.floor(trim * len(c))):])))
+    return worst
+
+
+def _groups(grasp: np.ndarray, hop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row its (grasp, hop bin) group (N,), and each group's bin: bins of :data:`HOP_EDGES`
+    reached by fewer than :data:`MIN_BIN_GRASPS` grasps join the bin before them."""
+    raw = np.searchsorted(HOP_EDGES, hop, side="right") - 1
+    for k in range(len(HOP_EDGES) - 1, 0, -1):
+        if len(np.unique(grasp[raw == k])) < MIN_BIN_GRASPS:
+            raw[raw == k] = k - 1
+    pairs, gid = np.unique(np.stack([grasp, raw], axis=1), axis=0, return_inverse=True)
+    return gid.ravel(), pairs[:, 1]
+
+
+def _reach(grasp: np.ndarray, hop: np.ndarray) -> float:
+    """The hop count that at least :data:`MIN_BIN_GRASPS` grasps reach (0 if fewer grasps)."""
+    most = np.sort([hop[grasp == g].max() for g in np.unique(grasp)])[::-1]
+    return float(most[MIN_BIN_GRASPS - 1]) if len(most) >= MIN_BIN_GRASPS else 0.0
 
 
 def _weights(grasp: np.ndarray) -> np.ndarray:
@@ -174,30 +269,22 @@ def _weights(grasp: np.ndarray) -> np.ndarray:
     return 1.0 / counts[inv]
 
 
-def _late(grasp: np.ndarray) -> np.ndarray:
-    """True on the second half of each grasp's rows."""
-    out = np.zeros(len(grasp), bool)
-    for g in np.unique(grasp):
-        idx = np.flatnonzero(grasp == g)
-        out[idx[len(idx) // 2:]] = True
-    return out
-
-
-def fit_chain(rows: ChainRows, *, target: float = COVERAGE_TARGET) -> ChainTerm:
-    """The :class:`ChainTerm` (``rho`` 0) of one source's chained residuals (``target``: see
-    :func:`fit_axis`)."""
+def fit_chain(rows: ChainRows, *, target: float = COVERAGE_TARGET, trim: float = TRIM) -> ChainTerm:
+    """The :class:`ChainTerm` (``rho`` 0) of one source's chained residuals (``target``,
+    ``trim``: see :func:`fit_axis`)."""
     if len(np.unique(rows.grasp)) < 2:
         raise EstimatorError(f"fit_chain: chained residuals of at least 2 grasps needed, got "
                              f"{len(np.unique(rows.grasp))}")
-    (ax, bx), (ay, by), (at, bt) = (fit_axis(rows, k, target=target) for k in range(3))
-    return ChainTerm(a=(ax, ay, at), b=(bx, by, bt))
+    fits = [fit_axis(rows, k, target=target, trim=trim) for k in range(3)]
+    return ChainTerm(a=tuple(f[0] for f in fits), b=tuple(f[1] for f in fits),
+                     length=tuple(f[2] for f in fits))
 
 
 def shared_rho(a: ChainRows, b: ChainRows, term_a: ChainTerm, term_b: ChainTerm) -> float:
     """Correlation (clipped to [0, 1]) of two sources' normalised chained errors at the steps
     both reach, pooled over axes and grasps: the share of their errors they have in common."""
-    za = a.e / np.sqrt(a.claimed(np.asarray(term_a.a), np.asarray(term_a.b)))
-    zb = b.e / np.sqrt(b.claimed(np.asarray(term_b.a), np.asarray(term_b.b)))
+    za = a.e / np.sqrt(a.claimed(np.asarray(term_a.a), np.asarray(term_a.b), term_a.length))
+    zb = b.e / np.sqrt(b.claimed(np.asarray(term_b.a), np.asarray(term_b.b), term_b.length))
     where = {(int(g), int(i)): k for k, (g, i) in enumerate(zip(b.grasp, b.i1))}
     pairs = [(k, where[(int(g), int(i))]) for k, (g, i) in enumerate(zip(a.grasp, a.i1))
              if (int(g), int(i)) in where]

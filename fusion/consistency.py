@@ -80,6 +80,8 @@ def summarize(errors: np.ndarray, covariances: np.ndarray, *, level: float = 0.9
 #: per axis, the j-th hop of a source's chain has its variance scaled by ``a + 2 b j``
 CHAIN_A = ("chain_a_x", "chain_a_y", "chain_a_theta")
 CHAIN_B = ("chain_b_x", "chain_b_y", "chain_b_theta")
+#: and the bias's persistence ``L`` in hops (absent: a bias that lasts the whole grasp)
+CHAIN_L = ("chain_l_x", "chain_l_y", "chain_l_theta")
 #: correlation of a source's chained errors with the other sources of its input group
 SHARED_RHO = "shared_rho"
 #: sources that read the same sensor image; their errors are correlated with each other
@@ -94,11 +96,21 @@ def informative(m) -> bool:
 
 
 def chain_factor(extras, hop: int) -> np.ndarray:
-    """(3,) variance factors ``a + 2 b hop`` of a measurement's chained-error model (ones when
-    the measurement carries none)."""
+    """(3,) variance factors ``a + 2 b g_L(hop)`` of a measurement's chained-error model (ones
+    when the measurement carries none); ``g_L(j) = L (1 - exp(-j / L))``, ``j`` for ``L = inf``."""
     a = np.array([float(extras.get(k, 1.0)) for k in CHAIN_A])
     b = np.array([float(extras.get(k, 0.0)) for k in CHAIN_B])
-    return np.maximum(a + 2.0 * b * max(int(hop), 0), 1.0)
+    length = np.array([float(extras.get(k, np.inf)) for k in CHAIN_L])
+    return np.maximum(a + 2.0 * b * persistence(max(int(hop), 0), length), 1.0)
+
+
+def persistence(hop, length) -> np.ndarray:
+    """``g_L(j) = L (1 - exp(-j / L))`` (broadcast): the summed correlation of a bias whose
+    correlation decays as ``exp(-k / L)`` over ``k`` hops; ``j`` itself where ``L`` is inf."""
+    j, length = np.asarray(hop, np.float64), np.asarray(length, np.float64)
+    finite = np.isfinite(length)
+    safe = np.where(finite, length, 1.0)
+    return np.where(finite, -safe * np.expm1(-j / safe), j)
 
 
 def chain_scaled(cov: np.ndarray, factor: np.ndarray) -> np.ndarray:

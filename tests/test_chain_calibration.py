@@ -1,8 +1,12 @@
 """Chained (grasp-span) calibration: a biased estimator with correlated errors is honest over
 its chain after the fit, its single measurements stay as they were; shared-input correlation;
-withholding a confidently wrong measurement by a quality signal; the file round trip."""
+withholding a confidently wrong measurement by a quality signal; the file round trip; a bias
+that fades over long chains (its persistence fitted); one odd grasp does not set a term; a file
+written before the persistence loads as a lasting bias."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -11,6 +15,7 @@ from hypothesis import strategies as st
 
 from estimators import calibration as cal
 from estimators import chain_calibration as chain
+from fusion import se2
 from fusion.consistency import chain_factor, informative
 from fusion.types import Measurement
 
@@ -170,7 +175,7 @@ def test_chain_and_withholding_round_trip_through_the_calibration_file():
     m = Measurement(mean=np.zeros(3), covariance=np.eye(3) * 1e-4, i0=0, i1=1, t0=0, t1=1,
                     source="tactile_icp", extras={"residual_ratio": 0.2, "relief_mm": 0.05})
     extras = cal.calibrate(m, back["tactile_icp"], cal.Floor(std=(0, 0, 0)), healthy=True).extras
-    assert {k: extras[k] for k in chain.EXTRA_KEYS} == term.extras()
+    assert {k: extras[k] for k in chain.EXTRA_KEYS if k in extras} == term.extras()
     with pytest.raises(Exception, match="ChainTerm"):
         chain.ChainTerm(a=(0.5, 1, 1))
 
@@ -213,3 +218,152 @@ def test_learned_chain_comes_from_the_sequences_shipped_calibration():
     assert sim is not None and max(sim.b) > 0
     assert cal.learned_chain({"sensor": {"tactile": {}}}) is None   # real: gelsight.json, none
     assert cal.learned_chain({}) is None
+
+
+# ----------------------------------------------------------------- persistence, robust fit (issue 15)
+def _fading_bias_chain(rng, steps: int, persist: float, sd: float = 0.02, share: float = 0.3):
+    """True motion (T, 3) and 1-step measurements with honest per-step sd ``sd``: white error
+    plus a bias (``share`` of the variance) redrawn at Poisson times of mean gap ``persist``
+    steps (correlation ``exp(-k / persist)``): constant within a short chain, not over a long one."""
+    step = rng.normal(0, [0.3, 0.3, 0.01], (steps, 3))
+    truth = np.vstack([np.zeros(3), np.cumsum(step, axis=0)])
+    bias_sd, white_sd = sd * np.sqrt(share), sd * np.sqrt(1 - share)
+    bias, ms = rng.normal(0, bias_sd, 3), []
+    for i in range(steps):
+        if rng.random() < 1.0 / persist:
+            bias = rng.normal(0, bias_sd, 3)
+        mean = step[i] + bias + rng.normal(0, white_sd, 3)
+        ms.append(Measurement(mean=mean, covariance=np.eye(3) * sd**2, i0=i, i1=i + 1, t0=i,
+                              t1=i + 1, source="tactile_slip"))
+    return _motion(truth), ms
+
+
+def _rows(chains):
+    return chain.stack(chain.chain_rows(ms, t, grasp=k) for k, (t, ms) in enumerate(chains))
+
+
+def _chained_z2(rows, a, b, length, axis=0):
+    """Per-row 1-D chained NEES ``e^2 / claimed`` of one axis."""
+    return rows.e[:, axis] ** 2 / rows.claimed(np.full(3, a), np.full(3, b), length)[:, axis]
+
+
+@pytest.mark.slow
+def test_a_fading_bias_is_fitted_with_its_persistence_and_long_chains_stay_honest():
+    rng = np.random.default_rng(5)
+    fit = [_fading_bias_chain(rng, 100, 150.0) for _ in range(16)]
+    fit += [_fading_bias_chain(rng, 1500, 150.0) for _ in range(4)]
+    a, b, length = chain.fit_axis(_rows(fit), 0, target=0.95, trim=0.0)
+    assert np.isfinite(length) and 20 < length < 2000, (a, b, length)
+    test = _rows([_fading_bias_chain(rng, 1500, 150.0) for _ in range(6)])
+    late = test.hop >= 500
+    z2 = _chained_z2(test, a, b, length)[late]
+    assert 0.4 < float(np.mean(z2)) < 2.5, (a, b, length)             # nominal: 1
+    assert 0.85 < float(np.mean(z2 <= chain.CHI2_1_95)) <= 1.0
+    # the same level and bias held for the whole grasp (the model before) claims far too much
+    assert float(np.mean(_chained_z2(test, a, b, np.inf)[late])) < 0.5 * float(np.mean(z2))
+
+
+def test_fit_without_long_chains_keeps_a_lasting_bias():
+    # chains of 60 hops cannot tell a bias fading over 1000 hops from a lasting one: the fit
+    # may only pick a persistence inside the hop range it has seen
+    rng = np.random.default_rng(6)
+    rows = _rows([_fading_bias_chain(rng, 60, 1e6) for _ in range(12)])
+    a, b, length = chain.fit_axis(rows, 0, target=0.95, trim=0.0)
+    assert length == np.inf or length < 60
+
+
+def test_one_outlier_grasp_does_not_set_the_term():
+    rng = np.random.default_rng(7)
+    honest = [_fading_bias_chain(rng, 40, 1e6, share=0.0) for _ in range(30)]
+    truth, ms = _fading_bias_chain(rng, 40, 1e6, share=0.0)
+    # one grasp unlike the rest: its errors are 8x what it claims (cf. 8-9-inlier optical flow)
+    odd = [dataclasses.replace(m, mean=se2.compose(se2.between(truth[m.i0], truth[m.i1]),
+                                                   8.0 * se2.log(se2.between(se2.between(
+                                                       truth[m.i0], truth[m.i1]), m.mean))))
+           for m in ms]
+    rows = _rows(honest + [(truth, odd)])
+    # at the shipped 99 % target one grasp in 31 (3 %) is more than the 1 % a fit may miss
+    a_trim, _, _ = chain.fit_axis(rows, 0)
+    a_all, _, _ = chain.fit_axis(rows, 0, trim=0.0)
+    assert a_trim < 3.0 < 10.0 < a_all, (a_trim, a_all)
+    assert chain.fit_axis(_rows(honest), 0)[0] == pytest.approx(a_trim, rel=0.5)
+
+
+def test_a_file_written_before_the_persistence_loads_as_a_lasting_bias():
+    old = ('{"models": {"tactile_slip": {"estimator": "tactile_slip", "chain": '
+           '{"a": [1.2, 2.0, 2.4], "b": [0.37, 0.06, 2.4], "rho": 0.68}}}}')
+    term = cal.models_from_json(old, where="old.json")["tactile_slip"].chain
+    assert term.length == (np.inf,) * 3 and term.rho == 0.68
+    assert not set(chain.CHAIN_L) & set(term.extras())               # extras as before
+    assert chain_factor(term.extras(), 10)[0] == pytest.approx(1.2 + 2 * 0.37 * 10)
+    assert "length" not in term.to_dict()                            # and writes as before
+    new = chain.ChainTerm(a=(1.2, 1, 1), b=(0.4, 0, 0), length=(50.0, np.inf, 8.0))
+    assert chain.ChainTerm.from_dict(new.to_dict()) == new
+    assert new.to_dict()["length"] == [50.0, None, 8.0]
+
+
+@settings(max_examples=30, deadline=None)
+@given(a=st.floats(1.0, 20.0), b=st.floats(0.0, 2.0), length=st.floats(1.0, 1e4),
+       n=st.integers(1, 400))
+def test_a_fading_bias_grows_like_a_lasting_one_then_linearly(a, b, length, n):
+    extras = chain.ChainTerm(a=(a,) * 3, b=(b,) * 3, length=(length,) * 3).extras()
+    f = np.array([chain_factor(extras, j)[0] for j in range(n)])
+    lasting = chain.ChainTerm(a=(a,) * 3, b=(b,) * 3).extras()
+    assert np.all(f <= np.array([chain_factor(lasting, j)[0] for j in range(n)]) + 1e-9)
+    assert np.all(np.diff(f) >= -1e-12) and f[-1] <= max(a + 2 * b * length, 1.0) + 1e-9
+    if n < 0.01 * length:                                            # well within L: as before
+        assert f[-1] == pytest.approx(max(a + 2 * b * (n - 1), 1.0), rel=0.02)
+
+
+def test_tracker_applies_the_persistence_of_a_fading_bias():
+    from fusion.trackers.base import exact_start
+    from fusion.trackers.graph import FactorGraphTracker
+
+    tr = FactorGraphTracker()
+    tr.start(prior=exact_start(0.0), index=0)
+    term = chain.ChainTerm(a=(2.0,) * 3, b=(0.5,) * 3, length=(1.0, np.inf, 1.0))
+    seen = []
+    tr._commit = lambda m, originals, nis: seen.append(np.diag(m.covariance).copy())  # noqa: E731
+    for i in range(1, 5):
+        tr.advance(index=i, stamp=float(i))
+        m = Measurement(mean=np.zeros(3), covariance=np.eye(3) * 0.01, i0=i - 1, i1=i,
+                        t0=i - 1, t1=i, source="tactile_slip")
+        tr.add(measurement=chain.with_chain(m, term))
+        tr._resolve()
+    j = np.arange(4)
+    assert np.allclose([s[0] for s in seen], 0.01 * (2 + 2 * 0.5 * (1 - np.exp(-j))))
+    assert np.allclose([s[1] for s in seen], 0.01 * (2 + 2 * 0.5 * j))     # y: lasting bias
+
+
+class _Store:
+    """The few Dataset methods :func:`known_long` reads."""
+
+    def __init__(self, objects: dict[str, str], splits: dict[str, list[str]] | None = None):
+        self.objects, self.splits, self.names = objects, splits or {}, list(objects)
+
+    def meta(self, name):
+        return {"object": self.objects[name]}
+
+    def split(self, name):
+        return self.splits[name]
+
+
+def test_long_fit_grasps_must_show_known_objects():
+    from eval.pipelines.calibrate_chain import known_long
+
+    ds = _Store({"a_0": "can_a", "b_0": "box_b", "u_0": "cup_b"},
+                {"train": ["a_0"], "eval_known": ["b_0"], "eval_unknown": ["u_0"]})
+    assert known_long(ds, ["train", "eval_known"], _Store({"l0": "can_a", "l1": "box_b"})) == ["l0", "l1"]
+    with pytest.raises(SystemExit, match="cup_b"):
+        known_long(ds, ["train", "eval_known"], _Store({"l0": "can_a", "l1": "cup_b"}))
+
+
+def test_the_writer_keeps_keys_it_does_not_know_of_existing_entries():
+    import json
+
+    from eval.pipelines.calibrate_chain import kept_unknown_keys
+
+    text = cal.models_to_json({"dgml": cal.CovarianceModel(estimator="dgml", chain=chain.ChainTerm())})
+    out = json.loads(kept_unknown_keys(text, {"dgml": {"checkpoint_sha256": "ab12", "chain": None}}))
+    assert out["models"]["dgml"]["checkpoint_sha256"] == "ab12"
+    assert out["models"]["dgml"]["chain"] is not None                  # the new fit wins

@@ -16,9 +16,14 @@ DGML's chain term is fitted the same way on its windows (``--checkpoint``), on
 too small), and stored under the model name ``dgml`` (DGML's per-window covariance is its own gate law; the entry carries only
 the chain term, which :func:`estimators.chain_calibration.with_chain` attaches).
 
+Long grasps of known objects (``--long-data``, e.g. ``inhand simulate --preset long`` with
+another seed and the objects set to known ones; never the long grasps an evaluation uses) join
+the fit, so that the bias's persistence (:mod:`estimators.chain_calibration`) is fitted where
+it shows: a bias that is constant within a 150-step grasp need not stay so over 3000 steps.
+
     python -m eval.pipelines.calibrate_chain DATA --calibration estimators/calibration/sim.json \
         --fit-splits train,eval_known --sequences 32 --checkpoint dgml/pretrained/dgml.pt \
-        --out estimators/calibration/sim.json
+        --long-data LONG_KNOWN --out estimators/calibration/sim.json
 """
 
 from __future__ import annotations
@@ -125,25 +130,51 @@ def sources_for(models: Mapping[str, cal.CovarianceModel], kinds: Iterable[str],
 
 def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[str], sequences: int,
                 checkpoint: Path | None, learned_splits: list[str],
-                target: float = chain.COVERAGE_TARGET) -> tuple[dict, dict]:
+                target: float = chain.COVERAGE_TARGET, long_ds=None) -> tuple[dict, dict]:
     """The chain pass on ``ds`` (a :class:`eval.store.Dataset`): the classical ``models`` run
     without their chain terms over ``sequences`` evenly spaced grasps of each of ``splits``, DGML
-    (``checkpoint``) over those of ``learned_splits``; returns the models with ``withhold_below``
-    and ``chain`` fitted (:func:`fit_terms`) and the record of the fit."""
+    (``checkpoint``) over those of ``learned_splits``, both over every grasp of ``long_ds`` (long
+    grasps of objects of ``splits``, :func:`known_long`); returns the models with
+    ``withhold_below`` and ``chain`` fitted (:func:`fit_terms`) and the record of the fit."""
     from dgml.data import evenly_spaced
 
     names = [n for s in splits for n in evenly_spaced(ds.split(s), sequences)]
     bare = {k: dataclasses.replace(m, chain=None, withhold_below=()) for k, m in models.items()}
-    grasps = grasp_measurements((ds.load(n) for n in names),
-                                sources_for(bare, [k for k in KINDS if k in models], None))
+    classical = sources_for(bare, [k for k in KINDS if k in models], None)
+    grasps = grasp_measurements((ds.load(n) for n in names), classical)
     learned = [n for s in learned_splits for n in evenly_spaced(ds.split(s), sequences)] if checkpoint else []
+    dgml = {LEARNED: sources_for(bare, (), checkpoint)[LEARNED]} if checkpoint else {}
     if learned:
-        grasps += grasp_measurements((ds.load(n) for n in learned),
-                                     {LEARNED: sources_for(bare, (), checkpoint)[LEARNED]})
+        grasps += grasp_measurements((ds.load(n) for n in learned), dgml)
+    long_names = known_long(ds, splits, long_ds) if long_ds is not None else []
+    grasps += grasp_measurements((long_ds.load(n) for n in long_names), {**classical, **dgml})
     fitted, record = fit_terms(grasps, models, target=target)
-    return fitted, {"splits": splits, "sequences": len(names), "target": target,
+    return fitted, {"splits": splits, "sequences": len(names), "target": target, "trim": chain.TRIM,
                     "learned_splits": learned_splits if learned else [], "learned_sequences": len(learned),
+                    "long_sequences": long_names,
                     "checkpoint": None if checkpoint is None else str(checkpoint), "estimators": record}
+
+
+def known_long(ds, splits: list[str], long_ds) -> list[str]:
+    """Every grasp of ``long_ds``, checked to show only objects of ``ds``'s fit ``splits`` (the
+    unknown objects and their long grasps are the test set)."""
+    known = {ds.meta(n).get("object") for s in splits for n in ds.split(s)}
+    names = list(long_ds.names)
+    odd = sorted({str(long_ds.meta(n).get("object")) for n in names} - known)
+    if odd:
+        raise SystemExit(f"--long-data: object(s) {odd} are not among the fit splits' objects "
+                         f"{sorted(map(str, known))}: fit on long grasps of known objects only")
+    return names
+
+
+def kept_unknown_keys(text: str, old_models: Mapping[str, Mapping]) -> str:
+    """``text`` (a calibration file) with each model entry's keys that only the file it extends
+    had (``old_models``: e.g. a checkpoint digest another tool records) put back."""
+    data = json.loads(text)
+    for name, entry in data.get("models", {}).items():
+        for key, value in (old_models.get(name) or {}).items():
+            entry.setdefault(key, value)
+    return json.dumps(data, indent=1)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -159,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", type=Path, help="DGML checkpoint: fit its chain term too")
     ap.add_argument("--learned-splits", default="eval_known", help="DGML's fit splits")
     ap.add_argument("--target", type=float, default=chain.COVERAGE_TARGET)
+    ap.add_argument("--long-data", type=Path, help="long grasps of known objects (all of them join the fit)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     splits = [s for s in args.fit_splits.split(",") if s]
@@ -169,11 +201,12 @@ def main(argv: list[str] | None = None) -> int:
     models = cal.models_from_json(text, where=str(args.calibration))
     models, fit = fit_dataset(Dataset.open(args.dataset), models, splits=splits,
                               sequences=args.sequences, checkpoint=args.checkpoint,
-                              learned_splits=learned, target=args.target)
+                              learned_splits=learned, target=args.target,
+                              long_ds=Dataset.open(args.long_data) if args.long_data else None)
     data = json.loads(text)
     data["chain_fit"] = fit
-    data.pop("models", None)
-    atomic_write_text(args.out, cal.models_to_json(models, **data))
+    old_models = data.pop("models", None) or {}
+    atomic_write_text(args.out, kept_unknown_keys(cal.models_to_json(models, **data), old_models))
     print(json.dumps(fit["estimators"], indent=1))
     return 0
 

@@ -196,9 +196,10 @@ class BaseTracker(Tracker):
     def _chained(self, m: Measurement) -> Measurement:
         """``m`` with its source's chained-error model applied (``extras`` from
         :mod:`estimators.chain_calibration`): the covariance of the source's ``j``-th hop (anchor
-        change) since start scaled by ``a + 2 b j`` per axis, so that the chain of independent
-        factors claims the variance its correlated errors have. Lost measurements are left as
-        they are and do not count as hops."""
+        change) since start scaled by ``a + 2 b g_L(j)`` per axis (``g_L(j) = L (1 - exp(-j /
+        L))``, ``j`` where the term has no persistence ``L``: :func:`fusion.consistency.chain_factor`),
+        so that the chain of independent factors claims the variance its correlated errors have.
+        Lost measurements are left as they are and do not count as hops."""
         if not informative(m):
             return m
         anchor, hop = self._hops.get(m.source, (m.i0, 0))
