@@ -10,9 +10,10 @@ for a keyframe one, every window for DGML) has its variance scaled by
 
     f(j) = a + 2 b g_L(j),    g_L(j) = L (1 - exp(-j / L))
 
-(``a >= 1``: short-range correlation; ``b >= 0``: a bias; ``L``: the bias's persistence in hops,
+(``a >= 1``: short-range correlation; ``b > 0``: a bias; ``L``: the bias's persistence in hops,
 its correlation decaying as ``exp(-k / L)``; ``L = inf`` gives ``g = j``, a bias constant over
-the grasp). With ``L = inf`` a chain of ``n`` hops of variance ``c`` claims ``sum_j f(j) c =
+the grasp; ``b < 0`` with a finite ``L``: errors that cancel along the chain, as a scale error
+does when a back-and-forth motion returns, the late hops' factor ``a + 2 b L`` below 1). With ``L = inf`` a chain of ``n`` hops of variance ``c`` claims ``sum_j f(j) c =
 n c (a + b (n - 1))``, the growth ``n s^2 + n^2 b'^2`` of white noise plus a constant bias; with a
 finite ``L`` the growth turns linear (slope ``a + 2 b L``) after about ``L`` hops: a bias that is
 constant within a short grasp need not stay so over a 3000-step one (docs/robustness.md, section
@@ -36,13 +37,15 @@ import numpy as np
 
 from estimators.errors import EstimatorError
 from fusion import se2
-from fusion.consistency import CHAIN_A, CHAIN_B, CHAIN_L, SHARED_RHO, informative, persistence
+from fusion.consistency import (CHAIN_A, CHAIN_B, CHAIN_FLOOR, CHAIN_L, SHARED_RHO, informative,
+                               persistence)
 from fusion.types import Measurement
 
-#: a-grid (log-spaced 1..200), b-grid (0 and log-spaced 1e-4..10) and L-grid (hops, log-spaced
-#: 2..4096 and inf: a constant bias) searched per axis
+#: a-grid (log-spaced 1..200), b-grid (0, log-spaced 1e-4..10, and negative, log-spaced
+#: -1e-3..-10: errors that cancel along the chain) and L-grid (hops, log-spaced 2..4096 and
+#: inf: a constant bias) searched per axis
 A_GRID = np.geomspace(1.0, 200.0, 61)
-B_GRID = np.concatenate([[0.0], np.geomspace(1e-4, 10.0, 81)])
+B_GRID = np.concatenate([[0.0], np.geomspace(1e-4, 10.0, 81), -np.geomspace(1e-3, 10.0, 41)])
 L_GRID = np.concatenate([np.geomspace(2.0, 4096.0, 12), [np.inf]])
 EXTRA_KEYS = CHAIN_A + CHAIN_B + CHAIN_L + (SHARED_RHO,)
 #: share of chained errors inside their 95 % interval on the fit split: a margin for unknown
@@ -74,10 +77,13 @@ class ChainTerm:
     def __post_init__(self) -> None:
         a, b = tuple(float(v) for v in self.a), tuple(float(v) for v in self.b)
         n = tuple(float(v) for v in self.length)
-        if (len(a) != 3 or len(b) != 3 or len(n) != 3 or min(a) < 1.0 or min(b) < 0.0
+        cancel_ok = all(bk >= 0.0 or (np.isfinite(nk) and ak + 2 * bk * nk > 0.0)
+                        for ak, bk, nk in zip(a, b, n))
+        if (len(a) != 3 or len(b) != 3 or len(n) != 3 or min(a) < 1.0 or not cancel_ok
                 or not min(n) > 0.0 or not 0 <= self.rho <= 1):
-            raise EstimatorError(f"ChainTerm: expected a (3,) >= 1, b (3,) >= 0, length (3,) > 0 "
-                                 f"and rho in [0, 1], got a={self.a}, b={self.b}, "
+            raise EstimatorError(f"ChainTerm: expected a (3,) >= 1, b (3,) (b < 0 only with a "
+                                 f"finite length and a + 2 b length > 0), length (3,) > 0 and "
+                                 f"rho in [0, 1], got a={self.a}, b={self.b}, "
                                  f"length={self.length}, rho={self.rho}")
         object.__setattr__(self, "a", a)
         object.__setattr__(self, "b", b)
@@ -208,10 +214,14 @@ def fit_axis(rows: ChainRows, axis: int, *, target: float = COVERAGE_TARGET,
         if np.isfinite(length) and length >= reach:
             continue
         for b in B_GRID:
-            if b == 0.0 and np.isfinite(length):
-                continue                                   # L means nothing without a bias
+            if b == 0.0 and np.isfinite(length) or b < 0.0 and not np.isfinite(length):
+                continue                    # L means nothing without a bias; cancelling needs L
             extra = 2.0 * b * sg[:, col]
-            k = _least_a(e2, s0, extra, gid, gbin, target=target, trim=trim)
+            # with b < 0 every hop's factor a + 2 b g_L(j) > a + 2 b L stays above the floor
+            first = int(np.searchsorted(A_GRID, CHAIN_FLOOR - 2.0 * b * length)) if b < 0 else 0
+            if first >= len(A_GRID):
+                continue
+            k = _least_a(e2, s0, extra, gid, gbin, target=target, trim=trim, first=first)
             if k is None:
                 continue
             cost = float(np.sum(w * np.log(np.maximum(A_GRID[k] * s0 + extra, 1e-300))) / np.sum(w))
@@ -220,13 +230,14 @@ def fit_axis(rows: ChainRows, axis: int, *, target: float = COVERAGE_TARGET,
     return best
 
 
-def _least_a(e2, s0, extra, gid, gbin, *, target: float, trim: float) -> int | None:
-    """Index of the least ``a`` on :data:`A_GRID` meeting the target (None: none does)."""
+def _least_a(e2, s0, extra, gid, gbin, *, target: float, trim: float, first: int = 0) -> int | None:
+    """Index (from ``first``) of the least ``a`` on :data:`A_GRID` meeting the target (None:
+    none does)."""
     def ok(k: int) -> bool:
         inside = e2 <= CHI2_1_95 * np.maximum(A_GRID[k] * s0 + extra, 1e-300)
         return _trimmed_coverage(inside, gid, gbin, trim) >= target
 
-    lo, hi = 0, len(A_GRID) - 1
+    lo, hi = first, len(A_GRID) - 1
     if not ok(hi):
         return None
     if ok(lo):

@@ -82,6 +82,9 @@ CHAIN_A = ("chain_a_x", "chain_a_y", "chain_a_theta")
 CHAIN_B = ("chain_b_x", "chain_b_y", "chain_b_theta")
 #: and the bias's persistence ``L`` in hops (absent: a bias that lasts the whole grasp)
 CHAIN_L = ("chain_l_x", "chain_l_y", "chain_l_theta")
+#: the least hop factor: errors that cancel along a chain (``b < 0``, finite ``L``) lower the
+#: late hops' variance, never to nothing
+CHAIN_FLOOR = 0.01
 #: correlation of a source's chained errors with the other sources of its input group
 SHARED_RHO = "shared_rho"
 #: sources that read the same sensor image; their errors are correlated with each other
@@ -97,11 +100,12 @@ def informative(m) -> bool:
 
 def chain_factor(extras, hop: int) -> np.ndarray:
     """(3,) variance factors ``a + 2 b g_L(hop)`` of a measurement's chained-error model (ones
-    when the measurement carries none); ``g_L(j) = L (1 - exp(-j / L))``, ``j`` for ``L = inf``."""
+    when the measurement carries none); ``g_L(j) = L (1 - exp(-j / L))``, ``j`` for ``L = inf``;
+    ``b < 0`` (with a finite ``L``): errors that cancel along the chain."""
     a = np.array([float(extras.get(k, 1.0)) for k in CHAIN_A])
     b = np.array([float(extras.get(k, 0.0)) for k in CHAIN_B])
     length = np.array([float(extras.get(k, np.inf)) for k in CHAIN_L])
-    return np.maximum(a + 2.0 * b * persistence(max(int(hop), 0), length), 1.0)
+    return np.maximum(a + 2.0 * b * persistence(max(int(hop), 0), length), CHAIN_FLOOR)
 
 
 def persistence(hop, length) -> np.ndarray:

@@ -367,3 +367,26 @@ def test_the_writer_keeps_keys_it_does_not_know_of_existing_entries():
     out = json.loads(kept_unknown_keys(text, {"dgml": {"checkpoint_sha256": "ab12", "chain": None}}))
     assert out["models"]["dgml"]["checkpoint_sha256"] == "ab12"
     assert out["models"]["dgml"]["chain"] is not None                  # the new fit wins
+
+
+def test_tracker_restarts_a_sources_chain_after_a_gap_as_the_fit_does():
+    from fusion.trackers.base import exact_start
+    from fusion.trackers.graph import FactorGraphTracker
+
+    tr = FactorGraphTracker()
+    tr.start(prior=exact_start(0.0), index=0)
+    term = chain.ChainTerm(a=(1.0,) * 3, b=(1.0,) * 3)
+    seen = []
+    tr._commit = lambda m, originals, nis: seen.append(m.covariance[0, 0])  # noqa: E731
+    spans = ((0, 1), (1, 2), (3, 4), (4, 5))               # steps 2 -> 3 missing: a gap
+    for i0, i1 in spans:
+        tr.advance(index=i1, stamp=float(i1))
+        m = Measurement(mean=np.zeros(3), covariance=np.eye(3), i0=i0, i1=i1, t0=i0, t1=i1,
+                        source="tactile_slip")
+        tr.add(measurement=chain.with_chain(m, term))
+        tr._resolve()
+    rows = chain.chain_rows([chain.with_chain(Measurement(mean=np.zeros(3), covariance=np.eye(3),
+                             i0=a, i1=b, t0=a, t1=b, source="s"), term) for a, b in spans],
+                            np.zeros((6, 3)))
+    assert seen == pytest.approx([1.0, 3.0, 1.0, 3.0])      # 1 + 2 j, j = 0, 1 | 0, 1
+    assert list(rows.hop) == [0, 1, 0, 1]

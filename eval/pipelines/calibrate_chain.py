@@ -23,7 +23,7 @@ it shows: a bias that is constant within a 150-step grasp need not stay so over 
 
     python -m eval.pipelines.calibrate_chain DATA --calibration estimators/calibration/sim.json \
         --fit-splits train,eval_known --sequences 32 --checkpoint dgml/pretrained/dgml.pt \
-        --long-data LONG_KNOWN --out estimators/calibration/sim.json
+        --long-data LONG_KNOWN --long-data LONG_KNOWN2 --out estimators/calibration/sim.json
 """
 
 from __future__ import annotations
@@ -130,11 +130,11 @@ def sources_for(models: Mapping[str, cal.CovarianceModel], kinds: Iterable[str],
 
 def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[str], sequences: int,
                 checkpoint: Path | None, learned_splits: list[str],
-                target: float = chain.COVERAGE_TARGET, long_ds=None) -> tuple[dict, dict]:
+                target: float = chain.COVERAGE_TARGET, long_ds: Iterable = ()) -> tuple[dict, dict]:
     """The chain pass on ``ds`` (a :class:`eval.store.Dataset`): the classical ``models`` run
     without their chain terms over ``sequences`` evenly spaced grasps of each of ``splits``, DGML
-    (``checkpoint``) over those of ``learned_splits``, both over every grasp of ``long_ds`` (long
-    grasps of objects of ``splits``, :func:`known_long`); returns the models with
+    (``checkpoint``) over those of ``learned_splits``, both over every grasp of each of ``long_ds``
+    (datasets of long grasps of objects of ``splits``, :func:`known_long`); returns the models with
     ``withhold_below`` and ``chain`` fitted (:func:`fit_terms`) and the record of the fit."""
     from dgml.data import evenly_spaced
 
@@ -146,8 +146,11 @@ def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[s
     dgml = {LEARNED: sources_for(bare, (), checkpoint)[LEARNED]} if checkpoint else {}
     if learned:
         grasps += grasp_measurements((ds.load(n) for n in learned), dgml)
-    long_names = known_long(ds, splits, long_ds) if long_ds is not None else []
-    grasps += grasp_measurements((long_ds.load(n) for n in long_names), {**classical, **dgml})
+    long_names = []
+    for lds in long_ds:
+        names_l = known_long(ds, splits, lds)
+        grasps += grasp_measurements((lds.load(n) for n in names_l), {**classical, **dgml})
+        long_names += names_l
     fitted, record = fit_terms(grasps, models, target=target)
     return fitted, {"splits": splits, "sequences": len(names), "target": target, "trim": chain.TRIM,
                     "learned_splits": learned_splits if learned else [], "learned_sequences": len(learned),
@@ -190,7 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", type=Path, help="DGML checkpoint: fit its chain term too")
     ap.add_argument("--learned-splits", default="eval_known", help="DGML's fit splits")
     ap.add_argument("--target", type=float, default=chain.COVERAGE_TARGET)
-    ap.add_argument("--long-data", type=Path, help="long grasps of known objects (all of them join the fit)")
+    ap.add_argument("--long-data", type=Path, action="append", default=[],
+                    help="a dataset of long grasps of known objects, all of them join the fit (repeat)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     splits = [s for s in args.fit_splits.split(",") if s]
@@ -202,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     models, fit = fit_dataset(Dataset.open(args.dataset), models, splits=splits,
                               sequences=args.sequences, checkpoint=args.checkpoint,
                               learned_splits=learned, target=args.target,
-                              long_ds=Dataset.open(args.long_data) if args.long_data else None)
+                              long_ds=[Dataset.open(p) for p in args.long_data])
     data = json.loads(text)
     data["chain_fit"] = fit
     old_models = data.pop("models", None) or {}

@@ -127,7 +127,7 @@ class BaseTracker(Tracker):
         self._stamps = {self._index: prior.stamp}
         self._pending = []
         self._anchors: dict[str, tuple[int, int, bool]] = {}   # source -> (i0, i1, sliding)
-        self._hops: dict[str, tuple[int, int]] = {}   # source -> (anchor, hop index): chain terms
+        self._hops: dict[str, tuple[int, int, int]] = {}   # source -> (anchor, hop, end): chain terms
         self.fusion = RobustStep(self)
         self._start(prior)
 
@@ -199,13 +199,15 @@ class BaseTracker(Tracker):
         change) since start scaled by ``a + 2 b g_L(j)`` per axis (``g_L(j) = L (1 - exp(-j /
         L))``, ``j`` where the term has no persistence ``L``: :func:`fusion.consistency.chain_factor`),
         so that the chain of independent factors claims the variance its correlated errors have.
-        Lost measurements are left as they are and do not count as hops."""
+        Lost measurements are left as they are and do not count as hops; a new anchor that is
+        not the source's previous end (a gap: lost steps, a restart) begins a new chain at hop
+        0, as the fit counts them (:func:`estimators.chain_calibration.chain_rows`)."""
         if not informative(m):
             return m
-        anchor, hop = self._hops.get(m.source, (m.i0, 0))
+        anchor, hop, end = self._hops.get(m.source, (m.i0, 0, m.i1))
         if m.i0 != anchor:
-            hop += 1
-        self._hops[m.source] = (m.i0, hop)
+            hop = hop + 1 if m.i0 == end else 0
+        self._hops[m.source] = (m.i0, hop, m.i1)
         f = chain_factor(m.extras, hop)
         return m if np.all(f == 1.0) else dataclasses.replace(m, covariance=chain_scaled(m.covariance, f))
 
