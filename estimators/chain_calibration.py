@@ -10,18 +10,19 @@ for a keyframe one, every window for DGML) has its variance scaled by
 
     f(j) = a + 2 b g_L(j),    g_L(j) = L (1 - exp(-j / L))
 
-(``a >= 1``: short-range correlation; ``b > 0``: a bias; ``L``: the bias's persistence in hops,
-its correlation decaying as ``exp(-k / L)``; ``L = inf`` gives ``g = j``, a bias constant over
-the grasp; ``b < 0`` with a finite ``L``: errors that cancel along the chain, as a scale error
-does when a back-and-forth motion returns, the late hops' factor ``a + 2 b L`` below 1). With ``L = inf`` a chain of ``n`` hops of variance ``c`` claims ``sum_j f(j) c =
-n c (a + b (n - 1))``, the growth ``n s^2 + n^2 b'^2`` of white noise plus a constant bias; with a
-finite ``L`` the growth turns linear (slope ``a + 2 b L``) after about ``L`` hops: a bias that is
-constant within a short grasp need not stay so over a 3000-step one (docs/robustness.md, section
-5). A Markov chain of independent factors that still has the right marginal variance at every
-length. Sources
-reading the same input (tactile slip and ICP see the same gel image) are also correlated with
-each other: ``rho`` is the correlation of their chained errors, and a tracker that fuses ``k`` of
-them over one step scales each by ``1 + rho (k - 1)`` (:func:`fusion.consistency.chain_scaled`).
+(``a >= 1``: short-range correlation; ``b > 0``: a bias; ``L``: the bias's persistence in
+hops, its correlation decaying as ``exp(-k / L)``; ``L = inf`` gives ``g = j``, a bias constant
+over the grasp; ``b < 0`` with a finite ``L``: errors that cancel along the chain, as a scale
+error does when a back-and-forth motion returns, the late hops' factor ``a + 2 b L`` below 1).
+With ``L = inf`` a chain of ``n`` hops of variance ``c`` claims ``sum_j f(j) c = n c (a + b (n -
+1))``, the growth ``n s^2 + n^2 b'^2`` of white noise plus a constant bias; with a finite ``L``
+the growth turns linear (slope ``a + 2 b L``) after about ``L`` hops: a bias that is constant
+within a 150-step grasp need not stay so over a 3000-step one (docs/robustness.md, "Chained
+terms over long grasps"). A Markov chain of independent factors that still has the right
+marginal variance at every length. Sources reading the same input (tactile slip and ICP see
+the same gel image) are also correlated with each other: ``rho`` is the correlation of their
+chained errors, and a tracker that fuses ``k`` of them over one step scales each by
+``1 + rho (k - 1)`` (:func:`fusion.consistency.chain_scaled`).
 Fitted on chained residuals of held-out grasps of known objects, short and long (:func:`fit_axis`),
 never on the evaluation grasps; the terms travel in ``Measurement.extras`` (:data:`EXTRA_KEYS`;
 ``L`` only where finite, so files and extras written before it mean ``L = inf``).
