@@ -196,12 +196,14 @@ def direct_fit(samples, cur: np.ndarray, warp: np.ndarray, affine: np.ndarray, *
 
 
 def phase_search(ref: np.ndarray, cur: np.ndarray, *, predicted: float, accept: float,
-                 search: float, step: float) -> np.ndarray:
+                 search: float, step: float, half=None) -> np.ndarray:
     """(2, 3) float32 pixel warp ref->cur from phase correlation at half size: first at the
     ``predicted`` rotation (rad); if its peak is below ``accept``, a sweep over rotations
     ``predicted +- search`` by ``step`` (``cur`` rotated back by each angle, phase-correlated
-    with ``ref``); the best peak wins. For motions too fast for local (ECC, ICP) refinement."""
-    small_r, small_c = cv2.pyrDown(ref.astype(np.float32)), cv2.pyrDown(cur.astype(np.float32))
+    with ``ref``); the best peak wins. For motions too fast for local (ECC, ICP) refinement.
+    ``half``: the float32 ``(cv2.pyrDown(ref), cv2.pyrDown(cur))`` when the caller has them."""
+    small_r, small_c = (cv2.pyrDown(ref.astype(np.float32)), cv2.pyrDown(cur.astype(np.float32))) \
+        if half is None else half
     h, w = small_r.shape
     win = cv2.createHanningWindow((w, h), cv2.CV_32F)
     center = ((w - 1) / 2.0, (h - 1) / 2.0)

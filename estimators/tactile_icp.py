@@ -35,7 +35,7 @@ from estimators import geometry as geo
 from estimators import quality as ql
 from estimators.keyframe import LOST_STD, Observation, Reference, ReferenceChain
 from estimators.tactile_direct import DirectRegistration
-from estimators.tactile_slip import TactileSlipConfig, closing_size, lowpass
+from estimators.tactile_slip import TactileSlipConfig, closing_size, gel_highpass, lowpass
 from estimators.errors import EstimatorError
 from fusion import se2
 from fusion.protocols import Frame
@@ -136,14 +136,15 @@ class TactileICPEstimator:
     def reset(self, *, first_frame: Frame) -> None:
         self.chain.reset(index=first_frame.index, stamp=first_frame.stamp)
         self.quality.reset(first=_raw(first_frame, self.shape))
+        self._stds: list[tuple[np.ndarray, float]] = []
         self._prev = self.depth(first_frame)
-        self._contact = float(self._prev.std())
+        self._contact = self._std(self._prev)
         self._set_reference(self._prev)
 
     def update(self, *, frame: Frame) -> Measurement | None:
         q = self.quality.check(_raw(frame, self.shape))
         z = self.depth(frame)
-        fade = ql.contact_fade(float(z.std()), self._contact)
+        fade = ql.contact_fade(self._std(z), self._contact)
         extras = {"contact_fade": fade, **{f"q_{k}": float(v) for k, v in q.signals.items()}}
         if q.blind or ql.TACTILE_FROZEN in q.flags:  # no information: keep the keyframe
             meas = self.chain.measurement(_lost(0.0, 0), index=frame.index, stamp=frame.stamp,
@@ -179,8 +180,17 @@ class TactileICPEstimator:
                 self._close_px = closing_size(hp0, TactileSlipConfig())
             gray = cv2.morphologyEx(gray, cv2.MORPH_CLOSE, cv2.getStructuringElement(
                 cv2.MORPH_ELLIPSE, (self._close_px, self._close_px)))
-        hp = gray - lowpass(gray, cfg.highpass_sigma_px)
-        return cv2.GaussianBlur(hp, (0, 0), 1.0) * np.float32(cfg.mm_per_level)
+        # the same blurred high-pass as tactile slip's imprint: shared through its memo
+        return gel_highpass(gray, cfg.highpass_sigma_px)[1] * np.float32(cfg.mm_per_level)
+
+    def _std(self, z: np.ndarray) -> float:
+        """``float(z.std())`` of a depth map, once per map (the current frame's serves the fade
+        and the relief test; the keyframe's every step it is the reference). Keyed by the
+        array itself, kept alive here, for the three maps used last."""
+        hit = [v for a, v in self._stds if a is z]
+        v = hit[0] if hit else float(z.std())
+        self._stds = [(z, v)] + [e for e in self._stds if e[0] is not z][:2]  # last used first
+        return v
 
     def cloud(self, z: np.ndarray, *, step: int | None = None) -> np.ndarray:
         """(N, 3) float64 points (x mm, y mm, depth_weight * z mm) of the relief on a grid of
@@ -219,7 +229,7 @@ class TactileICPEstimator:
     # -- registration -------------------------------------------------------------------
     def _observe(self, z: np.ndarray) -> Observation:
         cfg = self.config
-        relief = float(min(self.ref_z.std(), z.std()))
+        relief = min(self._std(self.ref_z), self._std(z))
         if relief < cfg.min_relief_mm:
             return _lost(relief, 0)
         if self.direct is not None:

@@ -21,6 +21,7 @@ Pixels map to hand millimetres through ``meta["sensor"]["tactile"]["hand_from_im
 
 from __future__ import annotations
 
+import threading
 from typing import FrozenSet, Literal
 
 import cv2
@@ -129,20 +130,21 @@ class TactileSlipEstimator:
         extras = {"contact_fade": fade, **{f"q_{k}": float(v) for k, v in q.signals.items()}}
         if q.blind or ql.TACTILE_FROZEN in q.flags:  # no information: keep the keyframe
             meas = self.chain.measurement(_lost({}), index=frame.index, stamp=frame.stamp,
-                                          health=q.flags, hold=True)
-            return self._finish(meas, extras, healthy=False)
+                                          health=q.flags, hold=True, extras=extras)
+            return self._finish(meas, healthy=False)
         obs = self.chain.observe(img, observe=self._observe, set_reference=self._set_reference,
                                  previous=self._prev)
         if (self.config.anchor_correlation < 1 and self.config.method == "imprint"
                 and self.chain.ref_index != self._anchor[0] and self.chain.renewal_due(obs)):
             obs = self._try_anchor(img, obs)
         health = q.flags + self._obs_flags(obs, fade)
-        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp, health=health)
+        meas = self.chain.measurement(obs, index=frame.index, stamp=frame.stamp, health=health,
+                                      extras=extras)
         self._last_motion = obs.motion if obs.ok else self._last_motion
         if self.chain.renewed:
             self._set_reference(img)
         self._prev = img
-        return self._finish(meas, extras, healthy=obs.ok)
+        return self._finish(meas, healthy=obs.ok)
 
     def _obs_flags(self, obs: Observation, fade: float) -> tuple[str, ...]:
         """Why an observation is not trusted, by name; a faded imprint is evidence of slip or
@@ -157,10 +159,9 @@ class TactileSlipEstimator:
             return flags + (ql.TOO_FEW_FEATURES,)
         return flags + (ql.LOST,)
 
-    def _finish(self, meas: Measurement, extras: dict, *, healthy: bool) -> Measurement:
-        import dataclasses
-
-        meas = dataclasses.replace(meas, extras={**meas.extras, **extras})
+    def _finish(self, meas: Measurement, *, healthy: bool) -> Measurement:
+        # the extras ride in the chain's one Measurement (same keys, same order as a copy
+        # with them merged after: one validated Measurement per step, not two)
         return cal.calibrate(meas, self.cov_model, self.floor, healthy=healthy)
 
     def _try_anchor(self, img, obs: Observation) -> Observation:
@@ -195,6 +196,9 @@ class TactileSlipEstimator:
             img = img[..., 0]
         gray = img if img.ndim == 2 else img.mean(axis=2)
         sigma = self.config.highpass_sigma_px
+        if img is gray and not self.markers:  # the imprint is tactile ICP's depth (one memo)
+            marker_hp, imprint = gel_highpass(gray, sigma)
+            return imprint, marker_hp, self._noise(gray)
         marker_hp = gray - lowpass(gray, sigma)
         if self.markers:
             if self._close_px is None:
@@ -203,9 +207,14 @@ class TactileSlipEstimator:
             img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, kernel)
         hp = marker_hp if img is gray else img - lowpass(img, sigma)  # one-channel, no markers: the same
         imprint = hp if hp.ndim == 2 else np.sqrt(np.sum(hp**2, axis=2))
-        fine = gray[::2, ::2] - cv2.GaussianBlur(gray, (0, 0), 1.0)[::2, ::2]  # mostly pixel noise
-        noise = 1.4826 * ql.median(np.abs(fine - ql.median(fine)))  # robust: texture edges
-        return cv2.GaussianBlur(imprint, (0, 0), 1.0), marker_hp, noise
+        return cv2.GaussianBlur(imprint, (0, 0), 1.0), marker_hp, self._noise(gray)
+
+    @staticmethod
+    def _noise(gray: np.ndarray) -> float:
+        """Pixel noise std (grey levels) of an (H, W) float32 image: robust spread of the
+        finest scale, which is mostly pixel noise (the median ignores texture edges)."""
+        fine = gray[::2, ::2] - cv2.GaussianBlur(gray, (0, 0), 1.0)[::2, ::2]
+        return 1.4826 * ql.median(np.abs(fine - ql.median(fine)))
 
     def _set_reference(self, img: tuple[np.ndarray, np.ndarray]) -> None:
         self.ref = img
@@ -219,20 +228,22 @@ class TactileSlipEstimator:
     def _observe_imprint(self, img: tuple[np.ndarray, np.ndarray]) -> Observation:
         cfg = self.config
         ref, cur = self.ref[0], img[0]
-        texture = float(min(ref.std(), cur.std()))
+        ref_std, ref_half = self._reference_stats(ref)
+        texture = float(min(ref_std, cur.std()))
         snr = texture / max(self.ref[2], img[2], 1e-6)
         if texture < cfg.min_texture or snr < cfg.min_texture_snr:
             return _lost({"texture": texture, "texture_snr": snr})
         # phase correlation at the predicted rotation gives ECC a start inside its basin
         # (a few pixels of motion a step already defeat ECC from the previous estimate)
         pred = float(self._last_motion[2])
-        start = geo.phase_search(ref, cur, predicted=pred, accept=0.0, search=0.0, step=1.0)
-        warp, rho = _try_ecc(ref, cur, start, cfg)
+        half = (ref_half, cv2.pyrDown(cur))  # phase correlation and ECC both run at half size
+        start = geo.phase_search(ref, cur, predicted=pred, accept=0.0, search=0.0, step=1.0, half=half)
+        warp, rho = _try_ecc(ref, cur, start, cfg, half=half)
         if rho < cfg.min_correlation and cfg.search_rotation > 0:
             # fast rotation: sweep the rotations, then refine
             start = geo.phase_search(ref, cur, predicted=pred, accept=np.inf,
-                                     search=cfg.search_rotation, step=cfg.search_step)
-            warp2, rho2 = _try_ecc(ref, cur, start, cfg)
+                                     search=cfg.search_rotation, step=cfg.search_step, half=half)
+            warp2, rho2 = _try_ecc(ref, cur, start, cfg, half=half)
             if rho2 > rho:
                 warp, rho = warp2, rho2
         if warp is None:
@@ -241,6 +252,15 @@ class TactileSlipEstimator:
         ok = rho >= cfg.min_correlation
         return Observation(motion=motion, covariance=cov, ok=ok, overlap=_overlap(warp, ref.shape),
                            extras={"texture": texture, "texture_snr": snr, "correlation": float(rho)})
+
+    def _reference_stats(self, ref: np.ndarray) -> tuple[float, np.ndarray]:
+        """(std, half-size image) of the reference imprint, once per reference (a keyframe
+        serves many steps; keyed by the array itself, so a loop-closure try and its undo
+        keep their own)."""
+        cached = getattr(self, "_ref_stats", None)
+        if cached is None or cached[0] is not ref:
+            cached = self._ref_stats = (ref, float(ref.std()), cv2.pyrDown(ref))
+        return cached[1], cached[2]
 
     def _imprint_fit(self, ref, cur, warp) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
@@ -318,9 +338,9 @@ def _interior(pts: np.ndarray, shape: tuple[int, int], margin: float) -> np.ndar
             & (pts[:, 0] <= w - 1 - margin) & (pts[:, 1] <= h - 1 - margin))
 
 
-def _try_ecc(ref, cur, warp, cfg) -> tuple[np.ndarray | None, float]:
+def _try_ecc(ref, cur, warp, cfg, half=None) -> tuple[np.ndarray | None, float]:
     try:
-        return _ecc_pyramid(ref, cur, warp, cfg)
+        return _ecc_pyramid(ref, cur, warp, cfg, half=half)
     except cv2.error:  # OpenCV raises when ECC diverges
         return None, 0.0
 
@@ -335,14 +355,51 @@ def lowpass(img: np.ndarray, sigma: float) -> np.ndarray:
     return cv2.resize(cv2.GaussianBlur(small, (0, 0), sigma / 4.0), (w, h), interpolation=cv2.INTER_LINEAR)
 
 
-def _ecc_pyramid(ref, cur, warp, cfg) -> tuple[np.ndarray, float]:
+class _HighpassMemo:
+    """The last few gels' high-pass images, looked up by content (tactile slip's imprint and
+    tactile ICP's height proxy are the same blurred high-pass of the same gel frame: computed
+    once per frame, not twice). A hit is verified element for element against a private copy,
+    so a caller that reuses its buffer never gets another frame's images; the returned arrays
+    are read-only (shared). Thread-safe (parallel estimators)."""
+
+    def __init__(self, size: int = 4):
+        self.size = size
+        self._items: list[tuple[np.ndarray, float, tuple[np.ndarray, np.ndarray]]] = []
+        self._lock = threading.Lock()
+
+    def get(self, gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+        with self._lock:
+            for img, s, out in self._items:
+                if s == sigma and img.shape == gray.shape and np.array_equal(img, gray):
+                    return out
+        hp = gray - lowpass(gray, sigma)
+        out = (hp, cv2.GaussianBlur(hp, (0, 0), 1.0))
+        for a in out:
+            a.flags.writeable = False
+        with self._lock:
+            self._items = [(gray.copy(), sigma, out)] + self._items[:self.size - 1]
+        return out
+
+
+_HIGHPASS = _HighpassMemo()
+
+
+def gel_highpass(gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """(high-pass, high-pass blurred by a 1 px Gaussian) of an (H, W) float32 gel image, both
+    (H, W) float32 read-only: ``gray - lowpass(gray, sigma)`` and its blur, computed once per
+    distinct frame (NaN-free input: the content comparison treats NaN as unequal)."""
+    return _HIGHPASS.get(np.asarray(gray, np.float32), float(sigma))
+
+
+def _ecc_pyramid(ref, cur, warp, cfg, half=None) -> tuple[np.ndarray, float]:
     """Euclidean ECC at half size (the imprint's texture survives it; 4x fewer pixels), then
-    optionally a few full-resolution iterations; (2, 3) warp ref->cur and the correlation."""
+    optionally a few full-resolution iterations; (2, 3) warp ref->cur and the correlation.
+    ``half``: ``(cv2.pyrDown(ref), cv2.pyrDown(cur))`` when the caller has them."""
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.ecc_iterations, cfg.ecc_eps)
+    small_r, small_c = (cv2.pyrDown(ref), cv2.pyrDown(cur)) if half is None else half
     half = warp.copy()
     half[:, 2] *= 0.5
-    rho, half = cv2.findTransformECC(cv2.pyrDown(ref), cv2.pyrDown(cur), half,
-                                     cv2.MOTION_EUCLIDEAN, crit, None, 1)
+    rho, half = cv2.findTransformECC(small_r, small_c, half, cv2.MOTION_EUCLIDEAN, crit, None, 1)
     half[:, 2] *= 2.0
     if not cfg.ecc_full_resolution:
         return half, float(rho)
