@@ -61,15 +61,22 @@ class DirectRegistration:
     least-squares optimum, the one the ICP path ends at); ``accept``: residual ratio below which a
     result is trusted; ``restart``: whether the global restart is tried, and ``retry`` (at most
     ``accept``; default ``accept``) the residual ratio from which it is (the better result is
-    kept: a result between ``retry`` and ``accept`` may be a neighbouring minimum); the remaining fields are :func:`estimators.geometry.direct_fit`'s."""
+    kept: a result between ``retry`` and ``accept`` may be a neighbouring minimum); ``basin_px``
+    and ``basin_ratio``: a restart whose global guess moves no sample more than ``basin_px``
+    from a first result of residual ratio below ``basin_ratio`` starts inside that result's
+    basin, so its Gauss-Newton would end there again and is skipped (0: always run); the
+    remaining fields are
+    :func:`estimators.geometry.direct_fit`'s."""
 
     def __init__(self, *, affine: np.ndarray, iterations: int, accept: float, restart: bool,
-                 retry: float | None = None, polish: int = 2, floor_mm: float, max_std: Sequence[float], max_independent: float,
-                 min_std_px: float):
+                 retry: float | None = None, polish: int = 2, basin_px: float = 0.0,
+                 basin_ratio: float = 0.0, floor_mm: float,
+                 max_std: Sequence[float], max_independent: float, min_std_px: float):
         self.affine = np.asarray(affine, np.float64)
         self.iterations, self.accept, self.restart = int(iterations), float(accept), bool(restart)
         self.retry = self.accept if retry is None else min(float(retry), self.accept)
-        self.polish = int(polish)
+        self.polish, self.basin_mm = int(polish), float(basin_px) * geo.mm_per_px(self.affine)
+        self.basin_ratio = float(basin_ratio)
         self.fit_args: dict[str, Any] = dict(floor=floor_mm, max_std=tuple(max_std),
                                              max_independent=max_independent,
                                              min_std_px=min_std_px, fit_gain=False)
@@ -86,12 +93,22 @@ class DirectRegistration:
             warp, peak = global_warp(ref, cur, predicted=float(guess[2]), ref_spectrum=self._spectrum)
             p_px, p_hand = samples[0], samples[1]
             start = geo.fit_rigid(p_hand, geo.to_hand(self.affine, p_px @ warp[:, :2].T + warp[:, 2]))
-            second = self._refine(samples, jac, cur, start)
             restarted = True
-            if second[2] < rel:
-                motion, cov, rel = second
+            if not self._same_basin(rel, start, motion, p_hand):
+                second = self._refine(samples, jac, cur, start)
+                if second[2] < rel:
+                    motion, cov, rel = second
         return DirectResult(motion=motion, covariance=cov, residual_ratio=rel, peak=peak,
                             ok=bool(rel < self.accept), restarted=restarted)
+
+    def _same_basin(self, rel: float, start: np.ndarray, motion: np.ndarray, p_hand) -> bool:
+        """Whether the restart's ``start`` lies in the basin of the first result ``motion``
+        (residual ratio ``rel``): then its solve would end there again. On 39 simulated grasps
+        (1038 restarts) a start within 1.5 px of a first result below ratio 0.4 ended within
+        1e-4 mm / rad of it every time; weaker alignments (ratio 0.44-0.64) have flat
+        minima where a start 1 px away ends 0.01-0.05 mm elsewhere, so they are solved."""
+        return (self.basin_mm > 0 and rel < self.basin_ratio
+                and max_displacement(start, motion, p_hand) <= self.basin_mm)
 
     def steepest(self, samples) -> np.ndarray:
         """(N, 3) steepest-descent images of the reference samples (cached per reference):
@@ -110,6 +127,15 @@ class DirectRegistration:
         _, cov, rel = geo.direct_fit(samples, cur, geo.pixel_warp(self.affine, motion), self.affine,
                                      **self.fit_args)
         return motion, cov, rel
+
+
+def max_displacement(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> float:
+    """Largest distance (mm) between where the (3,) motions ``a`` and ``b`` take any point of
+    the bounding box of the (N, 2) hand ``points`` (mm): the difference of two rigid motions
+    is affine in the point and its norm convex, so the maximum is at a corner of the box."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [lo[0], hi[1]], [hi[0], hi[1]]])
+    return float(np.max(np.linalg.norm(geo.apply(a, corners) - geo.apply(b, corners), axis=1)))
 
 
 def inverse_compositional(samples, jac: np.ndarray, cur: np.ndarray, motion: np.ndarray,

@@ -58,6 +58,13 @@ class TactileICPConfig(BaseModel):
     # far guess: 0.28, 0.08 mm / 0.5 deg off with a 0.01 mm sd), so the global restart is tried
     direct_retry: float = Field(0.25, gt=0, description="direct residual ratio above this: restart tried, better kept")
     direct_polish: int = Field(2, ge=0, description="forward Gauss-Newton steps after them")
+    # a restart whose global guess lies within direct_basin_px of a first result whose residual
+    # ratio is below direct_basin_ratio would converge to that result again: its Gauss-Newton
+    # is skipped (90 % of the restarts of 39 simulated grasps; each skipped result within 1e-4
+    # mm / rad of what the solve gave; weaker alignments have flat minima and are always
+    # solved). direct_basin_px 0: every restart solved, as before
+    direct_basin_px: float = Field(1.5, ge=0, description="restart guess this close (px): same basin, solve skipped")
+    direct_basin_ratio: float = Field(0.4, ge=0, description="... when the first result's residual ratio is below this")
     min_overlap: float = Field(0.6, ge=0, le=1)
     max_rotation: float = Field(0.15, gt=0, description="renew the keyframe beyond this rotation, rad")
     depth: Literal["highpass", "photometric"] = "highpass"
@@ -126,7 +133,8 @@ class TactileICPEstimator:
                                          convergence_criterion=cfg.convergence, max_num_threads=1)
         self.direct = None if cfg.registration == "icp" else DirectRegistration(
             affine=self.affine, iterations=cfg.direct_iterations, accept=cfg.direct_accept,
-            retry=cfg.direct_retry, polish=cfg.direct_polish,
+            retry=cfg.direct_retry, polish=cfg.direct_polish, basin_px=cfg.direct_basin_px,
+            basin_ratio=cfg.direct_basin_ratio,
             restart=cfg.search_rotation > 0, floor_mm=cfg.floor_mm, max_std=cfg.max_std,
             max_independent=cfg.max_independent, min_std_px=cfg.min_std_px)
         self.chain = ReferenceChain(source=self.name, reference=cfg.reference,
