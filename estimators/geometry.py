@@ -180,11 +180,12 @@ def direct_fit(samples, cur: np.ndarray, warp: np.ndarray, affine: np.ndarray, *
     motion = fit_rigid(p_hand, to_hand(affine, q_px))
     back = cv2.warpAffine(cur, warp.astype(np.float32), (w, h),
                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-    a = ref_vals[inside]
-    b = back[p_px[inside, 1].astype(int), p_px[inside, 0].astype(int)].astype(np.float64)
+    sel = slice(None) if inside.all() else inside  # all inside (most steps): views, no gathers
+    a, px = ref_vals[sel], p_px[sel]
+    b = back.ravel()[px[:, 1].astype(int) * w + px[:, 0].astype(int)].astype(np.float64)
     gain = float(a @ b) / max(float(b @ b), 1e-9) if fit_gain else 1.0
     lin_inv = np.linalg.inv(affine[:, :2])
-    cov = image_alignment_covariance(grad[inside], apply(motion, p_hand[inside]), a - gain * b,
+    cov = image_alignment_covariance(grad[sel], apply(motion, p_hand[sel]), a - gain * b,
                                      lin_inv, floor=floor, max_std=max_std)
     scale = mm_per_px(affine)
     floor_mm = min_std_px * scale

@@ -204,7 +204,7 @@ class TactileICPEstimator:
         """(N, 3) float64 points (x mm, y mm, depth_weight * z mm) of the relief on a grid of
         ``step`` px (default ``grid_step_px``)."""
         cfg = self.config
-        p_px, p_hand, _, vals = geo.grid_samples(z, self.affine, step or cfg.grid_step_px)
+        p_hand, vals = _grid_values(z, self.affine, step or cfg.grid_step_px)
         keep = np.abs(vals) >= np.percentile(np.abs(vals), cfg.relief_percentile)
         return np.column_stack([p_hand[keep], cfg.depth_weight * vals[keep]])
 
@@ -268,7 +268,9 @@ class TactileICPEstimator:
             self._ref_xy = np.ascontiguousarray(self.ref_cloud[:, :2])
         moved = geo.apply(motion, self._ref_xy)
         lo, hi = self._hand_box()
-        overlap = float(np.mean(np.all((moved >= lo) & (moved <= hi), axis=1)))
+        x, y = moved[:, 0], moved[:, 1]  # per column: np.all(..., axis=1) on (N, 2) is ~4x slower
+        inside = (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1])
+        overlap = np.count_nonzero(inside) / len(inside) if len(inside) else float("nan")  # = np.mean
         # a registration in a wrong basin leaves the depth maps disagreeing under its motion
         return Observation(motion=motion, covariance=cov, ok=rel < self.config.max_residual_ratio,
                            overlap=overlap,
@@ -297,6 +299,15 @@ class TactileICPEstimator:
         h, w = self.shape
         corners = geo.to_hand(self.affine, np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]]))
         return corners.min(axis=0), corners.max(axis=0)
+
+
+def _grid_values(z: np.ndarray, affine: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:
+    """The hand points (N, 2) mm and values (N,) of ``geo.grid_samples(z, affine, step)``,
+    without its gradients (a cloud needs none: two Sobel passes and an (N, 2) gather saved)."""
+    h, w = z.shape
+    v, u = np.mgrid[2:h - 2:step, 2:w - 2:step]
+    p_px = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
+    return geo.to_hand(affine, p_px), z[2:h - 2:step, 2:w - 2:step].ravel().astype(np.float64)
 
 
 def _to_4x4(motion: np.ndarray) -> np.ndarray:
