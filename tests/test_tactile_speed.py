@@ -188,3 +188,68 @@ def test_basin_test_needs_both_a_good_first_result_and_a_near_guess():
     assert not reg._same_basin(0.45, near, first, pts)  # weak alignment: flat minima, solve
     assert not reg._same_basin(0.3, far, first, pts)
     assert not _registration()._same_basin(0.3, first, first, pts)  # off by default
+
+
+def test_icp_cloud_values_are_grid_samples_without_gradients():
+    pytest.importorskip("kiss_icp")
+    from estimators.tactile_icp import _grid_values
+
+    z = _depth(8)
+    for step in (1, 3, 4):
+        _, p_hand, _, vals = geo.grid_samples(z, AFFINE, step)
+        got_hand, got_vals = _grid_values(z, AFFINE, step)
+        assert np.array_equal(got_hand, p_hand) and np.array_equal(got_vals, vals)
+
+
+@settings(max_examples=20, deadline=None)
+@given(m=motion)
+def test_icp_overlap_is_the_share_of_the_keyframe_cloud_in_the_box(m):
+    """The per-column bounds test against ``np.mean(np.all(..., axis=1))`` it replaced."""
+    pytest.importorskip("kiss_icp")
+    from estimators.tactile_icp import TactileICPEstimator
+
+    icp = TactileICPEstimator(tactile=SENSOR)
+    icp.reset(first_frame=Frame(index=0, stamp=0.0, tactile=_gel(9)))
+    obs = icp._observation(np.array(m), np.eye(3), 0.1, 0.05, points=1, fallback=0.0)
+    moved = geo.apply(np.array(m), icp.ref_cloud[:, :2])
+    lo, hi = icp._hand_box()
+    assert obs.overlap == float(np.mean(np.all((moved >= lo) & (moved <= hi), axis=1)))
+
+
+def _old_direct_fit(samples, cur, warp, affine, *, floor, max_std, max_independent, min_std_px,
+                    fit_gain):
+    """``geo.direct_fit`` as it was (boolean-masked gathers on every call)."""
+    h, w = cur.shape
+    p_px, p_hand, grad, ref_vals = samples
+    q_px = p_px @ warp[:, :2].T.astype(np.float64) + warp[:, 2]
+    inside = (q_px[:, 0] >= 0) & (q_px[:, 1] >= 0) & (q_px[:, 0] <= w - 1) & (q_px[:, 1] <= h - 1)
+    motion = geo.fit_rigid(p_hand, geo.to_hand(affine, q_px))
+    back = cv2.warpAffine(cur, warp.astype(np.float32), (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    a = ref_vals[inside]
+    b = back[p_px[inside, 1].astype(int), p_px[inside, 0].astype(int)].astype(np.float64)
+    gain = float(a @ b) / max(float(b @ b), 1e-9) if fit_gain else 1.0
+    lin_inv = np.linalg.inv(affine[:, :2])
+    cov = geo.image_alignment_covariance(grad[inside], geo.apply(motion, p_hand[inside]), a - gain * b,
+                                         lin_inv, floor=floor, max_std=max_std)
+    scale = geo.mm_per_px(affine)
+    floor_mm = min_std_px * scale
+    radius = 0.5 * min(h, w) * scale
+    floor_cov = np.diag([floor_mm**2, floor_mm**2, (floor_mm / radius) ** 2])
+    rel = float(np.sqrt(np.mean((a - gain * b) ** 2) / max(np.mean((a - a.mean()) ** 2), 1e-12))) \
+        if a.size else 1.0
+    return motion, cov * max(1.0, int(inside.sum()) / max_independent) + floor_cov, rel
+
+
+@pytest.mark.parametrize("m,gain", [((0.0, 0.0, 0.0), False), ((0.01, -0.02, 0.001), True),
+                                    ((1.0, 0.5, 0.1), False), ((-3.0, 2.0, 0.4), True)])
+def test_direct_fit_is_the_masked_computation_bit_for_bit(m, gain):
+    """direct_fit's views (every sample inside) and flat gather against the code it replaced;
+    the larger motions take samples out of the frame (the masked path)."""
+    z = _depth(10)
+    samples = geo.grid_samples(z, AFFINE, 4)
+    args = dict(floor=0.002, max_std=(30.0, 30.0, 1.0), max_independent=200.0, min_std_px=0.03,
+                fit_gain=gain)
+    warp = geo.pixel_warp(AFFINE, np.array(m))
+    cur = cv2.warpAffine(z, warp, (120, 160))
+    got, old = geo.direct_fit(samples, cur, warp, AFFINE, **args), _old_direct_fit(samples, cur, warp, AFFINE, **args)
+    assert np.array_equal(got[0], old[0]) and np.array_equal(got[1], old[1]) and got[2] == old[2]
