@@ -33,9 +33,10 @@ from estimators import calibration as cal
 from estimators import depth as dep
 from estimators import geometry as geo
 from estimators import quality as ql
+from estimators.depth import gel_highpass, lowpass
 from estimators.keyframe import LOST_STD, Observation, Reference, ReferenceChain
 from estimators.tactile_direct import DirectRegistration
-from estimators.tactile_slip import TactileSlipConfig, closing_size, gel_highpass, lowpass
+from estimators.tactile_slip import TactileSlipConfig, closing_size
 from estimators.errors import EstimatorError
 from fusion import se2
 from fusion.protocols import Frame

@@ -21,7 +21,6 @@ Pixels map to hand millimetres through ``meta["sensor"]["tactile"]["hand_from_im
 
 from __future__ import annotations
 
-import threading
 from typing import FrozenSet, Literal
 
 import cv2
@@ -31,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from estimators import calibration as cal
 from estimators import geometry as geo
 from estimators import quality as ql
+from estimators.depth import gel_highpass, lowpass
 from estimators.keyframe import LOST_STD, Observation, Reference, ReferenceChain
 from estimators.marker_field import nonrigid_chi2
 from fusion.protocols import Frame
@@ -343,52 +343,6 @@ def _try_ecc(ref, cur, warp, cfg, half=None) -> tuple[np.ndarray | None, float]:
         return _ecc_pyramid(ref, cur, warp, cfg, half=half)
     except cv2.error:  # OpenCV raises when ECC diverges
         return None, 0.0
-
-
-def lowpass(img: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian low-pass of (H, W[, C]) float32; wide kernels run at a quarter size (~6x faster,
-    the result is smooth anyway)."""
-    if sigma < 4.0:
-        return cv2.GaussianBlur(img, (0, 0), sigma)
-    h, w = img.shape[:2]
-    small = cv2.resize(img, (max(w // 4, 1), max(h // 4, 1)), interpolation=cv2.INTER_AREA)
-    return cv2.resize(cv2.GaussianBlur(small, (0, 0), sigma / 4.0), (w, h), interpolation=cv2.INTER_LINEAR)
-
-
-class _HighpassMemo:
-    """The last few gels' high-pass images, looked up by content (tactile slip's imprint and
-    tactile ICP's height proxy are the same blurred high-pass of the same gel frame: computed
-    once per frame, not twice). A hit is verified element for element against a private copy,
-    so a caller that reuses its buffer never gets another frame's images; the returned arrays
-    are read-only (shared). Thread-safe (parallel estimators)."""
-
-    def __init__(self, size: int = 4):
-        self.size = size
-        self._items: list[tuple[np.ndarray, float, tuple[np.ndarray, np.ndarray]]] = []
-        self._lock = threading.Lock()
-
-    def get(self, gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
-        with self._lock:
-            for img, s, out in self._items:
-                if s == sigma and img.shape == gray.shape and np.array_equal(img, gray):
-                    return out
-        hp = gray - lowpass(gray, sigma)
-        out = (hp, cv2.GaussianBlur(hp, (0, 0), 1.0))
-        for a in out:
-            a.flags.writeable = False
-        with self._lock:
-            self._items = [(gray.copy(), sigma, out)] + self._items[:self.size - 1]
-        return out
-
-
-_HIGHPASS = _HighpassMemo()
-
-
-def gel_highpass(gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """(high-pass, high-pass blurred by a 1 px Gaussian) of an (H, W) float32 gel image, both
-    (H, W) float32 read-only: ``gray - lowpass(gray, sigma)`` and its blur, computed once per
-    distinct frame (NaN-free input: the content comparison treats NaN as unequal)."""
-    return _HIGHPASS.get(np.asarray(gray, np.float32), float(sigma))
 
 
 def _ecc_pyramid(ref, cur, warp, cfg, half=None) -> tuple[np.ndarray, float]:
