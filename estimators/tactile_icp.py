@@ -33,9 +33,10 @@ from estimators import calibration as cal
 from estimators import depth as dep
 from estimators import geometry as geo
 from estimators import quality as ql
+from estimators.depth import gel_highpass, lowpass
 from estimators.keyframe import LOST_STD, Observation, Reference, ReferenceChain
 from estimators.tactile_direct import DirectRegistration
-from estimators.tactile_slip import TactileSlipConfig, closing_size, lowpass
+from estimators.tactile_slip import TactileSlipConfig, closing_size
 from estimators.errors import EstimatorError
 from fusion import se2
 from fusion.protocols import Frame
@@ -58,6 +59,13 @@ class TactileICPConfig(BaseModel):
     # far guess: 0.28, 0.08 mm / 0.5 deg off with a 0.01 mm sd), so the global restart is tried
     direct_retry: float = Field(0.25, gt=0, description="direct residual ratio above this: restart tried, better kept")
     direct_polish: int = Field(2, ge=0, description="forward Gauss-Newton steps after them")
+    # a restart whose global guess lies within direct_basin_px of a first result whose residual
+    # ratio is below direct_basin_ratio would converge to that result again: its Gauss-Newton
+    # is skipped (90 % of the restarts of 39 simulated grasps; each skipped result within 1e-4
+    # mm / rad of what the solve gave; weaker alignments have flat minima and are always
+    # solved). direct_basin_px 0: every restart solved, as before
+    direct_basin_px: float = Field(1.5, ge=0, description="restart guess this close (px): same basin, solve skipped")
+    direct_basin_ratio: float = Field(0.4, ge=0, description="... when the first result's residual ratio is below this")
     min_overlap: float = Field(0.6, ge=0, le=1)
     max_rotation: float = Field(0.15, gt=0, description="renew the keyframe beyond this rotation, rad")
     depth: Literal["highpass", "photometric"] = "highpass"
@@ -126,7 +134,8 @@ class TactileICPEstimator:
                                          convergence_criterion=cfg.convergence, max_num_threads=1)
         self.direct = None if cfg.registration == "icp" else DirectRegistration(
             affine=self.affine, iterations=cfg.direct_iterations, accept=cfg.direct_accept,
-            retry=cfg.direct_retry, polish=cfg.direct_polish,
+            retry=cfg.direct_retry, polish=cfg.direct_polish, basin_px=cfg.direct_basin_px,
+            basin_ratio=cfg.direct_basin_ratio,
             restart=cfg.search_rotation > 0, floor_mm=cfg.floor_mm, max_std=cfg.max_std,
             max_independent=cfg.max_independent, min_std_px=cfg.min_std_px)
         self.chain = ReferenceChain(source=self.name, reference=cfg.reference,
@@ -136,14 +145,15 @@ class TactileICPEstimator:
     def reset(self, *, first_frame: Frame) -> None:
         self.chain.reset(index=first_frame.index, stamp=first_frame.stamp)
         self.quality.reset(first=_raw(first_frame, self.shape))
+        self._stds: list[tuple[np.ndarray, float]] = []
         self._prev = self.depth(first_frame)
-        self._contact = float(self._prev.std())
+        self._contact = self._std(self._prev)
         self._set_reference(self._prev)
 
     def update(self, *, frame: Frame) -> Measurement | None:
         q = self.quality.check(_raw(frame, self.shape))
         z = self.depth(frame)
-        fade = ql.contact_fade(float(z.std()), self._contact)
+        fade = ql.contact_fade(self._std(z), self._contact)
         extras = {"contact_fade": fade, **{f"q_{k}": float(v) for k, v in q.signals.items()}}
         if q.blind or ql.TACTILE_FROZEN in q.flags:  # no information: keep the keyframe
             meas = self.chain.measurement(_lost(0.0, 0), index=frame.index, stamp=frame.stamp,
@@ -179,14 +189,23 @@ class TactileICPEstimator:
                 self._close_px = closing_size(hp0, TactileSlipConfig())
             gray = cv2.morphologyEx(gray, cv2.MORPH_CLOSE, cv2.getStructuringElement(
                 cv2.MORPH_ELLIPSE, (self._close_px, self._close_px)))
-        hp = gray - lowpass(gray, cfg.highpass_sigma_px)
-        return cv2.GaussianBlur(hp, (0, 0), 1.0) * np.float32(cfg.mm_per_level)
+        # the same blurred high-pass as tactile slip's imprint: shared through its memo
+        return gel_highpass(gray, cfg.highpass_sigma_px)[1] * np.float32(cfg.mm_per_level)
+
+    def _std(self, z: np.ndarray) -> float:
+        """``float(z.std())`` of a depth map, once per map (the current frame's serves the fade
+        and the relief test; the keyframe's every step it is the reference). Keyed by the
+        array itself, kept alive here, for the three maps used last."""
+        hit = [v for a, v in self._stds if a is z]
+        v = hit[0] if hit else float(z.std())
+        self._stds = [(z, v)] + [e for e in self._stds if e[0] is not z][:2]  # last used first
+        return v
 
     def cloud(self, z: np.ndarray, *, step: int | None = None) -> np.ndarray:
         """(N, 3) float64 points (x mm, y mm, depth_weight * z mm) of the relief on a grid of
         ``step`` px (default ``grid_step_px``)."""
         cfg = self.config
-        p_px, p_hand, _, vals = geo.grid_samples(z, self.affine, step or cfg.grid_step_px)
+        p_hand, vals = _grid_values(z, self.affine, step or cfg.grid_step_px)
         keep = np.abs(vals) >= np.percentile(np.abs(vals), cfg.relief_percentile)
         return np.column_stack([p_hand[keep], cfg.depth_weight * vals[keep]])
 
@@ -219,7 +238,7 @@ class TactileICPEstimator:
     # -- registration -------------------------------------------------------------------
     def _observe(self, z: np.ndarray) -> Observation:
         cfg = self.config
-        relief = float(min(self.ref_z.std(), z.std()))
+        relief = min(self._std(self.ref_z), self._std(z))
         if relief < cfg.min_relief_mm:
             return _lost(relief, 0)
         if self.direct is not None:
@@ -250,7 +269,9 @@ class TactileICPEstimator:
             self._ref_xy = np.ascontiguousarray(self.ref_cloud[:, :2])
         moved = geo.apply(motion, self._ref_xy)
         lo, hi = self._hand_box()
-        overlap = float(np.mean(np.all((moved >= lo) & (moved <= hi), axis=1)))
+        x, y = moved[:, 0], moved[:, 1]  # per column: np.all(..., axis=1) on (N, 2) is ~4x slower
+        inside = (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1])
+        overlap = np.count_nonzero(inside) / len(inside) if len(inside) else float("nan")  # = np.mean
         # a registration in a wrong basin leaves the depth maps disagreeing under its motion
         return Observation(motion=motion, covariance=cov, ok=rel < self.config.max_residual_ratio,
                            overlap=overlap,
@@ -279,6 +300,15 @@ class TactileICPEstimator:
         h, w = self.shape
         corners = geo.to_hand(self.affine, np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]]))
         return corners.min(axis=0), corners.max(axis=0)
+
+
+def _grid_values(z: np.ndarray, affine: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:
+    """The hand points (N, 2) mm and values (N,) of ``geo.grid_samples(z, affine, step)``,
+    without its gradients (a cloud needs none: two Sobel passes and an (N, 2) gather saved)."""
+    h, w = z.shape
+    v, u = np.mgrid[2:h - 2:step, 2:w - 2:step]
+    p_px = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
+    return geo.to_hand(affine, p_px), z[2:h - 2:step, 2:w - 2:step].ravel().astype(np.float64)
 
 
 def _to_4x4(motion: np.ndarray) -> np.ndarray:
