@@ -11,7 +11,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from fusion.trackers import FactorGraphTracker, exact_start
@@ -121,6 +121,7 @@ def test_lag_longer_than_the_grasp_equals_full_isam2():
 
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.floats(-3, 3), min_size=9, max_size=9), st.floats(-12, 12))
+@example(entries=[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 2.0, 0.0, 0.0], log_scale=12.0)  # condition 5e12
 def test_floor_shortcut_agrees_with_the_eigendecomposition(entries, log_scale):
     a = np.array(entries).reshape(3, 3)
     cov = 10.0 ** log_scale * (a @ a.T) * np.outer([1e-3, 1e-3, 1e-5], [1e-3, 1e-3, 1e-5])
@@ -129,7 +130,9 @@ def test_floor_shortcut_agrees_with_the_eigendecomposition(entries, log_scale):
         assert np.linalg.eigvalsh(scaled).min() > 1.0
     out = _floored(cov)
     w = np.linalg.eigvalsh(out / np.outer([1e-3, 1e-3, 1e-5], [1e-3, 1e-3, 1e-5]))
-    assert w.min() >= 1.0 - 1e-6
+    # the floored matrix is rebuilt from its eigenvectors: its rounding scales with the
+    # largest eigenvalue (condition up to 1e13 here), not with the floor
+    assert w.min() >= 1.0 - 1e-6 - 64 * np.finfo(float).eps * w.max()
     if np.linalg.eigvalsh(scaled).min() > 1.0 + 1e-6:
         np.testing.assert_allclose(out, cov, rtol=1e-9, atol=0)
 
