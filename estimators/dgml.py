@@ -39,7 +39,7 @@ neither.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, FrozenSet
+from typing import Any, FrozenSet, Mapping
 
 import numpy as np
 import torch
@@ -61,7 +61,9 @@ BAD_STEP_INFLATION = 10.0
 #: the blind share): 1e4 (std x100) makes such a window uninformative. The clean-trained gate
 #: does not react to a failed modality, so its output there is not a measurement (fault matrix,
 #: ``inhand demo``: camera replaced by noise, fused 7.1 mm with x11 vs 4.7 mm for the classical
-#: graph). A model whose gate does react (``dgml-ca``) may pass ``blind_inflation=0``.
+#: graph). A model whose gate does react gets a per-modality setting recorded with its
+#: calibration instead (``dgml-ca``: ``estimators/calibration/sim-learned.json``, derived on
+#: eval_known: camera 2.83, tactile 0; :meth:`DGMLEstimator.set_blind_inflation`).
 BLIND_INFLATION = 1e4
 #: variance factor of a window whose every tactile step had lost contact (the imprint faded,
 #: :class:`estimators.quality.ContactMonitor`; scaled by the share of such steps): the same 1e4
@@ -147,7 +149,8 @@ class DGMLEstimator:
     def __init__(self, *, model: Any, gate_model: GateCovarianceModel | None = None,
                  emit: str = "window", name: str = "dgml", device: str = "cpu",
                  history: list[dict[str, Any]] | None = None, step_fn: Any = None,
-                 fast: bool | str | None = None, blind_inflation: float = BLIND_INFLATION,
+                 fast: bool | str | None = None,
+                 blind_inflation: float | Mapping[str, float] = BLIND_INFLATION,
                  chain: ChainTerm | None = None, contact_inflation: float = CONTACT_INFLATION):
         if emit not in EMITS:
             raise EstimatorError(f"emit: expected one of {EMITS}, got {emit!r}")
@@ -157,10 +160,10 @@ class DGMLEstimator:
         if self.mode == "windowed" and self.window < 2:
             raise EstimatorError("windowed DGML needs window >= 2 (windows overlap by one step)")
         self.calibrated = gate_model is not None
-        for key, v in (("blind_inflation", blind_inflation), ("contact_inflation", contact_inflation)):
-            if not (np.isfinite(v) and v >= 0):
-                raise EstimatorError(f"{key}: expected a finite number >= 0, got {v!r}")
-        self.blind_inflation, self.contact_inflation = float(blind_inflation), float(contact_inflation)
+        if not (np.isfinite(contact_inflation) and contact_inflation >= 0):
+            raise EstimatorError(f"contact_inflation: expected a finite number >= 0, got {contact_inflation!r}")
+        self.contact_inflation = float(contact_inflation)
+        self.set_blind_inflation(blind_inflation)
         self.chain = chain
         self.gate_model = gate_model or default_gate_model(history, self.window)
         self.emit, self.name, self.device = emit, name, torch.device(device)
@@ -170,6 +173,30 @@ class DGMLEstimator:
         self._means = (float(model.input_mean[0]), float(model.input_mean[1]))
         self.health: dict[str, int] = {"bad_frames": 0, "bad_outputs": 0, "contact_lost_frames": 0}
         self._state = None
+
+    def set_blind_inflation(self, value: float | Mapping[str, float]) -> None:
+        """A number (default :data:`BLIND_INFLATION`): a blind step is a bad step and its window's
+        covariance grows by ``value`` x the blind share. A mapping ``{"camera": c, "tactile": t}``
+        (a gate that reacts, e.g. ``dgml-ca``: the setting recorded with its calibration,
+        :func:`estimators.learned_chain.learned_for_checkpoint`): a blind step is not a bad step
+        and the window's covariance grows by ``1 + c x camera share + t x tactile share`` of
+        blind steps, since the gate itself routes around the failed modality."""
+        if isinstance(value, Mapping):
+            if set(value) - {"camera", "tactile"} or not value:
+                raise EstimatorError(f"blind_inflation: expected a number or {{'camera': c, "
+                                     f"'tactile': t}}, got {dict(value)!r}")
+            by = tuple(float(value.get(m, BLIND_INFLATION)) for m in ("camera", "tactile"))
+        else:
+            by = None
+        for v in (value.values() if isinstance(value, Mapping) else (value,)):
+            try:
+                ok = bool(np.isfinite(float(v)) and float(v) >= 0)
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise EstimatorError(f"blind_inflation: expected finite numbers >= 0, got {v!r}")
+        self.blind_inflation = dict(zip(("camera", "tactile"), by)) if by else float(value)
+        self._blind_by_modality = by
 
     @classmethod
     def from_checkpoint(cls, path: Path | str, **kwargs: Any) -> "DGMLEstimator":
@@ -209,7 +236,7 @@ class DGMLEstimator:
             a, bad = np.full((1,) + tuple(hw), fill, np.uint8), True
         else:
             blind = self._blind(a[0], k)
-            bad |= blind
+            bad |= blind and self._blind_by_modality is None
             if k == 1 and not blind:
                 self._contact(a[0])
         return torch.from_numpy(np.ascontiguousarray(a)).to(self.device), bad
@@ -229,6 +256,7 @@ class DGMLEstimator:
             flags = q.blind_flags(img)
         self._flags.update(flags)
         self._blind_steps += int(bool(flags))
+        self._blind_of[k] += int(bool(flags))
         return bool(flags)
 
     def _contact(self, img: np.ndarray) -> None:
@@ -256,6 +284,7 @@ class DGMLEstimator:
         self._quality: list = [None, None]  # per-modality frame-quality detectors
         self._flags: set[str] = set()
         self._blind_steps = 0
+        self._blind_of = [0, 0]  # blind steps per modality (camera, tactile)
         self._contact_monitor: ql.ContactMonitor | None = None
         self._lost_steps = 0  # tactile steps of the window without contact
         self._last = first_frame
@@ -296,6 +325,7 @@ class DGMLEstimator:
         self._state = self.model.initial_state(1, self.device)
         self._alphas, self._betas, self._bad, self._steps = [], [], 0, 0
         self._flags, self._blind_steps, self._lost_steps = set(), 0, 0
+        self._blind_of = [0, 0]
         self._feed(frame)
 
     def update(self, *, frame: Frame) -> Measurement | None:
@@ -326,8 +356,13 @@ class DGMLEstimator:
         beta = float(np.mean(self._betas)) if self._betas else 0.5
         cov = self.gate_model.covariance(alpha=alpha, beta=beta, span=max(span, 1))
         n_steps = max(len(self._alphas), 1)
-        cov = cov * (1.0 + BAD_STEP_INFLATION * min(self._bad, n_steps) / n_steps
-                     + self.blind_inflation * min(self._blind_steps, n_steps) / n_steps)
+        if self._blind_by_modality is None:
+            cov = cov * (1.0 + BAD_STEP_INFLATION * min(self._bad, n_steps) / n_steps
+                         + self.blind_inflation * min(self._blind_steps, n_steps) / n_steps)
+        else:  # a reacting gate: each blind modality's own factor (set_blind_inflation)
+            cov = cov * (1.0 + BAD_STEP_INFLATION * min(self._bad, n_steps) / n_steps
+                         + sum(f * min(b, n_steps) / n_steps
+                               for f, b in zip(self._blind_by_modality, self._blind_of)))
         if self._lost_steps:  # apart, so that a window in contact is computed as before, bit for bit
             cov = cov * (1.0 + self.contact_inflation * min(self._lost_steps, n_steps) / n_steps)
         extras = {"alpha": alpha, "beta": beta, "span": float(span), "bad_steps": float(self._bad),

@@ -85,17 +85,22 @@ def _dgml(sensor: Mapping[str, Any], params: Mapping[str, Any]) -> Estimator:
     ``params`` go to the constructor. Its chained-error term comes from the calibration the
     sensor asks for when that entry was fitted on this checkpoint (same content digest,
     :func:`estimators.learned_chain.chain_for_checkpoint`: the shipped model on simulated
-    sensors, ``sim.json``; a user's model with the file ``inhand calibrate`` wrote for it);
-    otherwise DGML keeps its per-window calibration."""
+    sensors, ``sim.json``; ``dgml-ca`` with ``sim-learned.json``; a user's model with the file
+    ``inhand calibrate`` wrote for it), with the blind-modality inflation recorded beside it
+    (:func:`estimators.learned_chain.learned_for_checkpoint`); otherwise DGML keeps its
+    per-window calibration and default inflation."""
     from dgml.checkpoint import resolve_checkpoint
     from estimators.dgml import DGMLEstimator
-    from estimators.learned_chain import chain_for_checkpoint
+    from estimators.learned_chain import learned_for_checkpoint
 
     params = dict(params)
     if "checkpoint" in params:
         file = resolve_checkpoint(params.pop("checkpoint"))
-        if "chain" not in params:
-            params["chain"] = chain_for_checkpoint(sensor, checkpoint=file)
+        if "chain" not in params or "blind_inflation" not in params:
+            learned = learned_for_checkpoint(sensor, checkpoint=file)
+            params.setdefault("chain", learned.chain)
+            if learned.blind_inflation is not None:  # recorded with this checkpoint's calibration
+                params.setdefault("blind_inflation", learned.blind_inflation)
         return DGMLEstimator.from_checkpoint(file, **params)
     return DGMLEstimator(**params)
 

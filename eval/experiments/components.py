@@ -68,7 +68,19 @@ def dgml_source(predictor: Predictor | None, checkpoint: Path | None, dataset=No
     note = [] if est.calibrated else [
         f"dgml gate covariance: {checkpoint} is not calibrated (inhand calibrate); the "
         "estimator's residual-based default is used"]
-    return {"dgml": source_from_estimator(lambda seq: est)}, note
+    return {"dgml": source_from_estimator(lambda seq: _with_setting(est, checkpoint, seq))}, note
+
+
+def _with_setting(est, checkpoint: Path, seq: Sequence):
+    """``est`` with the blind inflation recorded for ``checkpoint`` in the calibration ``seq``'s
+    sensor asks for (as the factory builds it, ``estimators.learned_chain``)."""
+    from estimators.calibration import sensor_with_default
+    from estimators.dgml import BLIND_INFLATION
+    from estimators.learned_chain import learned_for_checkpoint
+
+    blind = learned_for_checkpoint(sensor_with_default(seq.meta), checkpoint=checkpoint).blind_inflation
+    est.set_blind_inflation(BLIND_INFLATION if blind is None else blind)
+    return est
 
 
 def calibration_split(checkpoint: Path | None) -> str | None:
