@@ -155,3 +155,19 @@ def test_bad_blind_inflation_is_refused(run):
     for bad in (float("nan"), -1.0, {"camera": -1.0}, {"gps": 1.0}, {}, "x"):
         with pytest.raises(EstimatorError, match="blind_inflation"):
             DGMLEstimator.from_checkpoint(run, blind_inflation=bad)
+
+
+def test_factory_gives_each_shipped_checkpoint_its_own_term_and_inflation():
+    from estimators.factory import build
+
+    sensor = cal.sensor_with_default({"source": "sim", "sensor": {"tactile": {}, "camera": {}}})
+    got = {}
+    for ck in (SHIPPED, EXTENSION):
+        cfg = {"estimators": [{"name": "dgml", "params": {"checkpoint": str(ck), "fast": False}}]}
+        got[ck] = build(cfg, sensor=sensor).estimators[0]
+    assert got[SHIPPED].blind_inflation == BLIND_INFLATION
+    assert got[SHIPPED].chain == cal.load_models("sim")["dgml"].chain
+    ext = cal.load_models("sim" + lc.LEARNED_SUFFIX)[lc.entry_key("dgml", EXTENSION)]
+    assert got[EXTENSION].chain == ext.chain and got[EXTENSION].chain != got[SHIPPED].chain
+    assert got[EXTENSION].blind_inflation == lc.learned_for_checkpoint(
+        sensor, checkpoint=EXTENSION).blind_inflation
