@@ -2,7 +2,7 @@
 per-grasp *rotation* ATE as well (classical-only graph minus everything graph, deg; the matrix
 itself bootstraps translation only), without the drift scenario:
 
-    python results/robustness/dgml-ca/rotation_bootstrap.py --data DATA \
+    PYTHONPATH=. python results/robustness/dgml-ca/rotation_bootstrap.py --data DATA \
       --checkpoint dgml/pretrained/extensions/dgml-ca.pt --out OUT --max-sequences 32 \
       --scenarios tactile_noise
 
