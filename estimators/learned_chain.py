@@ -7,7 +7,10 @@ checkpoint it was fitted on: the sha256 of the checkpoint file's bytes and its n
 (:func:`fitted_checkpoint`). :func:`chain_for_checkpoint` attaches the term to a loaded
 checkpoint with the same digest and to no other (the factory, ``estimators.factory``, and the
 fault matrix, ``eval.experiments.robustness.with_learned_chain``, both ask it). The shipped
-``sim.json`` records the shipped ``dgml/pretrained/dgml.pt``.
+``sim.json`` records the shipped ``dgml/pretrained/dgml.pt``. One calibration may hold terms for
+several checkpoints (:func:`learned_for_checkpoint`): entries ``dgml@<digest prefix>`` and, for a
+shipped calibration, its companion ``<name>-learned.json`` (``sim-learned.json``: ``dgml-ca``),
+each with an optional setting (its blind-modality inflation) in the file's ``settings`` record.
 """
 
 from __future__ import annotations
