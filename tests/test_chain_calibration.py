@@ -109,22 +109,29 @@ def test_hop_factors_give_the_white_plus_bias_growth(a, b, n):
     assert total == pytest.approx(n * (a + b * (n - 1)), rel=1e-9)
 
 
-def test_tracker_scales_each_hop_and_leaves_lost_measurements():
-    from fusion.trackers.graph import FactorGraphTracker
+def _hop_variances(term: chain.ChainTerm, hops: int):
+    """A graph tracker fed ``hops`` consecutive 0.01-variance measurements of one source carrying
+    ``term``: the tracker and the (3,) variances it committed, one per hop."""
     from fusion.trackers.base import exact_start
+    from fusion.trackers.graph import FactorGraphTracker
 
     tr = FactorGraphTracker()
     tr.start(prior=exact_start(0.0), index=0)
-    term = chain.ChainTerm(a=(2.0, 2.0, 2.0), b=(0.5, 0.5, 0.5))
     seen = []
-    tr._commit = lambda m, originals, nis: seen.append(m.covariance[0, 0])  # noqa: E731
-    for i in range(1, 4):
+    tr._commit = lambda m, originals, nis: seen.append(np.diag(m.covariance).copy())  # noqa: E731
+    for i in range(1, hops + 1):
         tr.advance(index=i, stamp=float(i))
         m = Measurement(mean=np.zeros(3), covariance=np.eye(3) * 0.01, i0=i - 1, i1=i,
                         t0=i - 1, t1=i, source="tactile_slip")
         tr.add(measurement=chain.with_chain(m, term))
         tr._resolve()
-    assert seen == pytest.approx([0.02, 0.03, 0.04])   # (2 + 2 * 0.5 * j) * 0.01, j = 0, 1, 2
+    return tr, np.array(seen)
+
+
+def test_tracker_scales_each_hop_and_leaves_lost_measurements():
+    term = chain.ChainTerm(a=(2.0, 2.0, 2.0), b=(0.5, 0.5, 0.5))
+    tr, seen = _hop_variances(term, 3)
+    assert seen[:, 0] == pytest.approx([0.02, 0.03, 0.04])   # (2 + 2 * 0.5 * j) * 0.01, j = 0, 1, 2
     lost = Measurement(mean=np.zeros(3), covariance=np.diag([1e6, 1e6, 9.0]), i0=0, i1=1, t0=0,
                        t1=1, source="x", extras=term.extras())
     assert tr._chained(lost) is lost and not informative(lost)
@@ -316,23 +323,11 @@ def test_a_fading_bias_grows_like_a_lasting_one_then_linearly(a, b, length, n):
 
 
 def test_tracker_applies_the_persistence_of_a_fading_bias():
-    from fusion.trackers.base import exact_start
-    from fusion.trackers.graph import FactorGraphTracker
-
-    tr = FactorGraphTracker()
-    tr.start(prior=exact_start(0.0), index=0)
     term = chain.ChainTerm(a=(2.0,) * 3, b=(0.5,) * 3, length=(1.0, np.inf, 1.0))
-    seen = []
-    tr._commit = lambda m, originals, nis: seen.append(np.diag(m.covariance).copy())  # noqa: E731
-    for i in range(1, 5):
-        tr.advance(index=i, stamp=float(i))
-        m = Measurement(mean=np.zeros(3), covariance=np.eye(3) * 0.01, i0=i - 1, i1=i,
-                        t0=i - 1, t1=i, source="tactile_slip")
-        tr.add(measurement=chain.with_chain(m, term))
-        tr._resolve()
+    _, seen = _hop_variances(term, 4)
     j = np.arange(4)
-    assert np.allclose([s[0] for s in seen], 0.01 * (2 + 2 * 0.5 * (1 - np.exp(-j))))
-    assert np.allclose([s[1] for s in seen], 0.01 * (2 + 2 * 0.5 * j))     # y: lasting bias
+    assert np.allclose(seen[:, 0], 0.01 * (2 + 2 * 0.5 * (1 - np.exp(-j))))
+    assert np.allclose(seen[:, 1], 0.01 * (2 + 2 * 0.5 * j))     # y: lasting bias
 
 
 class _Store:
