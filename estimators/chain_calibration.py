@@ -109,7 +109,7 @@ class ChainTerm:
         unknown = sorted(set(d) - {"a", "b", "rho", "length"})
         if unknown:
             raise EstimatorError(f"ChainTerm: unknown field(s) {unknown} (expected a, b, rho, length)")
-        length = tuple(np.inf if v is None else float(v) for v in d.get("length", (None,) * 3))
+        length = _three(np.inf if v is None else float(v) for v in d.get("length", (None,) * 3))
         return cls(a=tuple(d.get("a", (1.0,) * 3)), b=tuple(d.get("b", (0.0,) * 3)),
                    rho=float(d.get("rho", 0.0)), length=length)
 
@@ -288,8 +288,14 @@ def fit_chain(rows: ChainRows, *, target: float = COVERAGE_TARGET, trim: float =
         raise EstimatorError(f"fit_chain: chained residuals of at least 2 grasps needed, got "
                              f"{len(np.unique(rows.grasp))}")
     fits = [fit_axis(rows, k, target=target, trim=trim) for k in range(3)]
-    return ChainTerm(a=tuple(f[0] for f in fits), b=tuple(f[1] for f in fits),
-                     length=tuple(f[2] for f in fits))
+    return ChainTerm(a=_three(f[0] for f in fits), b=_three(f[1] for f in fits),
+                     length=_three(f[2] for f in fits))
+
+
+def _three(values: Iterable[float]) -> tuple[float, float, float]:
+    """Per-axis values (x, y, theta) as the 3-tuple a :class:`ChainTerm` field holds."""
+    x, y, theta = (float(v) for v in values)
+    return x, y, theta
 
 
 def shared_rho(a: ChainRows, b: ChainRows, term_a: ChainTerm, term_b: ChainTerm) -> float:

@@ -173,6 +173,8 @@ class DGMLEstimator:
         self._means = (float(model.input_mean[0]), float(model.input_mean[1]))
         self.health: dict[str, int] = {"bad_frames": 0, "bad_outputs": 0, "contact_lost_frames": 0}
         self._state = None
+        self._contact_monitor: ql.ContactMonitor | None = None  # per grasp, from reset()
+        self._lost_steps = 0
 
     def set_blind_inflation(self, value: float | Mapping[str, float]) -> None:
         """A number (default :data:`BLIND_INFLATION`): a blind step is a bad step and its window's
@@ -181,21 +183,26 @@ class DGMLEstimator:
         :func:`estimators.learned_chain.learned_for_checkpoint`): a blind step is not a bad step
         and the window's covariance grows by ``1 + c x camera share + t x tactile share`` of
         blind steps, since the gate itself routes around the failed modality."""
+        values: tuple[Any, ...]
+        by: tuple[float, ...] | None
         if isinstance(value, Mapping):
             if set(value) - {"camera", "tactile"} or not value:
                 raise EstimatorError(f"blind_inflation: expected a number or {{'camera': c, "
                                      f"'tactile': t}}, got {dict(value)!r}")
+            values = tuple(value.values())
             by = tuple(float(value.get(m, BLIND_INFLATION)) for m in ("camera", "tactile"))
         else:
-            by = None
-        for v in (value.values() if isinstance(value, Mapping) else (value,)):
+            values, by = (value,), None
+        for v in values:
             try:
                 ok = bool(np.isfinite(float(v)) and float(v) >= 0)
             except (TypeError, ValueError):
                 ok = False
             if not ok:
                 raise EstimatorError(f"blind_inflation: expected finite numbers >= 0, got {v!r}")
-        self.blind_inflation = dict(zip(("camera", "tactile"), by)) if by else float(value)
+        self._blind_number = 0.0 if by else float(values[0])  # the number rule's factor
+        self.blind_inflation: float | dict[str, float] = (
+            dict(zip(("camera", "tactile"), by)) if by else self._blind_number)
         self._blind_by_modality = by
 
     @classmethod
@@ -263,8 +270,9 @@ class DGMLEstimator:
         """Count a tactile step whose imprint has faded (:class:`estimators.quality.ContactMonitor`,
         the grasp's first clean gel frame as the contact reference) and raise ``contact_lost``."""
         if self._contact_monitor is None:
-            self._contact_monitor = ql.ContactMonitor()
-            self._contact_monitor.reset(first=img)
+            monitor = ql.ContactMonitor()
+            monitor.reset(first=img)
+            self._contact_monitor = monitor
         elif self._contact_monitor.lost(img):
             self._flags.add(ql.CONTACT_LOST)
             self._lost_steps += 1
@@ -285,7 +293,7 @@ class DGMLEstimator:
         self._flags: set[str] = set()
         self._blind_steps = 0
         self._blind_of = [0, 0]  # blind steps per modality (camera, tactile)
-        self._contact_monitor: ql.ContactMonitor | None = None
+        self._contact_monitor = None
         self._lost_steps = 0  # tactile steps of the window without contact
         self._last = first_frame
         self._feed(first_frame)
@@ -358,7 +366,7 @@ class DGMLEstimator:
         n_steps = max(len(self._alphas), 1)
         if self._blind_by_modality is None:
             cov = cov * (1.0 + BAD_STEP_INFLATION * min(self._bad, n_steps) / n_steps
-                         + self.blind_inflation * min(self._blind_steps, n_steps) / n_steps)
+                         + self._blind_number * min(self._blind_steps, n_steps) / n_steps)
         else:  # a reacting gate: each blind modality's own factor (set_blind_inflation)
             cov = cov * (1.0 + BAD_STEP_INFLATION * min(self._bad, n_steps) / n_steps
                          + sum(f * min(b, n_steps) / n_steps
