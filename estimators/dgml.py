@@ -262,7 +262,6 @@ class DGMLEstimator:
         else:  # only blindness matters here: the cheap test (same decision as check)
             flags = q.blind_flags(img)
         self._flags.update(flags)
-        self._blind_steps += int(bool(flags))
         self._blind_of[k] += int(bool(flags))
         return bool(flags)
 
@@ -291,7 +290,6 @@ class DGMLEstimator:
         self._prev: tuple = (None, None)
         self._quality: list = [None, None]  # per-modality frame-quality detectors
         self._flags: set[str] = set()
-        self._blind_steps = 0
         self._blind_of = [0, 0]  # blind steps per modality (camera, tactile)
         self._contact_monitor = None
         self._lost_steps = 0  # tactile steps of the window without contact
@@ -332,8 +330,7 @@ class DGMLEstimator:
         self._i0, self._t0 = int(frame.index), float(frame.stamp)
         self._state = self.model.initial_state(1, self.device)
         self._alphas, self._betas, self._bad, self._steps = [], [], 0, 0
-        self._flags, self._blind_steps, self._lost_steps = set(), 0, 0
-        self._blind_of = [0, 0]
+        self._flags, self._blind_of, self._lost_steps = set(), [0, 0], 0
         self._feed(frame)
 
     def update(self, *, frame: Frame) -> Measurement | None:
@@ -359,18 +356,20 @@ class DGMLEstimator:
             self._steps = 1
         return m
 
+    def _blind_term(self, n_steps: int) -> float:
+        """The blind steps' variance term of a window of ``n_steps`` (set_blind_inflation): the
+        number rule on all blind steps, or each modality's own factor on its share."""
+        if self._blind_by_modality is None:
+            return self._blind_number * min(sum(self._blind_of), n_steps) / n_steps
+        return sum(f * min(b, n_steps) / n_steps for f, b in zip(self._blind_by_modality, self._blind_of))
+
     def _measurement(self, y: np.ndarray, frame: Frame, span: int) -> Measurement:
         alpha = float(np.mean(self._alphas)) if self._alphas else 0.5
         beta = float(np.mean(self._betas)) if self._betas else 0.5
         cov = self.gate_model.covariance(alpha=alpha, beta=beta, span=max(span, 1))
         n_steps = max(len(self._alphas), 1)
-        if self._blind_by_modality is None:
-            cov = cov * (1.0 + BAD_STEP_INFLATION * min(self._bad, n_steps) / n_steps
-                         + self._blind_number * min(self._blind_steps, n_steps) / n_steps)
-        else:  # a reacting gate: each blind modality's own factor (set_blind_inflation)
-            cov = cov * (1.0 + BAD_STEP_INFLATION * min(self._bad, n_steps) / n_steps
-                         + sum(f * min(b, n_steps) / n_steps
-                               for f, b in zip(self._blind_by_modality, self._blind_of)))
+        cov = cov * (1.0 + BAD_STEP_INFLATION * min(self._bad, n_steps) / n_steps
+                     + self._blind_term(n_steps))
         if self._lost_steps:  # apart, so that a window in contact is computed as before, bit for bit
             cov = cov * (1.0 + self.contact_inflation * min(self._lost_steps, n_steps) / n_steps)
         extras = {"alpha": alpha, "beta": beta, "span": float(span), "bad_steps": float(self._bad),
