@@ -232,12 +232,24 @@ def consistency(residuals: np.ndarray, covariances: np.ndarray) -> dict[str, flo
             "coverage95": float(np.mean(d2 <= CHI2_3_95)), "n": int(len(d2))}
 
 
+def is_calibration_path(name: str) -> bool:
+    """Whether ``name`` is a path to a calibration file (it ends in ``.json`` or contains a path
+    separator) rather than the name of a shipped one."""
+    return name.endswith(".json") or "/" in name or "\\" in name
+
+
+def shipped_calibration(name: str) -> Any:
+    """The shipped file ``estimators/calibration/<name>.json`` (an importlib.resources
+    Traversable; it may not exist)."""
+    return resources.files("estimators") / "calibration" / f"{name}.json"
+
+
 def load_models(name: str) -> dict[str, CovarianceModel]:
     """The calibration ``name`` names: a shipped one, ``estimators/calibration/<name>.json``
     (``"sim"`` or ``"gelsight"``), or a path to a calibration file (``name`` ends in ``.json``
     or contains a path separator; written by ``inhand calibrate-estimators``): estimator name
     -> model."""
-    if name.endswith(".json") or "/" in name or "\\" in name:
+    if is_calibration_path(name):
         try:
             text = Path(name).read_text()
         except (OSError, UnicodeDecodeError) as exc:
@@ -250,7 +262,7 @@ def load_models(name: str) -> dict[str, CovarianceModel]:
         except EstimatorError as exc:  # a model's own check: say which file it came from
             raise EstimatorError(str(exc) if where in str(exc) else f"{where}: {exc}") from None
     try:
-        text = (resources.files("estimators") / "calibration" / f"{name}.json").read_text()
+        text = shipped_calibration(name).read_text()
     except (FileNotFoundError, OSError):
         raise EstimatorError(f"no shipped calibration {name!r} (estimators/calibration/{name}.json)") from None
     return models_from_json(text, where=f"estimators/calibration/{name}.json")

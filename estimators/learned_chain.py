@@ -19,11 +19,11 @@ import hashlib
 import json
 import warnings
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
-from estimators.calibration import CovarianceModel, learned_model, load_models
+from estimators.calibration import (CovarianceModel, is_calibration_path, learned_model, load_models,
+                                    shipped_calibration)
 from estimators.chain_calibration import ChainTerm
 from estimators.errors import EstimatorError
 
@@ -87,15 +87,11 @@ class LearnedCalibration:
     where: str = ""
 
 
-def _is_path(name: str) -> bool:
-    return name.endswith(".json") or "/" in name or "\\" in name
-
-
 def _settings(name: str) -> Mapping[str, Any]:
     """The ``settings`` record of calibration ``name`` (entry key -> settings), {} without one."""
     try:
-        text = (Path(name).read_text() if _is_path(name) else
-                (resources.files("estimators") / "calibration" / f"{name}.json").read_text())
+        text = (Path(name).read_text() if is_calibration_path(name) else
+                shipped_calibration(name).read_text())
         data = json.loads(text).get("settings", {})
     except (OSError, ValueError, AttributeError):
         return {}
@@ -107,8 +103,7 @@ def _candidates(where: str, name: str) -> list[tuple[str, str, CovarianceModel]]
     (the entry ``name`` first, then entries ``name@...``) and, for a shipped calibration, in its
     shipped companion ``<where>-learned.json`` (terms of further checkpoints, e.g. extensions)."""
     files = [where]
-    if not _is_path(where) and (resources.files("estimators") / "calibration"
-                                / f"{where}{LEARNED_SUFFIX}.json").is_file():
+    if not is_calibration_path(where) and shipped_calibration(where + LEARNED_SUFFIX).is_file():
         files.append(where + LEARNED_SUFFIX)
     out = []
     for f in files:
