@@ -16,13 +16,13 @@ Units: pixels in, millimetres out (``mm_per_px``); depth is positive into the ge
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 import scipy.linalg
 
+from common.memo import ContentMemo
 from estimators.errors import EstimatorError
 
 
@@ -254,33 +254,17 @@ def lowpass(img: np.ndarray, sigma: float) -> np.ndarray:
     return cv2.resize(cv2.GaussianBlur(small, (0, 0), sigma / 4.0), (w, h), interpolation=cv2.INTER_LINEAR)
 
 
-class _HighpassMemo:
-    """The last few gels' high-pass images, looked up by content (tactile slip's imprint and
-    tactile ICP's height proxy are the same blurred high-pass of the same gel frame: computed
-    once per frame, not twice). A hit is verified element for element against a private copy,
-    so a caller that reuses its buffer never gets another frame's images; the returned arrays
-    are read-only (shared). Thread-safe (parallel estimators)."""
-
-    def __init__(self, size: int = 4):
-        self.size = size
-        self._items: list[tuple[np.ndarray, float, tuple[np.ndarray, np.ndarray]]] = []
-        self._lock = threading.Lock()
-
-    def get(self, gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
-        with self._lock:
-            for img, s, out in self._items:
-                if s == sigma and img.shape == gray.shape and np.array_equal(img, gray):
-                    return out
-        hp = gray - lowpass(gray, sigma)
-        out = (hp, cv2.GaussianBlur(hp, (0, 0), 1.0))
-        for a in out:
-            a.flags.writeable = False
-        with self._lock:
-            self._items = [(gray.copy(), sigma, out)] + self._items[:self.size - 1]
-        return out
+def _highpass(gray: np.ndarray, sigma) -> tuple[np.ndarray, np.ndarray]:
+    hp = gray - lowpass(gray, float(sigma))
+    out = (hp, cv2.GaussianBlur(hp, (0, 0), 1.0))
+    for a in out:
+        a.flags.writeable = False  # shared between tactile slip and tactile ICP
+    return out
 
 
-_HIGHPASS = _HighpassMemo()
+#: tactile slip's imprint and tactile ICP's height proxy are the same blurred high-pass of the
+#: same gel frame: computed once per frame, not twice
+_HIGHPASS: ContentMemo[tuple[np.ndarray, np.ndarray]] = ContentMemo(_highpass, size=4)
 
 
 def gel_highpass(gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:

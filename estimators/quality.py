@@ -28,11 +28,12 @@ the input carries no information at all, returns its "lost" covariance.
 from __future__ import annotations
 
 import functools
-import threading
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+
+from common.memo import ContentMemo
 
 NOISE, BLACKOUT, FROZEN, OCCLUDED = "noise", "blackout", "frozen", "occluded"
 CAMERA_NOISE, TACTILE_NOISE = "camera_noise", "tactile_noise"
@@ -127,29 +128,6 @@ class FrameStats:
     means: np.ndarray
 
 
-class _StatsMemo:
-    """The last few frames' :class:`FrameStats`, looked up by content: several estimators check
-    the same frame in one step (tactile slip and tactile ICP read the same gel image), and a
-    hit is verified pixel for pixel against a private copy, so a caller that reuses or mutates a
-    buffer never gets another frame's statistics. Thread-safe (parallel estimators)."""
-
-    def __init__(self, size: int = 8):
-        self.size = size
-        self._items: list[tuple[np.ndarray, int, FrameStats]] = []
-        self._lock = threading.Lock()
-
-    def get(self, raw: np.ndarray, blocks: int) -> FrameStats:
-        with self._lock:
-            for img, b, st in self._items:
-                if b == blocks and img.shape == raw.shape and img.dtype == raw.dtype \
-                        and np.array_equal(img, raw):
-                    return st
-        st = _frame_stats(gray(raw), blocks)
-        with self._lock:
-            self._items = [(raw.copy(), blocks, st)] + self._items[:self.size - 1]
-        return st
-
-
 def _frame_stats(g: np.ndarray, blocks: int) -> FrameStats:
     means = block_means(g, blocks)
     means.flags.writeable = False  # shared between detectors
@@ -158,7 +136,8 @@ def _frame_stats(g: np.ndarray, blocks: int) -> FrameStats:
                       flatness=spectral_flatness(g, centred=a), means=means)
 
 
-_MEMO = _StatsMemo()
+#: several estimators check the same frame in one step (tactile slip and ICP read the same gel)
+_MEMO: ContentMemo[FrameStats] = ContentMemo(lambda raw, blocks: _frame_stats(gray(raw), blocks), size=8)
 
 
 def frame_stats(img: np.ndarray, blocks: int) -> FrameStats:
