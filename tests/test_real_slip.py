@@ -166,6 +166,18 @@ def test_fused_tracker_slip_probability_ranks_every_slip_above_every_stable(came
 
 @pytest.mark.real
 @pytest.mark.slow
+def test_no_measurement_is_thrown_out_as_an_outlier_on_the_real_grasps(camera_slip):
+    """Issue 15: no estimator is rejected as an outlier on more than 10 % of a grasp's steps
+    (measured: no measurement rejected in any grasp, with or without DGML; the robust back-end
+    down-weights at most 4 of 81 on 065_70)."""
+    for report in camera_slip.values():
+        for name, g in report["grasps"].items():
+            c = g["counters"]
+            assert c["accepted"] > 0 and c["rejected_outlier"] <= 0.1 * g["steps"], name
+
+
+@pytest.mark.real
+@pytest.mark.slow
 def test_non_rigid_marker_field_is_evidence_on_slips_only(camera_slip):
     """The markers' field about its rigid fit, against the per-marker floor (fusion.slip's
     non-rigid piece at the chi-square 99 % quantile): no evidence on any stable grasp (measured

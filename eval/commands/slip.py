@@ -96,9 +96,9 @@ def slip(
 ) -> None:
     """Per-grasp slip scores of the default tracker: slip probability, flag and evidence.
 
-    OUT holds slip.json (per grasp: fused SlipState summary, decision score, each estimator's
-    own motion and health; AUCs with --labels) and slip.csv. Details and measured numbers:
-    docs/slip.md.
+    OUT holds slip.json (per grasp: fused SlipState summary, decision score, the tracker's
+    counters, each estimator's own motion and health; AUCs with --labels) and slip.csv.
+    Details and measured numbers: docs/slip.md.
 
     The shipped DGML runs beside the classical estimators by default; --checkpoint none drops it.
 
