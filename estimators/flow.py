@@ -46,7 +46,8 @@ class OpticalFlowConfig(BaseModel):
                                    "width (3 px at 120 px): the same object keeps the same corners "
                                    "at any resolution")
     lk_window_px: int = Field(15, ge=5)
-    lk_levels: int = Field(3, ge=0)
+    lk_levels: int | None = Field(None, ge=0, description="LK pyramid levels; None: as many as keep "
+                                  "the coarsest level at least 4 LK windows wide")
     fb_threshold_px: float = Field(1.0, gt=0)
     ransac_threshold_px: float = Field(1.5, gt=0)
     min_inliers: int = Field(8, ge=3)
@@ -101,8 +102,20 @@ class OpticalFlowEstimator:
         self.chain = ReferenceChain(source=self.name, reference=cfg.reference,
                                     min_overlap=cfg.min_overlap, lost_std=cfg.lost_std,
                                     max_rotation=cfg.max_rotation)
-        self._lk = dict(winSize=(cfg.lk_window_px, cfg.lk_window_px), maxLevel=cfg.lk_levels,
+        self._lk = dict(winSize=(cfg.lk_window_px, cfg.lk_window_px), maxLevel=self._levels(),
                         criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03))
+
+    def _levels(self) -> int:
+        """LK pyramid levels: ``lk_levels``, or by default the most that keep the coarsest
+        image at least 4 windows wide. Deeper, the window covers the whole object at the
+        coarse levels and LK follows its outline, which a round object keeps when it turns:
+        with 3 levels at 120 px, simulated tape_b turned 0.22 rad (template matching on the
+        frames agrees) while every feature moved by one translation (flow NEES 269 over that
+        grasp; 10 with 1 level). The fine levels cannot undo a coarse start several pixels off."""
+        cfg = self.config
+        if cfg.lk_levels is not None:
+            return cfg.lk_levels
+        return max(0, int(np.floor(np.log2(self.shape[1] / (4.0 * cfg.lk_window_px)))))
 
     # -- protocol ---------------------------------------------------------------------
     def reset(self, *, first_frame: Frame) -> None:
