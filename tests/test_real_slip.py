@@ -150,7 +150,7 @@ def test_slip_command_reports_every_estimator_on_the_camera_slip_grasps(camera_s
 @pytest.mark.slow
 def test_fused_tracker_slip_probability_ranks_every_slip_above_every_stable(camera_slip):
     """Default settings: the fused TrackState.slip ranks every slipping grasp above every stable
-    one (measured: slip 0.43-1.00, stable 0.11-0.28), through the estimator-against-fused
+    one (measured: slip 0.35-1.00, stable 0.11-0.20), through the estimator-against-fused
     evidence of fusion.slip (DGML's own motion since contact, which the precise markers and
     camera outvote in the fused mean, is beyond its calibrated covariance on slips only)."""
     from eval.commands.slip import SHIPPED, default_checkpoint
