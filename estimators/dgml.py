@@ -144,14 +144,16 @@ class DGMLEstimator:
     activation buffers are not mapped and unmapped every step. ``chain``: the model's
     chained-error term (:class:`estimators.chain_calibration.ChainTerm`, fitted on chained
     residuals of known objects), carried in every measurement's extras so that the trackers
-    widen a chain of windows as its errors grow; None: per-window calibration only."""
+    widen a chain of windows as its errors grow; None: per-window calibration only.
+    ``occluded_is_blind``: a camera frame with an occluder counts as a blind step (:meth:`_blind`)."""
 
     def __init__(self, *, model: Any, gate_model: GateCovarianceModel | None = None,
                  emit: str = "window", name: str = "dgml", device: str = "cpu",
                  history: list[dict[str, Any]] | None = None, step_fn: Any = None,
                  fast: bool | str | None = None,
                  blind_inflation: float | Mapping[str, float] = BLIND_INFLATION,
-                 chain: ChainTerm | None = None, contact_inflation: float = CONTACT_INFLATION):
+                 chain: ChainTerm | None = None, contact_inflation: float = CONTACT_INFLATION,
+                 occluded_is_blind: bool = True):
         if emit not in EMITS:
             raise EstimatorError(f"emit: expected one of {EMITS}, got {emit!r}")
         self.model = model.eval().to(device)
@@ -163,6 +165,7 @@ class DGMLEstimator:
         if not (np.isfinite(contact_inflation) and contact_inflation >= 0):
             raise EstimatorError(f"contact_inflation: expected a finite number >= 0, got {contact_inflation!r}")
         self.contact_inflation = float(contact_inflation)
+        self.occluded_is_blind = bool(occluded_is_blind)
         self.set_blind_inflation(blind_inflation)
         self.chain = chain
         self.gate_model = gate_model or default_gate_model(history, self.window)
@@ -253,12 +256,18 @@ class DGMLEstimator:
         :mod:`estimators.quality`, from the frames alone). Such a step counts as a bad step (its
         window's covariance is inflated) and its flag goes into the measurement's health: the
         clean-trained gate does not react to a failed modality (alpha stays ~0.88), so without
-        this the network's output on a noise image was fused at its clean-data covariance."""
+        this the network's output on a noise image was fused at its clean-data covariance. With
+        ``occluded_is_blind`` a camera frame with an occluder counts too: the network was
+        trained on unoccluded views, and with the camera occluded in bursts its rotation made
+        the fused graph 2.37 deg against the classical graph's 1.84 (8 unknown grasps; 1.84
+        with this, docs/robustness.md section 10)."""
         q = self._quality[k]
         if q is None:
             q = self._quality[k] = ql.FrameQuality(modality=("camera", "tactile")[k])
             report = q.reset(first=img)
             flags = report.flags if report.blind else ()
+        elif k == 0 and self.occluded_is_blind:  # the camera: occluders too (check's block grid)
+            flags = tuple(f for f in q.check(img).flags if f in ql.BLIND or f == ql.CAMERA_OCCLUDED)
         else:  # only blindness matters here: the cheap test (same decision as check)
             flags = q.blind_flags(img)
         self._flags.update(flags)

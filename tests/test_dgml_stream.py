@@ -285,6 +285,36 @@ def test_blind_modality_makes_the_window_uninformative_and_is_flagged(dataset, r
         DGMLEstimator.from_checkpoint(run, blind_inflation=float("nan"))
 
 
+def test_an_occluded_camera_counts_as_blind(dataset, run):
+    """A camera frame with an occluder over a quarter of the view (estimators.quality's block
+    grid) is a blind step for DGML: ``camera_occluded`` in the health and the blind inflation on
+    the window; ``occluded_is_blind=False`` keeps the clean-data law and no flag."""
+    from estimators.dgml import BAD_STEP_INFLATION, BLIND_INFLATION
+    from eval.store import Dataset
+
+    seq = Dataset.open(dataset).load(Dataset.open(dataset).names[0])
+    clean = _frames(seq)
+
+    def occluded(f):
+        cam = np.array(f.camera, copy=True)
+        h, w = cam.shape[:2]
+        cam[: h // 2, : w // 2] = 0 if cam.mean() > 127 else 255
+        return Frame(index=f.index, stamp=f.stamp, tactile=f.tactile, camera=cam)
+
+    frames = [clean[0]] + [occluded(f) for f in clean[1:]]
+
+    def first(**kw):
+        est = DGMLEstimator.from_checkpoint(run, emit="partial", **kw)
+        est.reset(first_frame=frames[0])
+        return est.update(frame=frames[1])
+
+    m, m_off = first(), first(occluded_is_blind=False)
+    assert "camera_occluded" in m.health and "camera_occluded" not in m_off.health
+    ratio = np.diag(m.covariance) / np.diag(m_off.covariance)
+    expected = (1 + BAD_STEP_INFLATION + BLIND_INFLATION) / 1.0
+    assert ratio == pytest.approx(np.full(3, expected), rel=1e-6)
+
+
 def test_chain_term_rides_on_every_window_and_changes_nothing_else(dataset, run):
     from estimators.chain_calibration import CHAIN_A, CHAIN_B, SHARED_RHO, ChainTerm
 
