@@ -221,9 +221,8 @@ def score_grasp(seq: Any, make_tracker: Callable[[Any], Any]) -> dict[str, Any]:
     track_sequence(Keep(), seq)
     fused = summarise(states)
     ests = {r.name: estimator_summary(r, len(states)) for r in recorders}
-    counters = states[-1].counters.to_dict() if states and hasattr(states[-1], "counters") else {}
     return {**fused, "score": decision_score(fused["max_probability"], ests), "steps": len(states),
-            "counters": counters, "estimators": ests}
+            "counters": states[-1].counters.to_dict(), "estimators": ests}
 
 
 def auc(scores: Seq[float], labels: Seq[bool]) -> float | None:

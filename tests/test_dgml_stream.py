@@ -253,6 +253,14 @@ def test_fast_step_equals_model_step(variant, preset, impl):
         s1, s2, prev = ref[3], got[3], (c, t)
 
 
+def _first_window(run, frames, **kw):
+    """The measurement of the first step after ``frames[0]`` (``emit="partial"``), ``kw`` to the
+    estimator."""
+    est = DGMLEstimator.from_checkpoint(run, emit="partial", **kw)
+    est.reset(first_frame=frames[0])
+    return est.update(frame=frames[1])
+
+
 def test_blind_modality_makes_the_window_uninformative_and_is_flagged(dataset, run):
     """A camera replaced by uniform noise is found from the frames (estimators.quality): the
     window's measurement carries ``camera_noise`` and a covariance inflated by about
@@ -268,14 +276,9 @@ def test_blind_modality_makes_the_window_uninformative_and_is_flagged(dataset, r
                                 camera=rng.integers(0, 256, f.camera.shape).astype(np.uint8))
                           for f in clean[1:]]
 
-    def first(frames, **kw):
-        est = DGMLEstimator.from_checkpoint(run, emit="partial", **kw)
-        est.reset(first_frame=frames[0])
-        return est.update(frame=frames[1]), est
-
-    m_clean, _ = first(clean)
-    m_noisy, _ = first(noisy)
-    m_kept, _ = first(noisy, blind_inflation=0.0)
+    m_clean = _first_window(run, clean)
+    m_noisy = _first_window(run, noisy)
+    m_kept = _first_window(run, noisy, blind_inflation=0.0)
     assert m_clean.health == () and "camera_noise" in m_noisy.health
     ratio = np.diag(m_noisy.covariance) / np.diag(m_kept.covariance)
     # one step read after the reference, blind: bad-step and blind terms both apply
@@ -302,13 +305,7 @@ def test_an_occluded_camera_counts_as_blind(dataset, run):
         return Frame(index=f.index, stamp=f.stamp, tactile=f.tactile, camera=cam)
 
     frames = [clean[0]] + [occluded(f) for f in clean[1:]]
-
-    def first(**kw):
-        est = DGMLEstimator.from_checkpoint(run, emit="partial", **kw)
-        est.reset(first_frame=frames[0])
-        return est.update(frame=frames[1])
-
-    m, m_off = first(), first(occluded_is_blind=False)
+    m, m_off = _first_window(run, frames), _first_window(run, frames, occluded_is_blind=False)
     assert "camera_occluded" in m.health and "camera_occluded" not in m_off.health
     ratio = np.diag(m.covariance) / np.diag(m_off.covariance)
     expected = (1 + BAD_STEP_INFLATION + BLIND_INFLATION) / 1.0
