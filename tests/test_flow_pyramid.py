@@ -43,3 +43,10 @@ def test_a_turning_tape_is_followed_with_the_default_pyramid():
 
     assert np.degrees(np.abs(truth).max()) > 25
     assert rot_rms(None) < 6.0 < 12.0 < rot_rms(3)
+
+
+def test_a_negative_level_count_is_refused_naming_the_field():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="lk_levels"):
+        OpticalFlowConfig(lk_levels=-1)
