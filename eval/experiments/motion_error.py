@@ -1,0 +1,106 @@
+"""A source's rotation error against the motion it has to explain (docs/robustness.md section 11).
+
+Per measurement window: the true rotation over its span, the error of the measured rotation and
+the claimed standard deviation. Binned by the true rotation, this shows whether a covariance that
+is honest on average is honest for still and for fast windows alike (DGML's is not: its error
+grows with the motion, its gate-based claim stays flat).
+
+    python -m eval.experiments.motion_error --data DATA --checkpoint dgml/pretrained/dgml.pt \
+        [--max-sequences 32] [--splits eval_known,eval_unknown]
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from eval.experiments.tracking import Source, reference_poses
+from eval.store import Dataset
+from fusion import se2
+
+#: bin edges of the true rotation per window, deg
+EDGES_DEG = (0.0, 2.0, 5.0, 10.0, 15.0, 30.0)
+
+
+def window_rows(ds: Dataset, names: Iterable[str], source: Source) -> np.ndarray:
+    """(N, 4) float64 per measurement of ``source`` over ``names``: |true rotation| (deg),
+    rotation error (deg, measured - true), claimed rotation std (deg), measured rotation in the
+    direction of the true one (deg; its mean over a bin against the true one is the shrinkage)."""
+    rows = []
+    for name in names:
+        seq = ds.load(name)
+        ref = reference_poses(seq)
+        for m in source(seq):
+            true = float(se2.between(ref[m.i0], ref[m.i1])[2])
+            err = float(se2.wrap_angle(m.mean[2] - true))
+            rows.append((abs(true), err, float(np.sqrt(m.covariance[2, 2])),
+                         float(m.mean[2]) * float(np.sign(true))))
+    return np.degrees(np.asarray(rows, np.float64).reshape(-1, 4))
+
+
+def by_motion(rows: np.ndarray, edges: Sequence[float] = EDGES_DEG) -> list[dict]:
+    """Per bin ``[lo, hi)`` of the true rotation (deg) of :func:`window_rows`: count, RMS error,
+    RMS claimed std, rotation NEES (1 dof; 1 when honest) and predicted / true rotation.
+    Empty bins are left out."""
+    rows = np.asarray(rows, np.float64).reshape(-1, 4)
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        s = rows[(rows[:, 0] >= lo) & (rows[:, 0] < hi)]
+        if not len(s):
+            continue
+        true_mean = float(np.mean(s[:, 0]))
+        out.append({"lo_deg": float(lo), "hi_deg": float(hi), "n": int(len(s)),
+                    "rms_error_deg": float(np.sqrt(np.mean(s[:, 1] ** 2))),
+                    "rms_claimed_std_deg": float(np.sqrt(np.mean(s[:, 2] ** 2))),
+                    "nees_rot": float(np.mean((s[:, 1] / s[:, 2]) ** 2)),
+                    "predicted_over_true": float(np.mean(s[:, 3]) / true_mean) if true_mean > 0 else None})
+    return out
+
+
+def _table(split: str, bins: list[dict]) -> str:
+    head = (f"{split}\n| true rotation (deg) | n | RMS error (deg) | claimed std (deg) | NEES (1 dof) "
+            "| predicted / true |\n|---|---|---|---|---|---|")
+    lines = [f"| {b['lo_deg']:g}-{b['hi_deg']:g} | {b['n']} | {b['rms_error_deg']:.2f} | "
+             f"{b['rms_claimed_std_deg']:.2f} | {b['nees_rot']:.2f} | "
+             f"{'-' if b['predicted_over_true'] is None else format(b['predicted_over_true'], '.2f')} |"
+             for b in bins]
+    return "\n".join([head, *lines])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the table per split (and write ``--out`` JSON if given)."""
+    import argparse
+    import json
+
+    from common.atomic import atomic_write_text
+    from dgml.data import evenly_spaced
+    from dgml.runtime import set_threads
+    from eval.experiments import components
+
+    ap = argparse.ArgumentParser(prog="python -m eval.experiments.motion_error")
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--checkpoint", type=Path, required=True, help="DGML checkpoint")
+    ap.add_argument("--max-sequences", type=int, default=32)
+    ap.add_argument("--splits", default="eval_known,eval_unknown")
+    ap.add_argument("--out", type=Path, help="JSON file of the bins per split")
+    args = ap.parse_args(argv)
+    set_threads(1)
+    ds = Dataset.open(args.data)
+    preds, _, _ = components.dgml_predictors([args.checkpoint])
+    src, notes = components.dgml_source(preds.get("dgml"), args.checkpoint, ds)
+    if "dgml" not in src:
+        raise SystemExit(f"error: {'; '.join(notes)}")
+    res = {}
+    for split in (s for s in args.splits.split(",") if s):
+        names = evenly_spaced(ds.split(split), args.max_sequences)
+        res[split] = by_motion(window_rows(ds, names, src["dgml"]))
+        print(_table(split, res[split]))
+    if args.out is not None:
+        atomic_write_text(args.out, json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
