@@ -1,0 +1,54 @@
+"""eval.experiments.since_contact: per-grasp honesty and error shape of the motion since contact."""
+
+import numpy as np
+import pytest
+
+from eval.experiments.since_contact import error_shape, per_grasp, pooled_without
+from eval.experiments.tracking import Track
+from fusion import se2
+
+
+def _slide(n: int = 60, q0=(10.0, -4.0, 0.3), step=(0.5, -0.2, 0.0)) -> np.ndarray:
+    """In-hand poses q_t = dp_t . q_0 for a straight slide dp_t = t * step (hand frame)."""
+    dp = np.arange(n)[:, None] * np.asarray(step)[None]
+    return se2.compose(dp, np.asarray(q0)[None])
+
+
+def _track(poses: np.ndarray, std: float) -> Track:
+    cov = np.repeat(np.diag([4.0, 4.0, 0.01])[None], len(poses), axis=0)  # the prior's part
+    grow = np.arange(len(poses))[:, None, None] * np.diag([std ** 2, std ** 2, 1e-6])[None]
+    return Track(poses=poses, covariances=cov + grow)
+
+
+def test_error_shape_reads_a_scale_error_along_the_motion():
+    ref = _slide()
+    dp = se2.compose(ref, se2.inverse(ref[0])[None])
+    short = dp.copy()
+    short[:, :2] *= 0.99                      # 1 % short along the motion
+    est = se2.compose(short, ref[0][None])
+    along, across = error_shape(est, ref)
+    assert along == pytest.approx(-0.01, abs=1e-9) and across == pytest.approx(0.0, abs=1e-9)
+    # a sideways offset proportional to the distance is read across, not along
+    side = dp.copy()
+    side[:, :2] += 0.02 * np.stack([dp[:, 1], -dp[:, 0]], axis=1)
+    along, across = error_shape(se2.compose(side, ref[0][None]), ref)
+    assert along == pytest.approx(0.0, abs=1e-9) and abs(across) == pytest.approx(0.02, abs=1e-9)
+    assert error_shape(ref, ref, min_mm=1e6) is None   # nothing moved far enough
+
+
+def test_per_grasp_sorts_by_steps_outside_and_pooled_without_drops_the_worst():
+    ref = _slide()
+    dp = se2.compose(ref, se2.inverse(ref[0])[None])
+    short = dp.copy()
+    short[:, :2] *= 0.95
+    bad = _track(se2.compose(short, ref[0][None]), std=0.01)   # 5 % short, claims 0.01 mm/step
+    good = _track(ref.copy(), std=0.5)
+    kept = {("g", "normal", "good"): (good, ref), ("g", "normal", "bad"): (bad, ref),
+            ("other", "normal", "good"): (good, ref)}
+    rows = per_grasp(kept, "g")
+    assert [r["grasp"] for r in rows] == ["bad", "good"]
+    assert rows[1]["outside95"] == 0 and rows[0]["outside95"] > 40
+    assert rows[0]["along_share"] == pytest.approx(-0.05, abs=1e-6)
+    assert rows[0]["max_distance_mm"] == pytest.approx(np.hypot(0.5, 0.2) * 59)
+    assert pooled_without(rows, 1) == 1.0
+    assert pooled_without(rows, 0) == pytest.approx(1 - rows[0]["outside95"] / 118)
