@@ -52,3 +52,34 @@ def test_per_grasp_sorts_by_steps_outside_and_pooled_without_drops_the_worst():
     assert rows[0]["max_distance_mm"] == pytest.approx(np.hypot(0.5, 0.2) * 59)
     assert pooled_without(rows, 1) == 1.0
     assert pooled_without(rows, 0) == pytest.approx(1 - rows[0]["outside95"] / 118)
+
+
+class _OneSequence:
+    def __init__(self, seq):
+        self.seq = seq
+
+    def load(self, name):
+        return self.seq
+
+
+def test_measurement_shape_reads_each_measurements_scale_error():
+    from eval.experiments.since_contact import measurement_shape
+    from eval.experiments.tracking import reference_poses
+    from fusion.types import Measurement
+    from tests.conftest import make_sequence
+
+    seq = make_sequence(length=60, seed=2)
+
+    def short_by_2_percent(s):
+        ref = reference_poses(s)
+        out = []
+        for i1 in range(10, s.length, 10):
+            t = se2.compose(ref[i1], se2.inverse(ref[i1 - 10]))
+            out.append(Measurement(np.array([0.98 * t[0], 0.98 * t[1], t[2]]), np.eye(3) * 1e-4,
+                                   i1 - 10, i1, s.stamps[i1 - 10], s.stamps[i1], "short"))
+        return out
+
+    rows = measurement_shape(_OneSequence(seq), [seq.name], short_by_2_percent, min_mm=0.0)
+    assert len(rows) == 1 and rows[0]["measurements"] == 5
+    assert rows[0]["along_share"] == pytest.approx(-0.02) and rows[0]["across_share"] == pytest.approx(0.0, abs=1e-12)
+    assert measurement_shape(_OneSequence(seq), [seq.name], short_by_2_percent, min_mm=1e6) == []

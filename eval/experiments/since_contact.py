@@ -9,6 +9,7 @@ error, which grows with the slide and is correlated over every hop of a chain).
 
     python -m eval.experiments.since_contact --data DATA --checkpoint dgml/pretrained/dgml.pt \
         [--max-sequences 128] [--out FILE.json]
+    python -m eval.experiments.since_contact --data DATA --measurements train [--max-sequences 60]
 """
 
 from __future__ import annotations
@@ -66,6 +67,32 @@ def per_grasp(kept: Mapping[tuple[str, str, str], tuple], setup: str) -> list[di
     return sorted(rows, key=lambda r: -r["outside95"])
 
 
+def measurement_shape(ds, names, source, *, min_mm: float = 2.0) -> list[dict]:
+    """Per grasp of ``names``: the median error along / across the true motion of ``source``'s
+    informative measurements that span at least ``min_mm`` (each ``i0 -> i1`` against the true
+    in-hand motion ``q_i1 . inv(q_i0)``, as a share of its distance); grasps with fewer than 5
+    such measurements are left out."""
+    from eval.experiments.tracking import reference_poses
+    from fusion.consistency import informative
+
+    out = []
+    for name in names:
+        seq = ds.load(name)
+        ref = reference_poses(seq)
+        pairs = [(m.mean[:2], se2.compose(ref[m.i1], se2.inverse(ref[m.i0]))[:2])
+                 for m in source(seq) if informative(m)]
+        pairs = [(z, t) for z, t in pairs if np.hypot(*t) >= min_mm]
+        if len(pairs) < 5:
+            continue
+        z, t = (np.array(x) for x in zip(*pairs))
+        n = np.sum(t * t, axis=1)
+        e = z - t
+        out.append({"grasp": name, "measurements": len(pairs),
+                    "along_share": float(np.median(np.sum(e * t, axis=1) / n)),
+                    "across_share": float(np.median((e[:, 0] * t[:, 1] - e[:, 1] * t[:, 0]) / n))})
+    return out
+
+
 def pooled_without(rows: list[dict], k: int) -> float:
     """Pooled 95 % coverage of ``rows`` without their first ``k`` (the worst grasps)."""
     keep = rows[k:]
@@ -95,6 +122,34 @@ def _run(data: Path, checkpoint: Path, max_sequences: int) -> dict:
     return {s.name: per_grasp(kept, s.name) for s in setups}
 
 
+def _measurements(args) -> int:
+    import json
+
+    from common.atomic import atomic_write_text
+    from dgml.data import evenly_spaced
+    from eval.experiments import components
+    from eval.store import Dataset
+
+    ds = Dataset.open(args.data)
+    names = evenly_spaced(ds.split(args.measurements), args.max_sequences)
+    sources, _ = components.classical_sources()
+    res = {s: measurement_shape(ds, names, src) for s, src in sources.items()}
+    for s, rows in res.items():
+        along = np.array([r["along_share"] for r in rows])
+        if not len(along):
+            print(f"{s}: no grasp with 5 measurements of >= 2 mm")
+            continue
+        by: dict = {}
+        for r in rows:
+            by.setdefault(r["grasp"].rsplit("_", 2)[0], []).append(r["along_share"])
+        objs = ", ".join(f"{o} {100 * np.median(v):+.2f} %" for o, v in by.items())
+        print(f"{s}: {len(rows)} grasps, along the motion median {100 * np.median(along):+.2f} %, "
+              f"RMS {100 * np.sqrt(np.mean(along ** 2)):.2f} %; per object: {objs}")
+    if args.out is not None:
+        atomic_write_text(args.out, json.dumps(res, indent=1))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Print the worst grasps per setup (and write ``--out`` JSON with every grasp)."""
     import argparse
@@ -105,12 +160,19 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m eval.experiments.since_contact")
     ap.add_argument("--data", type=Path, required=True)
-    ap.add_argument("--checkpoint", type=Path, required=True, help="DGML checkpoint")
+    ap.add_argument("--checkpoint", type=Path, help="DGML checkpoint (needed without --measurements)")
     ap.add_argument("--max-sequences", type=int, default=128)
     ap.add_argument("--worst", type=int, default=15, help="grasps printed per setup")
+    ap.add_argument("--measurements", metavar="SPLIT",
+                    help="instead: each classical source's own measurements on SPLIT, error along / "
+                         "across their motion per grasp (a scale error shows along)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     set_threads(1)
+    if args.measurements:
+        return _measurements(args)
+    if args.checkpoint is None:
+        ap.error("--checkpoint is required (the everything graph's DGML source)")
     res = _run(args.data, args.checkpoint, args.max_sequences)
     for setup, rows in res.items():
         print(f"{setup}: pooled coverage {pooled_without(rows, 0):.3f}")
