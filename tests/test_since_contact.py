@@ -50,6 +50,7 @@ def test_per_grasp_sorts_by_steps_outside_and_pooled_without_drops_the_worst():
     assert rows[1]["outside95"] == 0 and rows[0]["outside95"] > 40
     assert rows[0]["along_share"] == pytest.approx(-0.05, abs=1e-6)
     assert rows[0]["max_distance_mm"] == pytest.approx(np.hypot(0.5, 0.2) * 59)
+    assert rows[1]["ate_trans_mm"] == pytest.approx(0.0, abs=1e-9) and rows[0]["ate_trans_mm"] > 0.5
     assert pooled_without(rows, 1) == 1.0
     assert pooled_without(rows, 0) == pytest.approx(1 - rows[0]["outside95"] / 118)
 
@@ -83,3 +84,11 @@ def test_measurement_shape_reads_each_measurements_scale_error():
     assert len(rows) == 1 and rows[0]["measurements"] == 5
     assert rows[0]["along_share"] == pytest.approx(-0.02) and rows[0]["across_share"] == pytest.approx(0.0, abs=1e-12)
     assert measurement_shape(_OneSequence(seq), [seq.name], short_by_2_percent, min_mm=1e6) == []
+
+
+def test_ate_differences_pairs_grasps_and_sorts_by_harm():
+    from eval.experiments.since_contact import ate_differences
+
+    a = [{"grasp": "x", "ate_trans_mm": 3.0}, {"grasp": "y", "ate_trans_mm": 1.0}, {"grasp": "z", "ate_trans_mm": 9.0}]
+    b = [{"grasp": "x", "ate_trans_mm": 1.0}, {"grasp": "y", "ate_trans_mm": 1.5}]
+    assert ate_differences(a, b) == [("x", 3.0, 1.0), ("y", 1.0, 1.5)]

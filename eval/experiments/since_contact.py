@@ -52,6 +52,8 @@ def error_shape(est: np.ndarray, ref: np.ndarray, *, min_mm: float = MIN_DISTANC
 def per_grasp(kept: Mapping[tuple[str, str, str], tuple], setup: str) -> list[dict]:
     """Rows per grasp of ``setup`` in :func:`eval.experiments.tracking.run_tracking`'s kept
     trajectories, most steps outside the 95 % ellipse first."""
+    from eval.metrics import ate
+
     rows = []
     for (s, scen, grasp), (track, ref) in kept.items():
         if s != setup:
@@ -62,6 +64,7 @@ def per_grasp(kept: Mapping[tuple[str, str, str], tuple], setup: str) -> list[di
         rows.append({"grasp": grasp, "scenario": scen, "steps": int(nees.size),
                      "anees": float(np.mean(nees)), "outside95": int(np.sum(nees > CHI2_3_95)),
                      "max_distance_mm": float(dist.max()),
+                     "ate_trans_mm": float(ate(track.poses, ref).trans_rmse),
                      "along_share": None if shape is None else shape[0],
                      "across_share": None if shape is None else shape[1]})
     return sorted(rows, key=lambda r: -r["outside95"])
@@ -182,9 +185,20 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {r['grasp']:<30} ANEES {r['anees']:6.2f}  outside {r['outside95']:3d}/{r['steps']}"
                   f"  moved {r['max_distance_mm']:5.1f} mm  error along / across {shape}"
                   f"  coverage without the {k} worst {pooled_without(rows, k):.3f}")
+    if EVERYTHING in res and CLASSICAL in res:
+        print("translation ATE, everything graph minus classical graph, largest first:")
+        for g, e, c in ate_differences(res[EVERYTHING], res[CLASSICAL])[:args.worst]:
+            print(f"  {g:<30} {e:6.3f} - {c:6.3f} = {e - c:+.3f} mm")
     if args.out is not None:
         atomic_write_text(args.out, json.dumps(res, indent=1))
     return 0
+
+
+def ate_differences(a: list[dict], b: list[dict]) -> list[tuple[str, float, float]]:
+    """(grasp, ATE of ``a``, ATE of ``b``) for the grasps in both, largest ``a - b`` first."""
+    other = {r["grasp"]: r["ate_trans_mm"] for r in b}
+    rows = [(r["grasp"], r["ate_trans_mm"], other[r["grasp"]]) for r in a if r["grasp"] in other]
+    return sorted(rows, key=lambda r: -(r[1] - r[2]))
 
 
 if __name__ == "__main__":
