@@ -67,3 +67,18 @@ def test_by_motion_bins_and_an_honest_source_has_nees_one():
 def test_by_motion_leaves_empty_bins_out():
     rows = np.array([[1.0, 0.1, 1.0, 1.0], [25.0, 3.0, 1.0, 20.0]])
     assert [(b["lo_deg"], b["n"]) for b in by_motion(rows)] == [(0.0, 1), (15.0, 1)]
+
+
+def test_fit_motion_term_finds_a_motion_proportional_error_and_none_where_there_is_none():
+    from eval.experiments.motion_error import fit_motion_term
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    pred = np.abs(rng.normal(0.0, 3.0, (n, 3)))
+    var = np.full((n, 3), 0.25)
+    err = rng.normal(0.0, 1.0, (n, 3)) * np.sqrt(np.stack([0.25 + (0.4 * pred[:, 0]) ** 2,
+                                                           np.full(n, 0.25), np.full(n, 0.25)], 1))
+    fit = fit_motion_term(err, var, pred)
+    assert fit[0]["k"] == pytest.approx(0.4, rel=0.1) and fit[0]["s2"] == pytest.approx(1.0, rel=0.2)
+    assert fit[0]["nees_top10_before"] > 5 * fit[0]["nees_top10_after"]
+    assert fit[1]["k"] < 0.05 and fit[1]["s2"] == pytest.approx(1.0, rel=0.1)

@@ -6,7 +6,7 @@ is honest on average is honest for still and for fast windows alike (DGML's is n
 grows with the motion, its gate-based claim stays flat).
 
     python -m eval.experiments.motion_error --data DATA --checkpoint dgml/pretrained/dgml.pt \
-        [--max-sequences 32] [--splits eval_known,eval_unknown]
+        [--max-sequences 32] [--splits eval_known,eval_unknown] [--fit eval_known]
 """
 
 from __future__ import annotations
@@ -59,6 +59,46 @@ def by_motion(rows: np.ndarray, edges: Sequence[float] = EDGES_DEG) -> list[dict
     return out
 
 
+def axis_rows(ds: Dataset, names: Iterable[str], source: Source) -> tuple[np.ndarray, ...]:
+    """Per informative measurement of ``source``: the (N, 3) error in the hand frame (measured
+    minus the true ``q_i1 . inv(q_i0)``, mm/mm/rad), the (N, 3) claimed variances and the (N, 3)
+    absolute measured motion, for :func:`fit_motion_term`."""
+    from fusion.consistency import informative
+
+    err, var, pred = [], [], []
+    for name in names:
+        seq = ds.load(name)
+        ref = reference_poses(seq)
+        for m in (m for m in source(seq) if informative(m)):
+            e = m.mean - se2.compose(ref[m.i1], se2.inverse(ref[m.i0]))
+            e[2] = se2.wrap_angle(e[2])
+            err.append(e)
+            var.append(np.diag(m.covariance))
+            pred.append(np.abs(m.mean))
+    return tuple(np.asarray(x, np.float64).reshape(-1, 3) for x in (err, var, pred))
+
+
+def fit_motion_term(err: np.ndarray, var: np.ndarray, pred: np.ndarray) -> list[dict]:
+    """Per axis, the maximum-likelihood ``s^2`` and ``k`` of ``var' = s^2 var + (k |pred|)^2``
+    (Gaussian errors): whether a measurement's error grows with the motion it reports. Also the
+    NEES of the most-moving tenth of the measurements before and after."""
+    from scipy.optimize import minimize
+
+    out = []
+    for a in range(3):
+        def nll(x, a=a):
+            v = np.exp(x[0]) * var[:, a] + (np.exp(x[1]) * pred[:, a]) ** 2
+            return float(np.sum(np.log(v) + err[:, a] ** 2 / v))
+
+        s2, k = np.exp(minimize(nll, x0=[0.0, np.log(0.1)], method="Nelder-Mead").x)
+        v = s2 * var[:, a] + (k * pred[:, a]) ** 2
+        top = pred[:, a] > np.percentile(pred[:, a], 90)
+        out.append({"axis": ("x", "y", "theta")[a], "s2": float(s2), "k": float(k),
+                    "nees_top10_before": float(np.mean(err[top, a] ** 2 / var[top, a])),
+                    "nees_top10_after": float(np.mean(err[top, a] ** 2 / v[top]))})
+    return out
+
+
 def _table(split: str, bins: list[dict]) -> str:
     head = (f"{split}\n| true rotation (deg) | n | RMS error (deg) | claimed std (deg) | NEES (1 dof) "
             "| predicted / true |\n|---|---|---|---|---|---|")
@@ -84,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", type=Path, required=True, help="DGML checkpoint")
     ap.add_argument("--max-sequences", type=int, default=32)
     ap.add_argument("--splits", default="eval_known,eval_unknown")
+    ap.add_argument("--fit", metavar="SPLIT", help="also fit a motion term per axis on SPLIT "
+                                                    "(fit_motion_term), e.g. eval_known")
     ap.add_argument("--out", type=Path, help="JSON file of the bins per split")
     args = ap.parse_args(argv)
     set_threads(1)
@@ -92,11 +134,19 @@ def main(argv: list[str] | None = None) -> int:
     src, notes = components.dgml_source(preds.get("dgml"), args.checkpoint, ds)
     if "dgml" not in src:
         raise SystemExit(f"error: {'; '.join(notes)}")
-    res = {}
+    res: dict[str, object] = {}
     for split in (s for s in args.splits.split(",") if s):
         names = evenly_spaced(ds.split(split), args.max_sequences)
-        res[split] = by_motion(window_rows(ds, names, src["dgml"]))
-        print(_table(split, res[split]))
+        bins = by_motion(window_rows(ds, names, src["dgml"]))
+        res[split] = bins
+        print(_table(split, bins))
+    if args.fit:
+        names = evenly_spaced(ds.split(args.fit), args.max_sequences)
+        fit = fit_motion_term(*axis_rows(ds, names, src["dgml"]))
+        res["motion_term_fit"] = {"split": args.fit, "sequences": len(names), "axes": fit}
+        for r in fit:
+            print(f"motion term on {args.fit}, {r['axis']}: s^2 {r['s2']:.3f}, k {r['k']:.3f}; NEES of "
+                  f"the most-moving tenth {r['nees_top10_before']:.2f} -> {r['nees_top10_after']:.2f}")
     if args.out is not None:
         atomic_write_text(args.out, json.dumps(res, indent=1))
     return 0
