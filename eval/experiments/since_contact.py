@@ -20,9 +20,9 @@ from typing import Mapping
 import numpy as np
 
 from eval.experiments.robustness_stats import change_nees
+from eval.metrics import CHI2_95_3DOF as CHI2_3_95
 from fusion import se2
 
-CHI2_3_95 = 7.814727903251178
 #: steps that moved less than this (mm since contact) are left out of the error shape
 MIN_DISTANCE_MM = 3.0
 EVERYTHING = "graph/dgml+optical_flow+tactile_slip+tactile_icp"
