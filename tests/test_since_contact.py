@@ -72,10 +72,10 @@ def test_measurement_shape_reads_each_measurements_scale_error():
     seq = make_sequence(length=60, seed=2)
 
     def short_by_2_percent(s):
-        ref = reference_poses(s)
+        dp = se2.compose(reference_poses(s), se2.inverse(reference_poses(s)[0])[None])
         out = []
         for i1 in range(10, s.length, 10):
-            t = se2.compose(ref[i1], se2.inverse(ref[i1 - 10]))
+            t = se2.between(dp[i1 - 10], dp[i1])   # the value a measurement chains as
             out.append(Measurement(np.array([0.98 * t[0], 0.98 * t[1], t[2]]), np.eye(3) * 1e-4,
                                    i1 - 10, i1, s.stamps[i1 - 10], s.stamps[i1], "short"))
         return out

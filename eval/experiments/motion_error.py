@@ -16,6 +16,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from eval.experiments.robustness_stats import motion_since_contact, true_change
 from eval.experiments.tracking import Source, reference_poses
 from eval.store import Dataset
 from fusion import se2
@@ -31,9 +32,9 @@ def window_rows(ds: Dataset, names: Iterable[str], source: Source) -> np.ndarray
     rows = []
     for name in names:
         seq = ds.load(name)
-        ref = reference_poses(seq)
+        dp = motion_since_contact(reference_poses(seq))
         for m in source(seq):
-            true = float(se2.between(ref[m.i0], ref[m.i1])[2])
+            true = float(true_change(dp, m)[2])
             err = float(se2.wrap_angle(m.mean[2] - true))
             rows.append((abs(true), err, float(np.sqrt(m.covariance[2, 2])),
                          float(m.mean[2]) * float(np.sign(true))))
@@ -60,17 +61,17 @@ def by_motion(rows: np.ndarray, edges: Sequence[float] = EDGES_DEG) -> list[dict
 
 
 def axis_rows(ds: Dataset, names: Iterable[str], source: Source) -> tuple[np.ndarray, ...]:
-    """Per informative measurement of ``source``: the (N, 3) error in the hand frame (measured
-    minus the true ``q_i1 . inv(q_i0)``, mm/mm/rad), the (N, 3) claimed variances and the (N, 3)
-    absolute measured motion, for :func:`fit_motion_term`."""
+    """Per informative measurement of ``source``: the (N, 3) error (measured minus
+    :func:`true_change`, mm/mm/rad), the (N, 3) claimed variances and the (N, 3) absolute
+    measured motion, for :func:`fit_motion_term`."""
     from fusion.consistency import informative
 
     err, var, pred = [], [], []
     for name in names:
         seq = ds.load(name)
-        ref = reference_poses(seq)
+        dp = motion_since_contact(reference_poses(seq))
         for m in (m for m in source(seq) if informative(m)):
-            e = m.mean - se2.compose(ref[m.i1], se2.inverse(ref[m.i0]))
+            e = m.mean - true_change(dp, m)
             e[2] = se2.wrap_angle(e[2])
             err.append(e)
             var.append(np.diag(m.covariance))

@@ -70,6 +70,18 @@ def change_consistency(kept: Mapping[tuple[str, str, str], tuple]) -> dict[str, 
             for scen, rows in pooled.items()}
 
 
+def motion_since_contact(ref: np.ndarray) -> np.ndarray:
+    """(T, 3) in-hand motion since contact ``dp_t = q_t . inv(q_0)`` of the (T, 3) in-hand poses
+    ``ref``: the frame the estimators' measurements chain in (``dp_i1 = dp_i0 . z``)."""
+    return se2.compose(ref, se2.inverse(ref[0])[None])
+
+
+def true_change(dp: np.ndarray, m) -> np.ndarray:
+    """(3,) the true value of measurement ``m`` (``i0 -> i1``) on the motion since contact
+    ``dp`` (:func:`motion_since_contact`): ``inv(dp_i0) . dp_i1``."""
+    return se2.between(dp[m.i0], dp[m.i1])
+
+
 def measurement_consistency(ds: Dataset, names: Iterable[str], sources: Mapping[str, Source]
                             ) -> dict[str, dict]:
     """Per source, NEES / 95 % coverage of its own measurements (each ``i0 -> i1`` against the
@@ -82,14 +94,14 @@ def measurement_consistency(ds: Dataset, names: Iterable[str], sources: Mapping[
     for name in names:
         seq = ds.load(name)
         ref = reference_poses(seq)
-        dp = se2.compose(ref, se2.inverse(ref[0])[None])
+        dp = motion_since_contact(ref)
         for src, run in sources.items():
             e, c, skipped = errs.setdefault(src, ([], [], [0]))
             for m in run(seq):
                 if np.any(np.sqrt(np.diag(m.covariance)) > UNINFORMATIVE_STD):
                     skipped[0] += 1
                     continue
-                e.append(se2.log(se2.between(se2.between(dp[m.i0], dp[m.i1]), m.mean)))
+                e.append(se2.log(se2.between(true_change(dp, m), m.mean)))
                 c.append(m.covariance)
     out = {}
     for src, (e, c, skipped) in errs.items():

@@ -19,9 +19,8 @@ from typing import Mapping
 
 import numpy as np
 
-from eval.experiments.robustness_stats import change_nees
+from eval.experiments.robustness_stats import change_nees, motion_since_contact, true_change
 from eval.metrics import CHI2_95_3DOF as CHI2_3_95
-from fusion import se2
 
 #: steps that moved less than this (mm since contact) are left out of the error shape
 MIN_DISTANCE_MM = 3.0
@@ -37,8 +36,7 @@ def error_shape(est: np.ndarray, ref: np.ndarray, *, min_mm: float = MIN_DISTANC
     since contact is ``q_t . inv(q_0)``, as in :func:`change_nees`. None when no step moved far
     enough."""
     est, ref = np.asarray(est, np.float64), np.asarray(ref, np.float64)
-    dp_e = se2.compose(est, se2.inverse(est[0])[None])[:, :2]
-    dp_r = se2.compose(ref, se2.inverse(ref[0])[None])[:, :2]
+    dp_e, dp_r = motion_since_contact(est)[:, :2], motion_since_contact(ref)[:, :2]
     dist = np.linalg.norm(dp_r, axis=1)
     keep = dist >= min_mm
     if not np.any(keep):
@@ -60,7 +58,7 @@ def per_grasp(kept: Mapping[tuple[str, str, str], tuple], setup: str) -> list[di
             continue
         nees = change_nees(track, ref)
         shape = error_shape(track.poses, ref)
-        dist = np.linalg.norm(se2.compose(ref, se2.inverse(ref[0])[None])[:, :2], axis=1)
+        dist = np.linalg.norm(motion_since_contact(ref)[:, :2], axis=1)
         rows.append({"grasp": grasp, "scenario": scen, "steps": int(nees.size),
                      "anees": float(np.mean(nees)), "outside95": int(np.sum(nees > CHI2_3_95)),
                      "max_distance_mm": float(dist.max()),
@@ -72,18 +70,17 @@ def per_grasp(kept: Mapping[tuple[str, str, str], tuple], setup: str) -> list[di
 
 def measurement_shape(ds, names, source, *, min_mm: float = 2.0) -> list[dict]:
     """Per grasp of ``names``: the median error along / across the true motion of ``source``'s
-    informative measurements that span at least ``min_mm`` (each ``i0 -> i1`` against the true
-    in-hand motion ``q_i1 . inv(q_i0)``, as a share of its distance); grasps with fewer than 5
-    such measurements are left out."""
+    informative measurements that span at least ``min_mm`` (each ``i0 -> i1`` against its
+    true value, :func:`eval.experiments.robustness_stats.true_change`, as a share of its
+    distance); grasps with fewer than 5 such measurements are left out."""
     from eval.experiments.tracking import reference_poses
     from fusion.consistency import informative
 
     out = []
     for name in names:
         seq = ds.load(name)
-        ref = reference_poses(seq)
-        pairs = [(m.mean[:2], se2.compose(ref[m.i1], se2.inverse(ref[m.i0]))[:2])
-                 for m in source(seq) if informative(m)]
+        dp = motion_since_contact(reference_poses(seq))
+        pairs = [(m.mean[:2], true_change(dp, m)[:2]) for m in source(seq) if informative(m)]
         pairs = [(z, t) for z, t in pairs if np.hypot(*t) >= min_mm]
         if len(pairs) < 5:
             continue
