@@ -7,9 +7,6 @@ import sys
 
 import typer
 
-from common.errors import InputError
-from dgml.errors import DGMLError
-from estimators.errors import EstimatorError
 from eval.commands import calibrate_estimators as calibrate_estimators_cmd
 from eval.commands import data
 from eval.commands import evaluate as eval_cmd
@@ -18,10 +15,7 @@ from eval.commands import ros as ros_commands
 from eval.commands import sim as sim_commands
 from eval.commands import slip as slip_cmd
 from eval.commands import train as train_cmd
-from eval.errors import EvalError
-from fusion.errors import FusionError
-
-KNOWN_ERRORS = (EvalError, DGMLError, EstimatorError, FusionError, InputError)
+from eval.errors import KNOWN_ERRORS, error_line
 
 app = typer.Typer(
     name="inhand",
@@ -85,12 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``inhand`` console script; returns the exit code."""
     try:
         app(args=argv, prog_name="inhand")
-    except KNOWN_ERRORS as exc:
-        typer.echo(f"inhand: error: {' '.join(str(exc).split())}", err=True)  # one line
-        return 1
-    except OSError as exc:  # ENOSPC, EACCES, ... : one line, never a traceback
-        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-        typer.echo(f"inhand: error: {where}{' '.join(str(exc.strerror or exc).split())}", err=True)
+    except (*KNOWN_ERRORS, OSError) as exc:  # one line, never a traceback (ENOSPC, EACCES, ...)
+        typer.echo(f"inhand: error: {error_line(exc)}", err=True)
         return 1
     except MemoryError:
         typer.echo("inhand: error: out of memory (see docs/guarantees.md for the input bounds)", err=True)

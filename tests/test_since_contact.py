@@ -92,3 +92,26 @@ def test_ate_differences_pairs_grasps_and_sorts_by_harm():
     a = [{"grasp": "x", "ate_trans_mm": 3.0}, {"grasp": "y", "ate_trans_mm": 1.0}, {"grasp": "z", "ate_trans_mm": 9.0}]
     b = [{"grasp": "x", "ate_trans_mm": 1.0}, {"grasp": "y", "ate_trans_mm": 1.5}]
     assert ate_differences(a, b) == [("x", 3.0, 1.0), ("y", 1.0, 1.5)]
+
+
+def test_a_missing_dataset_is_one_line_and_exit_1_and_nothing_is_written(tmp_path, capsys):
+    from eval.errors import reporting_errors
+    from eval.experiments import motion_error, since_contact
+
+    out = tmp_path / "out.json"
+    for mod, extra in ((since_contact, ["--measurements", "train"]),
+                       (motion_error, ["--checkpoint", str(tmp_path / "none.pt")])):
+        argv = ["--data", str(tmp_path / "nowhere"), "--out", str(out), *extra]
+        rc = reporting_errors("prog", lambda mod=mod, argv=argv: mod.main(argv))
+        err = capsys.readouterr().err
+        assert rc == 1 and err.count("\n") == 1 and err.startswith("prog: error: ")
+        assert "nowhere" in err and "manifest.json" in err
+        assert not out.exists()
+
+
+def test_an_io_error_names_its_file():
+    from eval.errors import error_line
+
+    exc = FileNotFoundError(2, "No such file or directory", "/x/y.json")
+    assert error_line(exc) == "/x/y.json: No such file or directory"
+    assert error_line(ValueError("a\n  b")) == "a b"

@@ -154,4 +154,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from eval.errors import reporting_errors
+
+    raise SystemExit(reporting_errors("python -m eval.experiments.motion_error", main))

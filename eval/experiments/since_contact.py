@@ -199,4 +199,6 @@ def ate_differences(a: list[dict], b: list[dict]) -> list[tuple[str, float, floa
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from eval.errors import reporting_errors
+
+    raise SystemExit(reporting_errors("python -m eval.experiments.since_contact", main))
