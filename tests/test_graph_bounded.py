@@ -122,6 +122,7 @@ def test_lag_longer_than_the_grasp_equals_full_isam2():
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.floats(-3, 3), min_size=9, max_size=9), st.floats(-12, 12))
 @example(entries=[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 2.0, 0.0, 0.0], log_scale=12.0)  # condition 5e12
+@example(entries=[1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 0.001953125, 0.0], log_scale=11.0)  # eigh path, nothing raised
 def test_floor_shortcut_agrees_with_the_eigendecomposition(entries, log_scale):
     a = np.array(entries).reshape(3, 3)
     cov = 10.0 ** log_scale * (a @ a.T) * np.outer([1e-3, 1e-3, 1e-5], [1e-3, 1e-3, 1e-5])

@@ -56,6 +56,8 @@ def _floored(cov: np.ndarray) -> np.ndarray:
     if _above_floor(scaled):
         return cov   # nothing to raise (the usual case): skip the eigendecomposition
     w, v = np.linalg.eigh(scaled)
+    if w.min() > 1.0:
+        return cov   # nothing to raise after all (an ill-conditioned matrix the test above left to eigh)
     return np.outer(s, s) * ((v * np.maximum(w, 1.0)) @ v.T)
 
 
