@@ -38,8 +38,8 @@ import numpy as np
 
 from estimators.errors import EstimatorError
 from fusion import se2
-from fusion.consistency import (CHAIN_A, CHAIN_B, CHAIN_FLOOR, CHAIN_L, SHARED_RHO, informative,
-                               persistence)
+from fusion.consistency import (CHAIN_A, CHAIN_B, CHAIN_FLOOR, CHAIN_L, SCALE_SIGMA, SHARED_RHO,
+                               informative, persistence, scale_covariance, scale_variance)
 from fusion.types import Measurement
 
 #: a-grid (log-spaced 1..200), b-grid (0, log-spaced 1e-4..10, and negative, log-spaced
@@ -48,7 +48,10 @@ from fusion.types import Measurement
 A_GRID = np.geomspace(1.0, 200.0, 61)
 B_GRID = np.concatenate([[0.0], np.geomspace(1e-4, 10.0, 81), -np.geomspace(1e-3, 10.0, 41)])
 L_GRID = np.concatenate([np.geomspace(2.0, 4096.0, 12), [np.inf]])
-EXTRA_KEYS = CHAIN_A + CHAIN_B + CHAIN_L + (SHARED_RHO,)
+EXTRA_KEYS = CHAIN_A + CHAIN_B + CHAIN_L + (SHARED_RHO, SCALE_SIGMA)
+#: a scale error is fitted from measurements spanning at least SCALE_MIN_MM of true motion, on
+#: grasps with at least SCALE_MIN_MEASUREMENTS of them, and only from SCALE_MIN_GRASPS grasps up
+SCALE_MIN_MM, SCALE_MIN_MEASUREMENTS, SCALE_MIN_GRASPS = 2.0, 5, 5
 #: share of chained errors inside their 95 % interval on the fit split: a margin for unknown
 #: objects, 0.99 chosen by a split-half check (held-out coverage 0.984 / 0.892 at 0.99 against
 #: 0.972 / 0.880 at 0.97, docs/robustness.md); the shipped sim.json was fitted with it. The
@@ -68,12 +71,14 @@ HOP_EDGES, MIN_BIN_GRASPS = (0, 4, 16, 64, 256, 1024), 3
 class ChainTerm:
     """One source's chained-error model: ``a``, ``b``, ``length`` (``L``, hops; inf: a bias
     constant over the grasp) (3,) per axis (x, y, theta), ``rho`` the correlation with the other
-    sources of its input group."""
+    sources of its input group, ``scale`` the 1-sigma share of its translations it misreads
+    over a grasp (one factor for every hop, :func:`fit_scale`; 0: none)."""
 
     a: tuple[float, float, float] = (1.0, 1.0, 1.0)
     b: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rho: float = 0.0
     length: tuple[float, float, float] = (np.inf, np.inf, np.inf)
+    scale: float = 0.0
 
     def __post_init__(self) -> None:
         a, b = tuple(float(v) for v in self.a), tuple(float(v) for v in self.b)
@@ -81,37 +86,42 @@ class ChainTerm:
         cancel_ok = all(bk >= 0.0 or (np.isfinite(nk) and ak + 2 * bk * nk > 0.0)
                         for ak, bk, nk in zip(a, b, n))
         if (len(a) != 3 or len(b) != 3 or len(n) != 3 or min(a) < 1.0 or not cancel_ok
-                or not min(n) > 0.0 or not 0 <= self.rho <= 1):
+                or not min(n) > 0.0 or not 0 <= self.rho <= 1 or not 0 <= self.scale < 1):
             raise EstimatorError(f"ChainTerm: expected a (3,) >= 1, b (3,) (b < 0 only with a "
-                                 f"finite length and a + 2 b length > 0), length (3,) > 0 and "
-                                 f"rho in [0, 1], got a={self.a}, b={self.b}, "
-                                 f"length={self.length}, rho={self.rho}")
+                                 f"finite length and a + 2 b length > 0), length (3,) > 0, "
+                                 f"rho in [0, 1] and scale in [0, 1), got a={self.a}, b={self.b}, "
+                                 f"length={self.length}, rho={self.rho}, scale={self.scale}")
         object.__setattr__(self, "a", a)
         object.__setattr__(self, "b", b)
         object.__setattr__(self, "length", n)
         object.__setattr__(self, "rho", float(self.rho))
+        object.__setattr__(self, "scale", float(self.scale))
 
     def extras(self) -> dict[str, float]:
         finite = {k: v for k, v in zip(CHAIN_L, self.length) if np.isfinite(v)}
+        scale = {SCALE_SIGMA: self.scale} if self.scale > 0 else {}
         return {**dict(zip(CHAIN_A, self.a)), **dict(zip(CHAIN_B, self.b)), **finite,
-                SHARED_RHO: self.rho}
+                SHARED_RHO: self.rho, **scale}
 
     def to_dict(self) -> dict:
         """JSON form; ``length`` only when an axis is finite (null = inf), so a term without a
-        persistence writes what files before it held."""
+        persistence writes what files before it held; ``scale`` likewise only when > 0."""
         out = {"a": list(self.a), "b": list(self.b), "rho": self.rho}
+        if self.scale > 0:
+            out["scale"] = self.scale
         if any(np.isfinite(self.length)):
             out["length"] = [v if np.isfinite(v) else None for v in self.length]
         return out
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "ChainTerm":
-        unknown = sorted(set(d) - {"a", "b", "rho", "length"})
+        unknown = sorted(set(d) - {"a", "b", "rho", "length", "scale"})
         if unknown:
-            raise EstimatorError(f"ChainTerm: unknown field(s) {unknown} (expected a, b, rho, length)")
+            raise EstimatorError(f"ChainTerm: unknown field(s) {unknown} (expected a, b, rho, "
+                                 f"length, scale)")
         length = _three(np.inf if v is None else float(v) for v in d.get("length", (None,) * 3))
         return cls(a=tuple(d.get("a", (1.0,) * 3)), b=tuple(d.get("b", (0.0,) * 3)),
-                   rho=float(d.get("rho", 0.0)), length=length)
+                   rho=float(d.get("rho", 0.0)), length=length, scale=float(d.get("scale", 0.0)))
 
 
 def with_chain(meas: Measurement, term: ChainTerm | None) -> Measurement:
@@ -126,7 +136,9 @@ class ChainRows:
     """One source's chains on some grasps: per chain prefix (one row per measurement) the
     chained error ``e`` (N, 3), and the per-hop variances ``c`` with their hop index ``j``,
     stored as the prefix sums ``s0 = sum c``, ``s1 = sum j c`` (N, 3) and ``sg = sum g_L(j) c``
-    (N, 3, len(L_GRID)), the grasp id, the prefix's end step and its hop index (N,)."""
+    (N, 3, len(L_GRID)), the grasp id, the prefix's end step and its hop index (N,), and the
+    chained variance of the source's scale error ``sc`` (N, 3) (zeros without one), which
+    adds to the claimed variance unscaled."""
 
     e: np.ndarray
     s0: np.ndarray
@@ -135,13 +147,14 @@ class ChainRows:
     i1: np.ndarray
     sg: np.ndarray
     hop: np.ndarray
+    sc: np.ndarray
 
     def claimed(self, a: np.ndarray, b: np.ndarray, length=np.inf) -> np.ndarray:
         """(N, 3) chained variance under per-axis ``a``, ``b``, ``length`` (the L_GRID column
         nearest in log, inf exactly): ``sum_j (a + 2 b g_L(j)) c_j``."""
         cols = [_l_column(v) for v in np.broadcast_to(np.asarray(length, np.float64), (3,))]
         sg = np.stack([self.sg[:, k, c] for k, c in enumerate(cols)], axis=1)
-        return np.asarray(a) * self.s0 + 2.0 * np.asarray(b) * sg
+        return np.asarray(a) * self.s0 + 2.0 * np.asarray(b) * sg + self.sc
 
 
 def _l_column(length: float) -> int:
@@ -150,30 +163,45 @@ def _l_column(length: float) -> int:
     return int(np.argmin(np.abs(np.log(L_GRID[:-1]) - np.log(length))))
 
 
-def chain_rows(measurements: Sequence[Measurement], truth: np.ndarray, grasp: int = 0) -> ChainRows:
+def chain_rows(measurements: Sequence[Measurement], truth: np.ndarray, grasp: int = 0,
+               scale: float = 0.0) -> ChainRows:
     """Chain prefixes of one source on one grasp. ``truth``: (T, 3) true in-hand motion since
     contact (mm, mm, rad). Informative measurements only, sorted by end step; a hop closes when
-    the anchor moves to the previous measurement's end (else the chain restarts there)."""
+    the anchor moves to the previous measurement's end (else the chain restarts there).
+    ``scale``: the source's scale error (:func:`fit_scale`), whose variance a tracker adds to
+    each measurement as :func:`fusion.consistency.scale_variance` does (here from the true
+    motion at the anchor)."""
     ms = sorted((m for m in measurements if informative(m)), key=lambda m: (m.i1, m.i0))
-    rows_e, rows_g, hops = [], [], []
-    closed_e, closed_g = np.zeros(3), np.zeros((3, len(L_GRID) + 1))
+    rows_e, rows_g, rows_s, hops = [], [], [], []
+    closed_e, closed_g, closed_s = np.zeros(3), np.zeros((3, len(L_GRID) + 1)), np.zeros(3)
     anchor, hop, last = None, 0, None
     for m in ms:
         if anchor is not None and m.i0 != anchor:
             if last is not None and m.i0 == last.i1:      # the previous segment is closed
                 closed_e = closed_e + _err(last, truth)
                 closed_g = closed_g + _hop_sums(np.diag(last.covariance), hop)
+                closed_s = closed_s + _scale_diag(last, truth, scale)
                 hop += 1
             else:                                         # a gap: the chain restarts
                 closed_e, closed_g, hop = np.zeros(3), np.zeros_like(closed_g), 0
+                closed_s = np.zeros(3)
         anchor, last = m.i0, m
         rows_e.append(closed_e + _err(m, truth))
         rows_g.append(closed_g + _hop_sums(np.diag(m.covariance), hop))
+        rows_s.append(closed_s + _scale_diag(m, truth, scale))
         hops.append(hop)
     n = len(rows_e)
     g = np.reshape(rows_g, (n, 3, len(L_GRID) + 1))
     return ChainRows(np.reshape(rows_e, (n, 3)), g[:, :, 0], g[:, :, -1], np.full(n, grasp),
-                     np.array([m.i1 for m in ms], int), g[:, :, 1:], np.array(hops, int))
+                     np.array([m.i1 for m in ms], int), g[:, :, 1:], np.array(hops, int),
+                     np.reshape(rows_s, (n, 3)))
+
+
+def _scale_diag(m: Measurement, truth: np.ndarray, scale: float) -> np.ndarray:
+    if not scale > 0.0:
+        return np.zeros(3)
+    since = se2.between(truth[0], truth[m.i0])
+    return np.diag(scale_covariance(m.mean, scale_variance(scale, since, m.mean)))
 
 
 def _hop_sums(c: np.ndarray, hop: int) -> np.ndarray:
@@ -191,7 +219,7 @@ def stack(rows: Iterable[ChainRows]) -> ChainRows:
     if not rows:
         z = np.zeros((0, 3))
         return ChainRows(z, z, z, np.zeros(0, int), np.zeros(0, int),
-                         np.zeros((0, 3, len(L_GRID))), np.zeros(0, int))
+                         np.zeros((0, 3, len(L_GRID))), np.zeros(0, int), z)
     return ChainRows(*(np.concatenate([getattr(r, f) for r in rows]) for f in fields))
 
 
@@ -207,17 +235,19 @@ def fit_axis(rows: ChainRows, axis: int, *, target: float = COVERAGE_TARGET,
     tell a lasting bias from a fading one: ``inf``, the cautious reading). Coverage rather than
     the mean: the chained errors are heavy-tailed across grasps, and a coverage target with a
     margin (:data:`COVERAGE_TARGET`) carries better to unknown objects."""
-    e2, s0, sg = rows.e[:, axis] ** 2, rows.s0[:, axis], rows.sg[:, axis, :]
+    e2, s0, sg, sc = rows.e[:, axis] ** 2, rows.s0[:, axis], rows.sg[:, axis, :], rows.sc[:, axis]
     gid, gbin = _groups(rows.grasp, rows.hop)
     w, reach = _weights(rows.grasp), _reach(rows.grasp, rows.hop)
-    best, best_cost = (float(A_GRID[-1]), float(B_GRID[-1]), np.inf), np.inf
+    # nothing meets the target: the widest lasting term (B_GRID ends with its negative values,
+    # which need a finite L)
+    best, best_cost = (float(A_GRID[-1]), float(B_GRID.max()), np.inf), np.inf
     for col, length in enumerate(L_GRID):
         if np.isfinite(length) and length >= reach:
             continue
         for b in B_GRID:
             if b == 0.0 and np.isfinite(length) or b < 0.0 and not np.isfinite(length):
                 continue                    # L means nothing without a bias; cancelling needs L
-            extra = 2.0 * b * sg[:, col]
+            extra = 2.0 * b * sg[:, col] + sc
             # with b < 0 every hop's factor a + 2 b g_L(j) > a + 2 b L stays above the floor
             first = int(np.searchsorted(A_GRID, CHAIN_FLOOR - 2.0 * b * length)) if b < 0 else 0
             if first >= len(A_GRID):
@@ -313,3 +343,28 @@ def shared_rho(a: ChainRows, b: ChainRows, term_a: ChainTerm, term_b: ChainTerm)
     r = float(np.sum(x * y) / np.sqrt(max(np.sum(x * x) * np.sum(y * y), 1e-300)))
     return float(np.clip(r, 0.0, 1.0))
 
+
+
+def scale_share(measurements: Sequence[Measurement], truth: np.ndarray, *,
+                min_mm: float = SCALE_MIN_MM) -> float | None:
+    """One grasp's scale error of a source: the median, over its informative measurements
+    spanning at least ``min_mm`` of true translation, of the error along the true motion as
+    a share of it (``e . t / |t|^2``, each ``i0 -> i1`` against ``inv(truth_i0) . truth_i1``);
+    None with fewer than :data:`SCALE_MIN_MEASUREMENTS` of them."""
+    shares = []
+    for m in measurements:
+        if not informative(m):
+            continue
+        t = se2.between(truth[m.i0], truth[m.i1])[:2]
+        n = float(t @ t)
+        if n >= min_mm ** 2:
+            shares.append(float((m.mean[:2] - t) @ t) / n)
+    return float(np.median(shares)) if len(shares) >= SCALE_MIN_MEASUREMENTS else None
+
+
+def fit_scale(shares: Iterable[float | None]) -> float:
+    """A source's scale error (1 sigma): the root mean square of the grasps' scale errors
+    (:func:`scale_share`): a share that is the same on every hop of a grasp and differs between
+    objects (docs/robustness.md section 14). 0 with fewer than :data:`SCALE_MIN_GRASPS` grasps."""
+    s = np.array([v for v in shares if v is not None], np.float64)
+    return float(np.sqrt(np.mean(s * s))) if len(s) >= SCALE_MIN_GRASPS else 0.0

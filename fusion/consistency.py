@@ -89,6 +89,12 @@ CHAIN_FLOOR = 0.01
 SHARED_RHO = "shared_rho"
 #: sources that read the same sensor image; their errors are correlated with each other
 INPUT_GROUP = {"tactile_slip": "tactile", "tactile_icp": "tactile", "tactile_markers": "tactile"}
+#: Measurement.extras key of a source's scale error (estimators.chain_calibration): the 1-sigma
+#: share of its translations it misreads, one unknown factor for the whole grasp (the tactile
+#: estimators read 0.1-0.4 % short on some objects, the same on every hop: docs/robustness.md
+#: section 14); and the key under which a tracker records the variance it added for it (mm^2)
+SCALE_SIGMA = "scale_sigma"
+SCALE_VAR = "scale_var"
 #: a measurement claiming more than this std (mm, mm, rad) says "cannot tell" (lost / blind)
 UNINFORMATIVE_STD = (100.0, 100.0, 1.0)
 
@@ -121,3 +127,33 @@ def chain_scaled(cov: np.ndarray, factor: np.ndarray) -> np.ndarray:
     """``S cov S`` with ``S = diag(sqrt(factor))`` (per-axis variance factors)."""
     s = np.sqrt(np.asarray(factor, np.float64))
     return np.asarray(cov, np.float64) * np.outer(s, s)
+
+
+# --------------------------------------------------------------------------- scale errors
+def scale_variance(sigma: float, anchor: np.ndarray, mean: np.ndarray) -> float:
+    """Variance (mm^2) a shared scale error of 1-sigma share ``sigma`` adds to one measurement
+    ``mean`` (3,) from a step at ``anchor`` (3,) (its motion since contact, mm/mm/rad), so that
+    a chain of independent factors claims what one factor shared by every hop gives the motion
+    since contact, ``sigma^2 |D|^2`` along ``D`` (``D`` the translation since contact): the
+    increment ``sigma^2 (|z|^2 + 2 max(t_a . R(theta_a) z, 0))`` from the anchor's ``t_a`` to
+    ``t_a + R(theta_a) z``. Clipped at the hop's own share ``sigma^2 |z|^2`` where the motion
+    turns back (a chain of independent factors cannot claim less than that)."""
+    z = np.asarray(mean, np.float64)
+    c, s = np.cos(anchor[2]), np.sin(anchor[2])
+    step = (c * z[0] - s * z[1], s * z[0] + c * z[1])
+    cross = float(anchor[0] * step[0] + anchor[1] * step[1])
+    return float(sigma) ** 2 * (float(z[0] ** 2 + z[1] ** 2) + 2.0 * max(cross, 0.0))
+
+
+def scale_covariance(mean: np.ndarray, var: float) -> np.ndarray:
+    """(3, 3) tangent covariance of a translation error of variance ``var`` (mm^2) along the
+    measured translation of ``mean`` (3,): ``z . exp(xi)`` moves the translation by
+    ``R(theta_z) xi_xy``, so the direction is ``R(theta_z)^T u``; no rotation error."""
+    z = np.asarray(mean, np.float64)
+    n = float(np.hypot(z[0], z[1]))
+    if n == 0.0 or var <= 0.0:
+        return np.zeros((3, 3))
+    c, s = np.cos(z[2]), np.sin(z[2])
+    ux, uy = z[0] / n, z[1] / n
+    w = np.array([c * ux + s * uy, -s * ux + c * uy, 0.0])
+    return float(var) * np.outer(w, w)

@@ -78,9 +78,11 @@ def _withheld(ms: list, model: cal.CovarianceModel) -> list:
 
 
 def fit_terms(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
-              target: float = chain.COVERAGE_TARGET) -> tuple[dict[str, cal.CovarianceModel], dict]:
-    """Models with ``withhold_below`` and ``chain`` fitted on ``grasps`` (see the module), and a
-    record of what was fitted."""
+              target: float = chain.COVERAGE_TARGET, scale_sources: Iterable[str] | None = None
+              ) -> tuple[dict[str, cal.CovarianceModel], dict]:
+    """Models with ``withhold_below`` and ``chain`` (with the scale error of ``scale_sources``,
+    None: every source) fitted on ``grasps`` (see the module), and a record of what was
+    fitted."""
     out: dict[str, cal.CovarianceModel] = dict(models)
     record: dict[str, dict] = {}
     for kind, signals in WITHHOLD_SIGNALS.items():
@@ -94,10 +96,14 @@ def fit_terms(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
         out[kind] = dataclasses.replace(out[kind], withhold_below=tuple(pairs.items()))
         record.setdefault(kind, {})["withhold_below"] = pairs
     kinds = sorted({k for g in grasps for k in g["meas"]})
-    rows = {k: chain.stack(chain.chain_rows(_withheld(g["meas"].get(k, []), out.get(
-        k, cal.CovarianceModel(estimator=k))), g["truth"], grasp=i) for i, g in enumerate(grasps))
-        for k in kinds}
-    terms = {k: chain.fit_chain(rows[k], target=target) for k in kinds if len(rows[k].e)}
+    kept = {k: [_withheld(g["meas"].get(k, []), out.get(k, cal.CovarianceModel(estimator=k)))
+                for g in grasps] for k in kinds}
+    wanted = set(kinds if scale_sources is None else scale_sources)
+    scales = {k: _scale(kept[k], grasps) if k in wanted else (0.0, 0) for k in kinds}
+    rows = {k: chain.stack(chain.chain_rows(ms, g["truth"], grasp=i, scale=scales[k][0])
+                           for i, (ms, g) in enumerate(zip(kept[k], grasps))) for k in kinds}
+    terms = {k: dataclasses.replace(chain.fit_chain(rows[k], target=target), scale=scales[k][0])
+             for k in kinds if len(rows[k].e)}
     for group in set(INPUT_GROUP.values()):
         members = [k for k in terms if INPUT_GROUP.get(k) == group]
         rhos = [chain.shared_rho(rows[a], rows[b], terms[a], terms[b])
@@ -107,8 +113,40 @@ def fit_terms(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
     for k, term in terms.items():
         base = out.get(k, cal.CovarianceModel(estimator=k, fitted_on="chain term only"))
         out[k] = dataclasses.replace(base, chain=term)
-        record.setdefault(k, {}).update(chain=term.to_dict(), chain_rows=int(len(rows[k].e)))
+        record.setdefault(k, {}).update(chain=term.to_dict(), chain_rows=int(len(rows[k].e)),
+                                        scale_grasps=scales[k][1])
     return out, record
+
+
+def fit_scales(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
+               sources: Iterable[str] | None = None) -> tuple[dict[str, cal.CovarianceModel], dict]:
+    """Models whose chain terms gain each source's scale error (``sources``: those to fit, None:
+    all), fitted on ``grasps`` through the models' own withholding; every other part of the
+    terms (``a``, ``b``, ``L``, ``rho``) is kept as it is. The scale error is a different error
+    from the terms' hop inflation: proportional to the distance moved, not to the claimed
+    variance, so it carries to objects whose claims differ from the fit objects'
+    (docs/robustness.md section 14)."""
+    out: dict[str, cal.CovarianceModel] = dict(models)
+    record: dict[str, dict] = {}
+    wanted = set(sources) if sources is not None else None
+    for k in sorted({k for g in grasps for k in g["meas"]}):
+        if wanted is not None and k not in wanted:
+            continue
+        base = out.get(k, cal.CovarianceModel(estimator=k, fitted_on="chain term only"))
+        kept = [_withheld(g["meas"].get(k, []), base) for g in grasps]
+        scale, n = _scale(kept, grasps)
+        out[k] = dataclasses.replace(base, chain=dataclasses.replace(base.chain or chain.ChainTerm(),
+                                                                     scale=scale))
+        record[k] = {"scale": scale, "scale_grasps": n}
+    return out, record
+
+
+def _scale(per_grasp: list[list], grasps: list[dict]) -> tuple[float, int]:
+    """A source's scale error (:func:`estimators.chain_calibration.fit_scale`) on its kept
+    measurements, and the number of grasps it was fitted from."""
+    shares = [chain.scale_share(ms, g["truth"]) for ms, g in zip(per_grasp, grasps)]
+    n = sum(v is not None for v in shares)
+    return chain.fit_scale(shares), n
 
 
 def sources_for(models: Mapping[str, cal.CovarianceModel], kinds: Iterable[str],
@@ -131,12 +169,16 @@ def sources_for(models: Mapping[str, cal.CovarianceModel], kinds: Iterable[str],
 
 def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[str], sequences: int,
                 checkpoint: Path | None, learned_splits: list[str],
-                target: float = chain.COVERAGE_TARGET, long_ds: Iterable = ()) -> tuple[dict, dict]:
+                target: float = chain.COVERAGE_TARGET, long_ds: Iterable = (),
+                scale_only: bool = False, scale_sources: Iterable[str] | None = None
+                ) -> tuple[dict, dict]:
     """The chain pass on ``ds`` (a :class:`eval.store.Dataset`): the classical ``models`` run
     without their chain terms over ``sequences`` evenly spaced grasps of each of ``splits``, DGML
     (``checkpoint``) over those of ``learned_splits``, both over every grasp of each of ``long_ds``
     (datasets of long grasps of objects of ``splits``, :func:`known_long`); returns the models with
-    ``withhold_below`` and ``chain`` fitted (:func:`fit_terms`) and the record of the fit."""
+    ``withhold_below`` and ``chain`` fitted (:func:`fit_terms`) and the record of the fit;
+    ``scale_only``: the models' terms kept, only the scale errors of ``scale_sources`` (None:
+    every source) fitted (:func:`fit_scales`)."""
     from dgml.data import evenly_spaced
 
     names = [n for s in splits for n in evenly_spaced(ds.split(s), sequences)]
@@ -152,11 +194,15 @@ def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[s
         names_l = known_long(ds, splits, lds)
         grasps += grasp_measurements((lds.load(n) for n in names_l), {**classical, **dgml})
         long_names += names_l
-    fitted, record = fit_terms(grasps, models, target=target)
+    if scale_only:
+        fitted, record = fit_scales(grasps, models, sources=scale_sources)
+    else:
+        fitted, record = fit_terms(grasps, models, target=target, scale_sources=scale_sources)
     if "chain" in record.get(LEARNED, {}):  # the checkpoint it was fitted on (estimators.learned_chain)
         fitted[LEARNED] = dataclasses.replace(fitted[LEARNED], **fitted_checkpoint(checkpoint))
         record[LEARNED].update(fitted_checkpoint(checkpoint))
-    return fitted, {"splits": splits, "sequences": len(names), "target": target, "trim": chain.TRIM,
+    fit = {} if scale_only else {"target": target, "trim": chain.TRIM}   # the terms' fit only
+    return fitted, {"splits": splits, "sequences": len(names), **fit,
                     "learned_splits": learned_splits if learned else [], "learned_sequences": len(learned),
                     "long_sequences": long_names,
                     "checkpoint": None if checkpoint is None else str(checkpoint), "estimators": record}
@@ -199,6 +245,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--target", type=float, default=chain.COVERAGE_TARGET)
     ap.add_argument("--long-data", type=Path, action="append", default=[],
                     help="a dataset of long grasps of known objects, all of them join the fit (repeat)")
+    ap.add_argument("--scale-sources", help="comma list of the sources whose scale error is fitted "
+                    "(default: every source)")
+    ap.add_argument("--scale-only", action="store_true",
+                    help="keep the file's chain terms and withholding, fit only the scale errors")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     splits = [s for s in args.fit_splits.split(",") if s]
@@ -210,9 +260,14 @@ def main(argv: list[str] | None = None) -> int:
     models, fit = fit_dataset(Dataset.open(args.dataset), models, splits=splits,
                               sequences=args.sequences, checkpoint=args.checkpoint,
                               learned_splits=learned, target=args.target,
-                              long_ds=[Dataset.open(p) for p in args.long_data])
+                              long_ds=[Dataset.open(p) for p in args.long_data],
+                              scale_only=args.scale_only, scale_sources=None if args.scale_sources
+                              is None else [s for s in args.scale_sources.split(",") if s])
     data = json.loads(text)
-    data["chain_fit"] = fit
+    if args.scale_only:   # the terms' own record stays; the scale fit is recorded beside it
+        data.setdefault("chain_fit", {})["scale_fit"] = {**fit, "scale_sources": args.scale_sources}
+    else:
+        data["chain_fit"] = fit
     old_models = data.pop("models", None) or {}
     atomic_write_text(args.out, kept_unknown_keys(cal.models_to_json(models, **data), old_models))
     print(json.dumps(fit["estimators"], indent=1))

@@ -18,7 +18,8 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from fusion.consistency import chain_factor, chain_scaled, informative
+from fusion.consistency import (SCALE_SIGMA, SCALE_VAR, chain_factor, chain_scaled, informative,
+                                scale_covariance, scale_variance)
 from fusion.errors import FusionError
 from fusion.health import TrackerHealth
 
@@ -209,7 +210,28 @@ class BaseTracker(Tracker):
             hop = hop + 1 if m.i0 == end else 0
         self._hops[m.source] = (m.i0, hop, m.i1)
         f = chain_factor(m.extras, hop)
-        return m if np.all(f == 1.0) else dataclasses.replace(m, covariance=chain_scaled(m.covariance, f))
+        m = m if np.all(f == 1.0) else dataclasses.replace(m, covariance=chain_scaled(m.covariance, f))
+        return self._scaled(m)
+
+    def _scaled(self, m: Measurement) -> Measurement:
+        """``m`` with its source's shared scale error added (``extras["scale_sigma"]``,
+        :func:`fusion.consistency.scale_variance` from the belief at its anchor), the variance
+        recorded as ``extras["scale_var"]`` so that sources sharing it are not counted as
+        independent (:func:`fusion.trackers.robust_step.shared_input_scaled`)."""
+        sigma = float(m.extras.get(SCALE_SIGMA, 0.0))
+        if not sigma > 0.0:
+            return m
+        anchor, first = self._anchor_pose(m.i0), self._anchor_pose(self._first)
+        since = np.zeros(3) if anchor is None or first is None else between1(first, anchor)
+        var = scale_variance(sigma, since, m.mean)
+        if not var > 0.0:
+            return m
+        return dataclasses.replace(m, covariance=m.covariance + scale_covariance(m.mean, var),
+                                   extras={**m.extras, SCALE_VAR: var})
+
+    def _anchor_pose(self, i: int) -> np.ndarray | None:
+        """The belief's pose (3,) at step ``i`` (None when the back-end no longer holds it)."""
+        return self._predict(i)[0] if self._has(i) else None
 
     def _reanchor_to(self, i: int) -> int | None:
         """A step to re-anchor a measurement from the no longer held step ``i`` onto (None:

@@ -198,6 +198,12 @@ class EKFTracker(BaseTracker):
     def _predict(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         return self._read(self._slot_of[i])
 
+    def _anchor_pose(self, i: int) -> np.ndarray | None:
+        if i in self._slot_of:
+            return self._x[3 * self._slot_of[i]:3 * self._slot_of[i] + 3].copy()
+        h = self._hist.get(i)   # an evicted clone: its last value
+        return None if h is None else h[0]
+
     # ------------------------------------------------------------------ update
     def _linearise(self, m: Measurement, xl: np.ndarray | None = None):
         """Linearisation at ``xl`` (IEKF form): ``H`` there, ``y = z - h(xl) - H (x - xl)``,

@@ -240,6 +240,10 @@ class FactorGraphTracker(BaseTracker):
     def _predict(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         return self._belief[i]
 
+    def _anchor_pose(self, i: int) -> np.ndarray | None:
+        b = self._belief.get(i)   # kept for every step, marginalised ones included
+        return None if b is None else b[0]
+
     def _innovation(self, m: Measurement) -> float:
         rel = self._rel.get(m.i1)
         if rel is None or rel[0] != m.i0:

@@ -23,7 +23,7 @@ import dataclasses
 import numpy as np
 
 from fusion import robust
-from fusion.consistency import INPUT_GROUP, SHARED_RHO, informative
+from fusion.consistency import INPUT_GROUP, SCALE_VAR, SHARED_RHO, informative, scale_covariance
 from fusion.robust import RELIABILITY_FLOOR
 from fusion.types import Measurement
 
@@ -37,7 +37,9 @@ def shared_input_scaled(group: list[Measurement]) -> list[Measurement]:
     correlated errors: with ``k`` informative ones over one step and their correlation ``rho``
     (``extras["shared_rho"]``, the largest of them), each covariance is scaled by
     ``1 + rho (k - 1)``, so that fusing them claims what ``k`` correlated inputs carry (equal
-    variances: ``C (1 + rho (k - 1)) / k``) and not ``C / k``."""
+    variances: ``C (1 + rho (k - 1)) / k``) and not ``C / k``. The share a tracker added for
+    a scale error (``extras["scale_var"]``: the sensor's mm per pixel, one factor for all of
+    them) is fully shared: it is scaled by ``k``, so that their fusion keeps it whole."""
     members: dict[str, list[int]] = {}
     for k, m in enumerate(group):
         g = INPUT_GROUP.get(m.source)
@@ -47,8 +49,17 @@ def shared_input_scaled(group: list[Measurement]) -> list[Measurement]:
     for idx in (v for v in members.values() if len(v) > 1):
         rho = max(float(group[k].extras.get(SHARED_RHO, 0.0)) for k in idx)
         for k in idx:
-            out[k] = _scaled(group[k], 1.0 + rho * (len(idx) - 1))
+            out[k] = _shared(group[k], 1.0 + rho * (len(idx) - 1), len(idx))
     return out
+
+
+def _shared(m: Measurement, factor: float, k: int) -> Measurement:
+    """``m``'s own share scaled by ``factor``, its scale share (if any) by ``k``."""
+    var = float(m.extras.get(SCALE_VAR, 0.0))
+    if not var > 0.0:
+        return _scaled(m, factor)
+    sc = scale_covariance(m.mean, var)
+    return dataclasses.replace(m, covariance=(m.covariance - sc) * factor + sc * k)
 
 
 def _scaled(m: Measurement, factor: float) -> Measurement:
