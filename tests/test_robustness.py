@@ -268,3 +268,14 @@ def test_report_verdict_follows_the_issues_rule():
     _, rows = robustness_summary_rows({"tie": row(3.4143, 8.0, 3.4139), "worse": row(9.0, 8.0, 10.0),
                                        "above_classical": row(4.0, 8.0, 3.0)})
     assert [r[-1] for r in rows] == ["yes", "NO", "NO"]
+
+
+def test_an_unknown_scenario_is_a_usage_error_naming_the_choices(tmp_path, capsys):
+    from eval.experiments import robustness
+
+    with pytest.raises(SystemExit) as exc:
+        robustness.main(["--data", str(tmp_path), "--out", str(tmp_path / "out"),
+                         "--scenarios", "normal,drift_tactile_slip"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "drift_tactile_slip" in err and "camera_noise" in err
+    assert not (tmp_path / "out").exists()

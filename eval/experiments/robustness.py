@@ -302,6 +302,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--long-data", type=Path)
     ap.add_argument("--max-long", type=int)
     args = ap.parse_args(argv)
+    scenarios = [s for s in args.scenarios.split(",") if s]
+    odd = [s for s in scenarios if s not in SCENARIOS]
+    if odd:   # the drifting estimator and the long grasps run on their own, not by name
+        ap.error(f"--scenarios: unknown {odd}; expected a comma list of {list(SCENARIOS)}")
     from dgml.runtime import set_threads
 
     set_threads(1)
@@ -317,8 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     notes += n
     long_ds = Dataset.open(args.long_data) if args.long_data else None
     res, _ = robustness_experiment(ds, {"unknown": unknown}, long_ds, sources, trackers,
-                                   scenarios=[s for s in args.scenarios.split(",") if s],
-                                   max_long=args.max_long, seed=0, fig_dir=args.out / "figures",
+                                   scenarios=scenarios, max_long=args.max_long, seed=0, fig_dir=args.out / "figures",
                                    notes=notes, progress=_progress, dgml_checkpoint=args.checkpoint)
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "robustness.json", json.dumps({**res, "notes": notes}, indent=1))
