@@ -202,7 +202,8 @@ class BaseTracker(Tracker):
         so that the chain of independent factors claims the variance its correlated errors have.
         Lost measurements are left as they are and do not count as hops; a new anchor that is
         not the source's previous end (a gap: lost steps, a restart) begins a new chain at hop
-        0, as the fit counts them (:func:`estimators.chain_calibration.chain_rows`)."""
+        0, as the fit counts them (:func:`estimators.chain_calibration.chain_rows`). Then the
+        source's scale error, if it has one (:meth:`_scaled`)."""
         if not informative(m):
             return m
         anchor, hop, end = self._hops.get(m.source, (m.i0, 0, m.i1))
