@@ -2,23 +2,30 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
-
-from fusion.se2 import wrap_angle
 
 
 def _vector3(name: str, value: Any) -> np.ndarray:
     arr = np.array(value, dtype=np.float64)
     if arr.shape != (3,):
         raise ValueError(f"{name}: expected shape (3,) (x mm, y mm, theta rad), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    x, y, theta = arr.tolist()   # scalar checks: every measurement and estimate passes here
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
         raise ValueError(f"{name}: values must be finite, got {arr.tolist()}")
-    arr[2] = wrap_angle(arr[2])
+    arr[2] = _wrap(theta)
     arr.setflags(write=False)
     return arr
+
+
+def _wrap(theta: float) -> float:
+    """Scalar :func:`fusion.se2.wrap_angle` (into (-pi, pi]; Python's float modulo takes the
+    divisor's sign, as ``np.mod`` does)."""
+    w = (theta + math.pi) % (2.0 * math.pi) - math.pi
+    return w + 2.0 * math.pi if w <= -math.pi else w
 
 
 def check_covariance(name: str, value: Any, *, rtol: float = 1e-8) -> np.ndarray:
@@ -29,19 +36,34 @@ def check_covariance(name: str, value: Any, *, rtol: float = 1e-8) -> np.ndarray
     cov = np.array(value, dtype=np.float64)
     if cov.shape != (3, 3):
         raise ValueError(f"{name}: expected a (3, 3) covariance, got shape {cov.shape}")
-    if not np.all(np.isfinite(cov)):
+    # scalar checks on the nine entries (numpy's allclose and cholesky cost ~50 us on a 3x3,
+    # and every measurement of every step passes here, docs/speed.md)
+    (a, b, c), (d, e, f), (g, h, i) = cov.tolist()
+    if not all(math.isfinite(v) for v in (a, b, c, d, e, f, g, h, i)):
         raise ValueError(f"{name}: covariance must be finite")
-    scale = max(float(np.max(np.abs(cov))), 1e-300)
-    if not np.allclose(cov, cov.T, rtol=rtol, atol=rtol * scale):
+    atol = rtol * max(abs(a), abs(b), abs(c), abs(d), abs(e), abs(f), abs(g), abs(h), abs(i), 1e-300)
+    if not all(abs(u - v) <= atol + rtol * min(abs(u), abs(v)) for u, v in ((b, d), (c, g), (f, h))):
         raise ValueError(f"{name}: covariance must be symmetric")
     cov = 0.5 * (cov + cov.T)
-    try:
-        np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError:
+    if not _cholesky_ok(cov.tolist()):
         raise ValueError(f"{name}: covariance must be positive definite, eigenvalues "
-                         f"{np.linalg.eigvalsh(cov).tolist()}") from None
+                         f"{np.linalg.eigvalsh(cov).tolist()}")
     cov.setflags(write=False)
     return cov
+
+
+def _cholesky_ok(m: list[list[float]]) -> bool:
+    """Whether the unblocked Cholesky factorisation of the symmetric 3x3 ``m`` has positive
+    pivots (what LAPACK's potrf tests), in scalar arithmetic."""
+    p0 = m[0][0]
+    if not p0 > 0.0:
+        return False
+    l10, l20 = m[1][0] / math.sqrt(p0), m[2][0] / math.sqrt(p0)
+    p1 = m[1][1] - l10 * l10
+    if not p1 > 0.0:
+        return False
+    l21 = (m[2][1] - l20 * l10) / math.sqrt(p1)
+    return m[2][2] - l20 * l20 - l21 * l21 > 0.0
 
 
 @dataclass(frozen=True)

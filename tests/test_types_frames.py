@@ -87,3 +87,58 @@ def test_absolute_poses_matches_world_poses_when_object_frame_is_hand_frame():
     d = np.array([[0.0, 0.0, 0.0], [2.0, -1.0, 0.3]])
     g0 = np.array([50.0, 10.0, 0.4])
     assert np.allclose(absolute_poses(g0, d), world_poses(d, gripper0=g0, pregrasp=g0))
+
+
+def _numpy_reference_check(cov: np.ndarray, rtol: float = 1e-8) -> str | None:
+    """The checks check_covariance made with numpy before its scalar path: None when accepted."""
+    if not np.all(np.isfinite(cov)):
+        return "finite"
+    scale = max(float(np.max(np.abs(cov))), 1e-300)
+    if not np.allclose(cov, cov.T, rtol=rtol, atol=rtol * scale):
+        return "symmetric"
+    try:
+        np.linalg.cholesky(0.5 * (cov + cov.T))
+    except np.linalg.LinAlgError:
+        return "positive definite"
+    return None
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=300, deadline=None)
+@given(seed=st.integers(0, 2**31), kind=st.sampled_from(["spd", "ill", "indef", "asym", "tiny_asym", "nan"]))
+def test_scalar_covariance_check_agrees_with_numpys(seed, kind):
+    from fusion.types import check_covariance
+
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-6, 3, size=(3, 1))
+    cov = a @ a.T
+    if kind == "ill":
+        w, v = np.linalg.eigh(cov)
+        # condition up to 1e15; nearer the rounding limit (1e16-1e17) LAPACK and the scalar
+        # path flip either way on about 1 % of matrices, rounding noise either way
+        cov = (v * np.array([10.0 ** rng.uniform(-12, -8), 1.0, 1e3])) @ v.T
+    elif kind == "indef":
+        cov[2, 2] = -abs(cov[2, 2])
+    elif kind == "asym":
+        cov[0, 1] += 1e-3 * (abs(cov).max() + 1.0)
+    elif kind == "tiny_asym":
+        cov[0, 1] *= 1 + 1e-12
+    elif kind == "nan":
+        cov[1, 1] = np.nan
+    expected = _numpy_reference_check(cov)
+    if expected is None:
+        out = check_covariance("C", cov)
+        assert np.array_equal(out, 0.5 * (cov + cov.T))
+    else:
+        with pytest.raises(ValueError, match=expected):
+            check_covariance("C", cov)
+
+
+@settings(max_examples=300, deadline=None)
+@given(theta=st.floats(-1e4, 1e4) | st.sampled_from([np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 0.0]))
+def test_the_scalar_wrap_of_a_pose_is_se2s(theta):
+    p = PoseEstimate(pose=np.array([0.0, 0.0, theta]), covariance=np.eye(3), stamp=0.0)
+    assert p.pose[2] == float(se2.wrap_angle(theta))

@@ -203,7 +203,7 @@ class BaseTracker(Tracker):
         Lost measurements are left as they are and do not count as hops; a new anchor that is
         not the source's previous end (a gap: lost steps, a restart) begins a new chain at hop
         0, as the fit counts them (:func:`estimators.chain_calibration.chain_rows`). Then the
-        source's scale error, if it has one (:meth:`_scaled`)."""
+        source's scale error, if it has one (:meth:`_scale_var`)."""
         if not informative(m):
             return m
         anchor, hop, end = self._hops.get(m.source, (m.i0, 0, m.i1))
@@ -211,24 +211,25 @@ class BaseTracker(Tracker):
             hop = hop + 1 if m.i0 == end else 0
         self._hops[m.source] = (m.i0, hop, m.i1)
         f = chain_factor(m.extras, hop)
-        m = m if np.all(f == 1.0) else dataclasses.replace(m, covariance=chain_scaled(m.covariance, f))
-        return self._scaled(m)
+        cov = m.covariance if np.all(f == 1.0) else chain_scaled(m.covariance, f)
+        var = self._scale_var(m)
+        if var > 0.0:
+            return dataclasses.replace(m, covariance=cov + scale_covariance(m.mean, var),
+                                       extras={**m.extras, SCALE_VAR: var})
+        return m if cov is m.covariance else dataclasses.replace(m, covariance=cov)
 
-    def _scaled(self, m: Measurement) -> Measurement:
-        """``m`` with its source's shared scale error added (``extras["scale_sigma"]``,
-        :func:`fusion.consistency.scale_variance` from the belief at its anchor), the variance
-        recorded as ``extras["scale_var"]`` so that sources sharing it are not counted as
-        independent (:func:`fusion.trackers.robust_step.shared_input_scaled`)."""
+    def _scale_var(self, m: Measurement) -> float:
+        """The variance (mm^2) of ``m``'s source's shared scale error (``extras["scale_sigma"]``,
+        :func:`fusion.consistency.scale_variance` from the belief at its anchor; 0 without one),
+        added along its translation and recorded as ``extras["scale_var"]`` so that sources
+        sharing it are not counted as independent
+        (:func:`fusion.trackers.robust_step.shared_input_scaled`)."""
         sigma = float(m.extras.get(SCALE_SIGMA, 0.0))
         if not sigma > 0.0:
-            return m
+            return 0.0
         anchor, first = self._anchor_pose(m.i0), self._anchor_pose(self._first)
         since = np.zeros(3) if anchor is None or first is None else between1(first, anchor)
-        var = scale_variance(sigma, since, m.mean)
-        if not var > 0.0:
-            return m
-        return dataclasses.replace(m, covariance=m.covariance + scale_covariance(m.mean, var),
-                                   extras={**m.extras, SCALE_VAR: var})
+        return scale_variance(sigma, since, m.mean)
 
     def _anchor_pose(self, i: int) -> np.ndarray | None:
         """The belief's pose (3,) at step ``i`` (None when the back-end no longer holds it)."""
