@@ -13,7 +13,15 @@ import numpy as np
 
 
 def wrap1(t: float) -> float:
+    """Wrap into [-pi, pi) (the trackers' residuals)."""
     return (t + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def wrap1_closed(t: float) -> float:
+    """Wrap into (-pi, pi], as :func:`fusion.se2.wrap_angle` does (poses of the value types;
+    Python's float modulo takes the divisor's sign, as ``np.mod`` does)."""
+    w = wrap1(t)
+    return w + 2.0 * math.pi if w <= -math.pi else w
 
 
 def compose1(a: np.ndarray, b: np.ndarray) -> np.ndarray:

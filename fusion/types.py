@@ -8,6 +8,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from fusion.pose1 import wrap1_closed
+
 
 def _vector3(name: str, value: Any) -> np.ndarray:
     arr = np.array(value, dtype=np.float64)
@@ -16,16 +18,9 @@ def _vector3(name: str, value: Any) -> np.ndarray:
     x, y, theta = arr.tolist()   # scalar checks: every measurement and estimate passes here
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
         raise ValueError(f"{name}: values must be finite, got {arr.tolist()}")
-    arr[2] = _wrap(theta)
+    arr[2] = wrap1_closed(theta)
     arr.setflags(write=False)
     return arr
-
-
-def _wrap(theta: float) -> float:
-    """Scalar :func:`fusion.se2.wrap_angle` (into (-pi, pi]; Python's float modulo takes the
-    divisor's sign, as ``np.mod`` does)."""
-    w = (theta + math.pi) % (2.0 * math.pi) - math.pi
-    return w + 2.0 * math.pi if w <= -math.pi else w
 
 
 def check_covariance(name: str, value: Any, *, rtol: float = 1e-8) -> np.ndarray:

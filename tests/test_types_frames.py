@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fusion import se2
 from fusion.frames import absolute_poses, in_hand_poses, pose_changes, world_poses
@@ -101,10 +103,6 @@ def _numpy_reference_check(cov: np.ndarray, rtol: float = 1e-8) -> str | None:
     except np.linalg.LinAlgError:
         return "positive definite"
     return None
-
-
-from hypothesis import given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
 
 
 @settings(max_examples=300, deadline=None)

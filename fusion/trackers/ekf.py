@@ -36,6 +36,7 @@ from fusion.trackers.base import (
     DEFAULT_PROCESS_SIGMA,
     BaseTracker,
     compose1,
+    wrap1,
 )
 from fusion.types import Measurement, PoseEstimate
 
@@ -46,11 +47,6 @@ GROW = 4   # slots added at a time when every clone is still referenced
 def _rb(theta: float) -> np.ndarray:
     c, s = math.cos(theta), math.sin(theta)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _wrap(theta: float) -> float:
-    """Scalar wrap into [-pi, pi) (fast path of :func:`fusion.se2.wrap_angle`)."""
-    return (theta + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def inv3(s: np.ndarray) -> np.ndarray:
@@ -71,7 +67,7 @@ def between_jacobians(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndar
     b0, b1, b2 = b.tolist()
     c, s = math.cos(a2), math.sin(a2)
     dx, dy = b0 - a0, b1 - a1
-    h = np.array([c * dx + s * dy, -s * dx + c * dy, _wrap(b2 - a2)])
+    h = np.array([c * dx + s * dy, -s * dx + c * dy, wrap1(b2 - a2)])
     ha = np.array([[-c, -s, -s * dx + c * dy], [s, -c, -c * dx - s * dy], [0.0, 0.0, -1.0]])
     hb = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
     return h, ha, hb
@@ -219,7 +215,7 @@ class EKFTracker(BaseTracker):
         h, ha, hb = between_jacobians(xl[3 * a:3 * a + 3], xl[3 * b:3 * b + 3])
         h6 = np.hstack([ha, hb])
         y = m.mean - h
-        y[2] = _wrap(float(y[2]))
+        y[2] = wrap1(float(y[2]))
         if xl is not self._x:
             dx = self._x[idx] - xl[idx]
             dx[2::3] = (dx[2::3] + math.pi) % (2.0 * math.pi) - math.pi
