@@ -345,21 +345,29 @@ def shared_rho(a: ChainRows, b: ChainRows, term_a: ChainTerm, term_b: ChainTerm)
 
 
 
+def motion_shares(measurements: Sequence[Measurement], truth: np.ndarray, *,
+                  min_mm: float = SCALE_MIN_MM) -> tuple[np.ndarray, np.ndarray]:
+    """Translation errors along and across the true motion as shares of it, (n,) each: of the
+    informative measurements spanning at least ``min_mm`` of true translation, each ``i0 ->
+    i1`` against ``inv(truth_i0) . truth_i1`` (``truth`` (T, 3), the motion since contact):
+    ``e . t / |t|^2`` and ``(e x t) / |t|^2``."""
+    pairs = [(m.mean[:2], se2.between(truth[m.i0], truth[m.i1])[:2]) for m in measurements
+             if informative(m)]
+    pairs = [(z, t) for z, t in pairs if float(t @ t) >= min_mm ** 2]
+    if not pairs:
+        return np.zeros(0), np.zeros(0)
+    z, t = (np.array(x) for x in zip(*pairs))
+    e, n = z - t, np.sum(t * t, axis=1)
+    return np.sum(e * t, axis=1) / n, (e[:, 0] * t[:, 1] - e[:, 1] * t[:, 0]) / n
+
+
 def scale_share(measurements: Sequence[Measurement], truth: np.ndarray, *,
                 min_mm: float = SCALE_MIN_MM) -> float | None:
-    """One grasp's scale error of a source: the median, over its informative measurements
-    spanning at least ``min_mm`` of true translation, of the error along the true motion as
-    a share of it (``e . t / |t|^2``, each ``i0 -> i1`` against ``inv(truth_i0) . truth_i1``);
-    None with fewer than :data:`SCALE_MIN_MEASUREMENTS` of them."""
-    shares = []
-    for m in measurements:
-        if not informative(m):
-            continue
-        t = se2.between(truth[m.i0], truth[m.i1])[:2]
-        n = float(t @ t)
-        if n >= min_mm ** 2:
-            shares.append(float((m.mean[:2] - t) @ t) / n)
-    return float(np.median(shares)) if len(shares) >= SCALE_MIN_MEASUREMENTS else None
+    """One grasp's scale error of a source: the median of its errors along the true motion as
+    shares of it (:func:`motion_shares`); None with fewer than :data:`SCALE_MIN_MEASUREMENTS`
+    of them."""
+    along, _ = motion_shares(measurements, truth, min_mm=min_mm)
+    return float(np.median(along)) if len(along) >= SCALE_MIN_MEASUREMENTS else None
 
 
 def fit_scale(shares: Iterable[float | None]) -> float:

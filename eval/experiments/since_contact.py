@@ -19,7 +19,7 @@ from typing import Mapping
 
 import numpy as np
 
-from eval.experiments.robustness_stats import change_nees, motion_since_contact, true_change
+from eval.experiments.robustness_stats import change_nees, motion_since_contact
 from eval.metrics import CHI2_95_3DOF as CHI2_3_95
 
 #: steps that moved less than this (mm since contact) are left out of the error shape
@@ -70,26 +70,21 @@ def per_grasp(kept: Mapping[tuple[str, str, str], tuple], setup: str) -> list[di
 
 def measurement_shape(ds, names, source, *, min_mm: float = 2.0) -> list[dict]:
     """Per grasp of ``names``: the median error along / across the true motion of ``source``'s
-    informative measurements that span at least ``min_mm`` (each ``i0 -> i1`` against its
-    true value, :func:`eval.experiments.robustness_stats.true_change`, as a share of its
-    distance); grasps with fewer than 5 such measurements are left out."""
+    informative measurements that span at least ``min_mm``, as shares of their distance
+    (:func:`estimators.chain_calibration.motion_shares`); grasps with fewer than 5 such
+    measurements are left out."""
+    from estimators.chain_calibration import SCALE_MIN_MEASUREMENTS, motion_shares
     from eval.experiments.tracking import reference_poses
-    from fusion.consistency import informative
 
     out = []
     for name in names:
         seq = ds.load(name)
         dp = motion_since_contact(reference_poses(seq))
-        pairs = [(m.mean[:2], true_change(dp, m)[:2]) for m in source(seq) if informative(m)]
-        pairs = [(z, t) for z, t in pairs if np.hypot(*t) >= min_mm]
-        if len(pairs) < 5:
+        along, across = motion_shares(source(seq), dp, min_mm=min_mm)
+        if len(along) < SCALE_MIN_MEASUREMENTS:
             continue
-        z, t = (np.array(x) for x in zip(*pairs))
-        n = np.sum(t * t, axis=1)
-        e = z - t
-        out.append({"grasp": name, "measurements": len(pairs),
-                    "along_share": float(np.median(np.sum(e * t, axis=1) / n)),
-                    "across_share": float(np.median((e[:, 0] * t[:, 1] - e[:, 1] * t[:, 0]) / n))})
+        out.append({"grasp": name, "measurements": len(along),
+                    "along_share": float(np.median(along)), "across_share": float(np.median(across))})
     return out
 
 

@@ -96,10 +96,8 @@ def fit_terms(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
         out[kind] = dataclasses.replace(out[kind], withhold_below=tuple(pairs.items()))
         record.setdefault(kind, {})["withhold_below"] = pairs
     kinds = sorted({k for g in grasps for k in g["meas"]})
-    kept = {k: [_withheld(g["meas"].get(k, []), out.get(k, cal.CovarianceModel(estimator=k)))
-                for g in grasps] for k in kinds}
-    wanted = set(kinds if scale_sources is None else scale_sources)
-    scales = {k: _scale(kept[k], grasps) if k in wanted else (0.0, 0) for k in kinds}
+    kept = {k: _kept(grasps, k, out.get(k, cal.CovarianceModel(estimator=k))) for k in kinds}
+    scales = {k: _scale(kept[k], grasps) if _wanted(k, scale_sources) else (0.0, 0) for k in kinds}
     rows = {k: chain.stack(chain.chain_rows(ms, g["truth"], grasp=i, scale=scales[k][0])
                            for i, (ms, g) in enumerate(zip(kept[k], grasps))) for k in kinds}
     terms = {k: dataclasses.replace(chain.fit_chain(rows[k], target=target), scale=scales[k][0])
@@ -128,17 +126,24 @@ def fit_scales(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
     (docs/robustness.md section 14)."""
     out: dict[str, cal.CovarianceModel] = dict(models)
     record: dict[str, dict] = {}
-    wanted = set(sources) if sources is not None else None
     for k in sorted({k for g in grasps for k in g["meas"]}):
-        if wanted is not None and k not in wanted:
+        if not _wanted(k, sources):
             continue
         base = out.get(k, cal.CovarianceModel(estimator=k, fitted_on="chain term only"))
-        kept = [_withheld(g["meas"].get(k, []), base) for g in grasps]
-        scale, n = _scale(kept, grasps)
+        scale, n = _scale(_kept(grasps, k, base), grasps)
         out[k] = dataclasses.replace(base, chain=dataclasses.replace(base.chain or chain.ChainTerm(),
                                                                      scale=scale))
         record[k] = {"scale": scale, "scale_grasps": n}
     return out, record
+
+
+def _kept(grasps: list[dict], kind: str, model: cal.CovarianceModel) -> list[list]:
+    """Per grasp, ``kind``'s measurements with ``model``'s withholding applied."""
+    return [_withheld(g["meas"].get(kind, []), model) for g in grasps]
+
+
+def _wanted(kind: str, sources: Iterable[str] | None) -> bool:
+    return sources is None or kind in set(sources)
 
 
 def _scale(per_grasp: list[list], grasps: list[dict]) -> tuple[float, int]:
