@@ -123,28 +123,20 @@ def instrument(tracker) -> dict[str, tuple[list, list]]:
     return logs
 
 
-def _sensor(meta) -> dict:
-    """The sensor a planner's loop builds from (README: ``sensor_with_default``, so ``sim.json``
-    on simulated grasps); a ``--baseline-src`` tree from before that helper gets the raw one."""
-    try:
-        from estimators.calibration import sensor_with_default
-    except ImportError:
-        return dict(meta["sensor"])
-    return sensor_with_default(meta)
-
-
 def run_grasp(spec: dict) -> dict:
     """Stream one grasp (``spec``: data, name, steps, preset, pipeline); raw per-step seconds."""
     import cv2
     import torch
 
+    from estimators.calibration import sensor_with_default
     from eval.store import Dataset
 
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
     seq = Dataset.open(spec["data"]).load(spec["name"])
     n = min(len(seq.stamps), spec["steps"] + 1)
-    tr = build_pipeline(spec["preset"], spec["pipeline"], _sensor(seq.meta), spec.get("only"))
+    # the sensor a planner's loop builds from (README): sim.json on simulated grasps
+    tr = build_pipeline(spec["preset"], spec["pipeline"], sensor_with_default(seq.meta), spec.get("only"))
     logs = instrument(tr)
     tr.start(pre_grasp_pose=seq.pregrasp_pose, covariance=seq.pregrasp_cov,
              camera=seq.camera[0], tactile=seq.tactile[0], stamp=float(seq.stamps[0]))
