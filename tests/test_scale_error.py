@@ -202,3 +202,13 @@ def test_shipped_sim_calibration_carries_the_fitted_scale_errors():
     assert models["tactile_slip"].chain.scale == pytest.approx(models["tactile_icp"].chain.scale, rel=0.5)
     # real rigs: no pose ground truth to fit chain or scale terms on
     assert all(m.chain is None for m in cal.load_models("gelsight").values())
+
+
+def test_an_unknown_scale_source_is_refused_before_anything_is_read(tmp_path):
+    from eval.pipelines.calibrate_chain import main
+
+    out = tmp_path / "out.json"
+    with pytest.raises(SystemExit, match=r"--scale-sources: unknown source\(s\) \['optical_flo'\]"):
+        main([str(tmp_path / "nowhere"), "--calibration", str(tmp_path / "none.json"),
+              "--scale-sources", "optical_flo,tactile_slip", "--scale-only", "--out", str(out)])
+    assert not out.exists()

@@ -260,14 +260,18 @@ def main(argv: list[str] | None = None) -> int:
     learned = [s for s in args.learned_splits.split(",") if s]
     if any("unknown" in s for s in splits + learned):
         raise SystemExit("--fit-splits: fit on known objects; the unknown objects are the test set")
+    scale_sources = None if args.scale_sources is None else [s for s in args.scale_sources.split(",") if s]
+    odd = sorted(set(scale_sources or ()) - {*KINDS, LEARNED})
+    if odd:   # a misspelt source would silently fit no scale error at all
+        raise SystemExit(f"--scale-sources: unknown source(s) {odd}; expected a comma list of "
+                         f"{[*KINDS, LEARNED]}")
     text = args.calibration.read_text()
     models = cal.models_from_json(text, where=str(args.calibration))
     models, fit = fit_dataset(Dataset.open(args.dataset), models, splits=splits,
                               sequences=args.sequences, checkpoint=args.checkpoint,
                               learned_splits=learned, target=args.target,
                               long_ds=[Dataset.open(p) for p in args.long_data],
-                              scale_only=args.scale_only, scale_sources=None if args.scale_sources
-                              is None else [s for s in args.scale_sources.split(",") if s])
+                              scale_only=args.scale_only, scale_sources=scale_sources)
     data = json.loads(text)
     if args.scale_only:   # the terms' own record stays; the scale fit is recorded beside it
         data.setdefault("chain_fit", {})["scale_fit"] = {**fit, "scale_sources": args.scale_sources}
