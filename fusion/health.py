@@ -25,6 +25,7 @@ SOLVER_FAILURE = "solver_failure"                  # the back-end refused an upd
 NO_MEASUREMENTS = "no_measurements"                # nothing accepted for several steps
 BAD_GRIPPER_POSE = "bad_gripper_pose"              # non-finite / malformed kinematics this step
 DISAGREEMENT = "disagreement"                      # estimators disagreed with no majority: covariance widened
+DRIFT = "drift"                                    # a source's own motion since contact left the others' (majority): down-weighted
 DOWNWEIGHTED = "downweighted"                      # a measurement's covariance was inflated recently (DCS)
 FUTURE_MEASUREMENT = "future_measurement"          # a measurement ending after the current step was refused
 NONINCREASING_STAMP = "nonincreasing_stamp"        # a step's stamp was not after the previous one (held)
@@ -46,6 +47,7 @@ class HealthCounters:
     estimator_errors: int = 0
     downweighted: int = 0           # accepted with an inflated covariance (DCS, minority)
     disagreements: int = 0          # steps whose estimators disagreed with no majority
+    drifts: int = 0                 # sources whose motion since contact left the majority's (per step)
     stamp_faults: int = 0           # non-increasing stamps (held at the previous one)
 
     def to_dict(self) -> dict[str, int]:
@@ -66,11 +68,12 @@ class TrackerHealth:
 
     def reset(self) -> None:
         self._counts = {"accepted": 0, "missing_steps": 0, "estimator_errors": 0, "downweighted": 0,
-                        "disagreements": 0, "stamp_faults": 0,
+                        "disagreements": 0, "drifts": 0, "stamp_faults": 0,
                         **{f"rejected_{r}": 0 for r in REJECT_REASONS}}
         never = -10**9
         self._last = {"outlier": never, "missing": never, "solver": never, "accepted": 0,
-                      "future": never, "disagreement": never, "downweighted": never, "stamp": never}
+                      "future": never, "disagreement": never, "downweighted": never, "stamp": never,
+                      "drift": never}
         self._nis.clear()
         self.step = 0
 
@@ -88,8 +91,9 @@ class TrackerHealth:
             self._last[reason] = self.step
 
     def event(self, kind: str) -> None:
-        """Count a robust-fusion or stamp event: "downweighted", "disagreement" or "stamp"."""
-        key = {"downweighted": "downweighted", "disagreement": "disagreements", "stamp": "stamp_faults"}[kind]
+        """Count a robust-fusion or stamp event: "downweighted", "disagreement", "drift" or "stamp"."""
+        key = {"downweighted": "downweighted", "disagreement": "disagreements", "drift": "drifts",
+               "stamp": "stamp_faults"}[kind]
         self._counts[key] += 1
         self._last[kind] = self.step
 
@@ -114,7 +118,7 @@ class TrackerHealth:
             out.append(MISSING_FRAMES)
         if self.step - self._last["accepted"] >= self.recent:
             out.append(NO_MEASUREMENTS)
-        for key, flag in (("disagreement", DISAGREEMENT), ("downweighted", DOWNWEIGHTED),
+        for key, flag in (("disagreement", DISAGREEMENT), ("downweighted", DOWNWEIGHTED), ("drift", DRIFT),
                           ("future", FUTURE_MEASUREMENT), ("stamp", NONINCREASING_STAMP)):
             if self.step - self._last[key] < self.recent:
                 out.append(flag)

@@ -76,10 +76,12 @@ def pair_matrix(props: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     return chi
 
 
-def consensus(chi: np.ndarray, phi: float) -> tuple[int, ...] | None:
+def consensus(chi: np.ndarray, phi: float, *, unique: bool = False) -> tuple[int, ...] | None:
     """Largest set whose pairs all agree (:func:`pair_matrix` <= ``phi``) if it is a strict
     majority of at least two, else None; among equally large sets the most coherent one (least
-    summed chi-square; then the earliest). ``chi``: (n, n), n small (exhaustive search)."""
+    summed chi-square; then the earliest), or None with ``unique`` (a wide input that agrees
+    with two that disagree makes two majorities: neither is one). ``chi``: (n, n), n small
+    (exhaustive search)."""
     n = len(chi)
     for size in range(n, 1, -1):
         if 2 * size <= n:
@@ -88,7 +90,7 @@ def consensus(chi: np.ndarray, phi: float) -> tuple[int, ...] | None:
                 for c in itertools.combinations(range(n), size)
                 if all(chi[a, b] <= phi for a, b in itertools.combinations(c, 2))]
         if sets:
-            return min(sets)[1]
+            return None if unique and len(sets) > 1 else min(sets)[1]
     return None
 
 
