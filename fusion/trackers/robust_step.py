@@ -4,6 +4,10 @@
 belief *before* any of them is fused (so the order estimators run in does not matter and a
 confident input cannot shape the belief an honest one is then judged by):
 
+0. extend each source's own motion since contact by its measurement and test those chains
+   (:mod:`fusion.chains`): a source whose chain left a unique majority of three or more has
+   drifted and is refused until a trial chain of its own agrees with the trusted ones again
+   (``drift``);
 1. project each onto the common span ``[c, t]`` (``c`` = the latest anchor) through the
    tracker's ``_relative`` belief; test every pair (chi-square, both covariances);
 2. all agree -> fuse all; strict majority -> the minority's covariance is scaled by DCS
@@ -23,11 +27,18 @@ import dataclasses
 import numpy as np
 
 from fusion import robust
+from fusion.chains import SourceChains, voter
+from fusion.pose1 import between1, compose1
 from fusion.consistency import INPUT_GROUP, SCALE_VAR, SHARED_RHO, informative, scale_covariance
 from fusion.robust import RELIABILITY_FLOOR
 from fusion.types import Measurement
 
 REJECT_INFLATION = 1e3   # DCS inflation beyond which a measurement carries < 0.1 % of its information
+#: chains that must agree to find another drifting: with two, a wide chain that is itself far
+#: off (a DGML chain 18 mm off on an unknown bottle, claiming 3.5 mm) sides with a drifting one
+#: against the honest third
+CHAIN_MAJORITY = 3
+PROBATION = 20           # fewest steps a source found drifting is refused
 MINORITY_PHI = 1.0       # DCS parameter for a minority already known inconsistent with the majority
 #                          (Agarwal et al.'s default): chi2 49 -> covariance x625, not x4 as with the gate
 
@@ -73,10 +84,20 @@ class RobustStep:
         self.tracker = tracker
         self.reliability = robust.Reliability()
         self.cover = robust.Cover(recent=tracker.health.recent)
+        self.chains = SourceChains(first=tracker._first)
+        self._drifting: dict[str, tuple[int, int]] = {}   # source -> (probation's end, length)
+        self._clean: dict[str, int] = {}      # source -> step its chain was last taken back
+        self._trial = SourceChains(first=tracker._first)   # drifting sources since found
+        self._found: dict[str, int] = {}      # source -> step it was last found drifting
 
     def fuse(self, group: list[Measurement]) -> None:
         tr, phi = self.tracker, self.tracker.gate_chi2
-        group = shared_input_scaled(group)
+        drifting = self._chain_test(group, phi)
+        for _ in (m for m in group if m.source in drifting):
+            tr.health.reject("outlier")
+        group = shared_input_scaled([m for m in group if m.source not in drifting])
+        if not group:
+            return
         c = max(m.i0 for m in group)
         props = [self._project(m, c) for m in group]
         chi = robust.pair_matrix(props)
@@ -99,6 +120,95 @@ class RobustStep:
                 for o in originals:
                     self.reliability.disagree(o.source)
             tr._commit(_scaled(m, inflation), originals, x)
+
+    def _chain_test(self, group: list[Measurement], phi: float) -> set[str]:
+        """Extend each source's own motion since contact (:class:`fusion.chains.SourceChains`)
+        by its measurement in ``group`` and test the chains that vote. With a unique strict
+        majority of at least :data:`CHAIN_MAJORITY` chains that agree among themselves (a wide
+        chain agreeing with two that disagree makes two majorities: none), a chain beyond
+        ``phi`` of the majority's mean has
+        *drifted*: its source is refused (returned) and its reliability decays (again at each
+        failed trial). It is on trial from there: a chain of its own started at the majority's
+        mean must agree with the trusted voters' motion over a probation twice as long as the
+        drift took to show (at least :data:`PROBATION` steps), else the trial starts again. A
+        glitch costs one probation; a drift keeps its source out."""
+        at = self._extend(self.chains, group, lambda m: True)
+        step = group[0].i1
+        found = self._drifted(at, phi) if len(at) > CHAIN_MAJORITY else {}
+        trial = self._extend(self._trial, group, lambda m: m.source in self._drifting)
+        for s, mean in found.items():
+            if s not in self._drifting:
+                span = max(PROBATION, 2 * (step - self._clean.get(s, self.chains.first)))
+                self._drifting[s] = (step + span, span)
+                self._start_trial(s, at[s][1], mean, step)
+                self.reliability.disagree(s)
+        trusted = [v for v in at if v not in self._drifting]
+        for s in [s for s, (until, _) in self._drifting.items() if step >= until and s in trial]:
+            self._judge(s, trial[s][1], trusted, step, phi)
+        if self._drifting:
+            self.tracker.health.event("drift")
+        return set(self._drifting)
+
+    def _start_trial(self, s: str, m: Measurement, mean: np.ndarray, step: int) -> None:
+        self._found[s] = step
+        self._trial.seed(s, m.i0, compose1(mean, between1(m.mean, np.zeros(3))), np.zeros((3, 3)))
+        self._trial.seed(s, m.i1, mean, np.zeros((3, 3)))
+
+    def _judge(self, s: str, m: Measurement, trusted: list[str], step: int, phi: float) -> None:
+        """End drifting ``s``'s probation: back (its chain moved onto the trial's) when its
+        motion since the trial began agrees with the trusted voters' information mean over the
+        same steps; else a new trial from their mean now (nothing without trusted voters)."""
+        f = self._found[s]
+        others = [o for o in (self.chains.since(v, f, step) for v in trusted) if o is not None]
+        own = self._trial.since(s, f, step)
+        if own is None or not others:
+            return
+        back = self._trial.base(s, step)
+        if back is not None and robust.pair_chi2(*own, *robust.information_mean(others)) <= phi:
+            del self._drifting[s]
+            self._clean[s] = step
+            self.chains.reseed(s, m.i0, m.i1, m.mean, back[0])
+            return
+        now = [b for b in (self.chains.base(v, step) for v in trusted) if b is not None]
+        mean, _ = robust.information_mean(now)
+        self._drifting[s] = (step + self._drifting[s][1], self._drifting[s][1])
+        self._start_trial(s, m, mean, step)
+        self.reliability.disagree(s)
+
+    def _extend(self, chains: SourceChains, group: list[Measurement], which) -> dict:
+        """``{source: ((pose, cov), measurement)}`` of the voting chains ``group`` extends."""
+        at = {}
+        for m in group:
+            if not (which(m) and informative(m)):
+                continue
+            if chains is self.chains and chains.base(m.source, m.i0) is None and not self._seed(m):
+                continue
+            chain = chains.extend(m.source, m.i0, m.i1, m.mean, m.covariance)
+            if chain is not None and voter(chain[1]):
+                at[m.source] = (chain, m)
+        return at
+
+    def _drifted(self, at: dict, phi: float) -> dict[str, np.ndarray]:
+        """The voters beyond ``phi`` of the chains' unique majority (none without one), each
+        with the majority's information mean (3,)."""
+        names = sorted(at)
+        chains = [at[s][0] for s in names]
+        chi = robust.pair_matrix(chains)
+        members = None if np.all(chi <= phi) else robust.consensus(chi, phi, unique=True)
+        if members is None or len(members) < CHAIN_MAJORITY:
+            return {}
+        mean, cov = robust.information_mean([chains[k] for k in members])
+        return {s: mean for k, s in enumerate(names)
+                if k not in members and robust.pair_chi2(chains[k][0], chains[k][1], mean, cov) > phi}
+
+    def _seed(self, m: Measurement) -> bool:
+        """Start ``m``'s source's chain at its anchor from the track's belief there (a source
+        that begins late or after a gap); False when the back-end no longer holds the steps."""
+        tr = self.tracker
+        if not (tr._has(m.i0) and tr._has(tr._first)):
+            return False
+        self.chains.seed(m.source, m.i0, *tr._relative(tr._first, m.i0))
+        return True
 
     def _project(self, m: Measurement, c: int) -> tuple[np.ndarray, np.ndarray]:
         if m.i0 == c:
