@@ -93,9 +93,11 @@ class RobustStep:
     def fuse(self, group: list[Measurement]) -> None:
         tr, phi = self.tracker, self.tracker.gate_chi2
         drifting = self._chain_test(group, phi)
-        for _ in (m for m in group if m.source in drifting):
-            tr.health.reject("outlier")
-        group = shared_input_scaled([m for m in group if m.source not in drifting])
+        if any(informative(m) and m.source not in drifting for m in group):
+            for _ in (m for m in group if m.source in drifting):
+                tr.health.reject("outlier")
+            group = [m for m in group if m.source not in drifting]
+        group = shared_input_scaled(group)
         if not group:
             return
         c = max(m.i0 for m in group)
@@ -127,7 +129,8 @@ class RobustStep:
         majority of at least :data:`CHAIN_MAJORITY` chains that agree among themselves (a wide
         chain agreeing with two that disagree makes two majorities: none), a chain beyond
         ``phi`` of the majority's mean has
-        *drifted*: its source is refused (returned) and its reliability decays (again at each
+        *drifted*: its source is refused (returned; while another informative source reports,
+        else it is weighed by its reliability like any other) and its reliability decays (again at each
         failed trial). It is on trial from there: a chain of its own started at the majority's
         mean must agree with the trusted voters' motion over a probation twice as long as the
         drift took to show (at least :data:`PROBATION` steps), else the trial starts again. A
