@@ -138,3 +138,32 @@ def test_consistent_sources_are_not_found_drifting(name):
     tr = _run(TRACKERS[name](), truth, T, 0.0, np.random.default_rng(4))
     c = tr.health.counters()
     assert c.drifts == 0 and c.rejected_outlier == 0 and DRIFT not in tr.health.flags()
+
+
+@pytest.mark.parametrize("name", TRACKERS)
+def test_a_drifting_source_left_alone_is_weighed_not_refused(name):
+    """Once the others stop reporting (the gel lost contact), refusing the last sensor would
+    leave the motion model alone: it is fused with its reliability's inflation instead."""
+    T, truth = 200, _truth(200)
+    tr = TRACKERS[name]()
+    quiet = []
+
+    def honest_until(t):
+        return ("a", "b", "d") if t <= 150 else ()
+
+    cov = np.diag([0.01, 0.01, 1e-5])
+    rng = np.random.default_rng(3)
+    tr.start(prior=exact_start())
+    for t in range(1, T + 1):
+        tr.advance(index=t, stamp=float(t))
+        step = se2.between(truth[t - 1], truth[t])
+        for src, c, b in [(h, cov, 0.0) for h in honest_until(t)] + [("c", cov / 10, 0.05)]:
+            z = se2.compose(step, rng.multivariate_normal(np.zeros(3), c)) + np.array([b, 0.0, 0.0])
+            tr.add(measurement=Measurement(mean=z, covariance=c, i0=t - 1, i1=t, t0=t - 1.0,
+                                           t1=float(t), source=src))
+        before = tr.health.counters().rejected_outlier
+        tr.current()
+        if t > 150:
+            quiet.append(tr.health.counters().rejected_outlier - before)
+    assert "c" in tr.fusion._drifting and tr.health.counters().drifts > 0
+    assert sum(quiet) == 0                                    # alone: fused, not refused
