@@ -84,12 +84,13 @@ class SourceChains:
         if b is None:
             return None
         ad = adjoint_inv1(z)   # right perturbation: b . exp(e) . z = b . z . exp(Ad(inv z) e)
-        pose, cov = compose1(b[0], z), ad @ b[1] @ ad.T + r
+        cov = ad @ b[1] @ ad.T + r
         old = self._chains.get(source, {}).get(i1)
-        if old is not None and np.trace(old[1][:2, :2]) <= np.trace(cov[:2, :2]):
+        if old is not None and old[1][0, 0] + old[1][1, 1] <= cov[0, 0] + cov[1, 1]:
             return old
-        self._record(source, i1, pose, 0.5 * (cov + cov.T))
-        return self._chains[source][i1]
+        value = (compose1(b[0], z), 0.5 * (cov + cov.T))
+        self._record(source, i1, *value)
+        return value
 
     def _record(self, source: str, i: int, pose: np.ndarray, cov: np.ndarray) -> None:
         own = self._chains.setdefault(source, {})
@@ -101,4 +102,5 @@ class SourceChains:
 
 def voter(cov: np.ndarray) -> bool:
     """Whether a chain's covariance is narrow enough to vote (:data:`VOTER_STD`)."""
-    return bool(np.all(np.sqrt(np.maximum(np.diag(cov), 0.0)) < VOTER_STD))
+    (a, _, _), (_, b, _), (_, _, c) = cov.tolist()   # scalar: runs for every measurement
+    return a < VOTER_STD[0] ** 2 and b < VOTER_STD[1] ** 2 and c < VOTER_STD[2] ** 2

@@ -101,7 +101,9 @@ UNINFORMATIVE_STD = (100.0, 100.0, 1.0)
 
 def informative(m) -> bool:
     """False for a lost or blind measurement (its std above :data:`UNINFORMATIVE_STD`)."""
-    return not np.any(np.sqrt(np.diag(m.covariance)) > UNINFORMATIVE_STD)
+    (a, _, _), (_, b, _), (_, _, c) = m.covariance.tolist()   # scalar: runs per measurement
+    return not (a > UNINFORMATIVE_STD[0] ** 2 or b > UNINFORMATIVE_STD[1] ** 2
+                or c > UNINFORMATIVE_STD[2] ** 2)
 
 
 def chain_factor(extras, hop: int) -> np.ndarray:
