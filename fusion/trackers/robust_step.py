@@ -28,8 +28,8 @@ import numpy as np
 
 from fusion import robust
 from fusion.chains import SourceChains, voter
-from fusion.pose1 import between1, compose1
 from fusion.consistency import INPUT_GROUP, SCALE_VAR, SHARED_RHO, informative, scale_covariance
+from fusion.pose1 import between1, compose1
 from fusion.robust import RELIABILITY_FLOOR
 from fusion.types import Measurement
 
@@ -128,13 +128,12 @@ class RobustStep:
         by its measurement in ``group`` and test the chains that vote. With a unique strict
         majority of at least :data:`CHAIN_MAJORITY` chains that agree among themselves (a wide
         chain agreeing with two that disagree makes two majorities: none), a chain beyond
-        ``phi`` of the majority's mean has
-        *drifted*: its source is refused (returned; while another informative source reports,
-        else it is weighed by its reliability like any other) and its reliability decays (again at each
-        failed trial). It is on trial from there: a chain of its own started at the majority's
-        mean must agree with the trusted voters' motion over a probation twice as long as the
-        drift took to show (at least :data:`PROBATION` steps), else the trial starts again. A
-        glitch costs one probation; a drift keeps its source out."""
+        ``phi`` of the majority's mean has *drifted*: its source is returned (refused while
+        another informative source reports; alone it is weighed by its reliability like any
+        other) and its reliability halves, again at each failed trial. A trial chain of its own,
+        started at the majority's mean, must agree with the trusted voters' motion over a
+        probation twice as long as the drift took to show (at least :data:`PROBATION` steps),
+        else the trial starts again: a glitch costs one probation, a drift keeps it out."""
         at = self._extend(self.chains, group, lambda m: True)
         step = group[0].i1
         found = self._drifted(at, phi) if len(at) > CHAIN_MAJORITY else {}
