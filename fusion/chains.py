@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fusion.pose1 import adjoint_inv1, between1, compose1
+from fusion.pose1 import between1, between_covariance, compose1, relative_from_marginals
 
 #: a chain is a voter only while every axis's std stays below this (mm, mm, rad): a chain that
 #: took in a wide step can no longer tell anything apart, and agreeing with everyone it would
@@ -59,10 +59,8 @@ class SourceChains:
         a, b = self.base(source, i), self.base(source, j)
         if a is None or b is None:
             return None
-        rel = between1(a[0], b[0])
-        ad = adjoint_inv1(rel)
-        w, v = np.linalg.eigh(b[1] - ad @ a[1] @ ad.T)
-        return rel, (v * np.maximum(w, 0.0)) @ v.T + np.diag(np.square(SINCE_FLOOR_STD))
+        rel, cov = relative_from_marginals(a[0], a[1], b[0], b[1])
+        return rel, cov + np.diag(np.square(SINCE_FLOOR_STD))
 
     def reseed(self, source: str, i0: int, i1: int, z: np.ndarray, pose: np.ndarray) -> None:
         """Move ``source``'s chain so that it reaches ``pose`` at ``i1`` through ``z`` (``i0 ->
@@ -73,7 +71,7 @@ class SourceChains:
         if i1 in own:
             own[i1] = (pose, own[i1][1])
         if i0 in own:
-            own[i0] = (compose1(pose, between1(z, np.zeros(3))), own[i0][1])
+            own[i0] = (anchor_reaching(pose, z), own[i0][1])
 
     def extend(self, source: str, i0: int, i1: int, z: np.ndarray, r: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray] | None:
@@ -83,8 +81,7 @@ class SourceChains:
         b = self.base(source, i0)
         if b is None:
             return None
-        ad = adjoint_inv1(z)   # right perturbation: b . exp(e) . z = b . z . exp(Ad(inv z) e)
-        cov = ad @ b[1] @ ad.T + r
+        cov = between_covariance(z, b[1], r)   # b . exp(e) . z = b . z . exp(Ad(inv z) e)
         old = self._chains.get(source, {}).get(i1)
         if old is not None and old[1][0, 0] + old[1][1, 1] <= cov[0, 0] + cov[1, 1]:
             return old
@@ -98,6 +95,11 @@ class SourceChains:
         if len(own) > 2 * KEEP_STEPS:   # drop the oldest half (a seed may come in late)
             for k in sorted(own)[:KEEP_STEPS]:
                 del own[k]
+
+
+def anchor_reaching(pose: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """The anchor value (3,) from which the motion ``z`` reaches ``pose``: ``pose . inv(z)``."""
+    return compose1(np.asarray(pose, np.float64), between1(z, np.zeros(3)))
 
 
 def voter(cov: np.ndarray) -> bool:

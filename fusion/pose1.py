@@ -68,6 +68,18 @@ def between_covariance(mean: np.ndarray, cov0: np.ndarray, cov1: np.ndarray) -> 
     return ad @ cov0 @ ad.T + cov1
 
 
+def relative_from_marginals(p0: np.ndarray, c0: np.ndarray, p1: np.ndarray, c1: np.ndarray, *,
+                            floor: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """``inv(p0) . p1`` and its covariance from two correlated estimates along one chain: the
+    difference ``C1 - Ad C0 Ad^T`` (exact for independent increments), its eigenvalues raised
+    to ``floor`` (tangent of the result)."""
+    rel = between1(p0, p1)
+    ad = adjoint_inv1(rel)
+    d = c1 - ad @ c0 @ ad.T
+    w, v = np.linalg.eigh(0.5 * (d + d.T))
+    return rel, (v * np.maximum(w, floor)) @ v.T
+
+
 def mahalanobis3(r: np.ndarray, s: np.ndarray) -> float:
     """``r^T s^-1 r`` for a (3,) residual and an SPD (3, 3) ``s`` by cofactors (no LAPACK call
     on the hot path); inf when ``s`` is not positive definite."""

@@ -73,15 +73,17 @@ def test_a_unique_consensus_is_refused_when_a_wide_input_makes_two_majorities():
 
 
 def _run(tracker, truth, T, bias, rng, *, honest=("a", "b", "d"), biased=None):
-    """Honest odometry sources and one (c) ten times as precise that is off by ``bias(t)`` mm
-    on step t (a drift below one sigma of the honest ones on every step)."""
+    """Honest odometry sources (``honest``, or ``honest(t)`` for those reporting on step t) and
+    one (c) ten times as precise that is off by ``bias`` (or ``biased(t)``) mm on step t (a
+    drift below one sigma of the honest ones on every step)."""
     cov = np.diag([0.01, 0.01, 1e-5])
     biased = biased or (lambda t: bias)
+    reporting = honest if callable(honest) else (lambda t: honest)
     tracker.start(prior=exact_start())
     for t in range(1, T + 1):
         tracker.advance(index=t, stamp=float(t))
         step = se2.between(truth[t - 1], truth[t])
-        for src, c, b in [(h, cov, 0.0) for h in honest] + [("c", cov / 10, biased(t))]:
+        for src, c, b in [(h, cov, 0.0) for h in reporting(t)] + [("c", cov / 10, biased(t))]:
             z = se2.compose(step, rng.multivariate_normal(np.zeros(3), c)) + np.array([b, 0.0, 0.0])
             tracker.add(measurement=Measurement(mean=z, covariance=c, i0=t - 1, i1=t, t0=t - 1.0,
                                                 t1=float(t), source=src))
@@ -144,26 +146,13 @@ def test_consistent_sources_are_not_found_drifting(name):
 def test_a_drifting_source_left_alone_is_weighed_not_refused(name):
     """Once the others stop reporting (the gel lost contact), refusing the last sensor would
     leave the motion model alone: it is fused with its reliability's inflation instead."""
-    T, truth = 200, _truth(200)
-    tr = TRACKERS[name]()
-    quiet = []
-
-    def honest_until(t):
+    def honest(t):
         return ("a", "b", "d") if t <= 150 else ()
 
-    cov = np.diag([0.01, 0.01, 1e-5])
-    rng = np.random.default_rng(3)
-    tr.start(prior=exact_start())
-    for t in range(1, T + 1):
-        tr.advance(index=t, stamp=float(t))
-        step = se2.between(truth[t - 1], truth[t])
-        for src, c, b in [(h, cov, 0.0) for h in honest_until(t)] + [("c", cov / 10, 0.05)]:
-            z = se2.compose(step, rng.multivariate_normal(np.zeros(3), c)) + np.array([b, 0.0, 0.0])
-            tr.add(measurement=Measurement(mean=z, covariance=c, i0=t - 1, i1=t, t0=t - 1.0,
-                                           t1=float(t), source=src))
-        before = tr.health.counters().rejected_outlier
-        tr.current()
-        if t > 150:
-            quiet.append(tr.health.counters().rejected_outlier - before)
+    truth = _truth(200)
+    runs = [_run(TRACKERS[name](), truth, T, 0.05, np.random.default_rng(3), honest=honest)
+            for T in (150, 200)]
+    tr = runs[1]   # the first 150 steps of both runs are the same (seeded)
+    refused_alone = tr.health.counters().rejected_outlier - runs[0].health.counters().rejected_outlier
     assert "c" in tr.fusion._drifting and tr.health.counters().drifts > 0
-    assert sum(quiet) == 0                                    # alone: fused, not refused
+    assert refused_alone == 0                                 # alone: fused, not refused

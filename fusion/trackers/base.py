@@ -30,6 +30,7 @@ from fusion.pose1 import (  # noqa: F401
     between_covariance,
     compose1,
     log1,
+    relative_from_marginals,
     wrap1,
 )
 from fusion.robust import project
@@ -275,13 +276,7 @@ class BaseTracker(Tracker):
     def _relative(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
         """Belief of step ``j`` relative to step ``i`` (pose, tangent covariance). Generic: the
         marginals' difference ``C_j - Ad C_i Ad^T`` (exact for a Markov chain), clipped PSD."""
-        p0, c0 = self._predict(i)
-        p1, c1 = self._predict(j)
-        rel = between1(p0, p1)
-        ad = adjoint_inv1(rel)
-        d = c1 - ad @ c0 @ ad.T
-        w, v = np.linalg.eigh(0.5 * (d + d.T))
-        return rel, (v * np.maximum(w, 1e-12)) @ v.T
+        return relative_from_marginals(*self._predict(i), *self._predict(j), floor=1e-12)
 
     def current(self, *, index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         self._require_started()

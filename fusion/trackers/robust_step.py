@@ -27,9 +27,8 @@ import dataclasses
 import numpy as np
 
 from fusion import robust
-from fusion.chains import SourceChains, voter
+from fusion.chains import SourceChains, anchor_reaching, voter
 from fusion.consistency import INPUT_GROUP, SCALE_VAR, SHARED_RHO, informative, scale_covariance
-from fusion.pose1 import between1, compose1
 from fusion.robust import RELIABILITY_FLOOR
 from fusion.types import Measurement
 
@@ -85,10 +84,9 @@ class RobustStep:
         self.reliability = robust.Reliability()
         self.cover = robust.Cover(recent=tracker.health.recent)
         self.chains = SourceChains(first=tracker._first)
-        self._drifting: dict[str, tuple[int, int]] = {}   # source -> (probation's end, length)
+        self._drifting: dict[str, tuple[int, int]] = {}   # source -> (trial's start, probation)
         self._clean: dict[str, int] = {}      # source -> step its chain was last taken back
-        self._trial = SourceChains(first=tracker._first)   # drifting sources since found
-        self._found: dict[str, int] = {}      # source -> step it was last found drifting
+        self._trial = SourceChains(first=tracker._first)   # drifting sources since their trial
 
     def fuse(self, group: list[Measurement]) -> None:
         tr, phi = self.tracker, self.tracker.gate_chi2
@@ -134,33 +132,34 @@ class RobustStep:
         started at the majority's mean, must agree with the trusted voters' motion over a
         probation twice as long as the drift took to show (at least :data:`PROBATION` steps),
         else the trial starts again: a glitch costs one probation, a drift keeps it out."""
-        at = self._extend(self.chains, group, lambda m: True)
+        at = self._extend(self.chains, group, seed=True)
         step = group[0].i1
         found = self._drifted(at, phi) if len(at) > CHAIN_MAJORITY else {}
-        trial = self._extend(self._trial, group, lambda m: m.source in self._drifting)
+        trial = self._extend(self._trial, [m for m in group if m.source in self._drifting])
         for s, mean in found.items():
             if s not in self._drifting:
                 span = max(PROBATION, 2 * (step - self._clean.get(s, self.chains.first)))
-                self._drifting[s] = (step + span, span)
-                self._start_trial(s, at[s][1], mean, step)
+                self._start_trial(s, at[s][1], mean, step, span)
                 self.reliability.disagree(s)
-        trusted = [v for v in at if v not in self._drifting]
-        for s in [s for s, (until, _) in self._drifting.items() if step >= until and s in trial]:
+        trusted = {v: at[v][0] for v in at if v not in self._drifting}
+        for s in [s for s, (f, span) in self._drifting.items() if step >= f + span and s in trial]:
             self._judge(s, trial[s][1], trusted, step, phi)
         if self._drifting:
             self.tracker.health.event("drift")
         return set(self._drifting)
 
-    def _start_trial(self, s: str, m: Measurement, mean: np.ndarray, step: int) -> None:
-        self._found[s] = step
-        self._trial.seed(s, m.i0, compose1(mean, between1(m.mean, np.zeros(3))), np.zeros((3, 3)))
+    def _start_trial(self, s: str, m: Measurement, mean: np.ndarray, step: int, span: int) -> None:
+        """Refuse ``s`` from ``step`` for ``span`` steps, its trial chain starting at ``mean``."""
+        self._drifting[s] = (step, span)
+        self._trial.seed(s, m.i0, anchor_reaching(mean, m.mean), np.zeros((3, 3)))
         self._trial.seed(s, m.i1, mean, np.zeros((3, 3)))
 
-    def _judge(self, s: str, m: Measurement, trusted: list[str], step: int, phi: float) -> None:
+    def _judge(self, s: str, m: Measurement, trusted: dict, step: int, phi: float) -> None:
         """End drifting ``s``'s probation: back (its chain moved onto the trial's) when its
         motion since the trial began agrees with the trusted voters' information mean over the
-        same steps; else a new trial from their mean now (nothing without trusted voters)."""
-        f = self._found[s]
+        same steps; else a new trial from their mean now (nothing without trusted voters).
+        ``trusted``: their chains at ``step``."""
+        f, span = self._drifting[s]
         others = [o for o in (self.chains.since(v, f, step) for v in trusted) if o is not None]
         own = self._trial.since(s, f, step)
         if own is None or not others:
@@ -171,19 +170,18 @@ class RobustStep:
             self._clean[s] = step
             self.chains.reseed(s, m.i0, m.i1, m.mean, back[0])
             return
-        now = [b for b in (self.chains.base(v, step) for v in trusted) if b is not None]
-        mean, _ = robust.information_mean(now)
-        self._drifting[s] = (step + self._drifting[s][1], self._drifting[s][1])
-        self._start_trial(s, m, mean, step)
+        mean, _ = robust.information_mean(list(trusted.values()))
+        self._start_trial(s, m, mean, step, span)
         self.reliability.disagree(s)
 
-    def _extend(self, chains: SourceChains, group: list[Measurement], which) -> dict:
-        """``{source: ((pose, cov), measurement)}`` of the voting chains ``group`` extends."""
+    def _extend(self, chains: SourceChains, group: list[Measurement], *, seed: bool = False) -> dict:
+        """``{source: ((pose, cov), measurement)}`` of the voting chains ``group`` extends
+        (``seed``: a source without a chain at its anchor starts one from the track)."""
         at = {}
         for m in group:
-            if not (which(m) and informative(m)):
+            if not informative(m):
                 continue
-            if chains is self.chains and chains.base(m.source, m.i0) is None and not self._seed(m):
+            if seed and chains.base(m.source, m.i0) is None and not self._seed(m):
                 continue
             chain = chains.extend(m.source, m.i0, m.i1, m.mean, m.covariance)
             if chain is not None and voter(chain[1]):
