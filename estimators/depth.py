@@ -16,6 +16,8 @@ Units: pixels in, millimetres out (``mm_per_px``); depth is positive into the ge
 
 from __future__ import annotations
 
+from typing import cast
+
 from dataclasses import dataclass, replace
 
 import cv2
@@ -192,7 +194,7 @@ def solve_normal(proto: PhotometricModel, eqs) -> PhotometricModel:
     reduced once, then reused by every fold of a cross-validation)."""
     if not eqs:
         raise EstimatorError("fit_photometric: no calibration presses given")
-    a, b = sum(e[0] for e in eqs), sum(e[1] for e in eqs)
+    a, b = cast(np.ndarray, sum(e[0] for e in eqs)), cast(np.ndarray, sum(e[1] for e in eqs))
     # columns scaled to unit norm (the features spread over 1e3): the same minimum as an SVD
     # lstsq on these well-determined fits, many times faster
     scale = np.sqrt(np.maximum(np.diag(a), 1e-24))

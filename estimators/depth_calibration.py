@@ -19,6 +19,8 @@ Regenerate (``DATA`` = the real-data folder)::
 
 from __future__ import annotations
 
+from typing import cast
+
 import argparse
 import json
 from importlib import resources
@@ -66,7 +68,7 @@ def load_datapack(path: Path | str, *, downsample: int = DOWNSAMPLE) -> dict:
 
 def _split(settings: dict | None) -> tuple[dict, float]:
     cfg = dict(SETTINGS if settings is None else settings)
-    return cfg, float(cfg.pop("blur_px", 1.0))
+    return cfg, float(cast(float, cfg.pop("blur_px", 1.0)))
 
 
 def _rows(pack: dict, settings: dict | None) -> tuple[dep.PhotometricModel, list, float]:

@@ -23,6 +23,8 @@ finding: a marker tracker claiming 0.01 mm kept, the camera showing 13 mm thrown
 
 from __future__ import annotations
 
+from typing import cast
+
 import itertools
 import math
 
@@ -109,9 +111,9 @@ def mixture(props: list[tuple[np.ndarray, np.ndarray]], weights: list[float]) ->
     w = np.asarray(weights, float) / float(np.sum(weights))
     z0 = props[0][0]
     d = [log1(between1(z0, z)) for z, _ in props]
-    mean = compose1(z0, se2.exp(sum(wi * di for wi, di in zip(w, d))))
+    mean = compose1(z0, se2.exp(cast(np.ndarray, sum(wi * di for wi, di in zip(w, d)))))
     dev = [log1(between1(mean, z)) for z, _ in props]
-    cov = sum(wi * (c + np.outer(e, e)) for wi, (_, c), e in zip(w, props, dev))
+    cov = cast(np.ndarray, sum(wi * (c + np.outer(e, e)) for wi, (_, c), e in zip(w, props, dev)))
     return mean, 0.5 * (cov + cov.T), dev
 
 
