@@ -87,6 +87,9 @@ class TactileSlipEstimator:
                  calibration="default"):
         self.config = cfg = config or TactileSlipConfig()
         self.name = "tactile_slip" if cfg.method == "imprint" else "tactile_markers"
+        # printed markers move with the gel, which carries the object only while the contact
+        # sticks: the tracker follows a slip hypothesis without them (fusion.hypotheses)
+        self.contact_bound = cfg.method == "markers"
         self.quality = ql.FrameQuality(modality="tactile")
         self.cov_model = cal.resolve(cal.default_for(tactile) if calibration == "default" else calibration,
                                      self.name)

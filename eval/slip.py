@@ -40,7 +40,8 @@ NEEDS = {"optical_flow": ("camera",), "tactile_slip": ("tactile",), "tactile_mar
          "tactile_icp": ("tactile",), "dgml": ("camera", "tactile")}
 HEALTHY_SHARE = 0.5     # an estimator counts in the decision score when most of its measurements are healthy
 CSV_FIELDS = ("name", "slip_label", "score", "max_probability", "final_probability", "flag", "motion_mm",
-              "motion_deg", "max_motion_mm", "max_motion_deg", "max_rate_mm_s", "max_rate_deg_s",
+              "motion_deg", "max_motion_mm", "max_motion_deg", "max_stick_motion_mm",
+              "max_slip_track_motion_mm", "max_rate_mm_s", "max_rate_deg_s",
               "max_contact_fade", "contact_lost_share", "disagreement_share", "max_estimator_chi2",
               "max_estimator_evidence", "estimator_evidence_source", "max_nonrigid_evidence",
               "nonrigid_chi2", "nonrigid_dof")
@@ -56,6 +57,7 @@ class Recorder:
 
     def __init__(self, inner: Any) -> None:
         self.inner, self.name, self.inputs = inner, inner.name, inner.inputs
+        self.contact_bound = getattr(inner, "contact_bound", False)
         self.measurements: list[Any] = []
         self.steps = 0
 
@@ -183,15 +185,24 @@ def summarise(states: Seq[Any]) -> dict[str, Any]:
     last = slips[-1]
     share = (lambda key: float(np.mean([bool(getattr(s, key)) for s in slips])))
     top = (lambda key: float(max(getattr(s, key) for s in slips)))
+    mm, deg = _moved([s.change.pose for s in states])
+    tracks = [s.hypotheses for s in states if getattr(s, "hypotheses", None) is not None]
+    slip_mm = max(_moved([h.slip.pose for h in tracks])[0]) if tracks else None
     return {"max_probability": top("probability"), "final_probability": float(last.probability),
-            "flag": bool(any(s.flag for s in slips)), "motion_mm": float(last.motion_mm),
-            "motion_deg": float(last.motion_deg), "max_motion_mm": top("motion_mm"),
-            "max_motion_deg": top("motion_deg"), "max_rate_mm_s": top("rate_mm_s"),
+            "flag": bool(any(s.flag for s in slips)), "motion_mm": mm[-1], "motion_deg": deg[-1],
+            "max_motion_mm": max(mm), "max_motion_deg": max(deg), "max_stick_motion_mm": top("motion_mm"),
+            "max_slip_track_motion_mm": slip_mm, "max_rate_mm_s": top("rate_mm_s"),
             "max_rate_deg_s": top("rate_deg_s"), "max_contact_fade": top("contact_fade"),
             "contact_lost_share": share("contact_lost"), "disagreement_share": share("disagreement"),
             "max_estimator_chi2": top("estimator_chi2"), "max_estimator_evidence": top("estimator_evidence"),
             "estimator_evidence_source": max(slips, key=lambda s: s.estimator_evidence).estimator_source,
             **_nonrigid(slips)}
+
+
+def _moved(poses: Seq[np.ndarray]) -> tuple[list[float], list[float]]:
+    """Translation (mm) and |rotation| (deg) of each in-hand pose change since contact."""
+    return ([float(np.hypot(p[0], p[1])) for p in poses],
+            [float(abs(np.rad2deg(p[2]))) for p in poses])
 
 
 def _nonrigid(slips: Seq[Any]) -> dict[str, float]:
@@ -283,12 +294,13 @@ def _fmt(v: Any) -> str:
 
 
 def aucs(grasps: Mapping[str, Mapping[str, Any]]) -> dict[str, float | None]:
-    """AUC of the fused ``max_probability`` and of each estimator's ``motion_score`` over the
-    labelled grasps."""
+    """AUC of the fused ``max_probability``, of the fused motion since contact (``fused_motion``:
+    ``max_motion_mm``) and of each estimator's ``motion_score`` over the labelled grasps."""
     named = [g for g in grasps.values() if g.get("slip_label") is not None]
     labels = [bool(g["slip_label"]) for g in named]
     out = {"score": auc([g["score"] for g in named], labels),
-           "fused": auc([g["max_probability"] for g in named], labels)}
+           "fused": auc([g["max_probability"] for g in named], labels),
+           "fused_motion": auc([g["max_motion_mm"] for g in named], labels)}
     for e in sorted({e for g in named for e in g["estimators"]}):
         out[e] = auc([g["estimators"][e]["motion_score"] for g in named], labels)
     return out

@@ -18,6 +18,7 @@ raises ``estimator_failed:<name>`` after a streak (``strict=True`` re-raises ins
 
 from __future__ import annotations
 
+import copy
 import json
 from collections import deque
 from dataclasses import dataclass, field
@@ -28,6 +29,7 @@ import numpy as np
 from fusion import se2
 from fusion import slip as slip_model
 from fusion.errors import FusionError
+from fusion.hypotheses import Hypotheses, SlipHypothesis
 from fusion.health import BAD_GRIPPER_POSE, DISAGREEMENT, GateMonitor, HealthCounters
 from fusion.parallel import EstimatorPool
 from fusion.protocols import Estimator, Frame
@@ -55,7 +57,10 @@ class TrackState:
     pose's tangent space). ``alpha`` / ``beta``: gate values of this step's DGML measurement
     (None without one). ``health``: named flags (:mod:`fusion.health`, then the input-quality
     flags the step's measurements carried, ``Measurement.health``). ``counters``: totals.
-    ``slip``: slip probability, flag and evidence (:mod:`fusion.slip`).
+    ``slip``: slip probability, flag and evidence (:mod:`fusion.slip`). ``hypotheses``: with a
+    contact-bound estimator (gel markers), ``change`` is the mixture of the stick and slip
+    tracks weighed by ``slip.probability``, and these are the two tracks (None otherwise:
+    :mod:`fusion.hypotheses`).
     """
 
     index: int
@@ -68,6 +73,7 @@ class TrackState:
     health: tuple[str, ...] = ()
     counters: HealthCounters = field(default_factory=HealthCounters)
     slip: SlipState = field(default_factory=SlipState)
+    hypotheses: Hypotheses | None = None
 
     def to_dict(self) -> dict[str, Any]:
         def est(e: PoseEstimate) -> dict[str, Any]:
@@ -76,7 +82,8 @@ class TrackState:
         return {"index": self.index, "stamp": self.stamp, "change": est(self.change),
                 "in_hand": est(self.in_hand), "world": est(self.world), "alpha": self.alpha,
                 "beta": self.beta, "health": list(self.health), "counters": self.counters.to_dict(),
-                "slip": self.slip.to_dict()}
+                "slip": self.slip.to_dict(),
+                "hypotheses": None if self.hypotheses is None else self.hypotheses.to_dict()}
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict())
@@ -121,6 +128,9 @@ class InHandTracker:
     "dead_reckoning") built with defaults. ``strict``: re-raise estimator exceptions.
     ``parallel``: run each estimator in its own worker thread (:mod:`fusion.parallel`; same
     output as sequential unless ``deadline_s`` lets a late measurement arrive one step later).
+    Estimators with ``contact_bound = True`` (they measure the gel, not the object) get a
+    second back-end, a copy of ``backend``, that follows the slip hypothesis without them
+    (:mod:`fusion.hypotheses`).
     """
 
     def __init__(self, *, estimators: Sequence[Estimator], backend: Tracker | str = "graph",
@@ -142,6 +152,8 @@ class InHandTracker:
         self.strict = strict
         self._index = -1
         self._pool = EstimatorPool(self.estimators, deadline_s=deadline_s) if parallel else None
+        bound = frozenset(e.name for e in self.estimators if getattr(e, "contact_bound", False) is True)
+        self._hypothesis = SlipHypothesis(backend=copy.deepcopy(backend), sources=bound) if bound else None
 
     def start(self, *, pre_grasp_pose: Any, covariance: Any, gripper_pose: Any = None,
               stamp: float = 0.0, camera: np.ndarray | None = None,
@@ -161,6 +173,8 @@ class InHandTracker:
         self._slip = slip_model.SlipMonitor()   # fused change per step: estimator-vs-fused spans
         self.monitor.reset()
         self.tracker.start(prior=exact_start(stamp), index=0)
+        if self._hypothesis is not None:
+            self._hypothesis.start(stamp=stamp, index=0)
         first = Frame(index=0, stamp=float(stamp), camera=camera, tactile=tactile)
         if self._pool is not None:
             self._pool.wait()  # late outcomes of the previous grasp belong to it: dropped
@@ -187,6 +201,8 @@ class InHandTracker:
         if self._index <= self.tracker.index:
             raise FusionError(f"InHandTracker.step: index {self._index} is not after {self.tracker.index}")
         self.tracker.advance(index=self._index, stamp=stamp)
+        if self._hypothesis is not None:
+            self._hypothesis.advance(index=self._index, stamp=stamp)
         frame = Frame(index=self._index, stamp=float(stamp), camera=camera, tactile=tactile)
         gate, ms = self._run_estimators(frame)
         # Every measurement goes in, in estimator order: the tracker resolves the step's
@@ -194,6 +210,8 @@ class InHandTracker:
         # does not matter and none is judged against a belief another one of them shaped.
         for m in ms:
             self.tracker.add(measurement=m)
+        if self._hypothesis is not None:
+            self._hypothesis.add(ms)
         self.monitor.gate(None if gate is None else gate[0])
         g = self._g0 if gripper_pose is None else np.asarray(gripper_pose, np.float64)
         extra: tuple[str, ...] = ()
@@ -241,6 +259,10 @@ class InHandTracker:
             self._history.popleft()
         slip = self._slip.assess(index=self._index, change=change, history=self._history,
                                  measurements=ms, disagreement=DISAGREEMENT in flags)
+        hypotheses = None
+        if self._hypothesis is not None:   # the slip probability comes from the stick track
+            change, hypotheses = self._hypothesis.mix(index=self._index, stick=change,
+                                                      probability=slip.probability)
         passed = tuple(dict.fromkeys(h for m in ms for h in m.health))
         cov = self._ad @ change.covariance @ self._ad.T + self._prior.covariance
         in_hand = se2.compose(change.pose, self._q0)
@@ -251,10 +273,13 @@ class InHandTracker:
             world=PoseEstimate(pose=se2.compose(g, in_hand), covariance=0.5 * (cov + cov.T), stamp=stamp),
             alpha=None if gate is None else gate[0], beta=None if gate is None else gate[1],
             health=tuple(dict.fromkeys(flags + self.monitor.flags() + extra + passed)),
-            counters=self.tracker.health.counters(), slip=slip)
+            counters=self.tracker.health.counters(), slip=slip, hypotheses=hypotheses)
 
     def smooth(self) -> tuple[np.ndarray, np.ndarray]:
-        """Offline: smoothed in-hand pose changes (T, 3) and covariances (T, 3, 3)."""
+        """Offline: smoothed in-hand pose changes (T, 3) and covariances (T, 3, 3) (with a
+        contact-bound estimator, the two tracks' mixture with the online slip probabilities)."""
+        if self._hypothesis is not None:
+            return self._hypothesis.smooth(self.tracker.smooth())
         return self.tracker.smooth()
 
 

@@ -31,7 +31,9 @@ class Estimator(Protocol):
     ``reset`` starts a grasp at ``first_frame``; ``update`` returns a measurement from an
     earlier step (the previous frame or a keyframe) to ``frame.index``, or None when it has
     nothing trustworthy to say. ``inputs`` names what it reads: ``{"camera"}``,
-    ``{"tactile"}`` or both.
+    ``{"tactile"}`` or both. Optional attribute ``contact_bound`` (default False): True for an
+    estimator that measures the sensor's surface (printed gel markers), which moves with the
+    object only while the contact sticks (:mod:`fusion.hypotheses`).
     """
 
     name: str

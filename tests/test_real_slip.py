@@ -139,8 +139,8 @@ def test_slip_command_reports_every_estimator_on_the_camera_slip_grasps(camera_s
             for e in g["estimators"].values():
                 assert e["floor_mm"] is None or e["min_sd_mm"] >= e["floor_mm"] * (1 - 1e-9)
     classical = camera_slip["classical"]
-    assert set(classical["auc"]) == {"score", "fused", "optical_flow", "tactile_slip", "tactile_markers",
-                                     "tactile_icp"}
+    assert set(classical["auc"]) == {"score", "fused", "fused_motion", "optical_flow", "tactile_slip",
+                                     "tactile_markers", "tactile_icp"}
     assert classical["auc"]["fused"] < 1.0   # measured 0.85
     if default_checkpoint(SHIPPED) is not None:
         assert camera_slip["default"]["auc"]["dgml"] == 1.0
@@ -187,3 +187,26 @@ def test_non_rigid_marker_field_is_evidence_on_slips_only(camera_slip):
         grasps = report["grasps"].values()
         assert all(g["max_nonrigid_evidence"] < 0.01 for g in grasps if not g["slip_label"])
         assert sum(g["max_nonrigid_evidence"] > 0.5 for g in grasps if g["slip_label"]) >= 2
+
+
+@pytest.mark.real
+@pytest.mark.slow
+def test_fused_in_hand_motion_ranks_every_slip_above_every_stable(camera_slip):
+    """Issue 15: the fused in-hand motion since contact (the tracker's own estimate, largest over
+    the grasp) of every slipping grasp exceeds that of every stable one. The gel markers are
+    contact-bound: the estimate mixes the stick track (markers in) and the slip track (markers
+    out) by the slip probability (fusion.hypotheses). Measured, default settings: slips 1.61-9.10
+    mm, stable 0.88-1.25 mm (0.74-2.81 against 0.77-1.05 with the stick track alone); the slip
+    track alone separates as well (slips 3.7-9.1, stable 1.8-2.5)."""
+    from eval.commands.slip import SHIPPED, default_checkpoint
+
+    if default_checkpoint(SHIPPED) is None:
+        pytest.skip("no torch or no shipped DGML in this build: the default tracker is classical")
+    grasps = camera_slip["default"]["grasps"].values()
+    slips = [g["max_motion_mm"] for g in grasps if g["slip_label"]]
+    stable = [g["max_motion_mm"] for g in grasps if not g["slip_label"]]
+    assert min(slips) > max(stable)   # measured 1.61 > 1.25
+    assert camera_slip["default"]["auc"]["fused_motion"] == 1.0
+    stick = [g["max_stick_motion_mm"] for g in grasps if g["slip_label"]]
+    assert min(stick) < max(g["max_stick_motion_mm"] for g in grasps if not g["slip_label"])
+    assert all(g["max_slip_track_motion_mm"] is not None for g in grasps)

@@ -80,7 +80,7 @@ def test_cli_writes_json_and_csv_with_scores_and_auc(dataset, tmp_path, capsys):
         for e in g["estimators"].values():
             assert 0.0 <= e["measured_share"] <= 1.0 and e["max_motion_mm"] >= 0.0
     assert report["grasps"]["slides"]["slip_label"] is True and report["grasps"]["held"]["slip_label"] is False
-    assert set(report["auc"]) == {"score", "fused"} | DEFAULT_SET
+    assert set(report["auc"]) == {"score", "fused", "fused_motion"} | DEFAULT_SET
     assert all(v is None or 0.0 <= v <= 1.0 for v in report["auc"].values())
     # the sliding texture is seen: more fused in-hand motion than either held grasp
     moved = {n: g["max_motion_mm"] for n, g in report["grasps"].items()}
