@@ -213,14 +213,13 @@ def _nonrigid(slips: Seq[Any]) -> dict[str, float]:
             "nonrigid_dof": float(top.nonrigid_dof)}
 
 
-def score_grasp(seq: Any, make_tracker: Callable[[Any], Any]) -> dict[str, Any]:
-    """Track ``seq`` with a fresh default tracker; its fused summary and per-estimator evidence."""
+def track_states(tracker: Any, seq: Any) -> list[Any]:
+    """``eval.offline.track_sequence``'s loop over ``seq``, keeping every ``TrackState``."""
     from eval.offline import track_sequence
 
-    tracker, recorders = make_tracker(seq)
     states: list[Any] = []
 
-    class Keep:  # track_sequence's loop, keeping each TrackState (the slip is in it)
+    class Keep:
         def start(self, **kw: Any) -> Any:
             states.append(tracker.start(**kw))
             return states[-1]
@@ -230,6 +229,13 @@ def score_grasp(seq: Any, make_tracker: Callable[[Any], Any]) -> dict[str, Any]:
             return states[-1]
 
     track_sequence(Keep(), seq)
+    return states
+
+
+def score_grasp(seq: Any, make_tracker: Callable[[Any], Any]) -> dict[str, Any]:
+    """Track ``seq`` with a fresh default tracker; its fused summary and per-estimator evidence."""
+    tracker, recorders = make_tracker(seq)
+    states = track_states(tracker, seq)
     fused = summarise(states)
     ests = {r.name: estimator_summary(r, len(states)) for r in recorders}
     return {**fused, "score": decision_score(fused["max_probability"], ests), "steps": len(states),

@@ -198,3 +198,37 @@ def test_bag_input_is_imported_with_its_mapping(dataset, tmp_path, capsys):
         moved[name] = report["grasps"][f"{name}_g000"]["max_motion_mm"]
     assert "no '/camera/camera_info' in the bag" in capsys.readouterr().err
     assert moved["slides"] > 2 * moved["held"]
+
+
+def test_stick_slip_experiment_scores_the_three_tracks_against_the_truth(dataset, tmp_path):
+    """``python -m eval.experiments.stick_slip``: the markers estimator is contact-bound, so each
+    grasp has a stick and a slip track beside the estimate; files and keys as documented."""
+    from eval.experiments import stick_slip
+
+    ds, _ = dataset
+    out = tmp_path / "ss"
+    assert stick_slip.main(["--data", str(ds.root), "--checkpoint", "none", "--split", "all",
+                            "--out", str(out)]) == 0
+    assert {p.name for p in out.iterdir()} == {"config.json", "metrics.json", "stick_slip.md", "stick_slip.png"}
+    res = json.loads((out / "metrics.json").read_text())
+    assert set(res["grasps"]) == {"held", "slides", "held_too"}
+    for track in stick_slip.TRACKS:
+        m = res["pooled"][track]
+        assert m["steps"] == 3 * LENGTH and m["ate_trans_mm"] >= 0.0 and 0.0 <= m["coverage95"] <= 1.0
+    assert res["grasps"]["slides"]["true_motion_mm"] == 0.0   # the gripper holds still: no truth motion
+    assert json.loads((out / "config.json").read_text())["checkpoint"] is None
+
+
+def test_stick_slip_tracks_without_hypotheses_are_the_estimate():
+    from eval.experiments.stick_slip import grasp_row, tracks_of
+    from fusion.api import TrackState
+    from fusion.types import PoseEstimate
+
+    truth = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.5, 0.1]])
+    est = [PoseEstimate(pose=p, covariance=np.eye(3) * 0.01, stamp=float(k)) for k, p in enumerate(truth)]
+    states = [TrackState(index=k, stamp=float(k), change=e, in_hand=e, world=e) for k, e in enumerate(est)]
+    tracks = tracks_of(states)
+    for k in ("stick", "slip"):
+        np.testing.assert_array_equal(tracks[k][0], tracks["estimate"][0])
+    row = grasp_row(states, truth)
+    assert row["estimate"]["ate_trans_mm"] == 0.0 and row["true_motion_mm"] == pytest.approx(np.hypot(2.0, 0.5))
