@@ -59,8 +59,8 @@ class TrackState:
     flags the step's measurements carried, ``Measurement.health``). ``counters``: totals.
     ``slip``: slip probability, flag and evidence (:mod:`fusion.slip`). ``hypotheses``: with a
     contact-bound estimator (gel markers), ``change`` is the mixture of the stick and slip
-    tracks weighed by ``slip.probability``, and these are the two tracks (None otherwise:
-    :mod:`fusion.hypotheses`).
+    tracks weighed by the largest ``slip.probability`` since contact, and these are the two
+    tracks (None otherwise: :mod:`fusion.hypotheses`).
     """
 
     index: int

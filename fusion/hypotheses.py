@@ -13,9 +13,12 @@ better than the markers do (0.74-2.81 mm on slips, 0.77-1.05 mm on stable grasps
 track of the other estimators alone separates them (slips 3.7-9.1 mm, stable 1.8-2.5 mm).
 Neither track is the answer: on a stable grasp the markers are the most precise input there
 is. So a second tracker of the same back-end follows the *slip* hypothesis (every measurement
-but the contact-bound ones), the tracker's slip probability ``p`` (:mod:`fusion.slip`,
-computed from the stick track as before, so nothing feeds back) weighs the two, and the output
-is their moment-matched mixture (:func:`mixture`): ``p = 0`` is the stick track exactly.
+but the contact-bound ones), the largest slip probability since contact ``w = max p``
+(:mod:`fusion.slip`, computed from the stick track as before, so nothing feeds back) weighs the
+two, and the output is their moment-matched mixture (:func:`mixture`): ``w = 0`` is the stick
+track exactly. The largest, not the current one: the estimate is the motion *since contact*,
+and a slip that has stopped has still displaced the object by what the contact-bound estimators
+missed.
 Without a contact-bound estimator there is no second tracker and nothing changes.
 """
 
@@ -26,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusion import se2
+from fusion.chains import voter
 from fusion.trackers.base import Tracker, exact_start
 from fusion.types import Measurement, PoseEstimate
 
@@ -33,7 +37,8 @@ from fusion.types import Measurement, PoseEstimate
 @dataclass(frozen=True)
 class Hypotheses:
     """The two tracks behind a mixed estimate: ``stick`` (every measurement), ``slip`` (no
-    contact-bound one) and ``weight`` = the slip probability that mixed them."""
+    contact-bound one) and ``weight`` = the largest slip probability since contact, which mixed
+    them."""
 
     stick: PoseEstimate
     slip: PoseEstimate
@@ -59,8 +64,14 @@ def mixture_arrays(a: np.ndarray, ca: np.ndarray, b: np.ndarray, cb: np.ndarray,
 
 
 def mixture(stick: PoseEstimate, slip: PoseEstimate, p: float) -> PoseEstimate:
-    """:func:`mixture_arrays` of two estimates (the stamp is the stick track's)."""
+    """:func:`mixture_arrays` of two estimates (the stamp is the stick track's). A slip track
+    too wide to tell anything (:func:`fusion.chains.voter`: no estimator but the contact-bound
+    ones saw the object, e.g. a tactile-only rig whose imprint is flat) leaves the mean at the
+    stick track: its mean is only the motion model's, and moving towards it would report a
+    still object where the markers saw one move. Its covariance is the mixture's all the same."""
     mean, cov = mixture_arrays(stick.pose, stick.covariance, slip.pose, slip.covariance, p)
+    if not voter(slip.covariance):
+        mean = np.asarray(stick.pose, np.float64)
     return PoseEstimate(pose=mean, covariance=cov, stamp=stick.stamp)
 
 
@@ -72,11 +83,13 @@ class SlipHypothesis:
     def __init__(self, *, backend: Tracker, sources: frozenset[str]) -> None:
         self.tracker = backend
         self.sources = frozenset(sources)
-        self.weights: dict[int, float] = {}   # step -> slip probability that mixed it
+        self.weights: dict[int, float] = {}   # step -> the weight that mixed it
+        self.peak = 0.0                        # the largest slip probability since contact
 
     def start(self, *, stamp: float, index: int = 0) -> None:
         self.tracker.start(prior=exact_start(stamp), index=index)
         self.weights = {index: 0.0}
+        self.peak = 0.0
 
     def advance(self, *, index: int, stamp: float) -> None:
         self.tracker.advance(index=index, stamp=stamp)
@@ -87,10 +100,12 @@ class SlipHypothesis:
                 self.tracker.add(measurement=m)
 
     def mix(self, *, index: int, stick: PoseEstimate, probability: float) -> tuple[PoseEstimate, Hypotheses]:
-        """The mixed estimate at ``index`` and the two tracks behind it."""
+        """The mixed estimate at ``index`` and the two tracks behind it (``probability``: the
+        step's slip probability; the weight is the largest since contact)."""
         slip = self.tracker.estimate()
-        self.weights[index] = float(probability)
-        return mixture(stick, slip, probability), Hypotheses(stick=stick, slip=slip, weight=float(probability))
+        self.peak = w = max(self.peak, float(probability))
+        self.weights[index] = w
+        return mixture(stick, slip, w), Hypotheses(stick=stick, slip=slip, weight=w)
 
     def smooth(self, stick: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Offline: the stick track's smoothed poses (T, 3) and covariances (T, 3, 3) mixed with

@@ -122,3 +122,34 @@ def test_stick_agrees_and_smooth_mixes_with_the_online_weights(backend):
         mean, _ = mixture_arrays(stick[0][k], stick[1][k], slip_track[0][k], slip_track[1][k], w)
         np.testing.assert_allclose(poses[k], mean, atol=1e-12)
     assert states[-1].to_dict()["hypotheses"]["weight"] == states[-1].hypotheses.weight
+
+
+def test_the_weight_is_the_largest_slip_probability_since_contact():
+    """A slip that stopped has still displaced the object: the weight never falls back."""
+    from fusion.hypotheses import SlipHypothesis
+    from fusion.trackers import EKFTracker
+    from fusion.types import PoseEstimate
+
+    hyp = SlipHypothesis(backend=EKFTracker(), sources=frozenset({"gel_markers"}))
+    hyp.start(stamp=0.0)
+    stick = PoseEstimate(pose=np.zeros(3), covariance=np.eye(3), stamp=0.0)
+    weights = []
+    for k, p in enumerate((0.1, 0.7, 0.2, 0.9, 0.0), start=1):
+        hyp.advance(index=k, stamp=k / 15.0)
+        weights.append(hyp.mix(index=k, stick=stick, probability=p)[1].weight)
+    assert weights == [0.1, 0.7, 0.7, 0.9, 0.9]
+
+
+def test_a_slip_track_that_saw_nothing_widens_but_does_not_move_the_estimate():
+    """Only the gel markers report (a tactile-only rig on a flat face): under slip nothing
+    knows where the object is, so the estimate keeps the markers' motion and widens."""
+    from fusion.hypotheses import mixture
+    from fusion.types import PoseEstimate
+
+    stick = PoseEstimate(pose=np.array([0.8, 0.0, 0.12]), covariance=np.diag([0.01, 0.01, 1e-4]), stamp=1.0)
+    blind = PoseEstimate(pose=np.zeros(3), covariance=np.diag([900.0, 900.0, 1.0]), stamp=1.0)
+    out = mixture(stick, blind, 0.9)
+    np.testing.assert_array_equal(out.pose, stick.pose)
+    assert out.covariance[0, 0] > 0.9 * 900.0
+    seen = PoseEstimate(pose=np.array([3.0, 0.0, 0.1]), covariance=np.diag([1.0, 1.0, 1e-3]), stamp=1.0)
+    assert mixture(stick, seen, 0.9).pose[0] == pytest.approx(0.8 + 0.9 * 2.2, rel=0.02)

@@ -195,9 +195,10 @@ def test_fused_in_hand_motion_ranks_every_slip_above_every_stable(camera_slip):
     """Issue 15: the fused in-hand motion since contact (the tracker's own estimate, largest over
     the grasp) of every slipping grasp exceeds that of every stable one. The gel markers are
     contact-bound: the estimate mixes the stick track (markers in) and the slip track (markers
-    out) by the slip probability (fusion.hypotheses). Measured, default settings: slips 1.61-9.10
-    mm, stable 0.88-1.25 mm (0.74-2.81 against 0.77-1.05 with the stick track alone); the slip
-    track alone separates as well (slips 3.7-9.1, stable 1.8-2.5)."""
+    out) by the largest slip probability since contact (fusion.hypotheses). Measured, default
+    settings: slips 1.61-9.10 mm, stable 0.88-1.26 mm (0.74-2.81 against 0.77-1.05 with the
+    stick track alone); at the last step 1.47-9.10 against 0.88-1.24; the slip track alone
+    separates as well (slips 3.7-9.1, stable 1.8-2.5)."""
     from eval.commands.slip import SHIPPED, default_checkpoint
 
     if default_checkpoint(SHIPPED) is None:
@@ -205,7 +206,9 @@ def test_fused_in_hand_motion_ranks_every_slip_above_every_stable(camera_slip):
     grasps = camera_slip["default"]["grasps"].values()
     slips = [g["max_motion_mm"] for g in grasps if g["slip_label"]]
     stable = [g["max_motion_mm"] for g in grasps if not g["slip_label"]]
-    assert min(slips) > max(stable)   # measured 1.61 > 1.25
+    assert min(slips) > max(stable)   # measured 1.61 > 1.26
+    final = [(g["motion_mm"], g["slip_label"]) for g in grasps]
+    assert min(m for m, s in final if s) > max(m for m, s in final if not s)   # 1.47 > 1.24
     assert camera_slip["default"]["auc"]["fused_motion"] == 1.0
     stick = [g["max_stick_motion_mm"] for g in grasps if g["slip_label"]]
     assert min(stick) < max(g["max_stick_motion_mm"] for g in grasps if not g["slip_label"])

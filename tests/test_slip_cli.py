@@ -216,7 +216,8 @@ def test_stick_slip_experiment_scores_the_three_tracks_against_the_truth(dataset
         m = res["pooled"][track]
         assert m["steps"] == 3 * LENGTH and m["ate_trans_mm"] >= 0.0 and 0.0 <= m["coverage95"] <= 1.0
     assert res["grasps"]["slides"]["true_motion_mm"] == 0.0   # the gripper holds still: no truth motion
-    assert json.loads((out / "config.json").read_text())["checkpoint"] is None
+    config = json.loads((out / "config.json").read_text())
+    assert config["checkpoint"] == "none" and config["checkpoint_sha256"] is None
 
 
 def test_stick_slip_tracks_without_hypotheses_are_the_estimate():

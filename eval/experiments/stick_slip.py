@@ -110,6 +110,12 @@ def plot(result: Mapping[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+def _sha256(path: Path) -> str | None:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -134,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     build = tracker_builder(checkpoint=ckpt, backend=args.tracker)
     result = run(ds, names, lambda seq: build(seq)[0], progress=lambda xs: tqdm(xs, desc="stick/slip"))
     gen = ds.attrs.get("generator", {})
-    config = {"data": str(args.data), "checkpoint": None if ckpt is None else str(ckpt),
+    config = {"data": str(args.data), "checkpoint": args.checkpoint,
+              "checkpoint_sha256": None if ckpt is None else _sha256(Path(ckpt)),
               "tracker": args.tracker, "split": args.split, "sequences": len(names),
               "simulated": None if not gen else {
                   "preset": gen["config"].get("preset"), "seed": gen.get("seed"),
