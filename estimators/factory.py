@@ -77,6 +77,9 @@ class InHandConfig(BaseModel):
     # estimators in worker threads (fusion.parallel); deadline_s None = same output as sequential
     parallel: bool = False
     deadline_s: float | None = Field(None, ge=0)
+    # with a contact-bound estimator (gel markers), mix in a track without it by the slip
+    # probability (fusion.hypotheses); False: the single track of every estimator
+    slip_track: bool = True
 
 
 def _dgml(sensor: Mapping[str, Any], params: Mapping[str, Any]) -> Estimator:
@@ -164,4 +167,4 @@ def build(cfg: InHandConfig | Mapping[str, Any], *, sensor: Mapping[str, Any] | 
                           failure_steps=h.failure_steps)
     return InHandTracker(estimators=ests, backend=TRACKERS[cfg.tracker.backend](cfg.tracker),
                          monitor=monitor, strict=cfg.strict, parallel=cfg.parallel,
-                         deadline_s=cfg.deadline_s)
+                         deadline_s=cfg.deadline_s, slip_track=cfg.slip_track)

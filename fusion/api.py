@@ -130,12 +130,12 @@ class InHandTracker:
     output as sequential unless ``deadline_s`` lets a late measurement arrive one step later).
     Estimators with ``contact_bound = True`` (they measure the gel, not the object) get a
     second back-end, a copy of ``backend``, that follows the slip hypothesis without them
-    (:mod:`fusion.hypotheses`).
+    (:mod:`fusion.hypotheses`); ``slip_track=False`` keeps the single track.
     """
 
     def __init__(self, *, estimators: Sequence[Estimator], backend: Tracker | str = "graph",
                  monitor: GateMonitor | None = None, strict: bool = False,
-                 parallel: bool = False, deadline_s: float | None = None) -> None:
+                 parallel: bool = False, deadline_s: float | None = None, slip_track: bool = True) -> None:
         for e in estimators:
             if not isinstance(e, Estimator):
                 raise FusionError(f"estimators: {type(e).__name__} does not implement the Estimator "
@@ -153,7 +153,7 @@ class InHandTracker:
         self._index = -1
         self._pool = EstimatorPool(self.estimators, deadline_s=deadline_s) if parallel else None
         bound = frozenset(e.name for e in self.estimators if getattr(e, "contact_bound", False) is True)
-        self._hypothesis = SlipHypothesis(backend=copy.deepcopy(backend), sources=bound) if bound else None
+        self._hypothesis = SlipHypothesis(backend=_copy(backend), sources=bound) if bound and slip_track else None
 
     def start(self, *, pre_grasp_pose: Any, covariance: Any, gripper_pose: Any = None,
               stamp: float = 0.0, camera: np.ndarray | None = None,
@@ -281,6 +281,15 @@ class InHandTracker:
         if self._hypothesis is not None:
             return self._hypothesis.smooth(self.tracker.smooth())
         return self.tracker.smooth()
+
+
+def _copy(backend: Tracker) -> Tracker:
+    """An unstarted copy of ``backend`` for the slip track (same settings)."""
+    try:
+        return copy.deepcopy(backend)
+    except Exception as exc:  # a custom back-end holding a lock, a device handle, ...
+        raise FusionError(f"backend: {type(backend).__name__} cannot be copied for the slip track of the "
+                          f"contact-bound estimators ({exc}); pass slip_track=False") from None
 
 
 def _result(outcome: Any) -> Any:

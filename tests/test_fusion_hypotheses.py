@@ -153,3 +153,24 @@ def test_a_slip_track_that_saw_nothing_widens_but_does_not_move_the_estimate():
     assert out.covariance[0, 0] > 0.9 * 900.0
     seen = PoseEstimate(pose=np.array([3.0, 0.0, 0.1]), covariance=np.diag([1.0, 1.0, 1e-3]), stamp=1.0)
     assert mixture(stick, seen, 0.9).pose[0] == pytest.approx(0.8 + 0.9 * 2.2, rel=0.02)
+
+
+def test_slip_track_can_be_turned_off_and_an_uncopyable_backend_is_named():
+    import threading
+
+    from fusion import FusionError
+    from fusion.trackers import EKFTracker
+
+    tr = InHandTracker(estimators=[Gel(), Moving(rate=0.3, from_step=10)], backend="ekf", slip_track=False)
+    assert tr._hypothesis is None
+    locked = EKFTracker()
+    locked.lock = threading.Lock()
+    with pytest.raises(FusionError, match="slip_track=False"):
+        InHandTracker(estimators=[Gel()], backend=locked)
+
+
+def test_factory_config_switches_the_slip_track():
+    from estimators.factory import InHandConfig
+
+    assert InHandConfig(estimators=[{"name": "tactile_markers"}]).slip_track is True
+    assert InHandConfig(estimators=[{"name": "tactile_markers"}], slip_track=False).slip_track is False
