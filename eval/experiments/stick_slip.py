@@ -11,7 +11,7 @@ contact against the ground truth, per grasp and pooled.
 
     inhand simulate --preset small --seed 0 --markers --out DATA
     python -m eval.experiments.stick_slip --data DATA --checkpoint dgml/pretrained/dgml.pt \
-        --out OUT [--tracker graph|ekf] [--split eval|all|NAME] [--max-sequences N]
+        --out OUT [--tracker graph|ekf] [--split eval|all|NAME] [--max-sequences N] [--calibration FILE]
 
 ``OUT``: ``config.json`` (the resolved options), ``metrics.json`` (pooled and per grasp),
 ``stick_slip.md`` (the tables) and ``stick_slip.png`` (translation ATE per grasp).
@@ -132,17 +132,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tracker", choices=("graph", "ekf"), default="graph")
     ap.add_argument("--split", default="eval", help="a split of the dataset, or 'all'")
     ap.add_argument("--max-sequences", type=int, default=None)
+    ap.add_argument("--calibration", type=Path, default=None,
+                    help="a calibration file (inhand calibrate-estimators) instead of the shipped default")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     ckpt = default_checkpoint(args.checkpoint)
     ds = Dataset.open(args.data)
     names = (ds.names if args.split == "all" else ds.split(args.split))[: args.max_sequences]
-    build = tracker_builder(checkpoint=ckpt, backend=args.tracker)
+    calibration = None if args.calibration is None else args.calibration.resolve()
+    build = tracker_builder(checkpoint=ckpt, backend=args.tracker, calibration=calibration)
     result = run(ds, names, lambda seq: build(seq)[0], progress=lambda xs: tqdm(xs, desc="stick/slip"))
     gen = ds.attrs.get("generator", {})
     config = {"data": str(args.data), "checkpoint": args.checkpoint,
               "checkpoint_sha256": None if ckpt is None else _sha256(Path(ckpt)),
               "tracker": args.tracker, "split": args.split, "sequences": len(names),
+              "calibration": None if calibration is None else {"file": calibration.name,
+                                                                "sha256": _sha256(calibration)},
               "simulated": None if not gen else {
                   "preset": gen["config"].get("preset"), "seed": gen.get("seed"),
                   "markers": gen["config"].get("tactile", {}).get("markers")}}
