@@ -80,7 +80,9 @@ def _estimate(state: Any, kind: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _scalars(state: Any) -> dict[str, float]:
-    """Gate values and health flags of a state as floats (missing ones are left out)."""
+    """Gate values, the slip probability (and, with contact-bound estimators, the slip track's
+    weight: :mod:`fusion.hypotheses`) and health flags of a state as floats (missing ones are
+    left out)."""
     out: dict[str, float] = {}
     for key in ("alpha", "beta"):
         val = getattr(state, key, None)
@@ -88,6 +90,12 @@ def _scalars(state: Any) -> dict[str, float]:
             val = state.gates.get(key)
         if val is not None and np.isscalar(val):
             out[key] = float(val)
+    slip = getattr(state, "slip", None)
+    if slip is not None and np.isscalar(getattr(slip, "probability", None)):
+        out["slip_probability"] = float(slip.probability)
+    hyp = getattr(state, "hypotheses", None)
+    if hyp is not None and np.isscalar(getattr(hyp, "weight", None)):
+        out["slip_track_weight"] = float(hyp.weight)   # with contact-bound estimators only
     health = getattr(state, "health", None)
     if isinstance(health, Mapping):
         out.update({f"health_{k}": float(bool(v)) for k, v in health.items() if np.isscalar(v)})

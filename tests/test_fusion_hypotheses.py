@@ -174,3 +174,14 @@ def test_factory_config_switches_the_slip_track():
 
     assert InHandConfig(estimators=[{"name": "tactile_markers"}]).slip_track is True
     assert InHandConfig(estimators=[{"name": "tactile_markers"}], slip_track=False).slip_track is False
+
+
+def test_track_output_carries_the_slip_probability_and_the_slip_track_weight():
+    from eval.offline import _scalars
+
+    _, with_gel = _run([Gel(), Moving(rate=0.3, from_step=10)], "ekf", steps=15)
+    row = _scalars(with_gel[-1])
+    assert row["slip_probability"] == with_gel[-1].slip.probability
+    assert row["slip_track_weight"] == with_gel[-1].hypotheses.weight
+    _, without = _run([Moving(rate=0.3, from_step=10)], "ekf", steps=3)
+    assert "slip_track_weight" not in _scalars(without[-1]) and "slip_probability" in _scalars(without[-1])
