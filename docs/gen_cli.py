@@ -135,7 +135,8 @@ steps: ATE / RPE RMSE, ANEES, 95 % coverage of the in-hand and the world pose ag
 paper's ground truth; mean gate values), per grasp `grasps/NAME/{in_hand,world}.tum` (TUM:
 `stamp tx ty tz qx qy qz qw`, metres, readable by evo), `{in_hand,world}_reference.tum`,
 `{in_hand,world}.csv` (pose, covariance upper triangle in mm^2 / mm rad / rad^2, gate values,
-health flags), `track.npz`, `trajectory.png`, and a pose bag (`poses.bag` or `poses/`) with
+`slip_probability`, with gel markers in the set `slip_track_weight` (the weight of the track
+without them, docs/fusion.md), health flags), `track.npz`, `trajectory.png`, and a pose bag (`poses.bag` or `poses/`) with
 `geometry_msgs/PoseWithCovarianceStamped` on `/inhand/NAME/in_hand` (frame `gripper`) and
 `/inhand/NAME/world` (frame `world`), stamped in the recording's ROS time, for RViz and planners.""",
     "export": """\
