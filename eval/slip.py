@@ -200,9 +200,12 @@ def summarise(states: Seq[Any]) -> dict[str, Any]:
 
 
 def _moved(poses: Seq[np.ndarray]) -> tuple[list[float], list[float]]:
-    """Translation (mm) and |rotation| (deg) of each in-hand pose change since contact."""
-    return ([float(np.hypot(p[0], p[1])) for p in poses],
-            [float(abs(np.rad2deg(p[2]))) for p in poses])
+    """Translation (mm) and |rotation| (deg) of each in-hand pose change since contact
+    (:func:`fusion.slip.motion`)."""
+    from fusion import slip as slip_model
+
+    mm_deg = [slip_model.motion(p) for p in poses]
+    return [m for m, _ in mm_deg], [d for _, d in mm_deg]
 
 
 def _nonrigid(slips: Seq[Any]) -> dict[str, float]:

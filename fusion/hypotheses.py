@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fusion import se2
+from fusion import robust
 from fusion.chains import voter
 from fusion.trackers.base import Tracker, exact_start
 from fusion.types import Measurement, PoseEstimate
@@ -52,15 +52,16 @@ class Hypotheses:
 def mixture_arrays(a: np.ndarray, ca: np.ndarray, b: np.ndarray, cb: np.ndarray, p: float
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Moment-matched mixture ``(1 - p) N(a, ca) + p N(b, cb)`` of two poses (3,) with tangent
-    covariances (3, 3), mm/mm/rad. In ``a``'s tangent, ``d = log(inv(a) b)``: the mean is
-    ``a . exp(p d)``, the covariance ``(1 - p) ca + p cb + p (1 - p) d d^T`` (both covariances
-    taken as given in that tangent: first order in ``d``, whose rotation is a few degrees)."""
+    covariances (3, 3), mm/mm/rad: :func:`fusion.robust.mixture` with weights ``(1 - p, p)``
+    (the mean ``a . exp(p d)``, ``d = log(inv(a) b)``; the covariance the weighted sum of each
+    covariance and its deviation from the mean, ``(1 - p) ca + p cb + p (1 - p) d d^T`` for
+    translations). ``p = 0`` is ``a`` exactly."""
     p = float(np.clip(p, 0.0, 1.0))
     if p == 0.0:
         return np.asarray(a, np.float64), np.asarray(ca, np.float64)
-    d = se2.log(se2.between(a, b))
-    cov = (1.0 - p) * ca + p * cb + p * (1.0 - p) * np.outer(d, d)
-    return se2.compose(a, se2.exp(p * d)), 0.5 * (cov + cov.T)
+    mean, cov, _ = robust.mixture([(np.asarray(a, np.float64), ca), (np.asarray(b, np.float64), cb)],
+                                  [1.0 - p, p])
+    return mean, cov
 
 
 def mixture(stick: PoseEstimate, slip: PoseEstimate, p: float) -> PoseEstimate:

@@ -110,12 +110,6 @@ def plot(result: Mapping[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def _sha256(path: Path) -> str | None:
-    import hashlib
-
-    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
-
-
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -123,8 +117,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from common.atomic import staged_dir
     from eval.commands.slip import SHIPPED, default_checkpoint
+    from estimators.learned_chain import checkpoint_digest
     from eval.slip import tracker_builder
-    from eval.store import Dataset
+    from eval.store import Dataset, sha256_file
 
     ap = argparse.ArgumentParser(prog="python -m eval.experiments.stick_slip")
     ap.add_argument("--data", type=Path, required=True)
@@ -144,10 +139,10 @@ def main(argv: list[str] | None = None) -> int:
     result = run(ds, names, lambda seq: build(seq)[0], progress=lambda xs: tqdm(xs, desc="stick/slip"))
     gen = ds.attrs.get("generator", {})
     config = {"data": str(args.data), "checkpoint": args.checkpoint,
-              "checkpoint_sha256": None if ckpt is None else _sha256(Path(ckpt)),
+              "checkpoint_sha256": None if ckpt is None else checkpoint_digest(ckpt),
               "tracker": args.tracker, "split": args.split, "sequences": len(names),
               "calibration": None if calibration is None else {"file": calibration.name,
-                                                                "sha256": _sha256(calibration)},
+                                                                "sha256": sha256_file(calibration)},
               "simulated": None if not gen else {
                   "preset": gen["config"].get("preset"), "seed": gen.get("seed"),
                   "markers": gen["config"].get("tactile", {}).get("markers")}}
