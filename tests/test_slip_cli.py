@@ -233,3 +233,25 @@ def test_stick_slip_tracks_without_hypotheses_are_the_estimate():
         np.testing.assert_array_equal(tracks[k][0], tracks["estimate"][0])
     row = grasp_row(states, truth)
     assert row["estimate"]["ate_trans_mm"] == 0.0 and row["true_motion_mm"] == pytest.approx(np.hypot(2.0, 0.5))
+
+
+def test_stick_slip_bad_input_is_one_line_and_writes_nothing(dataset, tmp_path, capsys):
+    import dataclasses
+
+    from eval.experiments import stick_slip
+
+    ds, _ = dataset
+    out = tmp_path / "ss"
+    assert stick_slip.main(["--data", str(ds.root), "--checkpoint", "none", "--split", "nope",
+                            "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("stick_slip: ") and "no split 'nope'" in err and "\n" not in err
+    assert not out.exists()
+    blind = Dataset.create(tmp_path / "blind")
+    blind.add(dataclasses.replace(_grasp("no_truth", shift_px=0.0, seed=3), ground_truth=None))
+    assert stick_slip.main(["--data", str(blind.root), "--checkpoint", "none", "--split", "all",
+                            "--out", str(out)]) == 1
+    assert "'no_truth' has no ground truth" in capsys.readouterr().err
+    assert not out.exists()
+    assert stick_slip.main(["--data", str(tmp_path / "missing"), "--out", str(out)]) == 1
+    assert capsys.readouterr().err.startswith("stick_slip: ") and not out.exists()

@@ -25,6 +25,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from eval.errors import EvalError
 from eval.metrics import pool_tracking, tracking_metrics
 
 TRACKS = ("estimate", "stick", "slip")
@@ -68,6 +69,8 @@ def run(dataset: Any, names: Sequence[str], make_tracker: Callable[[Any], Any], 
     rows, data = {}, {}
     for name in progress(names):
         seq = dataset.load(name)
+        if seq.ground_truth is None:
+            raise EvalError(f"{dataset.root}: grasp {name!r} has no ground truth to score the tracks against")
         states = track_states(make_tracker(seq), seq)
         truth = np.asarray(seq.ground_truth, np.float64)[: len(states)]
         rows[name], data[name] = grasp_row(states, truth), (tracks_of(states), truth)
@@ -110,16 +113,36 @@ def plot(result: Mapping[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+def _config(args: Any, ds: Any, ckpt: Path | None, calibration: Path | None, n: int) -> dict[str, Any]:
+    """The resolved options of a run, with the digests of what it read (config.json)."""
+    from estimators.learned_chain import checkpoint_digest
+    from eval.store import sha256_file
+
+    gen = ds.attrs.get("generator", {})
+    return {"data": str(args.data), "checkpoint": args.checkpoint,
+            "checkpoint_sha256": None if ckpt is None else checkpoint_digest(ckpt),
+            "tracker": args.tracker, "split": args.split, "sequences": n,
+            "calibration": None if calibration is None else {"file": calibration.name,
+                                                              "sha256": sha256_file(calibration)},
+            "simulated": None if not gen else {
+                "preset": gen["config"].get("preset"), "seed": gen.get("seed"),
+                "markers": gen["config"].get("tactile", {}).get("markers")}}
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Known errors (a bad dataset, split, checkpoint or calibration, a grasp without ground
+    truth, an OUT that is not a previous result) are one line on stderr and exit 1, with
+    nothing written (the result is staged and swapped in whole)."""
     import argparse
+    import sys
 
     from tqdm import tqdm
 
     from common.atomic import staged_dir
+    from estimators.errors import EstimatorError
     from eval.commands.slip import SHIPPED, default_checkpoint
-    from estimators.learned_chain import checkpoint_digest
     from eval.slip import tracker_builder
-    from eval.store import Dataset, sha256_file
+    from eval.store import Dataset
 
     ap = argparse.ArgumentParser(prog="python -m eval.experiments.stick_slip")
     ap.add_argument("--data", type=Path, required=True)
@@ -131,26 +154,22 @@ def main(argv: list[str] | None = None) -> int:
                     help="a calibration file (inhand calibrate-estimators) instead of the shipped default")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
-    ckpt = default_checkpoint(args.checkpoint)
-    ds = Dataset.open(args.data)
-    names = (ds.names if args.split == "all" else ds.split(args.split))[: args.max_sequences]
-    calibration = None if args.calibration is None else args.calibration.resolve()
-    build = tracker_builder(checkpoint=ckpt, backend=args.tracker, calibration=calibration)
-    result = run(ds, names, lambda seq: build(seq)[0], progress=lambda xs: tqdm(xs, desc="stick/slip"))
-    gen = ds.attrs.get("generator", {})
-    config = {"data": str(args.data), "checkpoint": args.checkpoint,
-              "checkpoint_sha256": None if ckpt is None else checkpoint_digest(ckpt),
-              "tracker": args.tracker, "split": args.split, "sequences": len(names),
-              "calibration": None if calibration is None else {"file": calibration.name,
-                                                                "sha256": sha256_file(calibration)},
-              "simulated": None if not gen else {
-                  "preset": gen["config"].get("preset"), "seed": gen.get("seed"),
-                  "markers": gen["config"].get("tactile", {}).get("markers")}}
-    with staged_dir(args.out, markers=(MARKER,)) as tmp:
-        (tmp / "config.json").write_text(json.dumps(config, indent=1))
-        (tmp / MARKER).write_text(json.dumps(result, indent=1))
-        (tmp / "stick_slip.md").write_text(report(result))
-        plot(result, tmp / "stick_slip.png")
+    try:
+        ckpt = default_checkpoint(args.checkpoint)
+        ds = Dataset.open(args.data)
+        names = (ds.names if args.split == "all" else ds.split(args.split))[: args.max_sequences]
+        calibration = None if args.calibration is None else args.calibration.resolve()
+        build = tracker_builder(checkpoint=ckpt, backend=args.tracker, calibration=calibration)
+        result = run(ds, names, lambda seq: build(seq)[0], progress=lambda xs: tqdm(xs, desc="stick/slip"))
+        config = _config(args, ds, ckpt, calibration, len(names))
+        with staged_dir(args.out, markers=(MARKER,)) as tmp:
+            (tmp / "config.json").write_text(json.dumps(config, indent=1))
+            (tmp / MARKER).write_text(json.dumps(result, indent=1))
+            (tmp / "stick_slip.md").write_text(report(result))
+            plot(result, tmp / "stick_slip.png")
+    except (EvalError, EstimatorError, FileExistsError, OSError) as exc:
+        print(f"stick_slip: {exc}", file=sys.stderr)
+        return 1
     print(report(result).split("\n\n")[0])
     return 0
 
