@@ -210,8 +210,7 @@ class TactileICPEstimator:
         return np.column_stack([p_hand[keep], cfg.depth_weight * vals[keep]])
 
     def _set_reference(self, z: np.ndarray) -> None:
-        cfg = self.config
-        self.ref_z, self.ref_samples = z, geo.grid_samples(z, self.affine, cfg.grid_step_px)
+        self.ref_z, self._ref_samples = z, None   # built on first use: a flat step needs none
         # the map samples every map_step_px: point-to-point ICP between two equally sparse
         # samplings of one surface is biased towards zero motion by the sample spacing. Its
         # relief points also measure the overlap (both paths: the same keyframes)
@@ -219,6 +218,13 @@ class TactileICPEstimator:
         if self.direct is None:  # the direct path builds the cloud on use, the KISS map on fallback
             self._build_map()
         self._last_motion = np.zeros(3)
+
+    @property
+    def ref_samples(self):
+        """The keyframe's :func:`estimators.geometry.grid_samples` (built on first use)."""
+        if self._ref_samples is None:
+            self._ref_samples = geo.grid_samples(self.ref_z, self.affine, self.config.grid_step_px)
+        return self._ref_samples
 
     @property
     def ref_cloud(self) -> np.ndarray:

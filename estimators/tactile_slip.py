@@ -223,8 +223,7 @@ class TactileSlipEstimator:
         self.ref = img
         self.ref_markers = _blobs(img[1], self.config) if self.config.method == "markers" else None
         self._spacing = _spacing(self.ref_markers) if self.ref_markers is not None and len(self.ref_markers) > 1 else 0.0
-        self._ref_samples = (geo.grid_samples(img[0], self.affine, self.config.grid_step_px)
-                             if self.config.method == "imprint" else None)
+        self._ref_samples = None   # the imprint's grid samples, built on first use (_imprint_fit)
         self._last_motion = np.zeros(3)
 
     # -- imprint (ECC) ------------------------------------------------------------------
@@ -267,6 +266,8 @@ class TactileSlipEstimator:
 
     def _imprint_fit(self, ref, cur, warp) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
+        if self._ref_samples is None:   # a flat or lost step never gets here: no samples built
+            self._ref_samples = geo.grid_samples(ref, self.affine, cfg.grid_step_px)
         motion, cov, _ = geo.direct_fit(self._ref_samples, cur, warp, self.affine,
                                         floor=cfg.floor_px, max_std=cfg.max_std,
                                         max_independent=cfg.max_independent,

@@ -10,9 +10,12 @@ Conventions follow ``gtsam.Pose2``: ``compose(a, b) = a * b`` applies ``b`` in t
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 _SMALL = 1e-9
+_TWO_PI = 2.0 * math.pi
 
 
 def _as_pose(p: np.ndarray) -> np.ndarray:
@@ -29,6 +32,19 @@ def wrap_angle(theta: np.ndarray) -> np.ndarray:
     return np.where(wrapped <= -np.pi, wrapped + 2.0 * np.pi, wrapped)
 
 
+def _wrap(theta: float) -> float:
+    """:func:`wrap_angle` of one float, in the same operations (Python's float ``%`` is
+    numpy's ``mod``: fmod, then the divisor's sign), so the result is the same bit for bit."""
+    wrapped = (theta + math.pi) % _TWO_PI - math.pi
+    return wrapped + _TWO_PI if wrapped <= -math.pi else wrapped
+
+
+def _single(p) -> bool:
+    """Whether ``p`` is one float64 pose (3,): the trackers' and estimators' usual case, where
+    numpy's per-call overhead is most of the cost and plain floats give the same bits."""
+    return type(p) is np.ndarray and p.shape == (3,) and p.dtype == np.float64
+
+
 def identity(shape: tuple[int, ...] = ()) -> np.ndarray:
     """Identity poses, shape ``shape + (3,)``."""
     return np.zeros(tuple(shape) + (3,), dtype=np.float64)
@@ -36,6 +52,11 @@ def identity(shape: tuple[int, ...] = ()) -> np.ndarray:
 
 def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a * b`` for poses ``(..., 3)``; broadcasts."""
+    if _single(a) and _single(b):
+        ax, ay, at = a.tolist()
+        bx, by, bt = b.tolist()
+        c, s = math.cos(at), math.sin(at)
+        return np.array([ax + c * bx - s * by, ay + s * bx + c * by, _wrap(at + bt)])
     a, b = _as_pose(a), _as_pose(b)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
@@ -45,6 +66,10 @@ def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def inverse(a: np.ndarray) -> np.ndarray:
     """``inv(a)`` for poses ``(..., 3)``."""
+    if _single(a):
+        ax, ay, at = a.tolist()
+        c, s = math.cos(at), math.sin(at)
+        return np.array([-(c * ax + s * ay), -(-s * ax + c * ay), _wrap(-at)])
     a = _as_pose(a)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     x = -(c * a[..., 0] + s * a[..., 1])
@@ -112,6 +137,10 @@ def adjoint(p: np.ndarray) -> np.ndarray:
     Moves a tangent vector (and so a covariance, ``Ad P Ad^T``) from the frame of ``p`` into
     the frame that ``p`` is expressed in: ``p * exp(xi) = exp(Ad(p) xi) * p``.
     """
+    if _single(p):
+        x, y, t = p.tolist()
+        c, s = math.cos(t), math.sin(t)
+        return np.array([[c, -s, y], [s, c, -x], [0.0, 0.0, 1.0]])
     p = _as_pose(p)
     c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
     ad = np.zeros(p.shape[:-1] + (3, 3))

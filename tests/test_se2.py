@@ -99,3 +99,21 @@ def test_cumulative_compose_chains_deltas():
     deltas = np.array([[1.0, 0.0, np.pi / 2], [1.0, 0.0, 0.0]])
     out = se2.cumulative_compose(deltas)
     assert np.allclose(out[-1], [1.0, 1.0, np.pi / 2])
+
+
+wide = st.floats(-1e4, 1e4, allow_nan=False)
+edge = st.sampled_from([np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 2 * np.pi, 0.0, -0.0, np.nextafter(np.pi, 4.0),
+                        np.nextafter(-np.pi, -4.0), 1e-300])
+any_angle = st.one_of(wide, edge)
+any_pose = st.tuples(wide, wide, any_angle).map(lambda p: np.array(p, dtype=np.float64))
+
+
+@settings(max_examples=400)
+@given(any_pose, any_pose)
+def test_single_pose_path_is_the_batched_path_bit_for_bit(a, b):
+    # one (3,) pose takes the plain-float path (fusion.se2._single); a (1, 3) batch the numpy one
+    one = lambda f, *p: f(*p)  # noqa: E731
+    batch = lambda f, *p: f(*(q[None] for q in p))[0]  # noqa: E731
+    for f, args in ((se2.compose, (a, b)), (se2.inverse, (a,)), (se2.between, (a, b)), (se2.adjoint, (a,))):
+        assert np.array_equal(one(f, *args), batch(f, *args)), f.__name__
+    assert se2._wrap(float(a[2])) == float(se2.wrap_angle(a[2]))
