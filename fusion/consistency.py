@@ -8,6 +8,7 @@ covariance in this project), or as given for residual vectors.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +16,7 @@ from scipy import stats
 
 from fusion import se2
 from fusion.errors import FusionError
+from fusion.types import Measurement, derived
 
 
 def pose_errors(estimates: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -114,6 +116,39 @@ def chain_factor(extras, hop: int) -> np.ndarray:
     b = np.array([float(extras.get(k, 0.0)) for k in CHAIN_B])
     length = np.array([float(extras.get(k, np.inf)) for k in CHAIN_L])
     return np.maximum(a + 2.0 * b * persistence(max(int(hop), 0), length), CHAIN_FLOOR)
+
+
+def first_hop(m: Measurement) -> Measurement:
+    """``m`` as the first hop of its source's chain claims it: covariance scaled by the chain
+    model at hop 0 (``a``, :func:`chain_factor`) plus the hop's own share of a scale error
+    (``sigma^2 |z|^2`` along ``z``, :func:`scale_covariance`, no motion before it),
+    ``extras["scale_var"]`` set to that share. The chain's growth (``2 b g_L(j)``) and the scale
+    error's cross term with the motion since contact model how hop errors add up along a chain;
+    a test of one measurement against another over a common span involves no chain, so the
+    robust step weighs its pair and innovation tests by this claim and fuses the chained one.
+    ``a`` is fitted at 99 % coverage of each hop bin (:mod:`estimators.chain_calibration`), so the
+    99.9 % gate weighs a claim honest in its tail. Scalar arithmetic: it runs per measurement."""
+    if not informative(m):
+        return m
+    ex = m.extras
+    f = [max(float(ex.get(k, 1.0)), CHAIN_FLOOR) for k in CHAIN_A]   # a + 2 b g_L(0) = a
+    sigma = float(ex.get(SCALE_SIGMA, 0.0))
+    if f == [1.0, 1.0, 1.0] and not sigma > 0.0:
+        return m
+    s = [math.sqrt(v) for v in f]
+    c = m.covariance.tolist()
+    cov = [[c[i][j] * s[i] * s[j] for j in range(3)] for i in range(3)]
+    x, y, th = m.mean.tolist()
+    n2 = x * x + y * y
+    if not (sigma > 0.0 and n2 > 0.0):
+        return derived(m, covariance=np.array(cov))
+    var = sigma * sigma * n2
+    n, ct, st = math.sqrt(n2), math.cos(th), math.sin(th)
+    w = (ct * x / n + st * y / n, -st * x / n + ct * y / n)
+    for i in range(2):
+        for j in range(2):
+            cov[i][j] += var * w[i] * w[j]
+    return derived(m, covariance=np.array(cov), extras={**ex, SCALE_VAR: var})
 
 
 def persistence(hop, length) -> np.ndarray:

@@ -100,6 +100,21 @@ class Measurement:
         object.__setattr__(self, "health", tuple(str(h) for h in self.health))
 
 
+def derived(m: Measurement, *, covariance: np.ndarray, extras: Mapping[str, float] | None = None
+            ) -> Measurement:
+    """``m`` with another (3, 3) covariance and extras, without ``__post_init__``'s checks (about
+    30 us): only for a value derived from a checked measurement by operations that keep it
+    valid, e.g. a congruence by a positive diagonal plus a PSD term (the robust step's test
+    claims, :func:`fusion.consistency.first_hop`). ``covariance`` is made read-only."""
+    out = object.__new__(Measurement)
+    covariance.setflags(write=False)
+    for name, value in (("mean", m.mean), ("covariance", covariance), ("i0", m.i0), ("i1", m.i1),
+                        ("t0", m.t0), ("t1", m.t1), ("source", m.source),
+                        ("extras", dict(m.extras if extras is None else extras)), ("health", m.health)):
+        object.__setattr__(out, name, value)
+    return out
+
+
 @dataclass(frozen=True)
 class PoseEstimate:
     """A pose (3,) float64 (mm, mm, rad) with its (3, 3) covariance at ``stamp`` seconds."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -215,3 +217,71 @@ def test_scalar_mahalanobis_matches_numpy():
         s, r = a @ a.T + 1e-9 * np.eye(3), rng.normal(size=3)
         assert mahalanobis3(r, s) == pytest.approx(float(r @ np.linalg.solve(s, r)), rel=1e-6)
     assert mahalanobis3(np.ones(3), -np.eye(3)) == float("inf")
+
+
+def _window(truth, t0, t1, *, bias, extras):
+    z = se2.compose(se2.between(truth[t0], truth[t1]), np.asarray(bias, float))
+    return Measurement(mean=z, covariance=COV, i0=t0, i1=t1, t0=float(t0), t1=float(t1),
+                       source="window", extras=extras)
+
+
+def _biased_windows(name: str, tested_as_chained: bool, monkeypatch, bias=1.0):
+    """Two honest odometries and a chained window source (5-step hops, a chain term that has
+    widened hop 20 by 200 x) that is 1 mm off from step 100 on: 10 sigma of its own claim for
+    one hop, 0.7 sigma of its chained one."""
+    if tested_as_chained:   # the rule before: tests weighed each input by its chained covariance
+        monkeypatch.setattr(TRACKERS[name], "tested", lambda self, m: m)
+    T, steps = 150, truth_steps(150, seed=11)
+    truth = np.vstack([np.zeros((1, 3)), se2.cumulative_compose(steps)])
+    rng = np.random.default_rng(12)
+    extras = {"chain_b_x": 5.0, "chain_b_y": 5.0, "chain_b_theta": 5.0}
+
+    def make(t):
+        out = [odometry(steps, t, source="a", rng=rng), odometry(steps, t, source="b", rng=rng)]
+        if t % 5 == 0:
+            out.append(_window(truth, t - 5, t, bias=(bias, 0.0, 0.0) if t > 100 else (0.0, 0.0, 0.0),
+                               extras=extras))
+        return out
+
+    return run(TRACKERS[name](), T, make)
+
+
+@pytest.mark.parametrize("name", TRACKERS)
+def test_a_chained_input_is_tested_by_its_claim_for_one_hop(name, monkeypatch):
+    """The chain term widens a hop so that a chain of them claims its correlated error; one
+    window tested against the others over a common span involves no chain, so the robust step
+    weighs the test by the first-hop claim (``fusion.consistency.first_hop``) and fuses the
+    chained covariance. The same biased windows pass every test under their chained claim."""
+    tr = _biased_windows(name, False, monkeypatch)
+    honest = _biased_windows(name, False, monkeypatch, bias=0.0)
+    assert honest.health.counters().downweighted == 0
+    assert tr.health.counters().downweighted >= 8 and tr.fusion.reliability.weight("window") < 0.5
+    pull = float(np.linalg.norm(tr.estimate().pose[:2] - honest.estimate().pose[:2]))
+    monkeypatch.undo()
+    old = _biased_windows(name, True, monkeypatch)
+    assert old.health.counters().downweighted == 0 and old.fusion.reliability.weight("window") == 1.0
+    old_pull = float(np.linalg.norm(old.estimate().pose[:2] - honest.estimate().pose[:2]))
+    assert pull < 0.25 * old_pull, (pull, old_pull)
+
+
+def test_first_hop_claim_is_the_chain_model_at_hop_zero_plus_the_hops_own_scale_share():
+    from fusion.consistency import SCALE_VAR, chain_factor, first_hop
+
+    z = np.array([3.0, 4.0, 0.1])
+    extras = {"chain_a_x": 2.0, "chain_a_theta": 3.0, "chain_b_x": 0.5, "scale_sigma": 0.01}
+    m = Measurement(mean=z, covariance=COV, i0=0, i1=5, t0=0.0, t1=5.0, source="s", extras=extras)
+    f = first_hop(m)
+    np.testing.assert_allclose(chain_factor(extras, 0), [2.0, 1.0, 3.0])
+    assert f.extras[SCALE_VAR] == pytest.approx(0.01 ** 2 * 25.0)
+    # the scale share lies along the measured translation (rotated into the tangent of z)
+    np.testing.assert_allclose(np.diag(f.covariance)[2], 3.0 * COV[2, 2])
+    assert np.trace(f.covariance[:2, :2]) == pytest.approx(2.0 * COV[0, 0] + COV[1, 1] + 0.01 ** 2 * 25.0)
+    # the scalar arithmetic is the numpy composition of the chain term and the scale share
+    from fusion.consistency import chain_scaled, scale_covariance
+    np.testing.assert_allclose(f.covariance, chain_scaled(COV, chain_factor(extras, 0))
+                               + scale_covariance(z, 0.01 ** 2 * 25.0), rtol=1e-12, atol=1e-18)
+    assert not f.covariance.flags.writeable and f.i0 == 0 and f.i1 == 5 and f.source == "s"
+    plain = dataclasses.replace(m, extras={})
+    assert first_hop(plain) is plain                  # no chain, no scale: the measurement itself
+    lost = dataclasses.replace(m, covariance=np.diag([1e6, 1e6, 10.0]))
+    assert first_hop(lost) is lost                    # a lost measurement is tested as it is

@@ -18,7 +18,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from fusion.consistency import (SCALE_SIGMA, SCALE_VAR, chain_factor, chain_scaled, informative,
+from fusion.consistency import (SCALE_SIGMA, SCALE_VAR, chain_factor, chain_scaled, first_hop, informative,
                                 scale_covariance, scale_variance)
 from fusion.errors import FusionError
 from fusion.health import TrackerHealth
@@ -130,6 +130,7 @@ class BaseTracker(Tracker):
         self._pending = []
         self._anchors: dict[str, tuple[int, int, bool]] = {}   # source -> (i0, i1, sliding)
         self._hops: dict[str, tuple[int, int, int]] = {}   # source -> (anchor, hop, end): chain terms
+        self._tested: dict[int, tuple[Measurement, Measurement]] = {}   # pending -> its first-hop claim
         self.fusion = RobustStep(self)
         self._start(prior)
 
@@ -175,18 +176,27 @@ class BaseTracker(Tracker):
             self.health.reject("stale")
             return False
         self._note_anchor(m)
+        first: Measurement | None = first_hop(m)
         m = self._chained(m)
         if not self._has(m.i0):
             c = self._reanchor_to(m.i0)
             if c is None:
                 self.health.reject("stale")
                 return False
-            m = self._reanchor(m, c)
+            m, first = self._reanchor(m, c), None   # tested as chained: conservative
         if self.gate_chi2 is None:
             self._commit(m, [m], None)
         else:
             self._pending.append(m)
+            if first is not None and first.covariance is not m.covariance:
+                self._tested[id(m)] = (m, first)
         return True
+
+    def tested(self, m: Measurement) -> Measurement:
+        """What the robust tests weigh pending ``m`` by: its source's claim for one hop
+        (:func:`fusion.consistency.first_hop`), not the chained covariance it is fused with."""
+        got = self._tested.get(id(m))
+        return got[1] if got is not None and got[0] is m else m
 
     def _note_anchor(self, m: Measurement) -> None:
         """Remember each source's newest anchor and whether it slides with the steps (a window
@@ -272,6 +282,7 @@ class BaseTracker(Tracker):
         pending, self._pending = self._pending, []
         for i1 in sorted({m.i1 for m in pending}):
             self.fusion.fuse([m for m in pending if m.i1 == i1])
+        self._tested.clear()
 
     def _relative(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
         """Belief of step ``j`` relative to step ``i`` (pose, tangent covariance). Generic: the

@@ -18,6 +18,13 @@ confident input cannot shape the belief an honest one is then judged by):
 3. each resulting measurement's covariance is divided by its source's reliability and scaled
    by DCS against the track (chi-square of its innovation); beyond ``REJECT_INFLATION`` (~31
    sigma) it is refused as an ``outlier``, otherwise it is fused (``downweighted`` if scaled).
+
+The tests of 1-3 weigh each measurement by its source's claim for one hop
+(``tracker.tested``, :func:`fusion.consistency.first_hop`); what is fused carries the chained
+covariance. The chain term widens the ``j``-th hop so that a chain of independent factors
+claims the correlated error the source's chain has; one measurement against another over a
+common span is no chain, and tested by the widened claim a window late in a long grasp passed
+with an error several times its own (docs/robustness.md section 17).
 """
 
 from __future__ import annotations
@@ -95,20 +102,21 @@ class RobustStep:
             for _ in (m for m in group if m.source in drifting):
                 tr.health.reject("outlier")
             group = [m for m in group if m.source not in drifting]
+        tested = shared_input_scaled([tr.tested(m) for m in group])
         group = shared_input_scaled(group)
         if not group:
             return
         c = max(m.i0 for m in group)
-        props = [self._project(m, c) for m in group]
+        props = [self._project(m, c) for m in tested]
         chi = robust.pair_matrix(props)
         if np.all(chi <= phi):
-            plan = self._agreed(group, range(len(group)))
+            plan = self._agreed(group, tested, range(len(group)))
         else:
             members = robust.consensus(chi, phi)
-            plan = [(self._merge(group, props, c), group)] if members is None else \
-                self._agreed(group, members) + self._minority(group, props, members)
-        nis = [tr._innovation(m) for m, _ in plan]   # all against the same pre-step belief
-        for (m, originals), x in zip(plan, nis):
+            plan = [self._merged(group, c)] if members is None else \
+                self._agreed(group, tested, members) + self._minority(group, tested, props, members)
+        nis = [tr._innovation(t) for _, _, t in plan]   # all against the same pre-step belief
+        for (m, originals, _), x in zip(plan, nis):
             inflation = robust.dcs_inflation(x, phi)
             if inflation > REJECT_INFLATION:
                 for o in originals:
@@ -216,15 +224,22 @@ class RobustStep:
         rel, rel_cov = self.tracker._relative(m.i0, c)
         return robust.project(rel, rel_cov, m.mean, m.covariance)
 
-    def _agreed(self, group, members) -> list:
+    def _agreed(self, group, tested, members) -> list:
+        """``(fused, [original], tested)`` for each agreeing member, scaled by its reliability."""
         out = []
         for k in members:
             m = group[k]
             self.reliability.agree(m.source)
-            out.append((_scaled(m, 1.0 / self.reliability.weight(m.source)), [m]))
+            w = 1.0 / self.reliability.weight(m.source)
+            out.append((_scaled(m, w), [m], _scaled(tested[k], w)))
         return out
 
-    def _minority(self, group, props, members) -> list:
+    def _merged(self, group, c: int) -> tuple:
+        """The no-majority mixture of the fused (chained) claims, tested as it is fused."""
+        m = self._merge(group, [self._project(g, c) for g in group], c)
+        return m, group, m
+
+    def _minority(self, group, tested, props, members) -> list:
         z, cov = robust.information_mean([props[k] for k in members])
         out = []
         for k, m in enumerate(group):
@@ -238,7 +253,7 @@ class RobustStep:
             if factor > REJECT_INFLATION / RELIABILITY_FLOOR:   # nothing left of it: refused
                 self.tracker.health.reject("outlier")
                 continue
-            out.append((_scaled(m, factor), [m]))
+            out.append((_scaled(m, factor), [m], _scaled(tested[k], factor)))
         return out
 
     def _merge(self, group, props, c: int) -> Measurement:
