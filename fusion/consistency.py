@@ -137,7 +137,7 @@ def first_hop(m: Measurement) -> Measurement:
         return m
     s = [math.sqrt(v) for v in f]
     c = m.covariance.tolist()
-    cov = [[c[i][j] * s[i] * s[j] for j in range(3)] for i in range(3)]
+    cov = [[c[i][j] * (s[i] * s[j]) for j in range(3)] for i in range(3)]   # exactly symmetric
     x, y, th = m.mean.tolist()
     n2 = x * x + y * y
     if not (sigma > 0.0 and n2 > 0.0):
@@ -147,7 +147,7 @@ def first_hop(m: Measurement) -> Measurement:
     w = (ct * x / n + st * y / n, -st * x / n + ct * y / n)
     for i in range(2):
         for j in range(2):
-            cov[i][j] += var * w[i] * w[j]
+            cov[i][j] += var * (w[i] * w[j])
     return derived(m, covariance=np.array(cov), extras={**ex, SCALE_VAR: var})
 
 

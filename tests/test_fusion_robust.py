@@ -280,6 +280,7 @@ def test_first_hop_claim_is_the_chain_model_at_hop_zero_plus_the_hops_own_scale_
     from fusion.consistency import chain_scaled, scale_covariance
     np.testing.assert_allclose(f.covariance, chain_scaled(COV, chain_factor(extras, 0))
                                + scale_covariance(z, 0.01 ** 2 * 25.0), rtol=1e-12, atol=1e-18)
+    assert np.array_equal(f.covariance, f.covariance.T)   # exactly: derived values are not re-checked
     assert not f.covariance.flags.writeable and f.i0 == 0 and f.i1 == 5 and f.source == "s"
     plain = dataclasses.replace(m, extras={})
     assert first_hop(plain) is plain                  # no chain, no scale: the measurement itself

@@ -29,15 +29,13 @@ with an error several times its own (docs/robustness.md section 17).
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
 from fusion import robust
 from fusion.chains import SourceChains, anchor_reaching, voter
 from fusion.consistency import INPUT_GROUP, SCALE_VAR, SHARED_RHO, informative, scale_covariance
 from fusion.robust import RELIABILITY_FLOOR
-from fusion.types import Measurement
+from fusion.types import Measurement, derived
 
 REJECT_INFLATION = 1e3   # DCS inflation beyond which a measurement carries < 0.1 % of its information
 #: chains that must agree to find another drifting: with two, a wide chain that is itself far
@@ -76,11 +74,13 @@ def _shared(m: Measurement, factor: float, k: int) -> Measurement:
     if not var > 0.0:
         return _scaled(m, factor)
     sc = scale_covariance(m.mean, var)
-    return dataclasses.replace(m, covariance=(m.covariance - sc) * factor + sc * k)
+    return derived(m, covariance=(m.covariance - sc) * factor + sc * k)
 
 
 def _scaled(m: Measurement, factor: float) -> Measurement:
-    return m if factor == 1.0 else dataclasses.replace(m, covariance=m.covariance * factor)
+    """``m`` with its covariance times ``factor`` (> 0, finite: every caller's factor is bounded
+    by the rejection limits), a derived value that needs no re-check (:func:`fusion.types.derived`)."""
+    return m if factor == 1.0 else derived(m, covariance=m.covariance * factor)
 
 
 class RobustStep:
