@@ -22,6 +22,7 @@ from eval.experiments import paper, plots
 from eval.experiments.base import Predictor, eval_groups, run_conditions
 from eval.experiments.dgml_source import CachedPredictor
 from eval.experiments.learning import curves_summary, read_curves
+from eval.experiments.robustness import with_learned_chain
 from eval.experiments.tracking import HOLD, Setup, Source, TrackFn, default_setups, hold, run_tracking
 from eval.report import headline, write_report
 from eval.store import Dataset, atomic_write_text
@@ -256,7 +257,11 @@ def run_evaluation(cfg: EvalConfig, *, predictors: Mapping[str, Predictor] | Non
 
     metrics, details, figs = paper_experiments(ds, groups, predictors, cfg, fig_dir)
     curves, cfigs = learning_experiment(cfg.checkpoints, ckpt_variant, fig_dir)
-    tracking, tdetails, tfigs = tracking_experiment(ds, track_groups, long_ds, sources, trackers, setups,
+    dgml_ckpt = next((p for p, v in ckpt_variant.items() if v == "dgml"), None)
+    # the learned source carries its chained-error term as the factory attaches it (track, demo,
+    # the API), so the tracking tables track what those run
+    tracked = with_learned_chain(sources, checkpoint=dgml_ckpt, calibration=cfg.calibration)
+    tracking, tdetails, tfigs = tracking_experiment(ds, track_groups, long_ds, tracked, trackers, setups,
                                                     cfg, fig_dir, notes)
     figs.update(cfigs), figs.update(tfigs), details.update(tdetails)
     if cfg.robustness:
@@ -266,8 +271,7 @@ def run_evaluation(cfg: EvalConfig, *, predictors: Mapping[str, Predictor] | Non
                                            scenarios=cfg.robustness, max_long=cfg.max_long,
                                            seed=cfg.seed, fig_dir=fig_dir, notes=notes,
                                            progress=_tqdm("robustness"), calibration=cfg.calibration,
-                                           dgml_checkpoint=next((p for p, v in ckpt_variant.items()
-                                                                 if v == "dgml"), None))
+                                           dgml_checkpoint=dgml_ckpt)
         metrics.update(rob), figs.update(rfigs)
     details["findings"] = details.get("findings", []) + tracking_findings(tracking, tdetails.get("long_growth", {}))
     metrics["tracking"] = tracking
