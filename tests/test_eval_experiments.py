@@ -308,6 +308,25 @@ def test_run_evaluation_without_checkpoints_still_reports_tracking(dataset, tmp_
     assert "Table I" not in (tmp_path / "o" / "report.md").read_text()
 
 
+def test_run_evaluation_tracks_the_sources_the_factory_would_build(dataset, tmp_path, monkeypatch):
+    """The tracking tables track the learned source with its chained-error term attached by
+    the factory's rule (``with_learned_chain``), as ``track``, ``demo`` and the API do."""
+    from eval.experiments import runner
+
+    seen = {}
+
+    def chained(sources, *, checkpoint=None, calibration=None):
+        seen.update(checkpoint=checkpoint, names=set(sources))
+        return {**sources, "chained": sources["good"]}
+
+    monkeypatch.setattr(runner, "with_learned_chain", chained)
+    cfg = EvalConfig(data=dataset.root, out=tmp_path / "o", max_sequences=1)
+    m = run_evaluation(cfg, predictors={}, sources={"good": truth_source(0.05)},
+                       trackers={"dr": dead_reckoning}, echo=lambda s: None)
+    assert seen == {"checkpoint": None, "names": {"good"}}
+    assert m["tracking"]["dr/chained"]["normal"] == m["tracking"]["dr/good"]["normal"]
+
+
 def test_findings_follow_the_issues_thresholds():
     acc = lambda t: {"unknown": {"trans_mm": t, "rot_deg": 1.0}}  # noqa: E731
     t1 = {"image": {"normal": acc(3.0)}, "tactile": {"normal": acc(1.0)}, "dgml": {"normal": acc(1.1),
