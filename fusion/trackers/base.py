@@ -176,20 +176,20 @@ class BaseTracker(Tracker):
             self.health.reject("stale")
             return False
         self._note_anchor(m)
-        first: Measurement | None = first_hop(m)
         m = self._chained(m)
-        if not self._has(m.i0):
+        reanchored = not self._has(m.i0)
+        if reanchored:
             c = self._reanchor_to(m.i0)
             if c is None:
                 self.health.reject("stale")
                 return False
-            m, first = self._reanchor(m, c), None   # tested as chained: conservative
+            m = self._reanchor(m, c)
         if self.gate_chi2 is None:
             self._commit(m, [m], None)
-        else:
-            self._pending.append(m)
-            if first is not None and first.covariance is not m.covariance:
-                self._tested[id(m)] = (m, first)
+            return True
+        self._pending.append(m)
+        if not reanchored and m is not measurement:   # a re-anchored one is tested as chained: conservative
+            self._tested[id(m)] = (m, first_hop(measurement))
         return True
 
     def tested(self, m: Measurement) -> Measurement:
