@@ -38,8 +38,8 @@ import numpy as np
 
 from estimators.errors import EstimatorError
 from fusion import se2
-from fusion.consistency import (CHAIN_A, CHAIN_B, CHAIN_FLOOR, CHAIN_L, SCALE_SIGMA, SHARED_RHO,
-                               informative, persistence, scale_covariance, scale_variance)
+from fusion.consistency import (CHAIN_A, CHAIN_B, CHAIN_FLOOR, CHAIN_L, MOTION_K, MOTION_S2, SCALE_SIGMA,
+                               SHARED_RHO, informative, persistence, scale_covariance, scale_variance)
 from fusion.types import Measurement
 
 #: a-grid (log-spaced 1..200), b-grid (0, log-spaced 1e-4..10, and negative, log-spaced
@@ -48,7 +48,7 @@ from fusion.types import Measurement
 A_GRID = np.geomspace(1.0, 200.0, 61)
 B_GRID = np.concatenate([[0.0], np.geomspace(1e-4, 10.0, 81), -np.geomspace(1e-3, 10.0, 41)])
 L_GRID = np.concatenate([np.geomspace(2.0, 4096.0, 12), [np.inf]])
-EXTRA_KEYS = CHAIN_A + CHAIN_B + CHAIN_L + (SHARED_RHO, SCALE_SIGMA)
+EXTRA_KEYS = CHAIN_A + CHAIN_B + CHAIN_L + (SHARED_RHO, SCALE_SIGMA) + MOTION_S2 + MOTION_K
 #: a scale error is fitted from measurements spanning at least SCALE_MIN_MM of true motion, on
 #: grasps with at least SCALE_MIN_MEASUREMENTS of them, and only from SCALE_MIN_GRASPS grasps up
 SCALE_MIN_MM, SCALE_MIN_MEASUREMENTS, SCALE_MIN_GRASPS = 2.0, 5, 5
@@ -72,13 +72,17 @@ class ChainTerm:
     """One source's chained-error model: ``a``, ``b``, ``length`` (``L``, hops; inf: a bias
     constant over the grasp) (3,) per axis (x, y, theta), ``rho`` the correlation with the other
     sources of its input group, ``scale`` the 1-sigma share of its translations it misreads
-    over a grasp (one factor for every hop, :func:`fit_scale`; 0: none)."""
+    over a grasp (one factor for every hop, :func:`fit_scale`; 0: none); ``motion_s2``,
+    ``motion_k`` (3,) a learned source's motion term (:mod:`estimators.motion_term`; k 0: none),
+    applied by the tracker before the chain factor."""
 
     a: tuple[float, float, float] = (1.0, 1.0, 1.0)
     b: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rho: float = 0.0
     length: tuple[float, float, float] = (np.inf, np.inf, np.inf)
     scale: float = 0.0
+    motion_s2: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    motion_k: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         a, b = tuple(float(v) for v in self.a), tuple(float(v) for v in self.b)
@@ -96,12 +100,27 @@ class ChainTerm:
         object.__setattr__(self, "length", n)
         object.__setattr__(self, "rho", float(self.rho))
         object.__setattr__(self, "scale", float(self.scale))
+        try:
+            s2, k = _three(self.motion_s2), _three(self.motion_k)
+        except (TypeError, ValueError):
+            s2 = k = (float("nan"),) * 3
+        if not (min(s2) > 0.0 and min(k) >= 0.0 and np.all(np.isfinite(s2 + k))):
+            raise EstimatorError(f"ChainTerm: expected motion_s2 (3,) > 0 and motion_k (3,) >= 0, "
+                                 f"got {self.motion_s2}, {self.motion_k}")
+        object.__setattr__(self, "motion_s2", s2)
+        object.__setattr__(self, "motion_k", k)
+
+    @property
+    def has_motion(self) -> bool:
+        return max(self.motion_k) > 0.0
 
     def extras(self) -> dict[str, float]:
         finite = {k: v for k, v in zip(CHAIN_L, self.length) if np.isfinite(v)}
         scale = {SCALE_SIGMA: self.scale} if self.scale > 0 else {}
+        motion = {**dict(zip(MOTION_S2, self.motion_s2)), **dict(zip(MOTION_K, self.motion_k))} \
+            if self.has_motion else {}
         return {**dict(zip(CHAIN_A, self.a)), **dict(zip(CHAIN_B, self.b)), **finite,
-                SHARED_RHO: self.rho, **scale}
+                SHARED_RHO: self.rho, **scale, **motion}
 
     def to_dict(self) -> dict:
         """JSON form; ``length`` only when an axis is finite (null = inf), so a term without a
@@ -111,17 +130,21 @@ class ChainTerm:
             out["scale"] = self.scale
         if any(np.isfinite(self.length)):
             out["length"] = [v if np.isfinite(v) else None for v in self.length]
+        if self.has_motion:
+            out["motion"] = {"s2": list(self.motion_s2), "k": list(self.motion_k)}
         return out
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "ChainTerm":
-        unknown = sorted(set(d) - {"a", "b", "rho", "length", "scale"})
-        if unknown:
-            raise EstimatorError(f"ChainTerm: unknown field(s) {unknown} (expected a, b, rho, "
-                                 f"length, scale)")
+        unknown = sorted(set(d) - {"a", "b", "rho", "length", "scale", "motion"})
+        motion = d.get("motion", {})
+        if unknown or not isinstance(motion, Mapping) or set(motion) - {"s2", "k"}:
+            raise EstimatorError(f"ChainTerm: unknown field(s) {unknown or sorted(motion)} (expected "
+                                 f"a, b, rho, length, scale, motion {{s2, k}})")
         length = _three(np.inf if v is None else float(v) for v in d.get("length", (None,) * 3))
         return cls(a=tuple(d.get("a", (1.0,) * 3)), b=tuple(d.get("b", (0.0,) * 3)),
-                   rho=float(d.get("rho", 0.0)), length=length, scale=float(d.get("scale", 0.0)))
+                   rho=float(d.get("rho", 0.0)), length=length, scale=float(d.get("scale", 0.0)),
+                   motion_s2=tuple(motion.get("s2", (1.0,) * 3)), motion_k=tuple(motion.get("k", (0.0,) * 3)))
 
 
 def with_chain(meas: Measurement, term: ChainTerm | None) -> Measurement:

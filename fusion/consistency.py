@@ -97,6 +97,12 @@ INPUT_GROUP = {"tactile_slip": "tactile", "tactile_icp": "tactile", "tactile_mar
 #: section 14); and the key under which a tracker records the variance it added for it (mm^2)
 SCALE_SIGMA = "scale_sigma"
 SCALE_VAR = "scale_var"
+#: Measurement.extras keys of a learned source's motion term (estimators.chain_calibration):
+#: per axis, its window's variance is ``s2 var + (k |motion|)^2``, ``motion`` the window's true
+#: motion, which a tracker estimates from its belief over the window (docs/robustness.md
+#: section 18): DGML under-reads fast turns while its gate covariance stays flat
+MOTION_S2 = ("motion_s2_x", "motion_s2_y", "motion_s2_theta")
+MOTION_K = ("motion_k_x", "motion_k_y", "motion_k_theta")
 #: a measurement claiming more than this std (mm, mm, rad) says "cannot tell" (lost / blind)
 UNINFORMATIVE_STD = (100.0, 100.0, 1.0)
 
@@ -194,3 +200,41 @@ def scale_covariance(mean: np.ndarray, var: float) -> np.ndarray:
     ux, uy = z[0] / n, z[1] / n
     w = np.array([c * ux + s * uy, -s * ux + c * uy, 0.0])
     return float(var) * np.outer(w, w)
+
+
+# --------------------------------------------------------------------------- motion terms
+def has_motion_term(m) -> bool:
+    """True when ``m`` carries a motion term (:data:`MOTION_K`) and is informative."""
+    return MOTION_K[0] in m.extras and informative(m)
+
+
+def motion_scaled(m: Measurement, motion, motion_var) -> Measurement:
+    """``m`` with the motion term of its extras applied: covariance ``S C S + diag(k^2 (motion^2
+    + motion_var))``, ``S = diag(sqrt(s2))``; ``motion`` (3,) the best estimate of the true
+    motion over ``m``'s span (mm, mm, rad, in ``m``'s anchor frame; the fit regressed on the
+    true one), ``motion_var`` (3,) its variance, so an uncertain regressor widens the claim as
+    the expected square does. Unchanged without a term. Scalar arithmetic (per measurement)."""
+    if not has_motion_term(m):
+        return m
+    ex = m.extras
+    s = [math.sqrt(max(float(ex.get(k, 1.0)), 0.0)) for k in MOTION_S2]
+    k = [float(ex.get(key, 0.0)) for key in MOTION_K]
+    c = m.covariance.tolist()
+    cov = [[c[i][j] * (s[i] * s[j]) for j in range(3)] for i in range(3)]
+    for i in range(3):
+        cov[i][i] += k[i] * k[i] * (float(motion[i]) ** 2 + max(float(motion_var[i]), 0.0))
+    return derived(m, covariance=np.array(cov))
+
+
+def window_motion(z: np.ndarray, c: np.ndarray, belief: np.ndarray | None = None,
+                  belief_cov: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Best estimate (3,) of a window's true motion and its variance (3,): the information
+    mean of the measurement ``z`` (covariance ``c``) and, when given, the tracker's belief over
+    the same span (``belief``, ``belief_cov``), both as vectors (windows turn < 30 deg, where
+    the tangent and the vector difference agree to first order). Without a belief (a learned
+    source alone, or its anchor no longer held) it is the measurement itself."""
+    if belief is None or belief_cov is None:
+        return np.asarray(z, np.float64), np.diag(c).copy()
+    ic, ib = np.linalg.inv(c), np.linalg.inv(belief_cov + 1e-12 * np.eye(3))
+    p = np.linalg.inv(ic + ib)
+    return p @ (ic @ z + ib @ belief), np.diag(p).copy()

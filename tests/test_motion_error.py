@@ -82,3 +82,13 @@ def test_fit_motion_term_finds_a_motion_proportional_error_and_none_where_there_
     assert fit[0]["k"] == pytest.approx(0.4, rel=0.1) and fit[0]["s2"] == pytest.approx(1.0, rel=0.2)
     assert fit[0]["nees_top10_before"] > 5 * fit[0]["nees_top10_after"]
     assert fit[1]["k"] < 0.05 and fit[1]["s2"] == pytest.approx(1.0, rel=0.1)
+
+
+def test_with_term_widens_the_claim_by_the_true_rotation():
+    from eval.experiments.motion_error import with_term
+
+    rows = np.array([[0.0, 0.1, 2.0, 0.0], [20.0, 5.0, 2.0, 15.0]])
+    out = with_term(rows, 1.0, 0.2)
+    np.testing.assert_allclose(out[:, 2], [2.0, np.hypot(2.0, 4.0)])
+    np.testing.assert_array_equal(out[:, [0, 1, 3]], rows[:, [0, 1, 3]])
+    assert rows[1, 2] == 2.0                      # a copy

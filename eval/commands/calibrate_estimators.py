@@ -5,8 +5,9 @@ Two passes, both the pipelines' own functions (nothing re-implemented here):
 1. per-measurement models of the classical estimators on held-out residuals
    (:func:`eval.pipelines.calibrate_classical.calibrate_dataset`: fit on ``--fit-split``, NEES /
    95 % coverage measured on ``--test-split``, before and after);
-2. the chained terms (``withhold_below``, ``chain``; DGML's chain term with a checkpoint) on
-   whole grasps of known objects (:func:`eval.pipelines.calibrate_chain.fit_dataset`).
+2. the chained terms (``withhold_below``, ``chain``; with a checkpoint DGML's motion term and
+   its chain term on top, :mod:`estimators.motion_term`) on whole grasps of known objects
+   (:func:`eval.pipelines.calibrate_chain.fit_dataset`).
 
 :class:`EstimatorPass` composes the two; ``inhand calibrate`` runs the same pass after fitting
 DGML's gate law (its DGML chain term on the calibrated checkpoint). The file is what a sensor
@@ -113,7 +114,8 @@ class EstimatorPass:
         if self.chain:
             models, record["chain_fit"] = fit_dataset(
                 ds, models, splits=list(self.chain_splits) if self.classical else [],
-                sequences=self.sequences, checkpoint=checkpoint, learned_splits=list(self.learned_splits))
+                sequences=self.sequences, checkpoint=checkpoint, learned_splits=list(self.learned_splits),
+                motion=checkpoint is not None)
         return models, record
 
 

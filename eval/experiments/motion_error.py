@@ -60,43 +60,42 @@ def by_motion(rows: np.ndarray, edges: Sequence[float] = EDGES_DEG) -> list[dict
     return out
 
 
-def axis_rows(ds: Dataset, names: Iterable[str], source: Source) -> tuple[np.ndarray, ...]:
+def axis_rows(ds: Dataset, names: Iterable[str], source: Source, *, regressor: str = "true"
+              ) -> tuple[np.ndarray, ...]:
     """Per informative measurement of ``source``: the (N, 3) error (measured minus
-    :func:`true_change`, mm/mm/rad), the (N, 3) claimed variances and the (N, 3) absolute
-    measured motion, for :func:`fit_motion_term`."""
+    :func:`true_change`, mm/mm/rad), the (N, 3) claimed variances and the (N, 3) absolute motion
+    (``regressor`` "true": the true one, as the shipped term is fitted; "measured": the
+    measurement's own, the shrunk reading section 11 of docs/robustness.md found unstable),
+    for :func:`fit_motion_term`."""
+    from estimators.motion_term import motion_rows
     from fusion.consistency import informative
 
-    err, var, pred = [], [], []
+    grasps = []
     for name in names:
         seq = ds.load(name)
-        dp = motion_since_contact(reference_poses(seq))
-        for m in (m for m in source(seq) if informative(m)):
-            e = m.mean - true_change(dp, m)
-            e[2] = se2.wrap_angle(e[2])
-            err.append(e)
-            var.append(np.diag(m.covariance))
-            pred.append(np.abs(m.mean))
-    return tuple(np.asarray(x, np.float64).reshape(-1, 3) for x in (err, var, pred))
+        grasps.append((source(seq), motion_since_contact(reference_poses(seq))))
+    err, var, mot = motion_rows(grasps)
+    if regressor == "measured":
+        mot = np.abs(np.array([m.mean for ms, _ in grasps for m in ms if informative(m)]).reshape(-1, 3))
+    return err, var, mot
 
 
-def fit_motion_term(err: np.ndarray, var: np.ndarray, pred: np.ndarray) -> list[dict]:
+def fit_motion_term(err: np.ndarray, var: np.ndarray, pred: np.ndarray, *, widen_only: bool = False
+                    ) -> list[dict]:
     """Per axis, the maximum-likelihood ``s^2`` and ``k`` of ``var' = s^2 var + (k |pred|)^2``
-    (Gaussian errors): whether a measurement's error grows with the motion it reports. Also the
-    NEES of the most-moving tenth of the measurements before and after."""
-    from scipy.optimize import minimize
+    (Gaussian errors; :func:`estimators.motion_term.fit_motion`, ``widen_only``: ``s^2 = 1``, the
+    shipped rule): whether a measurement's error grows with the motion ``pred``. Also the NEES
+    of the most-moving tenth before and after."""
+    from estimators.motion_term import fit_motion
 
-    out = []
-    for a in range(3):
-        def nll(x, a=a):
-            v = np.exp(x[0]) * var[:, a] + (np.exp(x[1]) * pred[:, a]) ** 2
-            return float(np.sum(np.log(v) + err[:, a] ** 2 / v))
+    return fit_motion(err, var, pred, widen_only=widen_only)[2]
 
-        s2, k = np.exp(minimize(nll, x0=[0.0, np.log(0.1)], method="Nelder-Mead").x)
-        v = s2 * var[:, a] + (k * pred[:, a]) ** 2
-        top = pred[:, a] > np.percentile(pred[:, a], 90)
-        out.append({"axis": ("x", "y", "theta")[a], "s2": float(s2), "k": float(k),
-                    "nees_top10_before": float(np.mean(err[top, a] ** 2 / var[top, a])),
-                    "nees_top10_after": float(np.mean(err[top, a] ** 2 / v[top]))})
+
+def with_term(rows: np.ndarray, s2: float, k: float) -> np.ndarray:
+    """:func:`window_rows` with the claimed rotation std replaced by the motion term's at the
+    true rotation, ``sqrt(s2 sd^2 + (k |true|)^2)`` (degrees throughout)."""
+    out = np.array(rows, np.float64).reshape(-1, 4)
+    out[:, 2] = np.sqrt(s2 * out[:, 2] ** 2 + (k * out[:, 0]) ** 2)
     return out
 
 
@@ -127,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--splits", default="eval_known,eval_unknown")
     ap.add_argument("--fit", metavar="SPLIT", help="also fit a motion term per axis on SPLIT "
                                                     "(fit_motion_term), e.g. eval_known")
+    ap.add_argument("--regressor", choices=("true", "measured"), default="true",
+                    help="--fit's regressor: the window's true motion or its own reading")
+    ap.add_argument("--widen-only", action="store_true", help="--fit with s^2 = 1 (the shipped rule)")
     ap.add_argument("--out", type=Path, help="JSON file of the bins per split")
     args = ap.parse_args(argv)
     set_threads(1)
@@ -136,18 +138,24 @@ def main(argv: list[str] | None = None) -> int:
     if "dgml" not in src:
         raise SystemExit(f"error: {'; '.join(notes)}")
     res: dict[str, object] = {}
+    rows = {}
     for split in (s for s in args.splits.split(",") if s):
-        names = evenly_spaced(ds.split(split), args.max_sequences)
-        bins = by_motion(window_rows(ds, names, src["dgml"]))
-        res[split] = bins
-        print(_table(split, bins))
+        rows[split] = window_rows(ds, evenly_spaced(ds.split(split), args.max_sequences), src["dgml"])
+        res[split] = by_motion(rows[split])
+        print(_table(split, res[split]))
     if args.fit:
         names = evenly_spaced(ds.split(args.fit), args.max_sequences)
-        fit = fit_motion_term(*axis_rows(ds, names, src["dgml"]))
-        res["motion_term_fit"] = {"split": args.fit, "sequences": len(names), "axes": fit}
+        fit = fit_motion_term(*axis_rows(ds, names, src["dgml"], regressor=args.regressor),
+                              widen_only=args.widen_only)
+        res["motion_term_fit"] = {"split": args.fit, "sequences": len(names), "regressor": args.regressor,
+                                  "widen_only": args.widen_only, "axes": fit}
         for r in fit:
             print(f"motion term on {args.fit}, {r['axis']}: s^2 {r['s2']:.3f}, k {r['k']:.3f}; NEES of "
                   f"the most-moving tenth {r['nees_top10_before']:.2f} -> {r['nees_top10_after']:.2f}")
+        if args.regressor == "true":   # each split's windows under the fitted rotation term
+            for split, r in rows.items():
+                res[f"{split}_with_term"] = by_motion(with_term(r, fit[2]["s2"], fit[2]["k"]))
+                print(_table(f"{split}, with the term", res[f"{split}_with_term"]))
     if args.out is not None:
         atomic_write_text(args.out, json.dumps(res, indent=1))
     return 0

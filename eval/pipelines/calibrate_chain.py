@@ -78,11 +78,12 @@ def _withheld(ms: list, model: cal.CovarianceModel) -> list:
 
 
 def fit_terms(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
-              target: float = chain.COVERAGE_TARGET, scale_sources: Iterable[str] | None = None
-              ) -> tuple[dict[str, cal.CovarianceModel], dict]:
+              target: float = chain.COVERAGE_TARGET, scale_sources: Iterable[str] | None = None,
+              motion_sources: Iterable[str] = ()) -> tuple[dict[str, cal.CovarianceModel], dict]:
     """Models with ``withhold_below`` and ``chain`` (with the scale error of ``scale_sources``,
     None: every source) fitted on ``grasps`` (see the module), and a record of what was
-    fitted."""
+    fitted. ``motion_sources`` (learned ones): a motion term is fitted first
+    (:mod:`estimators.motion_term`) and their chain term on the windows it rescales."""
     out: dict[str, cal.CovarianceModel] = dict(models)
     record: dict[str, dict] = {}
     for kind, signals in WITHHOLD_SIGNALS.items():
@@ -97,10 +98,12 @@ def fit_terms(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
         record.setdefault(kind, {})["withhold_below"] = pairs
     kinds = sorted({k for g in grasps for k in g["meas"]})
     kept = {k: _kept(grasps, k, out.get(k, cal.CovarianceModel(estimator=k))) for k in kinds}
+    motion = {k: _motion(kept, k, grasps) for k in kinds if k in set(motion_sources)}
     scales = {k: _scale(kept[k], grasps) if _wanted(k, scale_sources) else (0.0, 0) for k in kinds}
     rows = {k: chain.stack(chain.chain_rows(ms, g["truth"], grasp=i, scale=scales[k][0])
                            for i, (ms, g) in enumerate(zip(kept[k], grasps))) for k in kinds}
-    terms = {k: dataclasses.replace(chain.fit_chain(rows[k], target=target), scale=scales[k][0])
+    terms = {k: dataclasses.replace(chain.fit_chain(rows[k], target=target), scale=scales[k][0],
+                                    **({} if k not in motion else motion[k][0]))
              for k in kinds if len(rows[k].e)}
     for group in set(INPUT_GROUP.values()):
         members = [k for k in terms if INPUT_GROUP.get(k) == group]
@@ -113,7 +116,39 @@ def fit_terms(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
         out[k] = dataclasses.replace(base, chain=term)
         record.setdefault(k, {}).update(chain=term.to_dict(), chain_rows=int(len(rows[k].e)),
                                         scale_grasps=scales[k][1])
+        if k in motion:
+            record[k]["motion_fit"] = motion[k][1]
     return out, record
+
+
+def fit_motion_only(grasps: list[dict], models: Mapping[str, cal.CovarianceModel]
+                    ) -> tuple[dict[str, cal.CovarianceModel], dict]:
+    """Models whose DGML entry gains a motion term (:mod:`estimators.motion_term`, widening only)
+    fitted on ``grasps``' DGML windows; its chain term and every other model kept as they are."""
+    out: dict[str, cal.CovarianceModel] = dict(models)
+    base = out.get(LEARNED, cal.CovarianceModel(estimator=LEARNED, fitted_on="chain term only"))
+    fields, rec = _motion({LEARNED: _kept(grasps, LEARNED, base)}, LEARNED, grasps)
+    if not fields:
+        raise SystemExit(f"--motion-only: {rec[0]['skipped']}: more --sequences")
+    out[LEARNED] = dataclasses.replace(base, chain=dataclasses.replace(base.chain or chain.ChainTerm(), **fields))
+    return out, {LEARNED: {"chain": out[LEARNED].chain.to_dict(), "motion_fit": rec}}
+
+
+def _motion(kept: dict[str, list[list]], kind: str, grasps: list[dict]) -> tuple[dict, list[dict]]:
+    """Fit ``kind``'s motion term on its kept windows and replace them (in ``kept``) by the
+    windows it rescales at their true motion; returns the term's ChainTerm fields and the fit's
+    record (:func:`estimators.motion_term.fit_motion`)."""
+    from estimators import motion_term as mt
+
+    truths = [g["truth"] for g in grasps]
+    rows = mt.motion_rows(zip(kept[kind], truths))
+    if len(rows[0]) < mt.MIN_ROWS:   # too few windows to fit two parameters an axis: no term
+        return {}, [{"skipped": f"{len(rows[0])} informative windows, {mt.MIN_ROWS} needed"}]
+    s2, k, rec = mt.fit_motion(*rows)
+    probe = chain.ChainTerm(motion_s2=s2, motion_k=k)
+    kept[kind] = [[mt.with_true_motion(m, t) for m in mt.attached(ms, probe)]
+                  for ms, t in zip(kept[kind], truths)]
+    return {"motion_s2": s2, "motion_k": k}, rec
 
 
 def fit_scales(grasps: list[dict], models: Mapping[str, cal.CovarianceModel], *,
@@ -175,7 +210,8 @@ def sources_for(models: Mapping[str, cal.CovarianceModel], kinds: Iterable[str],
 def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[str], sequences: int,
                 checkpoint: Path | None, learned_splits: list[str],
                 target: float = chain.COVERAGE_TARGET, long_ds: Iterable = (),
-                scale_only: bool = False, scale_sources: Iterable[str] | None = None
+                scale_only: bool = False, scale_sources: Iterable[str] | None = None,
+                learned_only: bool = False, motion: bool = False, motion_only: bool = False
                 ) -> tuple[dict, dict]:
     """The chain pass on ``ds`` (a :class:`eval.store.Dataset`): the classical ``models`` run
     without their chain terms over ``sequences`` evenly spaced grasps of each of ``splits``, DGML
@@ -183,12 +219,16 @@ def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[s
     (datasets of long grasps of objects of ``splits``, :func:`known_long`); returns the models with
     ``withhold_below`` and ``chain`` fitted (:func:`fit_terms`) and the record of the fit;
     ``scale_only``: the models' terms kept, only the scale errors of ``scale_sources`` (None:
-    every source) fitted (:func:`fit_scales`)."""
+    every source) fitted (:func:`fit_scales`); ``learned_only``: the classical models kept as they
+    are, only DGML's term fitted; ``motion``: DGML's term with a motion term
+    (:mod:`estimators.motion_term`); ``motion_only``: only DGML's motion term fitted
+    (:func:`fit_motion_only`), every term kept."""
+    learned_only = learned_only or motion_only
     from dgml.data import evenly_spaced
 
-    names = [n for s in splits for n in evenly_spaced(ds.split(s), sequences)]
+    names = [] if learned_only else [n for s in splits for n in evenly_spaced(ds.split(s), sequences)]
     bare = {k: dataclasses.replace(m, chain=None, withhold_below=()) for k, m in models.items()}
-    classical = sources_for(bare, [k for k in KINDS if k in models], None)
+    classical = {} if learned_only else sources_for(bare, [k for k in KINDS if k in models], None)
     grasps = grasp_measurements((ds.load(n) for n in names), classical)
     learned = [n for s in learned_splits for n in evenly_spaced(ds.split(s), sequences)] if checkpoint else []
     dgml = {LEARNED: sources_for(bare, (), checkpoint)[LEARNED]} if checkpoint else {}
@@ -199,14 +239,17 @@ def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[s
         names_l = known_long(ds, splits, lds)
         grasps += grasp_measurements((lds.load(n) for n in names_l), {**classical, **dgml})
         long_names += names_l
-    if scale_only:
+    if motion_only:
+        fitted, record = fit_motion_only(grasps, models)
+    elif scale_only:
         fitted, record = fit_scales(grasps, models, sources=scale_sources)
     else:
-        fitted, record = fit_terms(grasps, models, target=target, scale_sources=scale_sources)
+        fitted, record = fit_terms(grasps, models, target=target, scale_sources=scale_sources,
+                                   motion_sources=(LEARNED,) if motion else ())
     if "chain" in record.get(LEARNED, {}):  # the checkpoint it was fitted on (estimators.learned_chain)
         fitted[LEARNED] = dataclasses.replace(fitted[LEARNED], **fitted_checkpoint(checkpoint))
         record[LEARNED].update(fitted_checkpoint(checkpoint))
-    fit = {} if scale_only else {"target": target, "trim": chain.TRIM}   # the terms' fit only
+    fit = {} if scale_only or motion_only else {"target": target, "trim": chain.TRIM}   # the terms' fit only
     return fitted, {"splits": splits, "sequences": len(names), **fit,
                     "learned_splits": learned_splits if learned else [], "learned_sequences": len(learned),
                     "long_sequences": long_names,
@@ -254,8 +297,16 @@ def main(argv: list[str] | None = None) -> int:
                     "(default: every source)")
     ap.add_argument("--scale-only", action="store_true",
                     help="keep the file's chain terms and withholding, fit only the scale errors")
+    ap.add_argument("--learned-only", action="store_true",
+                    help="keep the classical models as they are, fit only DGML's term (--checkpoint)")
+    ap.add_argument("--motion-term", action="store_true",
+                    help="fit DGML's motion term first and its chain term on top of it")
+    ap.add_argument("--motion-only", action="store_true",
+                    help="fit only DGML's motion term (widening its moving windows), keep every term")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
+    if (args.learned_only or args.motion_term or args.motion_only) and args.checkpoint is None:
+        raise SystemExit("--learned-only / --motion-term / --motion-only: give the DGML checkpoint (--checkpoint)")
     splits = [s for s in args.fit_splits.split(",") if s]
     learned = [s for s in args.learned_splits.split(",") if s]
     if any("unknown" in s for s in splits + learned):
@@ -271,9 +322,15 @@ def main(argv: list[str] | None = None) -> int:
                               sequences=args.sequences, checkpoint=args.checkpoint,
                               learned_splits=learned, target=args.target,
                               long_ds=[Dataset.open(p) for p in args.long_data],
-                              scale_only=args.scale_only, scale_sources=scale_sources)
+                              scale_only=args.scale_only, scale_sources=scale_sources,
+                              learned_only=args.learned_only, motion=args.motion_term,
+                              motion_only=args.motion_only)
     data = json.loads(text)
-    if args.scale_only:   # the terms' own record stays; the scale fit is recorded beside it
+    if args.motion_only:
+        data.setdefault("chain_fit", {})["motion_fit"] = fit
+    elif args.learned_only:   # the classical terms' record stays; DGML's fit is recorded beside it
+        data.setdefault("chain_fit", {})["learned_fit"] = fit
+    elif args.scale_only:   # the terms' own record stays; the scale fit is recorded beside it
         data.setdefault("chain_fit", {})["scale_fit"] = {**fit, "scale_sources": args.scale_sources}
     else:
         data["chain_fit"] = fit

@@ -18,7 +18,8 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from fusion.consistency import (SCALE_SIGMA, SCALE_VAR, chain_factor, chain_scaled, first_hop, informative,
+from fusion.consistency import (SCALE_SIGMA, SCALE_VAR, chain_factor, chain_scaled, first_hop,
+                                has_motion_term, informative, motion_scaled, window_motion,
                                 scale_covariance, scale_variance)
 from fusion.errors import FusionError
 from fusion.health import TrackerHealth
@@ -175,6 +176,7 @@ class BaseTracker(Tracker):
         if m.i0 < self._first or not self._has(m.i1):
             self.health.reject("stale")
             return False
+        m = self._motion_termed(m)
         self._note_anchor(m)
         m = self._chained(m)
         reanchored = not self._has(m.i0)
@@ -204,6 +206,25 @@ class BaseTracker(Tracker):
         prev = self._anchors.get(m.source)
         sliding = prev is not None and m.i1 - m.i0 > 1 and m.i0 - prev[0] == m.i1 - prev[1] > 0
         self._anchors[m.source] = (m.i0, m.i1, sliding)
+
+    def _motion_termed(self, m: Measurement) -> Measurement:
+        """``m`` with its source's motion term (``extras``, :func:`fusion.consistency.motion_scaled`),
+        the regressor being the window's motion as the belief over ``i0 .. i1 - 1`` (the steps
+        already fused, extrapolated to the span) and ``m`` itself tell it together
+        (:func:`fusion.consistency.window_motion`); ``m`` alone where the belief does not hold
+        those steps or the window is one step long. What is fused carries the term; the robust
+        tests keep the claim without it (:meth:`tested`): the term turns a fast window's
+        shrinkage, an error that follows the motion, into variance so that fusion weighs the
+        window less, and a window that reads the motion short must still fail against the
+        others (docs/robustness.md section 18)."""
+        if not has_motion_term(m):
+            return m
+        j, belief, cov = m.i1 - 1, None, None
+        if j > m.i0 and self._has(m.i0) and self._has(j):
+            f = (m.i1 - m.i0) / (j - m.i0)
+            rel, rel_cov = self._relative(m.i0, j)
+            belief, cov = rel * f, rel_cov * (f * f)
+        return motion_scaled(m, *window_motion(m.mean, m.covariance, belief, cov))
 
     def _chained(self, m: Measurement) -> Measurement:
         """``m`` with its source's chained-error model applied (``extras`` from

@@ -20,7 +20,8 @@ confident input cannot shape the belief an honest one is then judged by):
    sigma) it is refused as an ``outlier``, otherwise it is fused (``downweighted`` if scaled).
 
 The tests of 1-3 weigh each measurement by its source's claim for one hop
-(``tracker.tested``, :func:`fusion.consistency.first_hop`); what is fused carries the chained
+(``tracker.tested``, :func:`fusion.consistency.first_hop`, of the measurement as it came: a
+learned window's motion term widens only what is fused); what is fused carries the chained
 covariance. The chain term widens the ``j``-th hop so that a chain of independent factors
 claims the correlated error the source's chain has; one measurement against another over a
 common span is no chain, and tested by the widened claim a window late in a long grasp passed
