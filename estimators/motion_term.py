@@ -13,8 +13,9 @@ applied by a tracker with its estimate of the window's motion (its belief over t
 the window itself, :func:`fusion.consistency.window_motion`), the regressor's variance included.
 DGML's own reading is no regressor: it is the shrunk quantity (a fit on it gave k = 0 on one
 sample and 0.38 on another, section 11). The term travels with the source's chain term
-(:class:`estimators.chain_calibration.ChainTerm`), which is then fitted on top of it
-(``python -m eval.pipelines.calibrate_chain ... --learned-only``).
+(:class:`estimators.chain_calibration.ChainTerm`): ``python -m eval.pipelines.calibrate_chain
+... --motion-term`` fits the term and then the chain term on top of it; the shipped term was
+added with ``--motion-only``, which keeps the file's chain term (docs/robustness.md section 18).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 
 from estimators.errors import EstimatorError
 from fusion import se2
-from fusion.consistency import informative, motion_scaled
+from fusion.consistency import MOTION_K, MOTION_S2, informative, motion_scaled
 from fusion.types import Measurement
 
 #: fewest informative windows a fit needs (per axis two parameters, from heavy-tailed errors)
@@ -111,12 +112,8 @@ def with_true_motion(m: Measurement, truth: np.ndarray) -> Measurement:
     return motion_scaled(m, np.abs(true_motion(m, truth)), np.zeros(3))
 
 
-def term_extras(term) -> dict:
-    """The motion keys of a :class:`ChainTerm`'s extras (empty without a motion term)."""
-    return {k: v for k, v in term.extras().items() if k.startswith("motion_")}
-
-
 def attached(ms: Sequence[Measurement], term) -> list[Measurement]:
-    """``ms`` carrying ``term``'s motion keys only (to apply the motion term before a chain fit)."""
-    extra = term_extras(term)
+    """``ms`` carrying only the motion keys of ``term``'s extras (a :class:`ChainTerm`), so the
+    motion term can be applied before the source's chain term is fitted."""
+    extra = {k: v for k, v in term.extras().items() if k in MOTION_S2 + MOTION_K}
     return [dataclasses.replace(m, extras={**m.extras, **extra}) for m in ms]

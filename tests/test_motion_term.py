@@ -163,3 +163,13 @@ def test_the_chain_pass_fits_a_motion_term_then_the_chain_term_on_top():
     assert only["dgml"].chain.a == term.a and only["dgml"].chain.motion_k[2] == pytest.approx(term.motion_k[2])
     few, record = fit_terms(_grasps(3, np.random.default_rng(6)), {}, motion_sources=("dgml",))
     assert not few["dgml"].chain.has_motion and "skipped" in record["dgml"]["motion_fit"][0]
+
+
+@pytest.mark.parametrize("flag", ["--motion-only", "--motion-term", "--learned-only"])
+def test_the_chain_pipeline_refuses_a_dgml_flag_without_a_checkpoint(flag, tmp_path):
+    from eval.pipelines.calibrate_chain import main
+
+    out = tmp_path / "out.json"
+    with pytest.raises(SystemExit, match="--checkpoint"):
+        main([str(tmp_path), "--calibration", str(tmp_path / "in.json"), flag, "--out", str(out)])
+    assert not out.exists()
