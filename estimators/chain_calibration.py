@@ -39,7 +39,8 @@ import numpy as np
 from estimators.errors import EstimatorError
 from fusion import se2
 from fusion.consistency import (CHAIN_A, CHAIN_B, CHAIN_FLOOR, CHAIN_L, MOTION_K, MOTION_S2, SCALE_SIGMA,
-                               SHARED_RHO, informative, persistence, scale_covariance, scale_variance)
+                               SHARED_RHO, informative, measurement_error, persistence, scale_covariance,
+                               scale_variance, true_motion)
 from fusion.types import Measurement
 
 #: a-grid (log-spaced 1..200), b-grid (0, log-spaced 1e-4..10, and negative, log-spaced
@@ -201,7 +202,7 @@ def chain_rows(measurements: Sequence[Measurement], truth: np.ndarray, grasp: in
     for m in ms:
         if anchor is not None and m.i0 != anchor:
             if last is not None and m.i0 == last.i1:      # the previous segment is closed
-                closed_e = closed_e + _err(last, truth)
+                closed_e = closed_e + measurement_error(last, truth)
                 closed_g = closed_g + _hop_sums(np.diag(last.covariance), hop)
                 closed_s = closed_s + _scale_diag(last, truth, scale)
                 hop += 1
@@ -209,7 +210,7 @@ def chain_rows(measurements: Sequence[Measurement], truth: np.ndarray, grasp: in
                 closed_e, closed_g, hop = np.zeros(3), np.zeros_like(closed_g), 0
                 closed_s = np.zeros(3)
         anchor, last = m.i0, m
-        rows_e.append(closed_e + _err(m, truth))
+        rows_e.append(closed_e + measurement_error(m, truth))
         rows_g.append(closed_g + _hop_sums(np.diag(m.covariance), hop))
         rows_s.append(closed_s + _scale_diag(m, truth, scale))
         hops.append(hop)
@@ -230,10 +231,6 @@ def _scale_diag(m: Measurement, truth: np.ndarray, scale: float) -> np.ndarray:
 def _hop_sums(c: np.ndarray, hop: int) -> np.ndarray:
     """(3, 1 + len(L_GRID)) one hop's share of the prefix sums: ``c`` and ``g_L(hop) c``."""
     return c[:, None] * np.concatenate([[1.0], persistence(hop, L_GRID)])[None]
-
-
-def _err(m: Measurement, truth: np.ndarray) -> np.ndarray:
-    return se2.log(se2.between(se2.between(truth[m.i0], truth[m.i1]), m.mean))
 
 
 def stack(rows: Iterable[ChainRows]) -> ChainRows:
@@ -374,7 +371,7 @@ def motion_shares(measurements: Sequence[Measurement], truth: np.ndarray, *,
     informative measurements spanning at least ``min_mm`` of true translation, each ``i0 ->
     i1`` against ``inv(truth_i0) . truth_i1`` (``truth`` (T, 3), the motion since contact):
     ``e . t / |t|^2`` and ``(e x t) / |t|^2``."""
-    pairs = [(m.mean[:2], se2.between(truth[m.i0], truth[m.i1])[:2]) for m in measurements
+    pairs = [(m.mean[:2], true_motion(m, truth)[:2]) for m in measurements
              if informative(m)]
     pairs = [(z, t) for z, t in pairs if float(t @ t) >= min_mm ** 2]
     if not pairs:

@@ -27,16 +27,11 @@ import numpy as np
 
 from estimators.errors import EstimatorError
 from fusion import se2
-from fusion.consistency import MOTION_K, MOTION_S2, informative, motion_scaled
+from fusion.consistency import MOTION_K, MOTION_S2, informative, motion_scaled, true_motion
 from fusion.types import Measurement
 
 #: fewest informative windows a fit needs (per axis two parameters, from heavy-tailed errors)
 MIN_ROWS = 50
-
-
-def true_motion(m: Measurement, truth: np.ndarray) -> np.ndarray:
-    """(3,) the true value of ``m`` (``i0 -> i1``) on the motion since contact ``truth`` (T, 3)."""
-    return se2.between(truth[m.i0], truth[m.i1])
 
 
 def motion_rows(grasps: Iterable[tuple[Sequence[Measurement], np.ndarray]]

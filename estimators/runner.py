@@ -16,6 +16,7 @@ from estimators.flow import OpticalFlowConfig, OpticalFlowEstimator
 from estimators.tactile_icp import TactileICPConfig, TactileICPEstimator
 from estimators.tactile_slip import TactileSlipConfig, TactileSlipEstimator
 from fusion import se2
+from fusion.consistency import measurement_error
 from fusion.protocols import Estimator, Frame
 from fusion.types import Measurement
 
@@ -82,6 +83,6 @@ def normalised_errors(measurements: list[Measurement], truth: np.ndarray) -> np.
     chi-square with 3 degrees of freedom when the covariances are right."""
     errs = []
     for m in measurements:
-        e = se2.log(se2.between(se2.between(truth[m.i0], truth[m.i1]), m.mean))
+        e = measurement_error(m, truth)
         errs.append(float(e @ np.linalg.solve(m.covariance, e)))
     return np.asarray(errs)

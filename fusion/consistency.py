@@ -19,6 +19,19 @@ from fusion.errors import FusionError
 from fusion.types import Measurement, derived
 
 
+def true_motion(m: Measurement, truth: np.ndarray) -> np.ndarray:
+    """(3,) mm/mm/rad: the true value of measurement ``m`` over its span, ``inv(truth_i0) .
+    truth_i1``, on the trajectory ``truth`` (T, 3) (the motion since contact or the ground-truth
+    pose changes)."""
+    return se2.between(truth[m.i0], truth[m.i1])
+
+
+def measurement_error(m: Measurement, truth: np.ndarray) -> np.ndarray:
+    """(3,) tangent error ``log(inv(true) . mean)`` of ``m`` against :func:`true_motion` (the
+    convention of every covariance here)."""
+    return se2.log(se2.between(true_motion(m, truth), m.mean))
+
+
 def pose_errors(estimates: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """Tangent errors (N, 3) ``log(inv(est) . truth)`` of poses (N, 3) mm/mm/rad."""
     return se2.log(se2.between(np.asarray(estimates, np.float64), np.asarray(truth, np.float64)))

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from fusion.consistency import coverage, nees, nees_interval, pose_errors, summarize
+from fusion.consistency import (coverage, measurement_error, nees, nees_interval, pose_errors, summarize,
+                                true_motion)
 from fusion.errors import FusionError
 from fusion.gate_covariance import GateCovarianceModel
 
@@ -151,6 +152,24 @@ def test_consistency_helpers_match_definitions():
     est = np.array([[1.0, 2.0, 0.1]])
     truth = np.array([[1.1, 2.0, 0.1]])
     np.testing.assert_allclose(pose_errors(est, truth)[0, 0], 0.1 * np.cos(0.1), atol=1e-3)
+
+
+def test_measurement_error_against_gtsam_pose2():
+    """The span's true value and the tangent error of a measurement, cross-checked with
+    ``gtsam.Pose2`` (between, then Logmap)."""
+    gtsam = pytest.importorskip("gtsam")
+    from fusion.types import Measurement
+
+    truth = np.array([[0.0, 0.0, 0.0], [1.0, -2.0, 0.3], [4.0, 1.0, -0.4], [3.0, 5.0, 2.9]])
+    m = Measurement(mean=np.array([3.2, 0.9, -0.6]), covariance=np.eye(3), i0=1, i1=3, t0=1.0, t1=3.0,
+                    source="s")
+    p = [gtsam.Pose2(*row) for row in truth]
+    true = p[1].between(p[3])
+    np.testing.assert_allclose(true_motion(m, truth), [true.x(), true.y(), true.theta()], atol=1e-12)
+    want = gtsam.Pose2.Logmap(true.between(gtsam.Pose2(*m.mean)))
+    np.testing.assert_allclose(measurement_error(m, truth), want, atol=1e-12)
+    exact = Measurement(mean=true_motion(m, truth), covariance=np.eye(3), i0=1, i1=3, t0=1.0, t1=3.0, source="s")
+    np.testing.assert_allclose(measurement_error(exact, truth), 0.0, atol=1e-12)
 
 
 def test_fit_survives_heavy_tailed_residuals_and_a_still_channel():

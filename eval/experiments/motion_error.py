@@ -16,10 +16,11 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from eval.experiments.robustness_stats import motion_since_contact, true_change
+from eval.experiments.robustness_stats import motion_since_contact
 from eval.experiments.tracking import Source, reference_poses
 from eval.store import Dataset
 from fusion import se2
+from fusion.consistency import true_motion
 
 #: bin edges of the true rotation per window, deg
 EDGES_DEG = (0.0, 2.0, 5.0, 10.0, 15.0, 30.0)
@@ -34,7 +35,7 @@ def window_rows(ds: Dataset, names: Iterable[str], source: Source) -> np.ndarray
         seq = ds.load(name)
         dp = motion_since_contact(reference_poses(seq))
         for m in source(seq):
-            true = float(true_change(dp, m)[2])
+            true = float(true_motion(m, dp)[2])
             err = float(se2.wrap_angle(m.mean[2] - true))
             rows.append((abs(true), err, float(np.sqrt(m.covariance[2, 2])),
                          float(m.mean[2]) * float(np.sign(true))))
@@ -63,7 +64,7 @@ def by_motion(rows: np.ndarray, edges: Sequence[float] = EDGES_DEG) -> list[dict
 def axis_rows(ds: Dataset, names: Iterable[str], source: Source, *, regressor: str = "true"
               ) -> tuple[np.ndarray, ...]:
     """Per informative measurement of ``source``: the (N, 3) error (measured minus
-    :func:`true_change`, mm/mm/rad), the (N, 3) claimed variances and the (N, 3) absolute motion
+    :func:`fusion.consistency.true_motion`, mm/mm/rad), the (N, 3) claimed variances and the (N, 3) absolute motion
     (``regressor`` "true": the true one, as the shipped term is fitted; "measured": the
     measurement's own, the shrunk reading section 11 of docs/robustness.md found unstable),
     for :func:`fit_motion_term`."""

@@ -18,7 +18,7 @@ from fusion import se2
 #: a measurement claiming more than this std (mm, mm, rad) says "cannot tell" (a lost or blind
 #: step: 1 m / 3 rad, DGML's blind window x100): left out of the per-estimator NEES; one
 #: definition, shared with the trackers' chain terms
-from fusion.consistency import UNINFORMATIVE_STD
+from fusion.consistency import UNINFORMATIVE_STD, measurement_error
 
 #: a long grasp's ATE is compared with the same setup's over its first steps (a paper grasp)
 LONG_EARLY_STEPS = 150
@@ -76,12 +76,6 @@ def motion_since_contact(ref: np.ndarray) -> np.ndarray:
     return se2.compose(ref, se2.inverse(ref[0])[None])
 
 
-def true_change(dp: np.ndarray, m) -> np.ndarray:
-    """(3,) the true value of measurement ``m`` (``i0 -> i1``) on the motion since contact
-    ``dp`` (:func:`motion_since_contact`): ``inv(dp_i0) . dp_i1``."""
-    return se2.between(dp[m.i0], dp[m.i1])
-
-
 def measurement_consistency(ds: Dataset, names: Iterable[str], sources: Mapping[str, Source]
                             ) -> dict[str, dict]:
     """Per source, NEES / 95 % coverage of its own measurements (each ``i0 -> i1`` against the
@@ -101,7 +95,7 @@ def measurement_consistency(ds: Dataset, names: Iterable[str], sources: Mapping[
                 if np.any(np.sqrt(np.diag(m.covariance)) > UNINFORMATIVE_STD):
                     skipped[0] += 1
                     continue
-                e.append(se2.log(se2.between(true_change(dp, m), m.mean)))
+                e.append(measurement_error(m, dp))
                 c.append(m.covariance)
     out = {}
     for src, (e, c, skipped) in errs.items():

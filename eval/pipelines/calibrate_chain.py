@@ -40,7 +40,7 @@ from estimators import calibration as cal
 from estimators import chain_calibration as chain
 from estimators.learned_chain import fitted_checkpoint
 from fusion import se2
-from fusion.consistency import INPUT_GROUP, informative
+from fusion.consistency import INPUT_GROUP, informative, measurement_error
 
 #: the quality signals searched for a withholding threshold, per estimator
 WITHHOLD_SIGNALS: Mapping[str, tuple[str, ...]] = {"tactile_icp": ("relief_mm",)}
@@ -65,7 +65,7 @@ def _nees(grasps: list[dict], kind: str, signal: str) -> tuple[np.ndarray, np.nd
     for g in grasps:
         for m in g["meas"].get(kind, []):
             if informative(m) and signal in m.extras:
-                e = se2.log(se2.between(se2.between(g["truth"][m.i0], g["truth"][m.i1]), m.mean))
+                e = measurement_error(m, g["truth"])
                 vals.append(float(m.extras[signal]))
                 nees.append(float(e @ np.linalg.solve(m.covariance, e)))
     return np.array(vals), np.array(nees)

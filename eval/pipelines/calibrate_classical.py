@@ -48,7 +48,7 @@ def collect(sequences: Iterable, kind: str) -> dict[str, np.ndarray | list]:
     variances (N, 3) and covariances (N, 3, 3) without the floor, the one-pixel floor's
     variances (N, 3) and signal dicts."""
     from estimators.runner import build_classical, run
-    from fusion import se2
+    from fusion.consistency import measurement_error
 
     rows: dict[str, list] = {"residuals": [], "variances": [], "covariances": [], "signals": [],
                              "floor": []}
@@ -60,7 +60,7 @@ def collect(sequences: Iterable, kind: str) -> dict[str, np.ndarray | list]:
         for m in ms:
             if m.extras.get("health_ok", 1.0) <= 0 or m.health:
                 continue
-            e = se2.log(se2.between(se2.between(gt[m.i0], gt[m.i1]), m.mean))
+            e = measurement_error(m, gt)
             floor = np.square(est.floor.std)
             rows["residuals"].append(e)
             raw = np.asarray(m.covariance) - np.diag(floor)

@@ -17,6 +17,7 @@ import numpy as np
 
 from eval.sim.realism import REAL_MM_PER_PX, grey_at_scale, quiet_run, read_video
 from fusion import se2
+from fusion.consistency import true_motion
 
 KINDS = ("tactile_slip", "tactile_markers", "tactile_icp")
 SIZE_WH = (160, 120)
@@ -101,7 +102,7 @@ def signals(kind: str, frames: np.ndarray, sensor_meta: dict, truth: np.ndarray 
             t = sensor_meta["tactile"]  # windows differ in size: compare markers per cm^2
             rec["markers_per_cm2"] = rec["markers"] / (t["height"] * t["width"] * (t["mm_per_px"] / 10) ** 2)
         if truth is not None:
-            err = se2.between(se2.between(truth[m.i0], truth[m.i1]), np.asarray(m.mean))
+            err = se2.between(true_motion(m, truth), np.asarray(m.mean))
             rec["error_mm"] = float(np.hypot(err[0], err[1]))
         out.append(rec)
     return out
