@@ -183,8 +183,13 @@ def summarise(states: Seq[Any]) -> dict[str, Any]:
     """Fused slip summary of one grasp's ``TrackState`` list (module docstring)."""
     slips = [s.slip for s in states]
     last = slips[-1]
-    share = (lambda key: float(np.mean([bool(getattr(s, key)) for s in slips])))
-    top = (lambda key: float(max(getattr(s, key) for s in slips)))
+
+    def share(key: str) -> float:
+        return float(np.mean([bool(getattr(s, key)) for s in slips]))
+
+    def top(key: str) -> float:
+        return float(max(getattr(s, key) for s in slips))
+
     mm, deg = _moved([s.change.pose for s in states])
     tracks = [s.hypotheses for s in states if getattr(s, "hypotheses", None) is not None]
     slip_mm = max(_moved([h.slip.pose for h in tracks])[0]) if tracks else None

@@ -55,7 +55,8 @@ def trajectory(T=40, seed=1):
     return se2.cumulative_compose(steps)
 
 
-def run(tracker, changes, grippers=None, pre=np.array([100.0, 50.0, 0.3])):
+def run(tracker, changes, grippers=None, pre=(100.0, 50.0, 0.3)):
+    pre = np.asarray(pre, np.float64)
     tac = np.zeros((4, 4), np.uint8)
     g = (lambda t: None) if grippers is None else (lambda t: grippers[t])
     states = [tracker.start(pre_grasp_pose=pre, covariance=np.diag([1.0, 2.0, 0.01]),

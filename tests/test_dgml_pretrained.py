@@ -52,7 +52,7 @@ def test_pack_half_precision_calibrated_and_loadable(runs, capsys):
     assert set(manifest["models"]) == {"dgml", "image", "dgml-md"}
     assert sorted(p.name for p in out.glob("*.pt")) == ["dgml.pt", "image.pt"]  # one per variant
     assert (out / "extensions" / "dgml-md.pt").is_file()
-    for name, entry in manifest["models"].items():
+    for entry in manifest["models"].values():
         ckpt = torch.load(entry["file"], weights_only=True)
         assert "optimizer" not in ckpt and "rng" not in ckpt and "gate_covariance" in ckpt
         big = [v for v in ckpt["state_dict"].values() if v.numel() >= 256]

@@ -37,7 +37,10 @@ def _sequence(name, rng, t=30):
     cam_tex, tac_tex = _texture(rng, 80, 120), _texture(rng, 160, 120)
     cam = np.stack([np.roll(cam_tex, (round(y), round(x)), (0, 1)) for x, y, _ in gt])
     tac = np.stack([np.roll(tac_tex, (round(2 * y), round(2 * x)), (0, 1)) for x, y, _ in gt])
-    to_u8 = lambda a: np.clip(255 * (a - a.min()) / (np.ptp(a) + 1e-9), 0, 255).astype(np.uint8)
+
+    def to_u8(a):
+        return np.clip(255 * (a - a.min()) / (np.ptp(a) + 1e-9), 0, 255).astype(np.uint8)
+
     return Sequence(name=name, stamps=np.arange(t) / 15.0, camera=to_u8(cam), tactile=to_u8(tac),
                     ground_truth=gt, meta={"object": "synthetic", "known": True})
 

@@ -200,7 +200,7 @@ def test_downweighted_flag_and_order_independence():
     out = []
     for order in (1, -1):
         rng = np.random.default_rng(9)
-        tr = run(FactorGraphTracker(), 20, lambda t: [
+        tr = run(FactorGraphTracker(), 20, lambda t, rng=rng, order=order: [
             odometry(steps, t, source="a", rng=rng), odometry(steps, t, source="b", rng=rng),
             odometry(steps, t, source="c", bias=(1.0, 0, 0), rng=rng)][::order])
         out.append(tr.estimate().pose)

@@ -5,7 +5,6 @@ option, and (slow) the real estimators and trackers on a tiny simulated set."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from eval.experiments import robustness as rb
 from eval.experiments import robustness_stats as rs
 from eval.experiments.base import chain_measurements
 from eval.experiments.runner import EvalConfig, check_metrics_schema, run_evaluation
-from eval.experiments.tracking import Setup, Track
+from eval.experiments.tracking import Track
 from eval.sequence import Sequence
 from eval.store import Dataset
 from fusion import se2

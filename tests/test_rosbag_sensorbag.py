@@ -102,7 +102,7 @@ def test_tracked_back_without_sensor_block_gives_the_store_track(tmp_path, capsy
     if importlib.util.find_spec("fusion.api") is None:
         pytest.skip("fusion.api not available")
     ds = Dataset.create(tmp_path / "ds")
-    for k, s in enumerate([_grasp("a", 0), _grasp("b", 1)]):
+    for s in [_grasp("a", 0), _grasp("b", 1)]:
         ds.add(s)
     assert main(["export", str(ds.root), "--out", str(tmp_path / "x"), "--formats", "sensorbag",
                  "--bag-format", "mcap"]) == 0

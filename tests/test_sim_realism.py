@@ -48,9 +48,12 @@ def test_default_renderer_is_an_order_of_magnitude_easier_than_real_gel():
 def test_gel_default_leaves_the_default_renderer_byte_identical():
     _, hgt, _ = _textures(load_catalog()["tape_a"], 0.6, 0.15)
     geo = TactileGeometry(markers=True)
-    render = lambda **kw: make_tactile_renderer(
-        "shader", geometry=geo, texture=hgt, rng=np.random.default_rng(3), **kw).render(
-        q=np.array([0.5, -0.3, 0.1]), shear_mm=np.array([0.2, 0.1]))
+
+    def render(**kw):
+        return make_tactile_renderer(
+            "shader", geometry=geo, texture=hgt, rng=np.random.default_rng(3), **kw).render(
+            q=np.array([0.5, -0.3, 0.1]), shear_mm=np.array([0.2, 0.1]))
+
     assert render().tobytes() == render(gel="default").tobytes()
     assert not np.array_equal(render(), render(gel="real"))
     assert "gel" not in TactileConfig().renderer_options()  # the default renderer never sees it

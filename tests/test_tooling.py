@@ -1,4 +1,5 @@
-"""ruff and mypy, as configured in pyproject.toml, are clean on fusion/, estimators/, common/.
+"""ruff, as configured in pyproject.toml, is clean on every package, the benches and the tests;
+mypy on fusion/, estimators/, common/.
 
 Each runs only when installed (the ``test`` extra lists both) and skips cleanly otherwise.
 """
@@ -13,7 +14,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("fusion", "estimators", "common")
+PACKAGES = ("fusion", "estimators", "common")   # mypy
+LINTED = PACKAGES + ("dgml", "eval", "bench", "tests")   # ruff
 
 
 def _run(tool: str, *args: str) -> subprocess.CompletedProcess:
@@ -24,7 +26,7 @@ def _run(tool: str, *args: str) -> subprocess.CompletedProcess:
 
 
 def test_ruff_is_clean():
-    res = _run("ruff", "check", "--no-cache", *PACKAGES)
+    res = _run("ruff", "check", "--no-cache", *LINTED)
     assert res.returncode == 0, res.stdout + res.stderr
 
 

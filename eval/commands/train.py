@@ -10,51 +10,50 @@ import typer
 
 from eval.commands import options as opt
 
-Opt = typer.Option
 
 
 def train(
     data: Optional[Path] = opt.input_argument("Dataset directory (manifest splits train / eval)."),
-    preset: opt.NetPreset = Opt(opt.NetPreset.half, help="Network preset (dgml/presets.py)."),
-    variant: opt.Variant = Opt(opt.Variant.dgml, help="image | tactile (one modality), nogate "
+    preset: opt.NetPreset = typer.Option(opt.NetPreset.half, help="Network preset (dgml/presets.py)."),
+    variant: opt.Variant = typer.Option(opt.Variant.dgml, help="image | tactile (one modality), nogate "
                                "(both, no gate) | dgml (both, gated)."),
-    out: Path = Opt(..., "--out", help="Run directory (config, metrics, curves, checkpoints)."),
-    mode: opt.TrainMode = Opt(opt.TrainMode.windowed, help="paper (state carried, TBPTT) | windowed (reset every W)."),
-    window: int = Opt(20, help="W: state reset (windowed) or TBPTT length (paper), steps."),
-    seq_len: int = Opt(150, help="paper mode: steps per training sequence from grasp start."),
-    epochs: int = Opt(10, help="Epochs (upper bound; --max-minutes may end the run earlier)."),
-    windows_per_epoch: int = Opt(256, help="Windows (sequences in paper mode) per epoch."),
-    batch_size: int = Opt(8, help="Windows per batch."),
-    lr: float = Opt(1e-3, help="Adam learning rate (first epoch's under --lr-schedule cosine)."),
-    lr_schedule: opt.LrSchedule = Opt(opt.LrSchedule.constant, help="constant | cosine (lr -> "
+    out: Path = typer.Option(..., "--out", help="Run directory (config, metrics, curves, checkpoints)."),
+    mode: opt.TrainMode = typer.Option(opt.TrainMode.windowed, help="paper (state carried, TBPTT) | windowed (reset every W)."),
+    window: int = typer.Option(20, help="W: state reset (windowed) or TBPTT length (paper), steps."),
+    seq_len: int = typer.Option(150, help="paper mode: steps per training sequence from grasp start."),
+    epochs: int = typer.Option(10, help="Epochs (upper bound; --max-minutes may end the run earlier)."),
+    windows_per_epoch: int = typer.Option(256, help="Windows (sequences in paper mode) per epoch."),
+    batch_size: int = typer.Option(8, help="Windows per batch."),
+    lr: float = typer.Option(1e-3, help="Adam learning rate (first epoch's under --lr-schedule cosine)."),
+    lr_schedule: opt.LrSchedule = typer.Option(opt.LrSchedule.constant, help="constant | cosine (lr -> "
                                       "--lr-min over --epochs)."),
-    lr_min: float = Opt(1e-5, help="cosine: learning rate of the last epoch."),
-    init_from: Optional[List[Path]] = Opt(None, "--init-from", help="Checkpoint whose tensors "
+    lr_min: float = typer.Option(1e-5, help="cosine: learning rate of the last epoch."),
+    init_from: Optional[List[Path]] = typer.Option(None, "--init-from", help="Checkpoint whose tensors "
                                           "of equal name and shape initialise the model "
                                           "(repeatable; later ones win)."),
-    seed: int = Opt(0, help="Seed of every RNG (reproducible on CPU)."),
-    device: opt.Device = Opt(opt.Device.auto, help="auto (cuda when torch sees one) | cpu | cuda."),
-    resume: bool = Opt(False, "--resume", help="Continue from RUN/last.pt."),
-    modality_dropout: float = Opt(0.0, help="P of replacing a window's modality by noise."),
-    corrupt_augment: float = Opt(0.0, help="P of corrupting a window's camera or tactile "
+    seed: int = typer.Option(0, help="Seed of every RNG (reproducible on CPU)."),
+    device: opt.Device = typer.Option(opt.Device.auto, help="auto (cuda when torch sees one) | cpu | cuda."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from RUN/last.pt."),
+    modality_dropout: float = typer.Option(0.0, help="P of replacing a window's modality by noise."),
+    corrupt_augment: float = typer.Option(0.0, help="P of corrupting a window's camera or tactile "
                                  "(noise, blackout, blur, freeze, occlusion; an extension)."),
-    corrupt_holdout: str = Opt("uniform_noise", help="Corruption families left out of "
+    corrupt_holdout: str = typer.Option("uniform_noise", help="Corruption families left out of "
                                "training (comma-separated), for testing."),
-    gate_supervision: float = Opt(0.0, help="Weight of the gate target (alpha -> 0 for a "
+    gate_supervision: float = typer.Option(0.0, help="Weight of the gate target (alpha -> 0 for a "
                                   "corrupted image, -> 1 for a corrupted tactile)."),
-    gate_norm: bool = Opt(False, "--gate-norm", help="LayerNorm the gate's input features."),
-    bf16: bool = Opt(False, "--bf16", help="bfloat16 autocast (fast on AVX512-BF16/AMX CPUs)."),
-    channels_last: bool = Opt(False, "--channels-last", help="channels_last CNN memory format."),
-    max_minutes: Optional[float] = Opt(None, help="Stop training after this many minutes."),
+    gate_norm: bool = typer.Option(False, "--gate-norm", help="LayerNorm the gate's input features."),
+    bf16: bool = typer.Option(False, "--bf16", help="bfloat16 autocast (fast on AVX512-BF16/AMX CPUs)."),
+    channels_last: bool = typer.Option(False, "--channels-last", help="channels_last CNN memory format."),
+    max_minutes: Optional[float] = typer.Option(None, help="Stop training after this many minutes."),
     # 2, not opt.THREADS (1) of the inference commands: training is one process using the
     # cores, and the throughputs recorded in dgml/presets.py (MEASURED_FPS) and the committed
     # training results were measured with 2 threads; a new default would change them
-    threads: int = Opt(2, min=1, help="torch CPU threads (2, unlike the inference commands' 1: "
+    threads: int = typer.Option(2, min=1, help="torch CPU threads (2, unlike the inference commands' 1: "
                        "the recorded training throughputs and results used 2)."),
-    val_split: str = Opt("auto", help="Validation split, picks best.pt (auto: eval_known if "
+    val_split: str = typer.Option("auto", help="Validation split, picks best.pt (auto: eval_known if "
                          "the manifest has it, else eval; unknown objects stay held out)."),
-    val_max_sequences: int = Opt(16, help="Validate on at most this many sequences."),
-    no_progress: bool = Opt(False, "--no-progress", help="Hide the progress bars."),
+    val_max_sequences: int = typer.Option(16, help="Validate on at most this many sequences."),
+    no_progress: bool = typer.Option(False, "--no-progress", help="Hide the progress bars."),
     data_flag: Optional[Path] = opt.deprecated_input_flag(),
 ) -> None:
     """Train DGML (or a comparison variant) with Huber loss and Adam; validate every epoch.
@@ -92,22 +91,22 @@ def train(
 
 def calibrate(
     run: Path = typer.Argument(..., help="Run directory (best.pt, else last.pt) or a .pt file."),
-    data: Path = Opt(..., "--data", help="Dataset directory with the held-out split."),
-    split: str = Opt("eval_known", help="Fitting split (known objects; never eval_unknown)."),
-    report: str = Opt("eval_unknown", help="Comma-separated splits to report NEES on."),
-    out: Optional[Path] = Opt(None, help="Calibrated checkpoint (default RUN/calibrated.pt)."),
-    max_sequences: Optional[int] = Opt(None, help="Use at most this many sequences per split."),
-    kind: opt.CalibrationKind = Opt(opt.CalibrationKind.auto, help="auto (best held-out fit) | "
+    data: Path = typer.Option(..., "--data", help="Dataset directory with the held-out split."),
+    split: str = typer.Option("eval_known", help="Fitting split (known objects; never eval_unknown)."),
+    report: str = typer.Option("eval_unknown", help="Comma-separated splits to report NEES on."),
+    out: Optional[Path] = typer.Option(None, help="Calibrated checkpoint (default RUN/calibrated.pt)."),
+    max_sequences: Optional[int] = typer.Option(None, help="Use at most this many sequences per split."),
+    kind: opt.CalibrationKind = typer.Option(opt.CalibrationKind.auto, help="auto (best held-out fit) | "
                                     "logit_quadratic | binned | constant."),
-    target: opt.CalibrationTarget = Opt(opt.CalibrationTarget.coverage, help="coverage (95% of "
+    target: opt.CalibrationTarget = typer.Option(opt.CalibrationTarget.coverage, help="coverage (95% of "
                                         "rows in their 95% ellipse) | nees (mean 3)."),
-    calibration_out: Optional[Path] = Opt(None, help="Calibration file of every estimator "
+    calibration_out: Optional[Path] = typer.Option(None, help="Calibration file of every estimator "
                                           "(default: calibration.json beside the checkpoint)."),
-    no_classical: bool = Opt(False, "--no-classical", help="Calibration file with DGML's chain "
+    no_classical: bool = typer.Option(False, "--no-classical", help="Calibration file with DGML's chain "
                              "term only (skip the classical estimators' fit)."),
-    sequences: int = Opt(12, min=1, help="Estimators' pass: at most this many sequences per split."),
+    sequences: int = typer.Option(12, min=1, help="Estimators' pass: at most this many sequences per split."),
     threads: int = opt.threads_option(),
-    no_progress: bool = Opt(False, "--no-progress", help="Hide the progress bars."),
+    no_progress: bool = typer.Option(False, "--no-progress", help="Hide the progress bars."),
 ) -> None:
     """Fit DGML's gate -> covariance model and every estimator's calibration; write both.
 
@@ -159,8 +158,8 @@ def _echo_gate_report(rep: dict, split: str) -> None:
 def export_onnx(
     run: Path = typer.Argument(..., help="Run directory (calibrated.pt, else best.pt, else "
                                "last.pt) or a .pt file."),
-    out: Optional[Path] = Opt(None, help="ONNX file (default: beside the checkpoint, step.onnx)."),
-    check: bool = Opt(True, help="Check parity with torch when onnxruntime is installed."),
+    out: Optional[Path] = typer.Option(None, help="ONNX file (default: beside the checkpoint, step.onnx)."),
+    check: bool = typer.Option(True, help="Check parity with torch when onnxruntime is installed."),
 ) -> None:
     """Export the streaming step (CNNs + gate + one LSTM step, explicit state) to ONNX.
 
