@@ -1,0 +1,173 @@
+"""Tracker cost on the measurement streams the shipped estimators produce on long grasps; JSON.
+
+``bench/tracker_speed.py`` times the trackers on synthetic streams. This bench feeds them what
+a planner's tracker actually receives: DGML's windows (with its learned chain and motion term),
+optical flow's, tactile slip's and tactile ICP's keyframe measurements (loop closures to the
+contact frame included), computed once per grasp by the sources of the fault matrix
+(:mod:`eval.experiments.components`, one thread), then streamed step by step through each
+tracker in lock-step (step k of all, then k + 1), timing ``advance`` + the step's measurements
++ ``estimate`` (thread CPU time), as ``eval.experiments.tracker_adapters`` runs them.
+
+    python bench/tracker_real.py --data LONG [--grasps a,b] [--trackers graph,graph_lag,ekf] \
+        [--lag 30] [--out results/speed/tracker_real_long.json]
+
+Trackers: ``graph`` (the factory default: iSAM2, no lag), ``graph_lag`` (fixed lag ``--lag``)
+and ``ekf`` (the factory's EKF), each from ``estimators.factory.build_tracker``. Per tracker and
+grasp: CPU median / p90 / p99 / max, windows of 200 steps around step 100, the middle and the
+end with the end-over-100 median ratio, stale drops, the in-hand ATE of the online estimates,
+and what the slowest 1 % of steps have in common (a measurement reaching back more than
+``--far`` steps; a DGML window).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.atomic import atomic_write_text
+
+EVERY = ("dgml", "optical_flow", "tactile_slip", "tactile_icp")
+
+
+def sources(data, checkpoint: Path) -> dict:
+    """The fault matrix's four sources (DGML with its learned chain term)."""
+    from eval.experiments import components
+    from eval.experiments.robustness import with_learned_chain
+
+    classical, _ = components.classical_sources()
+    preds, _, _ = components.dgml_predictors([checkpoint])
+    dgml, _ = components.dgml_source(preds.get("dgml"), checkpoint, data)
+    return with_learned_chain({**dgml, **classical}, checkpoint=checkpoint)
+
+
+def time_trackers(configs: dict, by_end: dict, stamps: np.ndarray) -> dict:
+    """Per tracker: (T-1,) CPU ms per step, (T, 3) in-hand changes, (T, 3, 3), health counters."""
+    from estimators.factory import build_tracker
+    from fusion.trackers.base import exact_start
+
+    n = len(stamps)
+    trs = {k: build_tracker(c) for k, c in configs.items()}
+    out = {k: {"cpu": [], "dp": np.zeros((n, 3)), "cov": np.zeros((n, 3, 3))} for k in trs}
+    for k, tr in trs.items():
+        tr.start(prior=exact_start(float(stamps[0])), index=0)
+        e = tr.estimate(index=0)
+        out[k]["dp"][0], out[k]["cov"][0] = e.pose, e.covariance
+    for t in range(1, n):
+        for k, tr in trs.items():
+            c = time.thread_time_ns()
+            tr.advance(index=t, stamp=float(stamps[t]))
+            for m in by_end.get(t, ()):
+                tr.add(measurement=m)
+            e = tr.estimate(index=t)
+            out[k]["cpu"].append((time.thread_time_ns() - c) / 1e6)
+            out[k]["dp"][t], out[k]["cov"][t] = e.pose, e.covariance
+    for k, tr in trs.items():
+        out[k]["counters"] = tr.health.counters()
+    return out
+
+
+def _stats(ms: np.ndarray) -> dict:
+    return {"median": float(np.median(ms)), "p90": float(np.percentile(ms, 90)),
+            "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
+
+
+def summary(res: dict, by_end: dict, seq, far: int) -> dict:
+    """One tracker's figures on one grasp (module docstring)."""
+    from eval.experiments.tracker_adapters import compose_prior
+    from eval.experiments.tracking import prior_of, reference_poses
+    from eval.metrics import ate
+
+    cpu = np.asarray(res["cpu"])
+    n = len(cpu)
+    wins = {f"around_{s}": _stats(cpu[max(0, min(s, n) - 100):max(0, min(s, n) - 100) + 200])
+            for s in (100, n // 2, n)}
+    slow = cpu >= np.percentile(cpu, 99)
+    steps = np.arange(1, n + 1)
+    reach = np.array([max([t - m.i0 for m in by_end.get(t, ())] or [0]) for t in steps])
+    window = np.array([any(m.source == "dgml" for m in by_end.get(t, ())) for t in steps])
+    poses, _ = compose_prior(res["dp"], res["cov"], prior_of(seq))
+    err = ate(poses, reference_poses(seq))
+    c = res["counters"]
+    return {"cpu_ms": _stats(cpu), "windows": wins,
+            "ratio_median_end_vs_100": wins[f"around_{n}"]["median"] / wins["around_100"]["median"],
+            "slowest_1pct": {f"share_reaching_back_over_{far}": float(np.mean(reach[slow] > far)),
+                             "share_all_steps_reaching_back": float(np.mean(reach > far)),
+                             "share_dgml_window": float(np.mean(window[slow])),
+                             "share_all_steps_dgml_window": float(np.mean(window))},
+            "cpu_median_ms_dgml_window_steps": float(np.median(cpu[window])) if window.any() else None,
+            "cpu_median_ms_other_steps": float(np.median(cpu[~window])),
+            "rejected_stale": c.rejected_stale, "rejected_outlier": c.rejected_outlier,
+            "accepted": c.accepted, "ate_trans_mm": float(err.trans_rmse), "ate_rot_deg": float(err.rot_rmse)}
+
+
+def goals(grasps: dict) -> dict:
+    """Issue 13's long-grasp goals per tracker, over every grasp: p99 <= 2 ms around the last
+    step, median flat (end vs step 100 within 20 %), 0 stale."""
+    out = {}
+    for g in grasps.values():
+        for k, r in g["trackers"].items():
+            last = r["windows"][max(r["windows"], key=lambda w: int(w.rsplit("_", 1)[1]))]
+            for goal, ok in ((f"{k}_cpu_p99_around_last<=2ms", last["p99"] <= 2.0),
+                             (f"{k}_flat_end_vs_100_within_20%", abs(r["ratio_median_end_vs_100"] - 1) <= 0.2),
+                             (f"{k}_stale==0", r["rejected_stale"] == 0)):
+                out[goal] = out.get(goal, True) and bool(ok)
+    return out
+
+
+def parse(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True, help="long grasps (inhand simulate --preset long)")
+    ap.add_argument("--grasps", default=None, help="comma-separated (default: every grasp)")
+    ap.add_argument("--checkpoint", type=Path, default=None, help="default: the shipped DGML")
+    ap.add_argument("--trackers", default="graph,graph_lag,ekf")
+    ap.add_argument("--lag", type=int, default=30)
+    ap.add_argument("--far", type=int, default=150, help="steps: a measurement reaching further back")
+    ap.add_argument("--out", type=Path, default=None)
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
+    from tqdm import tqdm
+
+    from dgml import pretrained
+    from dgml.runtime import set_threads
+    from estimators.factory import TrackerConfig
+    from eval.store import Dataset
+
+    set_threads(1)
+    ds = Dataset.open(args.data)
+    names = args.grasps.split(",") if args.grasps else list(ds.names)
+    ckpt = args.checkpoint or pretrained.path("dgml")
+    every = {"graph": TrackerConfig(), "graph_lag": TrackerConfig(lag=args.lag),
+             "ekf": TrackerConfig(backend="ekf")}
+    configs = {k: every[k] for k in args.trackers.split(",")}
+    srcs, load = sources(ds, ckpt), os.getloadavg()
+    grasps = {}
+    for name in tqdm(names, desc="grasps"):
+        seq = ds.load(name)
+        per = {k: srcs[k](seq) for k in EVERY}
+        by_end: dict[int, list] = {}
+        for m in sorted((m for k in EVERY for m in per[k]), key=lambda m: (m.i1, m.i0, m.source)):
+            by_end.setdefault(m.i1, []).append(m)
+        res = time_trackers(configs, by_end, np.asarray(seq.stamps))
+        grasps[name] = {"steps": len(seq.stamps), "measurements": sum(len(v) for v in by_end.values()),
+                        "trackers": {k: summary(r, by_end, seq, args.far) for k, r in res.items()}}
+    out = {"grasps": grasps, "goals": goals(grasps),
+           "config": {**{k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+                      "checkpoint": str(ckpt), "python": platform.python_version(),
+                      "load_average_1_5_15_before": load, "load_average_1_5_15_after": os.getloadavg()}}
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.out:
+        atomic_write_text(args.out, text + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,49 @@
+"""Smoke test of bench/tracker_real.py on one tiny simulated grasp: the shipped estimators'
+measurements through the three factory trackers, every figure present, JSON written atomically."""
+
+from __future__ import annotations
+
+import json
+import runpy
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+
+BENCH = Path(__file__).resolve().parents[1] / "bench" / "tracker_real.py"
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    """One textured grasp of 25 steps: long enough for a DGML window (19 steps)."""
+    from eval.sim.config import MotionConfig, SimConfig
+    from eval.sim.generate import generate
+
+    motion = MotionConfig(counts={"combined": 1}, train_counts={}, steps=25)
+    out = tmp_path_factory.mktemp("sim") / "tiny"
+    generate(SimConfig(preset="small", objects=["tape_a"], motion=motion), out, seed=0, workers=1)
+    return out
+
+
+def test_trackers_timed_on_the_estimators_stream(tiny, tmp_path, capsys):
+    bench = runpy.run_path(str(BENCH))
+    out = tmp_path / "real.json"
+    bench["main"](["--data", str(tiny), "--grasps", "tape_a_combined_00", "--far", "10",
+                   "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert json.loads(capsys.readouterr().out) == res
+    g = res["grasps"]["tape_a_combined_00"]
+    assert g["steps"] >= 25 and g["measurements"] > 3 * (g["steps"] - 1)   # three classical chains + DGML
+    assert set(g["trackers"]) == {"graph", "graph_lag", "ekf"}
+    for r in g["trackers"].values():
+        assert 0 < r["cpu_ms"]["median"] <= r["cpu_ms"]["p99"] <= r["cpu_ms"]["max"]
+        assert r["rejected_stale"] == 0 and r["accepted"] > 0
+        assert r["cpu_median_ms_dgml_window_steps"] is not None   # a window ended
+        assert all(0.0 <= v <= 1.0 for v in r["slowest_1pct"].values())
+        assert r["ate_trans_mm"] >= 0 and r["ate_rot_deg"] >= 0
+    # the EKF's online estimate follows the graph's on a short grasp
+    assert g["trackers"]["ekf"]["ate_trans_mm"] == pytest.approx(g["trackers"]["graph"]["ate_trans_mm"], abs=0.05)
+    assert set(res["goals"]) == {f"{k}_{goal}" for k in ("graph", "graph_lag", "ekf") for goal in
+                                 ("cpu_p99_around_last<=2ms", "flat_end_vs_100_within_20%", "stale==0")}
+    assert res["config"]["trackers"] == "graph,graph_lag,ekf"
