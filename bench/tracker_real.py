@@ -5,8 +5,9 @@ a planner's tracker actually receives: DGML's windows (with its learned chain an
 optical flow's, tactile slip's and tactile ICP's keyframe measurements (loop closures to the
 contact frame included), computed once per grasp by the sources of the fault matrix
 (:mod:`eval.experiments.components`, one thread), then streamed step by step through each
-tracker in lock-step (step k of all, then k + 1), timing ``advance`` + the step's measurements
-+ ``estimate`` (thread CPU time), as ``eval.experiments.tracker_adapters`` runs them.
+tracker in lock-step (step k of all, in an order rotated every step, then k + 1), timing
+``advance`` + the step's measurements + ``estimate`` (thread CPU time), as
+``eval.experiments.tracker_adapters`` runs them.
 
     python bench/tracker_real.py --data LONG [--grasps a,b] [--trackers graph,graph_lag,ekf] \
         [--lag 30] [--out results/speed/tracker_real_long.json]
@@ -58,8 +59,10 @@ def time_trackers(configs: dict, by_end: dict, stamps: np.ndarray) -> dict:
         tr.start(prior=exact_start(float(stamps[0])), index=0)
         e = tr.estimate(index=0)
         out[k]["dp"][0], out[k]["cov"][0] = e.pose, e.covariance
+    names = list(trs)
     for t in range(1, n):
-        for k, tr in trs.items():
+        for k in names[t % len(names):] + names[:t % len(names)]:   # rotated: no tracker always first
+            tr = trs[k]
             c = time.thread_time_ns()
             tr.advance(index=t, stamp=float(stamps[t]))
             for m in by_end.get(t, ()):
