@@ -51,6 +51,17 @@ def sequence() -> Sequence:
     return make_sequence()
 
 
+def simulate_combined(out: Path, objects: list[str], steps: int) -> Path:
+    """One seeded (seed 0) combined-motion grasp of about ``steps`` steps per object, written to
+    ``out``: the benches' smoke-test data."""
+    from eval.sim.config import MotionConfig, SimConfig
+    from eval.sim.generate import generate
+
+    motion = MotionConfig(counts={"combined": 1}, train_counts={}, steps=steps)
+    generate(SimConfig(preset="small", objects=objects, motion=motion), out, seed=0, workers=1)
+    return out
+
+
 @pytest.fixture(scope="session")
 def small_dataset(tmp_path_factory) -> Path:
     """The simulator's ``small`` preset (seed 0), made once per session (or ``$INHAND_SMALL_DATA``)."""

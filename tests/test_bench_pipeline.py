@@ -17,14 +17,9 @@ BENCH = Path(__file__).resolve().parents[1] / "bench" / "pipeline_speed.py"
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory) -> Path:
     """Two objects (textured tape, flat box), one combined grasp of ~8 steps each."""
-    from eval.sim.config import MotionConfig, SimConfig
-    from eval.sim.generate import generate
+    from tests.conftest import simulate_combined
 
-    motion = MotionConfig(counts={"combined": 1}, train_counts={}, steps=8)
-    out = tmp_path_factory.mktemp("sim") / "tiny"
-    generate(SimConfig(preset="small", objects=["tape_a", "box_a"], motion=motion), out, seed=0,
-             workers=1)
-    return out
+    return simulate_combined(tmp_path_factory.mktemp("sim") / "tiny", ["tape_a", "box_a"], 8)
 
 
 def test_one_grasp_in_process_the_pipelines_agree(tiny):

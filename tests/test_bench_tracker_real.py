@@ -16,14 +16,10 @@ BENCH = Path(__file__).resolve().parents[1] / "bench" / "tracker_real.py"
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory) -> Path:
-    """One textured grasp of 25 steps: long enough for a DGML window (19 steps)."""
-    from eval.sim.config import MotionConfig, SimConfig
-    from eval.sim.generate import generate
+    """One textured grasp of about 25 steps: long enough for a DGML window (19 steps)."""
+    from tests.conftest import simulate_combined
 
-    motion = MotionConfig(counts={"combined": 1}, train_counts={}, steps=25)
-    out = tmp_path_factory.mktemp("sim") / "tiny"
-    generate(SimConfig(preset="small", objects=["tape_a"], motion=motion), out, seed=0, workers=1)
-    return out
+    return simulate_combined(tmp_path_factory.mktemp("sim") / "tiny", ["tape_a"], 25)
 
 
 def test_trackers_timed_on_the_estimators_stream(tiny, tmp_path, capsys):
