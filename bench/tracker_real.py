@@ -34,6 +34,7 @@ import numpy as np
 from common.atomic import atomic_write_text
 
 EVERY = ("dgml", "optical_flow", "tactile_slip", "tactile_icp")
+TRACKERS = ("graph", "graph_lag", "ekf")
 
 
 def sources(data, checkpoint: Path) -> dict:
@@ -132,7 +133,11 @@ def parse(argv=None):
     ap.add_argument("--lag", type=int, default=30)
     ap.add_argument("--far", type=int, default=150, help="steps: a measurement reaching further back")
     ap.add_argument("--out", type=Path, default=None)
-    return ap.parse_args(argv)
+    args = ap.parse_args(argv)
+    unknown = sorted(set(args.trackers.split(",")) - set(TRACKERS))
+    if unknown:
+        ap.error(f"--trackers: unknown {unknown}; expected a comma-separated subset of {list(TRACKERS)}")
+    return args
 
 
 def main(argv=None) -> None:
@@ -144,9 +149,17 @@ def main(argv=None) -> None:
     from estimators.factory import TrackerConfig
     from eval.store import Dataset
 
+    from eval.errors import DatasetError
+
     set_threads(1)
-    ds = Dataset.open(args.data)
+    try:
+        ds = Dataset.open(args.data)
+    except DatasetError as exc:
+        raise SystemExit(f"error: --data: {exc}") from None
     names = args.grasps.split(",") if args.grasps else list(ds.names)
+    missing = [n for n in names if n not in ds.names]
+    if missing:
+        raise SystemExit(f"error: --grasps: {args.data} has no grasp {missing} (it has {list(ds.names)})")
     ckpt = args.checkpoint or pretrained.path("dgml")
     every = {"graph": TrackerConfig(), "graph_lag": TrackerConfig(lag=args.lag),
              "ekf": TrackerConfig(backend="ekf")}

@@ -43,3 +43,15 @@ def test_trackers_timed_on_the_estimators_stream(tiny, tmp_path, capsys):
     assert set(res["goals"]) == {f"{k}_{goal}" for k in ("graph", "graph_lag", "ekf") for goal in
                                  ("cpu_p99_around_last<=2ms", "flat_end_vs_100_within_20%", "stale==0")}
     assert res["config"]["trackers"] == "graph,graph_lag,ekf"
+
+
+def test_bad_input_is_one_line_and_writes_nothing(tiny, tmp_path, capsys):
+    bench = runpy.run_path(str(BENCH))
+    out = tmp_path / "real.json"
+    for argv, says in ((["--data", str(tiny), "--trackers", "graph,bogus"], "--trackers: unknown ['bogus']"),
+                       (["--data", str(tiny), "--grasps", "nope"], "--grasps:"),
+                       (["--data", str(tmp_path / "absent")], "--data:")):
+        with pytest.raises(SystemExit) as exc:
+            bench["main"]([*argv, "--out", str(out)])
+        assert says in str(exc.value) + capsys.readouterr().err
+        assert not out.exists()
