@@ -16,6 +16,7 @@ from scipy import stats
 
 from fusion import se2
 from fusion.errors import FusionError
+from fusion.pose1 import inv3
 from fusion.types import Measurement, derived
 
 
@@ -131,10 +132,38 @@ def chain_factor(extras, hop: int) -> np.ndarray:
     """(3,) variance factors ``a + 2 b g_L(hop)`` of a measurement's chained-error model (ones
     when the measurement carries none); ``g_L(j) = L (1 - exp(-j / L))``, ``j`` for ``L = inf``;
     ``b < 0`` (with a finite ``L``): errors that cancel along the chain."""
-    a = np.array([float(extras.get(k, 1.0)) for k in CHAIN_A])
-    b = np.array([float(extras.get(k, 0.0)) for k in CHAIN_B])
-    length = np.array([float(extras.get(k, np.inf)) for k in CHAIN_L])
-    return np.maximum(a + 2.0 * b * persistence(max(int(hop), 0), length), CHAIN_FLOOR)
+    return np.array(chain_factors(extras, hop))
+
+
+def chain_factors(extras, hop: int) -> tuple[float, float, float]:
+    """:func:`chain_factor` as three floats, in scalar arithmetic (the trackers call it per
+    measurement; :func:`persistence` is its array form)."""
+    j = float(max(int(hop), 0))
+    out = []
+    for ka, kb, kl in zip(CHAIN_A, CHAIN_B, CHAIN_L):
+        length = float(extras.get(kl, math.inf))
+        g = -length * math.expm1(-j / length) if math.isfinite(length) else j
+        out.append(max(float(extras.get(ka, 1.0)) + 2.0 * float(extras.get(kb, 0.0)) * g, CHAIN_FLOOR))
+    return out[0], out[1], out[2]
+
+
+def chained_covariance(cov: np.ndarray, factor, mean: np.ndarray, var: float) -> np.ndarray:
+    """``S cov S + var w w^T`` (3, 3): ``S = diag(sqrt(factor))`` (per-axis variance factors,
+    > 0) and the scale share ``var`` (mm^2, 0 for none) along the measured translation of
+    ``mean`` (:func:`scale_covariance`). Scalar arithmetic, exactly symmetric for a symmetric
+    ``cov``, SPD for an SPD one: a value :func:`fusion.types.derived` may carry unchecked."""
+    sq = [math.sqrt(v) for v in factor]
+    c = cov.tolist()
+    out = [[c[i][j] * (sq[i] * sq[j]) for j in range(3)] for i in range(3)]
+    x, y, th = mean.tolist()
+    n2 = x * x + y * y
+    if var > 0.0 and n2 > 0.0:
+        n, ct, st = math.sqrt(n2), math.cos(th), math.sin(th)
+        w = (ct * x / n + st * y / n, -st * x / n + ct * y / n)
+        for i in range(2):
+            for j in range(2):
+                out[i][j] += var * (w[i] * w[j])
+    return np.array(out)
 
 
 def first_hop(m: Measurement) -> Measurement:
@@ -154,20 +183,12 @@ def first_hop(m: Measurement) -> Measurement:
     sigma = float(ex.get(SCALE_SIGMA, 0.0))
     if f == [1.0, 1.0, 1.0] and not sigma > 0.0:
         return m
-    s = [math.sqrt(v) for v in f]
-    c = m.covariance.tolist()
-    cov = [[c[i][j] * (s[i] * s[j]) for j in range(3)] for i in range(3)]   # exactly symmetric
-    x, y, th = m.mean.tolist()
-    n2 = x * x + y * y
-    if not (sigma > 0.0 and n2 > 0.0):
-        return derived(m, covariance=np.array(cov))
-    var = sigma * sigma * n2
-    n, ct, st = math.sqrt(n2), math.cos(th), math.sin(th)
-    w = (ct * x / n + st * y / n, -st * x / n + ct * y / n)
-    for i in range(2):
-        for j in range(2):
-            cov[i][j] += var * (w[i] * w[j])
-    return derived(m, covariance=np.array(cov), extras={**ex, SCALE_VAR: var})
+    x, y, _ = m.mean.tolist()
+    var = sigma * sigma * (x * x + y * y)
+    if not var > 0.0:
+        return derived(m, covariance=chained_covariance(m.covariance, f, m.mean, 0.0))
+    return derived(m, covariance=chained_covariance(m.covariance, f, m.mean, var),
+                   extras={**ex, SCALE_VAR: var})
 
 
 def persistence(hop, length) -> np.ndarray:
@@ -194,11 +215,11 @@ def scale_variance(sigma: float, anchor: np.ndarray, mean: np.ndarray) -> float:
     increment ``sigma^2 (|z|^2 + 2 max(t_a . R(theta_a) z, 0))`` from the anchor's ``t_a`` to
     ``t_a + R(theta_a) z``. Clipped at the hop's own share ``sigma^2 |z|^2`` where the motion
     turns back (a chain of independent factors cannot claim less than that)."""
-    z = np.asarray(mean, np.float64)
-    c, s = np.cos(anchor[2]), np.sin(anchor[2])
-    step = (c * z[0] - s * z[1], s * z[0] + c * z[1])
-    cross = float(anchor[0] * step[0] + anchor[1] * step[1])
-    return float(sigma) ** 2 * (float(z[0] ** 2 + z[1] ** 2) + 2.0 * max(cross, 0.0))
+    ax, ay, at = (float(v) for v in anchor)
+    zx, zy = float(mean[0]), float(mean[1])
+    c, s = math.cos(at), math.sin(at)
+    cross = ax * (c * zx - s * zy) + ay * (s * zx + c * zy)
+    return float(sigma) ** 2 * (zx * zx + zy * zy + 2.0 * max(cross, 0.0))
 
 
 def scale_covariance(mean: np.ndarray, var: float) -> np.ndarray:
@@ -248,6 +269,6 @@ def window_motion(z: np.ndarray, c: np.ndarray, belief: np.ndarray | None = None
     source alone, or its anchor no longer held) it is the measurement itself."""
     if belief is None or belief_cov is None:
         return np.asarray(z, np.float64), np.diag(c).copy()
-    ic, ib = np.linalg.inv(c), np.linalg.inv(belief_cov + 1e-12 * np.eye(3))
-    p = np.linalg.inv(ic + ib)
+    ic, ib = inv3(c), inv3(belief_cov + 1e-12 * np.eye(3))
+    p = inv3(ic + ib)
     return p @ (ic @ z + ib @ belief), np.diag(p).copy()

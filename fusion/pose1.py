@@ -94,3 +94,17 @@ def mahalanobis3(r: np.ndarray, s: np.ndarray) -> float:
     q = (x * (c00 * x + c01 * y + c02 * z) + y * (c10 * x + c11 * y + c12 * z)
          + z * (c20 * x + c21 * y + c22 * z)) / det
     return q if q >= 0.0 else math.inf
+
+
+def inv3(s: np.ndarray) -> np.ndarray:
+    """Inverse of an SPD 3x3 matrix by cofactors (no LAPACK call overhead on the hot path;
+    exactly symmetric for an exactly symmetric ``s``); ``LinAlgError`` unless the determinant is
+    positive."""
+    (a, b, c), (d, e, f), (g, h, i) = s.tolist()
+    co = [[e * i - f * h, c * h - b * i, b * f - c * e],
+          [f * g - d * i, a * i - c * g, c * d - a * f],
+          [d * h - e * g, b * g - a * h, a * e - b * d]]
+    det = a * co[0][0] + b * co[1][0] + c * co[2][0]
+    if not det > 0.0:  # SPD: anything else means a broken covariance
+        raise np.linalg.LinAlgError("3x3 covariance is not positive definite")
+    return np.array(co) / det

@@ -322,6 +322,26 @@ def test_ekf_keeps_the_lever_arm_on_odometry_chains(backend):
     assert abs(e.covariance[0, 2]) > 1e-3
 
 
+@pytest.mark.parametrize("iterations", [1, 2])
+def test_ekf_lean_update_equals_filterpys_joseph_form(iterations):
+    """The numpy back-end's ``P - U U^T`` update (the Joseph form's value at the optimal gain)
+    against filterpy's Joseph-form update, step by step over a nonlinear chain with keyframes,
+    clone slots recycled and grown; the lean P stays exactly symmetric."""
+    ms, _ = nonlinear_problem(40, seed=3, rot=0.3)
+    lean, ref = (EKFTracker(slots=6, backend=b, iterations=iterations) for b in ("numpy", "filterpy"))
+    for tr in (lean, ref):
+        tr.start(prior=exact_start())
+    for m in ms:
+        for tr in (lean, ref):
+            tr.advance(index=m.i1, stamp=m.t1)
+            tr.add(measurement=m)
+        a, b = lean.estimate(), ref.estimate()
+        np.testing.assert_allclose(a.pose, b.pose, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-8, atol=1e-14)
+        assert np.array_equal(lean._p, lean._p.T)
+    assert lean.slots > 6 and lean.health.counters() == ref.health.counters()
+
+
 def test_solver_failure_is_survived_counted_and_flagged(monkeypatch):
     from fusion.health import SOLVER_FAILURE
 

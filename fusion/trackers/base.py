@@ -18,9 +18,9 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from fusion.consistency import (SCALE_SIGMA, SCALE_VAR, chain_factor, chain_scaled, first_hop,
+from fusion.consistency import (SCALE_SIGMA, SCALE_VAR, chain_factors, chained_covariance, first_hop,
                                 has_motion_term, informative, motion_scaled, window_motion,
-                                scale_covariance, scale_variance)
+                                scale_variance)
 from fusion.errors import FusionError
 from fusion.health import TrackerHealth
 
@@ -36,7 +36,7 @@ from fusion.pose1 import (  # noqa: F401
 )
 from fusion.robust import project
 from fusion.trackers.robust_step import RobustStep
-from fusion.types import Measurement, PoseEstimate
+from fusion.types import Measurement, PoseEstimate, derived
 
 DEFAULT_PROCESS_SIGMA = (5.0, 5.0, 0.1)   # mm, mm, rad per step
 CHI2_3_999 = 16.266                       # chi-square(3) 99.9 % quantile: the default gate
@@ -242,13 +242,12 @@ class BaseTracker(Tracker):
         if m.i0 != anchor:
             hop = hop + 1 if m.i0 == end else 0
         self._hops[m.source] = (m.i0, hop, m.i1)
-        f = chain_factor(m.extras, hop)
-        cov = m.covariance if np.all(f == 1.0) else chain_scaled(m.covariance, f)
-        var = self._scale_var(m)
-        if var > 0.0:
-            return dataclasses.replace(m, covariance=cov + scale_covariance(m.mean, var),
-                                       extras={**m.extras, SCALE_VAR: var})
-        return m if cov is m.covariance else dataclasses.replace(m, covariance=cov)
+        f, var = chain_factors(m.extras, hop), self._scale_var(m)
+        if f == (1.0, 1.0, 1.0) and not var > 0.0:
+            return m
+        # a positive diagonal congruence plus a PSD term of a checked covariance: no re-check
+        cov = chained_covariance(m.covariance, f, m.mean, var)
+        return derived(m, covariance=cov, extras={**m.extras, SCALE_VAR: var} if var > 0.0 else None)
 
     def _scale_var(self, m: Measurement) -> float:
         """The variance (mm^2) of ``m``'s source's shared scale error (``extras["scale_sigma"]``,

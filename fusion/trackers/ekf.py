@@ -19,7 +19,8 @@ measurements, which span ``window - 1`` = 19 steps).
 
 Covariances enter and leave in the tangent space (gtsam convention): a pose perturbation
 ``p . exp(xi)`` is the vector perturbation ``Rb(theta) xi`` to first order, so
-``P_vec = Rb P_tan Rb^T``. The update uses the Joseph form, so P stays symmetric PSD.
+``P_vec = Rb P_tan Rb^T``. The update is ``P - K S K^T``, the Joseph form's value at the optimal
+gain, as one exactly symmetric rank-3 product (the filterpy back-end computes the Joseph form).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from fusion.errors import FusionError
 from fusion.se2 import wrap_angle
+from fusion.pose1 import inv3
 from fusion.trackers.base import (
     CHI2_3_999,
     DEFAULT_PROCESS_SIGMA,
@@ -49,16 +51,30 @@ def _rb(theta: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def inv3(s: np.ndarray) -> np.ndarray:
-    """Inverse of a 3x3 matrix by cofactors (no LAPACK call overhead on the hot path)."""
-    (a, b, c), (d, e, f), (g, h, i) = s.tolist()
-    co = [[e * i - f * h, c * h - b * i, b * f - c * e],
-          [f * g - d * i, a * i - c * g, c * d - a * f],
-          [d * h - e * g, b * g - a * h, a * e - b * d]]
-    det = a * co[0][0] + b * co[1][0] + c * co[2][0]
-    if not det > 0.0:  # S is SPD: anything else means a broken covariance
-        raise np.linalg.LinAlgError("innovation covariance is not positive definite")
-    return np.array(co) / det
+def chol3(s: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor (3, 3) of the SPD 3x3 ``s`` (its upper triangle) in scalar
+    arithmetic; ``LinAlgError`` when a pivot is not positive."""
+    (a, b, c), (_, e, f), (_, _, i) = s.tolist()
+    if not a > 0.0:
+        raise np.linalg.LinAlgError("matrix is not positive definite")
+    l00 = math.sqrt(a)
+    l10, l20 = b / l00, c / l00
+    d1 = e - l10 * l10
+    if not d1 > 0.0:
+        raise np.linalg.LinAlgError("matrix is not positive definite")
+    l11 = math.sqrt(d1)
+    l21 = (f - l20 * l10) / l11
+    d2 = i - l20 * l20 - l21 * l21
+    if not d2 > 0.0:
+        raise np.linalg.LinAlgError("matrix is not positive definite")
+    return np.array([[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, math.sqrt(d2)]])
+
+
+def _offset(x: np.ndarray, xl: np.ndarray) -> np.ndarray:
+    """``x - xl`` (3,), the angle wrapped: the IEKF's step from the linearisation point."""
+    d = x - xl
+    d[2] = wrap1(float(d[2]))
+    return d
 
 
 def between_jacobians(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -148,6 +164,7 @@ class EKFTracker(BaseTracker):
         src, dst = slice(3 * cur, 3 * cur + 3), slice(3 * new, 3 * new + 3)
         rb = _rb(self._x[src][2])
         q = rb @ self.q @ rb.T
+        q = 0.5 * (q + q.T)   # P stays exactly symmetric (the updates are)
         self._lin = None
         if self.backend == "filterpy":
             kf = self._kf
@@ -204,27 +221,29 @@ class EKFTracker(BaseTracker):
     def _linearise(self, m: Measurement, xl: np.ndarray | None = None):
         """Linearisation at ``xl`` (IEKF form): ``H`` there, ``y = z - h(xl) - H (x - xl)``,
         ``P H^T`` and ``S^-1``. Default point: the prior, except a fresh clone (no measurement
-        yet) which is placed at ``x_i0 . z`` so the lever arm ``dh/dtheta_i0`` is not lost."""
+        yet) which is placed at ``x_i0 . z`` so the lever arm ``dh/dtheta_i0`` is not lost.
+        Returns ``((a, b, Ha, Hb), y, R, P H^T, S^-1)``: ``a``, ``b`` the two slots, ``Ha``,
+        ``Hb`` their (3, 3) Jacobian blocks (``H`` is zero elsewhere)."""
         a, b = self._slot_of[m.i0], self._slot_of[m.i1]
-        idx = np.concatenate([self._cols[a], self._cols[b]])
-        if xl is None:
-            xl = self._x
-            if m.i1 in self._fresh:
-                xl = self._x.copy()
-                xl[3 * b:3 * b + 3] = compose1(self._x[3 * a:3 * a + 3], m.mean)
-        h, ha, hb = between_jacobians(xl[3 * a:3 * a + 3], xl[3 * b:3 * b + 3])
-        h6 = np.hstack([ha, hb])
+        sa, sb = slice(3 * a, 3 * a + 3), slice(3 * b, 3 * b + 3)
+        xa, xb = self._x[sa], self._x[sb]
+        if xl is not None:
+            la, lb = xl[sa], xl[sb]
+        else:
+            la, lb = xa, (compose1(xa, m.mean) if m.i1 in self._fresh else xb)
+        h, ha, hb = between_jacobians(la, lb)
         y = m.mean - h
         y[2] = wrap1(float(y[2]))
-        if xl is not self._x:
-            dx = self._x[idx] - xl[idx]
-            dx[2::3] = (dx[2::3] + math.pi) % (2.0 * math.pi) - math.pi
-            y = y - h6 @ dx
+        if la is not xa:
+            y = y - ha @ _offset(xa, la)
+        if lb is not xb:
+            y = y - hb @ _offset(xb, lb)
         rb = _rb(float(m.mean[2]))
         r = rb @ m.covariance @ rb.T
-        pht = self._p[:, idx] @ h6.T
-        sinv = inv3(h6 @ pht[idx] + r)
-        return idx, h6, y, r, pht, sinv
+        p = self._p
+        pht = p[:, sa] @ ha.T + p[:, sb] @ hb.T      # P H^T from the two linked column blocks
+        sinv = inv3(ha @ pht[sa] + hb @ pht[sb] + r)
+        return (a, b, ha, hb), y, r, pht, sinv
 
     def _cached(self, m: Measurement):
         if self._lin is None or self._lin[0] is not m:
@@ -234,7 +253,7 @@ class EKFTracker(BaseTracker):
     def _innovation(self, m: Measurement) -> float:
         """Normalised innovation squared ``y^T S^-1 y``, ``S = H P H^T + R`` (joint P: exact)."""
         try:
-            _, _, y, _, _, sinv = self._cached(m)
+            _, y, _, _, sinv = self._cached(m)
         except np.linalg.LinAlgError:
             self._lin = None
             return float("inf")
@@ -244,7 +263,7 @@ class EKFTracker(BaseTracker):
         lin = self._cached(m)
         self._lin = None
         for _ in range(self.iterations - 1):   # further Gauss-Newton steps on the mean
-            idx, h6, y, r, pht, sinv = lin
+            _, y, _, pht, sinv = lin
             lin = self._linearise(m, self._x + pht @ (sinv @ y))
         if self.backend == "filterpy":
             self._update_filterpy(m, *lin)
@@ -257,21 +276,23 @@ class EKFTracker(BaseTracker):
             self._recent = max(self._recent, m.i1 - m.i0)
         return True
 
-    def _update_numpy(self, idx, h6, y, r, pht, sinv) -> None:
-        """Joseph-form update touching only the six linked columns (O(n^2) not O(n^3))."""
-        p = self._p
-        k = pht @ sinv                               # (n, 3); S symmetric
-        self._x += k @ y
-        m = p - k @ (h6 @ p[idx, :])                 # (I - K H) P
-        m = m - (m[:, idx] @ h6.T) @ k.T             # ... (I - K H)^T
-        m += k @ r @ k.T
-        self._p = 0.5 * (m + m.T)
+    def _update_numpy(self, jac, y, r, pht, sinv) -> None:
+        """``x += K y``, ``P -= K S K^T`` with the optimal gain ``K = P H^T S^-1`` (the value the
+        Joseph form ``(I - K H) P (I - K H)^T + K R K^T`` has at that gain; the filterpy
+        back-end computes the Joseph form itself and ``tests/test_trackers.py`` checks both
+        agree). ``K S K^T = U U^T`` with ``U = P H^T L``, ``S^-1 = L L^T``: one in-place rank-3
+        update, exactly symmetric (BLAS forms ``U U^T`` as one triangle), O(n^2) with no
+        (n, n) temporaries but the product, which glibc would otherwise map and unmap on every
+        update once ``n`` passes about 130."""
+        self._x += pht @ (sinv @ y)
+        u = pht @ chol3(sinv)
+        self._p -= u @ u.T
 
-    def _update_filterpy(self, m: Measurement, idx, h6, y, r, pht, sinv) -> None:
+    def _update_filterpy(self, m: Measurement, jac, y, r, pht, sinv) -> None:
         kf, n = self._kf, len(self._x)
         h = m.mean - y   # the effective prediction (h(x) itself when linearised at the prior)
-        big = np.zeros((3, n))
-        big[:, idx] = h6
+        (a, b, ha, hb), big = jac, np.zeros((3, n))
+        big[:, 3 * a:3 * a + 3], big[:, 3 * b:3 * b + 3] = ha, hb
 
         def residual(z, hx):
             d = (z - hx).ravel()
