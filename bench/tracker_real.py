@@ -10,7 +10,7 @@ tracker in lock-step (step k of all, in an order rotated every step, then k + 1)
 ``eval.experiments.tracker_adapters`` runs them.
 
     python bench/tracker_real.py --data LONG [--grasps a,b] [--trackers graph,graph_lag,ekf] \
-        [--lag 30] [--out results/speed/tracker_real_long.json]
+        [--lag 30] [--baseline-src BASE [--rounds 2]] [--out results/speed/tracker_real_long.json]
 
 Trackers: ``graph`` (the factory default: iSAM2, no lag), ``graph_lag`` (fixed lag ``--lag``)
 and ``ekf`` (the factory's EKF), each from ``estimators.factory.build_tracker``. Per tracker and
@@ -18,6 +18,14 @@ grasp: CPU median / p90 / p99 / max, windows of 200 steps around step 100, the m
 end with the end-over-100 median ratio, stale drops, the in-hand ATE of the online estimates,
 and what the slowest 1 % of steps have in common (a measurement reaching back more than
 ``--far`` steps; a DGML window).
+
+With ``--baseline-src BASE`` (a source tree, e.g. ``git worktree add BASE <commit>``) the same
+stream is also timed on BASE's trackers: every timing then runs in a fresh interpreter per side
+and round (BASE first on its import path for the baseline), the sides alternating (new, base,
+base, new, ...) so that load drift falls on both; a step's CPU time is its median over
+``--rounds``. Per tracker, ``baseline`` holds BASE's figures, ``ratio_median`` / ``ratio_p99``
+(baseline over new) and ``max_pose_diff`` (largest |difference| of the online estimates, mm /
+mm / rad).
 """
 
 from __future__ import annotations
@@ -25,9 +33,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pickle
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -73,6 +86,67 @@ def time_trackers(configs: dict, by_end: dict, stamps: np.ndarray) -> dict:
             out[k]["dp"][t], out[k]["cov"][t] = e.pose, e.covariance
     for k, tr in trs.items():
         out[k]["counters"] = tr.health.counters()
+    return out
+
+
+def tracker_configs(names: list[str], lag: int) -> dict:
+    from estimators.factory import TrackerConfig
+
+    every = {"graph": TrackerConfig(), "graph_lag": TrackerConfig(lag=lag), "ekf": TrackerConfig(backend="ekf")}
+    return {k: every[k] for k in names}
+
+
+def in_child(payload: Path, *, src: Path | None) -> dict:
+    """:func:`time_trackers` on ``payload``'s stream in a fresh interpreter (``src`` first on its
+    import path: the trackers it builds are that tree's)."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(([str(src)] if src else []) + [p for p in sys.path if p])}
+    out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", str(payload)],
+                         capture_output=True, text=True, env=env, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"tracker_real worker (src {src}) failed:\n{out.stderr[-4000:]}")
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    return {k: {"cpu": np.asarray(r["cpu"]), "dp": np.asarray(r["dp"]), "cov": np.asarray(r["cov"]),
+                "counters": SimpleNamespace(**r["counters"])} for k, r in res.items()}
+
+
+def worker(payload: Path) -> None:
+    """The child's side of :func:`in_child`: one JSON line on stdout."""
+    import dataclasses
+
+    from dgml.runtime import set_threads
+
+    set_threads(1)
+    with open(payload, "rb") as fh:
+        job = pickle.load(fh)   # written by this bench's parent a moment ago
+    res = time_trackers(tracker_configs(job["trackers"], job["lag"]), job["by_end"], job["stamps"])
+    print(json.dumps({k: {"cpu": r["cpu"], "dp": r["dp"].tolist(), "cov": r["cov"].tolist(),
+                          "counters": dataclasses.asdict(r["counters"])} for k, r in res.items()}))
+
+
+def against_baseline(by_end: dict, stamps: np.ndarray, args) -> tuple[dict, dict]:
+    """``(new, base)`` results of :func:`time_trackers`, each timed ``--rounds`` times in
+    children, alternating sides; a step's CPU time is its median over the rounds."""
+    runs: dict[str, list] = {"new": [], "base": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        payload = Path(tmp) / "stream.pkl"
+        with open(payload, "wb") as fh:
+            pickle.dump({"by_end": by_end, "stamps": stamps, "trackers": args.trackers.split(","),
+                         "lag": args.lag}, fh)
+        for r in range(args.rounds):
+            for side in (("new", "base") if r % 2 == 0 else ("base", "new")):
+                runs[side].append(in_child(payload, src=args.baseline_src if side == "base" else None))
+    return tuple({k: {**rs[0][k], "cpu": np.median([r[k]["cpu"] for r in rs], axis=0)} for k in rs[0]}
+                 for rs in (runs["new"], runs["base"]))
+
+
+def compared(new: dict, base: dict, summaries: dict, by_end: dict, seq, far: int) -> dict:
+    """Per tracker: BASE's summary, the baseline-over-new CPU ratios and the estimates' difference."""
+    out = {}
+    for k, b in base.items():
+        sb = summary(b, by_end, seq, far)
+        out[k] = {**sb, "ratio_median": sb["cpu_ms"]["median"] / summaries[k]["cpu_ms"]["median"],
+                  "ratio_p99": sb["cpu_ms"]["p99"] / summaries[k]["cpu_ms"]["p99"],
+                  "max_pose_diff": np.abs(new[k]["dp"] - b["dp"]).max(axis=0).tolist()}
     return out
 
 
@@ -126,14 +200,26 @@ def goals(grasps: dict) -> dict:
 
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, required=True, help="long grasps (inhand simulate --preset long)")
+    ap.add_argument("--data", type=Path, default=None, help="long grasps (inhand simulate --preset long; required)")
     ap.add_argument("--grasps", default=None, help="comma-separated (default: every grasp)")
     ap.add_argument("--checkpoint", type=Path, default=None, help="default: the shipped DGML")
     ap.add_argument("--trackers", default="graph,graph_lag,ekf")
     ap.add_argument("--lag", type=int, default=30)
     ap.add_argument("--far", type=int, default=150, help="steps: a measurement reaching further back")
+    ap.add_argument("--baseline-src", type=Path, default=None,
+                    help="a source tree whose trackers are timed on the same stream (module docstring)")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds per side with --baseline-src")
+    ap.add_argument("--worker", type=Path, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
+    if args.worker is not None:
+        return args
+    if args.data is None:
+        ap.error("--data: required (a folder of long grasps, inhand simulate --preset long)")
+    if args.baseline_src is not None and not (args.baseline_src / "fusion" / "trackers").is_dir():
+        ap.error(f"--baseline-src: {args.baseline_src} holds no fusion/trackers (expected a source tree)")
+    if args.rounds < 1:
+        ap.error(f"--rounds: expected >= 1, got {args.rounds}")
     unknown = sorted(set(args.trackers.split(",")) - set(TRACKERS))
     if unknown:
         ap.error(f"--trackers: unknown {unknown}; expected a comma-separated subset of {list(TRACKERS)}")
@@ -142,14 +228,15 @@ def parse(argv=None):
 
 def main(argv=None) -> None:
     args = parse(argv)
+    if args.worker is not None:
+        worker(args.worker)
+        return
     from tqdm import tqdm
 
     from dgml import pretrained
     from dgml.runtime import set_threads
-    from estimators.factory import TrackerConfig
-    from eval.store import Dataset
-
     from eval.errors import DatasetError
+    from eval.store import Dataset
 
     set_threads(1)
     try:
@@ -161,9 +248,7 @@ def main(argv=None) -> None:
     if missing:
         raise SystemExit(f"error: --grasps: {args.data} has no grasp {missing} (it has {list(ds.names)})")
     ckpt = args.checkpoint or pretrained.path("dgml")
-    every = {"graph": TrackerConfig(), "graph_lag": TrackerConfig(lag=args.lag),
-             "ekf": TrackerConfig(backend="ekf")}
-    configs = {k: every[k] for k in args.trackers.split(",")}
+    configs = tracker_configs(args.trackers.split(","), args.lag)
     srcs, load = sources(ds, ckpt), os.getloadavg()
     grasps = {}
     for name in tqdm(names, desc="grasps"):
@@ -172,17 +257,33 @@ def main(argv=None) -> None:
         by_end: dict[int, list] = {}
         for m in sorted((m for k in EVERY for m in per[k]), key=lambda m: (m.i1, m.i0, m.source)):
             by_end.setdefault(m.i1, []).append(m)
-        res = time_trackers(configs, by_end, np.asarray(seq.stamps))
+        stamps = np.asarray(seq.stamps)
+        if args.baseline_src is None:
+            res, base = time_trackers(configs, by_end, stamps), None
+        else:
+            res, base = against_baseline(by_end, stamps, args)
+        trackers = {k: summary(r, by_end, seq, args.far) for k, r in res.items()}
         grasps[name] = {"steps": len(seq.stamps), "measurements": sum(len(v) for v in by_end.values()),
-                        "trackers": {k: summary(r, by_end, seq, args.far) for k, r in res.items()}}
+                        "trackers": trackers}
+        if base is not None:
+            grasps[name]["baseline"] = compared(res, base, trackers, by_end, seq, args.far)
     out = {"grasps": grasps, "goals": goals(grasps),
-           "config": {**{k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+           "config": {**{k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k != "worker"},
+                      "baseline_commit": _describe(args.baseline_src),
                       "checkpoint": str(ckpt), "python": platform.python_version(),
                       "load_average_1_5_15_before": load, "load_average_1_5_15_after": os.getloadavg()}}
     text = json.dumps(out, indent=2)
     print(text)
     if args.out:
         atomic_write_text(args.out, text + "\n")
+
+
+def _describe(src: Path | None) -> str | None:
+    """``src``'s git commit where it is a checkout, else its path (None without a baseline)."""
+    if src is None:
+        return None
+    got = subprocess.run(["git", "-C", str(src), "rev-parse", "HEAD"], capture_output=True, text=True, check=False)
+    return got.stdout.strip() if got.returncode == 0 else str(src)
 
 
 if __name__ == "__main__":

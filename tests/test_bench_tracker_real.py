@@ -45,12 +45,31 @@ def test_trackers_timed_on_the_estimators_stream(tiny, tmp_path, capsys):
     assert res["config"]["trackers"] == "graph,graph_lag,ekf"
 
 
+def test_baseline_tree_timed_on_the_same_stream(tiny, tmp_path, capsys):
+    """``--baseline-src`` this very tree: both sides run in children, the same code gives the
+    same estimates, and the ratios are those of the two summaries."""
+    bench = runpy.run_path(str(BENCH))
+    out = tmp_path / "base.json"
+    bench["main"](["--data", str(tiny), "--grasps", "tape_a_combined_00", "--far", "10",
+                   "--trackers", "graph,ekf", "--baseline-src", str(BENCH.parents[1]), "--rounds", "1",
+                   "--out", str(out)])
+    capsys.readouterr()
+    g = json.loads(out.read_text())["grasps"]["tape_a_combined_00"]
+    assert set(g["baseline"]) == {"graph", "ekf"}
+    for k, b in g["baseline"].items():
+        new = g["trackers"][k]
+        assert b["max_pose_diff"] == [0.0, 0.0, 0.0] and b["accepted"] == new["accepted"]
+        assert b["ratio_median"] == pytest.approx(b["cpu_ms"]["median"] / new["cpu_ms"]["median"])
+        assert b["ratio_p99"] == pytest.approx(b["cpu_ms"]["p99"] / new["cpu_ms"]["p99"])
+
+
 def test_bad_input_is_one_line_and_writes_nothing(tiny, tmp_path, capsys):
     bench = runpy.run_path(str(BENCH))
     out = tmp_path / "real.json"
     for argv, says in ((["--data", str(tiny), "--trackers", "graph,bogus"], "--trackers: unknown ['bogus']"),
                        (["--data", str(tiny), "--grasps", "nope"], "--grasps:"),
-                       (["--data", str(tmp_path / "absent")], "--data:")):
+                       (["--data", str(tmp_path / "absent")], "--data:"),
+                       (["--data", str(tiny), "--baseline-src", str(tmp_path)], "--baseline-src:")):
         with pytest.raises(SystemExit) as exc:
             bench["main"]([*argv, "--out", str(out)])
         assert says in str(exc.value) + capsys.readouterr().err
