@@ -12,10 +12,12 @@ tracker in lock-step (step k of all, in an order rotated every step, then k + 1)
     python bench/tracker_real.py --data LONG [--grasps a,b] [--trackers graph,graph_lag,ekf] \
         [--lag 30] [--baseline-src BASE [--rounds 2]] [--out results/speed/tracker_real_long.json]
 
-Trackers: ``graph`` (the factory default: iSAM2, no lag), ``graph_lag`` (fixed lag ``--lag``)
-and ``ekf`` (the factory's EKF), each from ``estimators.factory.build_tracker``. Per tracker and
+Trackers: ``graph`` (the factory default: iSAM2, no lag), ``graph_lag`` (fixed lag ``--lag``),
+``graph_pinned`` (``pin_start=True``: loop closures to the exact start as unary factors) and
+``ekf`` (the factory's EKF), each from ``estimators.factory.build_tracker``. Per tracker and
 grasp: CPU median / p90 / p99 / max, windows of 200 steps around step 100, the middle and the
-end with the end-over-100 median ratio, stale drops, the in-hand ATE of the online estimates,
+end with the end-over-100 median ratio, stale drops, the in-hand ATE of the online estimates, the ANEES and
+95 % coverage of their motion since contact,
 and what the slowest 1 % of steps have in common (a measurement reaching back more than
 ``--far`` steps; a DGML window).
 
@@ -47,7 +49,7 @@ import numpy as np
 from common.atomic import atomic_write_text
 
 EVERY = ("dgml", "optical_flow", "tactile_slip", "tactile_icp")
-TRACKERS = ("graph", "graph_lag", "ekf")
+TRACKERS = ("graph", "graph_lag", "graph_pinned", "ekf")
 
 
 def sources(data, checkpoint: Path) -> dict:
@@ -92,7 +94,8 @@ def time_trackers(configs: dict, by_end: dict, stamps: np.ndarray) -> dict:
 def tracker_configs(names: list[str], lag: int) -> dict:
     from estimators.factory import TrackerConfig
 
-    every = {"graph": TrackerConfig(), "graph_lag": TrackerConfig(lag=lag), "ekf": TrackerConfig(backend="ekf")}
+    every = {"graph": TrackerConfig(), "graph_lag": TrackerConfig(lag=lag),
+             "graph_pinned": TrackerConfig(pin_start=True), "ekf": TrackerConfig(backend="ekf")}
     return {k: every[k] for k in names}
 
 
@@ -159,7 +162,8 @@ def summary(res: dict, by_end: dict, seq, far: int) -> dict:
     """One tracker's figures on one grasp (module docstring)."""
     from eval.experiments.tracker_adapters import compose_prior
     from eval.experiments.tracking import prior_of, reference_poses
-    from eval.metrics import ate
+    from eval.metrics import ate, consistency, nees
+    from fusion import se2
 
     cpu = np.asarray(res["cpu"])
     n = len(cpu)
@@ -170,7 +174,10 @@ def summary(res: dict, by_end: dict, seq, far: int) -> dict:
     reach = np.array([max([t - m.i0 for m in by_end.get(t, ())] or [0]) for t in steps])
     window = np.array([any(m.source == "dgml" for m in by_end.get(t, ())) for t in steps])
     poses, _ = compose_prior(res["dp"], res["cov"], prior_of(seq))
-    err = ate(poses, reference_poses(seq))
+    ref = reference_poses(seq)
+    err = ate(poses, ref)
+    truth = se2.between(np.repeat(ref[:1], len(ref) - 1, axis=0), ref[1:])   # the motion since contact
+    since = consistency(nees(res["dp"][1:], res["cov"][1:], truth))
     c = res["counters"]
     return {"cpu_ms": _stats(cpu), "windows": wins,
             "ratio_median_end_vs_100": wins[f"around_{n}"]["median"] / wins["around_100"]["median"],
@@ -181,7 +188,8 @@ def summary(res: dict, by_end: dict, seq, far: int) -> dict:
             "cpu_median_ms_dgml_window_steps": float(np.median(cpu[window])) if window.any() else None,
             "cpu_median_ms_other_steps": float(np.median(cpu[~window])),
             "rejected_stale": c.rejected_stale, "rejected_outlier": c.rejected_outlier,
-            "accepted": c.accepted, "ate_trans_mm": float(err.trans_rmse), "ate_rot_deg": float(err.rot_rmse)}
+            "accepted": c.accepted, "ate_trans_mm": float(err.trans_rmse), "ate_rot_deg": float(err.rot_rmse),
+            "since_contact_anees": since["anees"], "since_contact_coverage95": since["coverage95"]}
 
 
 def goals(grasps: dict) -> dict:

@@ -51,6 +51,8 @@ class TrackerConfig(BaseModel):
     robust_k: float = Field(1.345, gt=0)
     lag: int | None = Field(None, ge=2)
     factorization: Literal["QR", "CHOLESKY"] = "QR"
+    # graph only: loop closures to an exact start as unary factors (FactorGraphTracker, docs/speed.md)
+    pin_start: bool = False
     # EKF clone slots must outnumber the longest measurement span, or measurements from an
     # evicted step are dropped as stale: DGML's windowed measurements span window - 1 = 19.
     slots: int = Field(24, ge=2)
@@ -127,7 +129,8 @@ def build_tracker(cfg: TrackerConfig) -> Tracker:
     sigma = cfg.process_sigma
     if cfg.backend == "graph":
         return FactorGraphTracker(process_sigma=sigma, gate_chi2=cfg.gate_chi2, robust=cfg.robust,
-                                  robust_k=cfg.robust_k, lag=cfg.lag, factorization=cfg.factorization)
+                                  robust_k=cfg.robust_k, lag=cfg.lag, factorization=cfg.factorization,
+                                  pin_start=cfg.pin_start)
     if cfg.backend == "ekf":
         return EKFTracker(process_sigma=sigma, gate_chi2=cfg.gate_chi2, slots=cfg.slots,
                           backend=cfg.ekf_backend, iterations=cfg.iterations)

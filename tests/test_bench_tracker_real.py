@@ -38,6 +38,7 @@ def test_trackers_timed_on_the_estimators_stream(tiny, tmp_path, capsys):
         assert r["cpu_median_ms_dgml_window_steps"] is not None   # a window ended
         assert all(0.0 <= v <= 1.0 for v in r["slowest_1pct"].values())
         assert r["ate_trans_mm"] >= 0 and r["ate_rot_deg"] >= 0
+        assert r["since_contact_anees"] > 0 and 0.0 <= r["since_contact_coverage95"] <= 1.0
     # the EKF's online estimate follows the graph's on a short grasp
     assert g["trackers"]["ekf"]["ate_trans_mm"] == pytest.approx(g["trackers"]["graph"]["ate_trans_mm"], abs=0.05)
     assert set(res["goals"]) == {f"{k}_{goal}" for k in ("graph", "graph_lag", "ekf") for goal in

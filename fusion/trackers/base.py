@@ -42,9 +42,20 @@ DEFAULT_PROCESS_SIGMA = (5.0, 5.0, 0.1)   # mm, mm, rad per step
 CHI2_3_999 = 16.266                       # chi-square(3) 99.9 % quantile: the default gate
 
 
+#: the covariance of :func:`exact_start` (mm^2, mm^2, rad^2): a numerical stand-in for zero
+EXACT_START_COVARIANCE = (1e-6, 1e-6, 1e-10)
+
+
 def exact_start(stamp: float = 0.0) -> PoseEstimate:
     """``dp_0 = 0`` with a covariance small enough to be exact yet well-conditioned for gtsam."""
-    return PoseEstimate(pose=np.zeros(3), covariance=np.diag([1e-6, 1e-6, 1e-10]), stamp=stamp)
+    return PoseEstimate(pose=np.zeros(3), covariance=np.diag(EXACT_START_COVARIANCE), stamp=stamp)
+
+
+def is_exact(cov: np.ndarray) -> bool:
+    """Whether the (3, 3) ``cov`` is at most :func:`exact_start`'s (every eigenvalue of the
+    per-axis scaled matrix <= 1): a start that stands for an exactly known pose."""
+    s = np.sqrt(np.asarray(EXACT_START_COVARIANCE))
+    return bool(np.linalg.eigvalsh(np.asarray(cov) / np.outer(s, s)).max() <= 1.0 + 1e-9)
 
 
 class Tracker(ABC):

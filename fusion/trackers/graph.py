@@ -14,6 +14,15 @@ belief of its anchor, never dropped. The estimator-level robust fusion runs befo
 added (:mod:`fusion.trackers.robust_step`). ``smooth()`` re-solves every factor ever added in
 one batch (Levenberg-Marquardt, QR) and returns the smoothed poses with their marginal
 covariances; it never raises on stretches linked only by the motion model.
+
+``pin_start=True`` (off by default) treats an exact start (:func:`fusion.trackers.base.exact_start`,
+the contact step of an in-hand track, whose pose change is zero by definition) as known: a
+measurement anchored there (a loop closure to the contact frame) enters as a unary
+``PriorFactorPose2`` on its end step instead of a ``BetweenFactorPose2``. Linked by loop
+closures, the start variable sits in every clique of the Bayes tree and is re-eliminated with
+each one, so every such step recomputes the whole tree's delta (``calculateEstimate``, cost
+growing with the grasp); pinned, it stays a leaf. The start's 1e-3 mm of numerical stand-in
+uncertainty is then not carried by those measurements (docs/speed.md).
 """
 
 from __future__ import annotations
@@ -29,8 +38,10 @@ from fusion.trackers.base import (
     adjoint_inv1,
     between1,
     compose1,
+    is_exact,
     log1,
 )
+from fusion.pose1 import relative_from_marginals
 from fusion.types import Measurement, PoseEstimate
 
 ROBUST_KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber,
@@ -86,7 +97,7 @@ class FactorGraphTracker(BaseTracker):
     def __init__(self, *, process_sigma: tuple[float, float, float] = DEFAULT_PROCESS_SIGMA,
                  gate_chi2: float | None = CHI2_3_999, robust: str | None = None,
                  robust_k: float = 1.345, lag: int | None = None, relinearize_skip: int = 10,
-                 factorization: str = "QR", keep_history: bool = True) -> None:
+                 factorization: str = "QR", keep_history: bool = True, pin_start: bool = False) -> None:
         super().__init__(process_sigma=process_sigma, gate_chi2=gate_chi2)
         if robust is not None and robust not in ROBUST_KERNELS:
             raise FusionError(f"robust: expected None or one of {sorted(ROBUST_KERNELS)}, got {robust!r}")
@@ -97,7 +108,7 @@ class FactorGraphTracker(BaseTracker):
         if factorization not in ("QR", "CHOLESKY"):
             raise FusionError(f"factorization: expected 'QR' or 'CHOLESKY', got {factorization!r}")
         self.relinearize_skip, self.factorization = int(relinearize_skip), factorization
-        self.keep_history = keep_history
+        self.keep_history, self.pin_start = keep_history, bool(pin_start)
         self._q_noise = gtsam.noiseModel.Gaussian.Covariance(self.q)
 
     # ------------------------------------------------------------------ set-up
@@ -125,6 +136,8 @@ class FactorGraphTracker(BaseTracker):
         self._rel: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
 
     def _start(self, prior: PoseEstimate) -> None:
+        self._p0 = (np.asarray(prior.pose, float), np.asarray(prior.covariance, float))
+        self._pinned = self.pin_start and is_exact(prior.covariance)
         self._sm = self._new_smoother()
         self._all = gtsam.NonlinearFactorGraph()
         self._clear_pending()
@@ -172,7 +185,7 @@ class FactorGraphTracker(BaseTracker):
             return
         keys: set[int] = set()
         for i1 in {m.i1 for m in self._pending}:
-            anchors = {m.i0 for m in self._pending if m.i1 == i1}
+            anchors = {m.i0 for m in self._pending if m.i1 == i1 and not self._at_pinned(m.i0)}
             if len(anchors) > 1:
                 keys |= anchors
         keys = sorted(k for k in keys if self._in_smoother(k))
@@ -217,6 +230,9 @@ class FactorGraphTracker(BaseTracker):
         difference (a fixed-lag smoother's marginals are smoothed, not a Markov chain's)."""
         if not (self._in_smoother(i) and self._in_smoother(j)):
             return super()._relative(i, j)
+        if self._at_pinned(i):   # no joint query with the pinned start (see pin_start)
+            cj = np.asarray(self._sm.marginalCovariance(j))
+            return relative_from_marginals(*self._p0, self._belief[j][0], 0.5 * (cj + cj.T), floor=1e-12)
         joint = self._joint_of(i, j)
         if joint is None:
             return super()._relative(i, j)
@@ -260,8 +276,14 @@ class FactorGraphTracker(BaseTracker):
             return gauss
         return gtsam.noiseModel.Robust.Create(ROBUST_KERNELS[self.robust].Create(self.robust_k), gauss)
 
+    def _at_pinned(self, i: int) -> bool:
+        return self._pinned and i == self._first == self._restart
+
     def _add(self, m: Measurement) -> bool:
-        self._push(gtsam.BetweenFactorPose2(m.i0, m.i1, _pose2(m.mean), self._noise(m.covariance)))
+        if self._at_pinned(m.i0):   # a unary factor: the start is known (see pin_start)
+            self._push(gtsam.PriorFactorPose2(m.i1, _pose2(compose1(self._p0[0], m.mean)), self._noise(m.covariance)))
+        else:
+            self._push(gtsam.BetweenFactorPose2(m.i0, m.i1, _pose2(m.mean), self._noise(m.covariance)))
         if m.i1 in self._process_only:  # a better initial guess than the motion model's
             p0, c0 = self._belief[m.i0]
             ad = adjoint_inv1(m.mean)
