@@ -252,7 +252,8 @@ def describe_tracker(tracker: Any) -> dict[str, Any]:
     if backend is not None:
         out["backend"] = {"class": type(backend).__name__,
                           "gate_chi2": getattr(backend, "gate_chi2", None),
-                          "process_sigma": np.sqrt(np.diag(backend.q)).tolist() if hasattr(backend, "q") else None}
+                          "process_sigma": np.sqrt(np.diag(backend.q)).tolist() if hasattr(backend, "q") else None,
+                          "pin_start": getattr(backend, "pin_start", None)}
     ests = []
     for est in getattr(tracker, "estimators", []):
         cfg = getattr(est, "config", None)

@@ -220,6 +220,24 @@ def test_cli_track_bag_reproduces_dataset_with_real_tracker(tmp_path, capsys, tr
 
 
 @needs_api
+def test_cli_track_pin_start(tmp_path, capsys):
+    """``--pin-start``: recorded in the resolved config, the track within rounding of the
+    default graph's on a short grasp; with ``--tracker ekf`` one line and exit code 1."""
+    ds = _dataset(tmp_path, [grasp("orig", length=12)])
+    args = ["--estimators", "tactile_slip", "--bag-format", "none"]
+    for out, extra in (("r0", []), ("r1", ["--pin-start"])):
+        assert main(["track", str(ds.root), "--out", str(tmp_path / out), *args, *extra]) == 0, capsys.readouterr().err
+    a, b = (np.load(tmp_path / r / "grasps" / "orig" / "track.npz") for r in ("r0", "r1"))
+    np.testing.assert_allclose(b["in_hand"], a["in_hand"], atol=1e-4)
+    cfg = json.loads((tmp_path / "r1" / "config.json").read_text())
+    assert cfg["pin_start"] is True and cfg["resolved"]["backend"]["pin_start"] is True
+    capsys.readouterr()
+    assert main(["track", str(ds.root), "--out", str(tmp_path / "r2"), *args, "--tracker", "ekf", "--pin-start"]) == 1
+    assert "--pin-start: applies to --tracker graph" in capsys.readouterr().err
+    assert not (tmp_path / "r2").exists()
+
+
+@needs_api
 @pytest.mark.slow
 def test_simulated_grasps_through_a_sensor_bag_track_identically(tmp_path, capsys):
     """Simulator -> ``export --formats sensorbag`` -> ``track --data BAG`` (with the calibration
