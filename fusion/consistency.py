@@ -184,7 +184,7 @@ def first_hop(m: Measurement) -> Measurement:
     if f == [1.0, 1.0, 1.0] and not sigma > 0.0:
         return m
     x, y, _ = m.mean.tolist()
-    var = sigma * sigma * (x * x + y * y)
+    var = sigma * sigma * (x * x + y * y) if sigma > 0.0 else 0.0
     if not var > 0.0:
         return derived(m, covariance=chained_covariance(m.covariance, f, m.mean, 0.0))
     return derived(m, covariance=chained_covariance(m.covariance, f, m.mean, var),

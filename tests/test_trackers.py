@@ -342,6 +342,30 @@ def test_ekf_lean_update_equals_filterpys_joseph_form(iterations):
     assert lean.slots > 6 and lean.health.counters() == ref.health.counters()
 
 
+def test_ekf_refuses_a_measurement_it_cannot_factor_and_goes_on(monkeypatch):
+    """An innovation covariance that is not positive definite at the update: the measurement
+    is refused as a solver failure, the state is left untouched, the next one is fused."""
+    import fusion.trackers.ekf as ekf
+
+    cov = np.diag([0.01, 0.01, 1e-4])
+    tr = feed(EKFTracker(gate_chi2=None), [meas([0.2, 0, 0], cov, t - 1, t) for t in range(1, 4)])
+    before = tr.estimate()
+    real = ekf.chol3
+
+    def broken(s):
+        raise np.linalg.LinAlgError("matrix is not positive definite")
+
+    monkeypatch.setattr(ekf, "chol3", broken)
+    tr.add(measurement=meas([0.2, 0, 0], cov, 2, 3))
+    after = tr.estimate()
+    assert np.array_equal(after.pose, before.pose) and np.array_equal(after.covariance, before.covariance)
+    assert tr.health.counters().rejected_solver == 1
+    monkeypatch.setattr(ekf, "chol3", real)
+    tr.advance(index=4, stamp=4.0)
+    tr.add(measurement=meas([0.2, 0, 0], cov, 3, 4))
+    assert tr.estimate().pose[0] > after.pose[0] + 0.1 and tr.health.counters().accepted == 4
+
+
 def test_solver_failure_is_survived_counted_and_flagged(monkeypatch):
     from fusion.health import SOLVER_FAILURE
 

@@ -260,15 +260,22 @@ class EKFTracker(BaseTracker):
         return float(y @ sinv @ y)
 
     def _add(self, m: Measurement) -> bool:
-        lin = self._cached(m)
-        self._lin = None
-        for _ in range(self.iterations - 1):   # further Gauss-Newton steps on the mean
-            _, y, _, pht, sinv = lin
-            lin = self._linearise(m, self._x + pht @ (sinv @ y))
-        if self.backend == "filterpy":
+        """Fuse ``m``; False (counted as a solver refusal, the state untouched) when its
+        innovation covariance is not positive definite."""
+        try:
+            lin = self._cached(m)
+            for _ in range(self.iterations - 1):   # further Gauss-Newton steps on the mean
+                _, y, _, pht, sinv = lin
+                lin = self._linearise(m, self._x + pht @ (sinv @ y))
+            lower = chol3(lin[4]) if self.backend == "numpy" else None
+        except np.linalg.LinAlgError:
+            return False
+        finally:
+            self._lin = None
+        if lower is None:
             self._update_filterpy(m, *lin)
         else:
-            self._update_numpy(*lin)
+            self._update_numpy(*lin, lower)
         t = self._x[2::3]
         self._x[2::3] = (t + math.pi) % (2.0 * math.pi) - math.pi
         self._fresh.discard(m.i1)
@@ -276,16 +283,16 @@ class EKFTracker(BaseTracker):
             self._recent = max(self._recent, m.i1 - m.i0)
         return True
 
-    def _update_numpy(self, jac, y, r, pht, sinv) -> None:
+    def _update_numpy(self, jac, y, r, pht, sinv, lower) -> None:
         """``x += K y``, ``P -= K S K^T`` with the optimal gain ``K = P H^T S^-1`` (the value the
         Joseph form ``(I - K H) P (I - K H)^T + K R K^T`` has at that gain; the filterpy
         back-end computes the Joseph form itself and ``tests/test_trackers.py`` checks both
-        agree). ``K S K^T = U U^T`` with ``U = P H^T L``, ``S^-1 = L L^T``: one in-place rank-3
+        agree). ``K S K^T = U U^T`` with ``U = P H^T L``, ``S^-1 = L L^T`` (``lower``): one in-place rank-3
         update, exactly symmetric (BLAS forms ``U U^T`` as one triangle), O(n^2) with no
         (n, n) temporaries but the product, which glibc would otherwise map and unmap on every
         update once ``n`` passes about 130."""
         self._x += pht @ (sinv @ y)
-        u = pht @ chol3(sinv)
+        u = pht @ lower
         self._p -= u @ u.T
 
     def _update_filterpy(self, m: Measurement, jac, y, r, pht, sinv) -> None:
