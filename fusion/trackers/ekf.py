@@ -288,9 +288,8 @@ class EKFTracker(BaseTracker):
         Joseph form ``(I - K H) P (I - K H)^T + K R K^T`` has at that gain; the filterpy
         back-end computes the Joseph form itself and ``tests/test_trackers.py`` checks both
         agree). ``K S K^T = U U^T`` with ``U = P H^T L``, ``S^-1 = L L^T`` (``lower``): one in-place rank-3
-        update, exactly symmetric (BLAS forms ``U U^T`` as one triangle), O(n^2) with no
-        (n, n) temporaries but the product, which glibc would otherwise map and unmap on every
-        update once ``n`` passes about 130."""
+        update, exactly symmetric (BLAS forms ``U U^T`` as one triangle): one (n, n) product
+        and one in-place pass, where the Joseph form took three products and six temporaries."""
         self._x += pht @ (sinv @ y)
         u = pht @ lower
         self._p -= u @ u.T
