@@ -272,10 +272,11 @@ class EKFTracker(BaseTracker):
             return False
         finally:
             self._lin = None
+        jac, y, r, pht, sinv = lin
         if lower is None:
-            self._update_filterpy(m, *lin)
+            self._update_filterpy(m, jac, y, r, pht, sinv)
         else:
-            self._update_numpy(*lin, lower)
+            self._update_numpy(jac, y, r, pht, sinv, lower)
         t = self._x[2::3]
         self._x[2::3] = (t + math.pi) % (2.0 * math.pi) - math.pi
         self._fresh.discard(m.i1)
