@@ -162,8 +162,8 @@ def summary(res: dict, by_end: dict, seq, far: int) -> dict:
     """One tracker's figures on one grasp (module docstring)."""
     from eval.experiments.tracker_adapters import compose_prior
     from eval.experiments.tracking import prior_of, reference_poses
+    from eval.experiments.robustness_stats import motion_since_contact
     from eval.metrics import ate, consistency, nees
-    from fusion import se2
 
     cpu = np.asarray(res["cpu"])
     n = len(cpu)
@@ -176,8 +176,7 @@ def summary(res: dict, by_end: dict, seq, far: int) -> dict:
     poses, _ = compose_prior(res["dp"], res["cov"], prior_of(seq))
     ref = reference_poses(seq)
     err = ate(poses, ref)
-    truth = se2.between(np.repeat(ref[:1], len(ref) - 1, axis=0), ref[1:])   # the motion since contact
-    since = consistency(nees(res["dp"][1:], res["cov"][1:], truth))
+    since = consistency(nees(res["dp"][1:], res["cov"][1:], motion_since_contact(ref)[1:]))
     c = res["counters"]
     return {"cpu_ms": _stats(cpu), "windows": wins,
             "ratio_median_end_vs_100": wins[f"around_{n}"]["median"] / wins["around_100"]["median"],
