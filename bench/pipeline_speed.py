@@ -52,6 +52,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.srctree import child_env, describe
+
 PIPELINES = ("baseline", "new_icp", "new", "new_seq", "base_seq")
 DEFAULT = "new_seq"  # the factory default: the goals are judged on it where it runs
 PRESETS = ("shipped", "paper")
@@ -209,10 +211,8 @@ def pooled(raws: list[dict]) -> dict:
 def in_child(spec: dict, *, src: Path | None = None) -> dict:
     """:func:`run_grasp` in a fresh interpreter with this one's import path (``src`` first: the
     source tree whose packages the child imports, e.g. the code before the speed work)."""
-    path = ([str(src)] if src else []) + [p for p in sys.path if p]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
     out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker",
-                          json.dumps(spec)], capture_output=True, text=True, env=env, check=False)
+                          json.dumps(spec)], capture_output=True, text=True, env=child_env(src), check=False)
     if out.returncode != 0:
         raise RuntimeError(f"pipeline_speed worker {spec} failed:\n{out.stderr[-4000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -226,15 +226,6 @@ def trajectories(raws: dict) -> dict:
     diff = max((np.abs(np.asarray(a["poses"]) - np.asarray(b["poses"])).max(axis=0)
                 for a, b in zip(raws[DEFAULT], raws["base_seq"])), key=lambda d: float(d.max()))
     return {"max_pose_diff_base_seq": diff.tolist(), "same_trajectory": bool(np.all(diff < 1e-3))}
-
-
-def _describe(src: Path | None) -> str | None:
-    """``src`` as its git commit (``git rev-parse HEAD``) where it is a checkout, else its path."""
-    if src is None:
-        return None
-    out = subprocess.run(["git", "-C", str(src), "rev-parse", "HEAD"], capture_output=True,
-                         text=True, check=False)
-    return out.stdout.strip() if out.returncode == 0 else str(src)
 
 
 def pick(data: Path, obj: str) -> str:
@@ -394,7 +385,7 @@ def main(argv=None) -> None:
     out = {"cases": res, "goals": goals(res),
            "config": {"argv": sys.argv[1:] if argv is None else list(argv), "data": str(args.data),
                       "long_data": None if args.long_data is None else str(args.long_data),
-                      "baseline_src": _describe(args.baseline_src),
+                      "baseline_src": describe(args.baseline_src),
                       "threads": "OpenCV 1, torch 1, onnxruntime 1 intra-op",
                       "paper_preset_weights": "random (seed 0)",
                       "load_average_before": list(load0), "load_average_after": list(os.getloadavg()),

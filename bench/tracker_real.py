@@ -47,6 +47,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from common.atomic import atomic_write_text
+from common.srctree import child_env, describe
 
 EVERY = ("dgml", "optical_flow", "tactile_slip", "tactile_icp")
 TRACKERS = ("graph", "graph_lag", "graph_pinned", "ekf")
@@ -102,9 +103,8 @@ def tracker_configs(names: list[str], lag: int) -> dict:
 def in_child(payload: Path, *, src: Path | None) -> dict:
     """:func:`time_trackers` on ``payload``'s stream in a fresh interpreter (``src`` first on its
     import path: the trackers it builds are that tree's)."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(([str(src)] if src else []) + [p for p in sys.path if p])}
     out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", str(payload)],
-                         capture_output=True, text=True, env=env, check=False)
+                         capture_output=True, text=True, env=child_env(src), check=False)
     if out.returncode != 0:
         raise RuntimeError(f"tracker_real worker (src {src}) failed:\n{out.stderr[-4000:]}")
     res = json.loads(out.stdout.strip().splitlines()[-1])
@@ -276,21 +276,13 @@ def main(argv=None) -> None:
             grasps[name]["baseline"] = compared(res, base, trackers, by_end, seq, args.far)
     out = {"grasps": grasps, "goals": goals(grasps),
            "config": {**{k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k != "worker"},
-                      "baseline_commit": _describe(args.baseline_src),
+                      "baseline_commit": describe(args.baseline_src),
                       "checkpoint": str(ckpt), "python": platform.python_version(),
                       "load_average_1_5_15_before": load, "load_average_1_5_15_after": os.getloadavg()}}
     text = json.dumps(out, indent=2)
     print(text)
     if args.out:
         atomic_write_text(args.out, text + "\n")
-
-
-def _describe(src: Path | None) -> str | None:
-    """``src``'s git commit where it is a checkout, else its path (None without a baseline)."""
-    if src is None:
-        return None
-    got = subprocess.run(["git", "-C", str(src), "rev-parse", "HEAD"], capture_output=True, text=True, check=False)
-    return got.stdout.strip() if got.returncode == 0 else str(src)
 
 
 if __name__ == "__main__":

@@ -108,7 +108,7 @@ def test_baseline_src_goes_first_on_the_child_import_path(monkeypatch, tmp_path)
         returncode, stdout, stderr = 0, '{"ok": 1}\n', ""
 
     def fake_run(cmd, env=None, **kw):
-        if env is not None:  # the worker; git rev-parse (``_describe``) has no env
+        if env is not None:  # the worker; git rev-parse (``common.srctree.describe``) has no env
             seen["path"] = env["PYTHONPATH"].split(__import__("os").pathsep)
         Done.returncode = 0 if env is not None else 128
         return Done()
@@ -118,7 +118,9 @@ def test_baseline_src_goes_first_on_the_child_import_path(monkeypatch, tmp_path)
     assert seen["path"][0] == str(tmp_path)
     bench["in_child"]({"pipeline": "new_seq"})
     assert str(tmp_path) not in seen["path"]
-    assert bench["_describe"](None) is None and bench["_describe"](tmp_path) == str(tmp_path)
+    from common.srctree import describe
+
+    assert describe(None) is None and describe(tmp_path) == str(tmp_path)
     with pytest.raises(SystemExit):
         bench["parse"](["--pipelines", "new_seq"])  # the baseline is always run
     with pytest.raises(SystemExit):
