@@ -185,10 +185,8 @@ def first_hop(m: Measurement) -> Measurement:
         return m
     x, y, _ = m.mean.tolist()
     var = sigma * sigma * (x * x + y * y) if sigma > 0.0 else 0.0
-    if not var > 0.0:
-        return derived(m, covariance=chained_covariance(m.covariance, f, m.mean, 0.0))
     return derived(m, covariance=chained_covariance(m.covariance, f, m.mean, var),
-                   extras={**ex, SCALE_VAR: var})
+                   extras={**ex, SCALE_VAR: var} if var > 0.0 else None)
 
 
 def persistence(hop, length) -> np.ndarray:

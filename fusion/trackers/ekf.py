@@ -276,7 +276,7 @@ class EKFTracker(BaseTracker):
         if lower is None:
             self._update_filterpy(m, jac, y, r, pht, sinv)
         else:
-            self._update_numpy(jac, y, r, pht, sinv, lower)
+            self._update_numpy(y, pht, sinv, lower)
         t = self._x[2::3]
         self._x[2::3] = (t + math.pi) % (2.0 * math.pi) - math.pi
         self._fresh.discard(m.i1)
@@ -284,7 +284,7 @@ class EKFTracker(BaseTracker):
             self._recent = max(self._recent, m.i1 - m.i0)
         return True
 
-    def _update_numpy(self, jac, y, r, pht, sinv, lower) -> None:
+    def _update_numpy(self, y, pht, sinv, lower) -> None:
         """``x += K y``, ``P -= K S K^T`` with the optimal gain ``K = P H^T S^-1`` (the value the
         Joseph form ``(I - K H) P (I - K H)^T + K R K^T`` has at that gain; the filterpy
         back-end computes the Joseph form itself and ``tests/test_trackers.py`` checks both
