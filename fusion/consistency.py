@@ -213,8 +213,8 @@ def scale_variance(sigma: float, anchor: np.ndarray, mean: np.ndarray) -> float:
     increment ``sigma^2 (|z|^2 + 2 max(t_a . R(theta_a) z, 0))`` from the anchor's ``t_a`` to
     ``t_a + R(theta_a) z``. Clipped at the hop's own share ``sigma^2 |z|^2`` where the motion
     turns back (a chain of independent factors cannot claim less than that)."""
-    ax, ay, at = (float(v) for v in anchor)
-    zx, zy = float(mean[0]), float(mean[1])
+    ax, ay, at = np.asarray(anchor, np.float64).tolist()
+    zx, zy, _ = np.asarray(mean, np.float64).tolist()
     c, s = math.cos(at), math.sin(at)
     cross = ax * (c * zx - s * zy) + ay * (s * zx + c * zy)
     return float(sigma) ** 2 * (zx * zx + zy * zy + 2.0 * max(cross, 0.0))
@@ -223,15 +223,18 @@ def scale_variance(sigma: float, anchor: np.ndarray, mean: np.ndarray) -> float:
 def scale_covariance(mean: np.ndarray, var: float) -> np.ndarray:
     """(3, 3) tangent covariance of a translation error of variance ``var`` (mm^2) along the
     measured translation of ``mean`` (3,): ``z . exp(xi)`` moves the translation by
-    ``R(theta_z) xi_xy``, so the direction is ``R(theta_z)^T u``; no rotation error."""
-    z = np.asarray(mean, np.float64)
-    n = float(np.hypot(z[0], z[1]))
-    if n == 0.0 or var <= 0.0:
+    ``R(theta_z) xi_xy``, so the direction is ``R(theta_z)^T u``; no rotation error. Scalar
+    arithmetic (the robust step calls it per measurement), exactly symmetric."""
+    x, y, th = (float(v) for v in mean)
+    n = math.hypot(x, y)
+    if n == 0.0 or not var > 0.0:
         return np.zeros((3, 3))
-    c, s = np.cos(z[2]), np.sin(z[2])
-    ux, uy = z[0] / n, z[1] / n
-    w = np.array([c * ux + s * uy, -s * ux + c * uy, 0.0])
-    return float(var) * np.outer(w, w)
+    c, s = math.cos(th), math.sin(th)
+    ux, uy = x / n, y / n
+    w0, w1 = c * ux + s * uy, -s * ux + c * uy
+    v = float(var)
+    off = v * (w0 * w1)
+    return np.array([[v * (w0 * w0), off, 0.0], [off, v * (w1 * w1), 0.0], [0.0, 0.0, 0.0]])
 
 
 # --------------------------------------------------------------------------- motion terms

@@ -70,3 +70,57 @@ def test_ekf_covariance_stays_spd_over_10000_updates(seed, dropout, outlier, max
 def test_isam2_covariance_stays_spd_over_random_updates(seed, dropout, outlier, max_span, robust):
     stream = random_stream(np.random.default_rng(seed), 1000, dropout, outlier, max_span)
     run(FactorGraphTracker(lag=20, robust=robust, keep_history=False), stream, every=5)
+
+
+_SPD_ENTRIES = st.lists(st.floats(-3.0, 3.0), min_size=9, max_size=9)
+
+
+@settings(max_examples=80, deadline=None)
+@given(entries=_SPD_ENTRIES, theta=st.floats(-10.0, 10.0), scale=st.floats(-4, 2))
+def test_ekf_noise_in_scalars_is_the_rotated_covariance(entries, theta, scale):
+    """``EKFTracker._noise`` (scalar arithmetic) is ``Rb C Rb^T``, exactly symmetric."""
+    from fusion.trackers.ekf import _rb
+    a = np.reshape(entries, (3, 3)) * 10.0 ** scale
+    cov = a @ a.T + np.diag([1e-6, 1e-6, 1e-9])
+    m = Measurement(mean=np.array([1.0, -2.0, theta]), covariance=cov, i0=0, i1=1, t0=0.0,
+                    t1=1.0, source="x")
+    got, rb = EKFTracker._noise(m), _rb(float(m.mean[2]))
+    np.testing.assert_allclose(got, rb @ m.covariance @ rb.T, rtol=1e-12,
+                               atol=1e-14 * float(np.abs(cov).max()))
+    assert np.array_equal(got, got.T)
+
+
+@settings(max_examples=60, deadline=None)
+@given(z=st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(-4, 4)),
+       var=st.floats(1e-8, 10.0))
+def test_scale_covariance_in_scalars_is_the_outer_product(z, var):
+    """``consistency.scale_covariance`` equals ``var w w^T``, ``w = (R(theta)^T u, 0)``."""
+    from fusion.consistency import scale_covariance
+    mean = np.array(z, np.float64)
+    n = float(np.hypot(mean[0], mean[1]))
+    got = scale_covariance(mean, var)
+    if n == 0.0:
+        assert np.all(got == 0.0)
+        return
+    c, s = np.cos(mean[2]), np.sin(mean[2])
+    w = np.array([c * mean[0] / n + s * mean[1] / n, -s * mean[0] / n + c * mean[1] / n, 0.0])
+    np.testing.assert_allclose(got, var * np.outer(w, w), rtol=1e-13, atol=1e-300)
+
+
+def test_ekf_innovation_from_the_two_slots_block_is_the_full_form():
+    """The gate's NIS from the (6, 6) block of the two linked clones equals ``y^T S^-1 y``
+    with ``S`` from the full ``P H^T`` that an update computes, fresh clones included."""
+    rng = np.random.default_rng(3)
+    tracker = EKFTracker(slots=6)
+    tracker.start(prior=exact_start())
+    checked = 0
+    for t, ms in random_stream(rng, 40, dropout=0.1, outlier=0.0, max_span=4):
+        tracker.advance(index=t, stamp=float(t))
+        for m in ms:
+            if not (tracker._has(m.i0) and tracker._has(m.i1)):
+                continue
+            _, y, _, _, sinv = tracker._linearise(m)
+            assert np.isclose(tracker._innovation(m), float(y @ sinv @ y), rtol=1e-9)
+            checked += 1
+            tracker._add(m)
+    assert checked > 30

@@ -14,6 +14,7 @@ frame is missing (the covariance then grows by Q per step) and is weak next to r
 from __future__ import annotations
 
 import dataclasses
+import math
 from abc import ABC, abstractmethod
 
 import numpy as np
@@ -178,7 +179,7 @@ class BaseTracker(Tracker):
         resolution may still down-weight it: see ``health.counters()``)."""
         self._require_started()
         m = measurement
-        if not np.isfinite(float(m.mean.sum()) + float(m.covariance.sum())):
+        if not math.isfinite(sum(m.mean.tolist()) + sum(m.covariance.ravel().tolist())):
             self.health.reject("nonfinite")
             return False
         if m.i1 > self._index:   # ends after the current step: refused, never a jump ahead

@@ -32,7 +32,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from fusion.errors import FusionError
 from fusion.se2 import wrap_angle
-from fusion.pose1 import inv3
+from fusion.pose1 import inv3, mahalanobis3
 from fusion.trackers.base import (
     CHI2_3_999,
     DEFAULT_PROCESS_SIGMA,
@@ -116,8 +116,6 @@ class EKFTracker(BaseTracker):
         self._x, self._p = np.zeros(n), np.zeros((n, n))
         self._slot_of: dict[int, int] = {}
         self._index_of: dict[int, int] = {}
-        self._cols = [np.arange(3 * s, 3 * s + 3) for s in range(self.slots)]
-        self._lin: tuple | None = None   # linearisation cached between the gate and the update
         self._fresh: set[int] = set()    # clones that no measurement has updated yet
         self._hist: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._x[:3] = prior.pose
@@ -165,7 +163,6 @@ class EKFTracker(BaseTracker):
         rb = _rb(self._x[src][2])
         q = rb @ self.q @ rb.T
         q = 0.5 * (q + q.T)   # P stays exactly symmetric (the updates are)
-        self._lin = None
         if self.backend == "filterpy":
             kf = self._kf
             f = np.eye(len(self._x))
@@ -190,7 +187,6 @@ class EKFTracker(BaseTracker):
         x, p = np.zeros(n), np.zeros((n, n))
         x[:3 * old], p[:3 * old, :3 * old] = self._x, self._p
         self._x, self._p, self.slots = x, p, old + add
-        self._cols = [np.arange(3 * s, 3 * s + 3) for s in range(self.slots)]
         if self.backend == "filterpy":
             self._kf = ExtendedKalmanFilter(dim_x=n, dim_z=3)
         return old
@@ -201,11 +197,14 @@ class EKFTracker(BaseTracker):
     def _relative(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
         """Exact belief of step ``j`` relative to ``i`` from the joint covariance of their clones."""
         a, b = self._slot_of[i], self._slot_of[j]
-        idx = np.concatenate([self._cols[a], self._cols[b]])
-        h, ha, hb = between_jacobians(self._x[3 * a:3 * a + 3], self._x[3 * b:3 * b + 3])
-        jac = np.hstack([ha, hb])
+        sa, sb = slice(3 * a, 3 * a + 3), slice(3 * b, 3 * b + 3)
+        h, ha, hb = between_jacobians(self._x[sa], self._x[sb])
+        jac, joint = np.empty((3, 6)), np.empty((6, 6))   # the two clones' joint block
+        jac[:, :3], jac[:, 3:] = ha, hb
+        p = self._p
+        joint[:3, :3], joint[:3, 3:], joint[3:, :3], joint[3:, 3:] = p[sa, sa], p[sa, sb], p[sb, sa], p[sb, sb]
         rb = _rb(float(h[2]))
-        cov = rb.T @ (jac @ self._p[idx][:, idx] @ jac.T) @ rb
+        cov = rb.T @ (jac @ joint @ jac.T) @ rb
         return h, 0.5 * (cov + cov.T) + np.diag([1e-12, 1e-12, 1e-15])
 
     def _predict(self, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -218,12 +217,11 @@ class EKFTracker(BaseTracker):
         return None if h is None else h[0]
 
     # ------------------------------------------------------------------ update
-    def _linearise(self, m: Measurement, xl: np.ndarray | None = None):
-        """Linearisation at ``xl`` (IEKF form): ``H`` there, ``y = z - h(xl) - H (x - xl)``,
-        ``P H^T`` and ``S^-1``. Default point: the prior, except a fresh clone (no measurement
-        yet) which is placed at ``x_i0 . z`` so the lever arm ``dh/dtheta_i0`` is not lost.
-        Returns ``((a, b, Ha, Hb), y, R, P H^T, S^-1)``: ``a``, ``b`` the two slots, ``Ha``,
-        ``Hb`` their (3, 3) Jacobian blocks (``H`` is zero elsewhere)."""
+    def _point(self, m: Measurement, xl: np.ndarray | None):
+        """The measurement model linearised at ``xl`` (IEKF form): ``H``'s two (3, 3) blocks
+        there and ``y = z - h(xl) - H (x - xl)``. Default point: the prior, except a fresh
+        clone (no measurement yet), placed at ``x_i0 . z`` so the lever arm ``dh/dtheta_i0`` is
+        not lost. Returns ``(sa, sb, Ha, Hb, y)``, ``sa``, ``sb`` the two slots' slices."""
         a, b = self._slot_of[m.i0], self._slot_of[m.i1]
         sa, sb = slice(3 * a, 3 * a + 3), slice(3 * b, 3 * b + 3)
         xa, xb = self._x[sa], self._x[sb]
@@ -238,40 +236,51 @@ class EKFTracker(BaseTracker):
             y = y - ha @ _offset(xa, la)
         if lb is not xb:
             y = y - hb @ _offset(xb, lb)
-        rb = _rb(float(m.mean[2]))
-        r = rb @ m.covariance @ rb.T
-        p = self._p
+        return sa, sb, ha, hb, y
+
+    @staticmethod
+    def _noise(m: Measurement) -> np.ndarray:
+        """``R`` (3, 3): the measurement's tangent covariance in the vector parameterisation."""
+        c, s = math.cos(float(m.mean[2])), math.sin(float(m.mean[2]))
+        (a, b, d), (_, e, f), (_, _, g) = m.covariance.tolist()   # symmetric: its upper triangle
+        # Rb C Rb^T for the rotation about z, in scalars (per measurement, twice)
+        ca, cb = c * a - s * b, c * b - s * e          # first row of Rb C
+        sa, sb = s * a + c * b, s * b + c * e          # second row
+        xx, xy, yy = ca * c - cb * s, ca * s + cb * c, sa * s + sb * c
+        xt, yt = c * d - s * f, s * d + c * f
+        return np.array([[xx, xy, xt], [xy, yy, yt], [xt, yt, g]])
+
+    def _linearise(self, m: Measurement, xl: np.ndarray | None = None):
+        """:meth:`_point` plus ``R``, ``P H^T`` (n, 3) and ``S^-1``: what an update needs.
+        Returns ``((Ha, Hb), y, R, P H^T, S^-1)`` (``H`` is zero outside the two slots)."""
+        sa, sb, ha, hb, y = self._point(m, xl)
+        r, p = self._noise(m), self._p
         pht = p[:, sa] @ ha.T + p[:, sb] @ hb.T      # P H^T from the two linked column blocks
         sinv = inv3(ha @ pht[sa] + hb @ pht[sb] + r)
-        return (a, b, ha, hb), y, r, pht, sinv
-
-    def _cached(self, m: Measurement):
-        if self._lin is None or self._lin[0] is not m:
-            self._lin = (m, self._linearise(m))
-        return self._lin[1]
+        return (sa, sb, ha, hb), y, r, pht, sinv
 
     def _innovation(self, m: Measurement) -> float:
-        """Normalised innovation squared ``y^T S^-1 y``, ``S = H P H^T + R`` (joint P: exact)."""
-        try:
-            _, y, _, _, sinv = self._cached(m)
-        except np.linalg.LinAlgError:
-            self._lin = None
-            return float("inf")
-        return float(y @ sinv @ y)
+        """Normalised innovation squared ``y^T S^-1 y``, ``S = H P H^T + R`` (joint P: exact;
+        inf when ``S`` is not positive definite). A test needs only the (6, 6) block of the
+        two linked slots, not ``P H^T``: every measurement of a step is tested before any is
+        fused, and what is fused is another value (the chained claim), linearised again."""
+        sa, sb, ha, hb, y = self._point(m, None)
+        p = self._p
+        pa = p[sa, sa] @ ha.T + p[sa, sb] @ hb.T   # the two slots' rows of P H^T
+        pb = p[sb, sa] @ ha.T + p[sb, sb] @ hb.T
+        return mahalanobis3(y, ha @ pa + hb @ pb + self._noise(m))
 
     def _add(self, m: Measurement) -> bool:
         """Fuse ``m``; False (counted as a solver refusal, the state untouched) when its
         innovation covariance is not positive definite."""
         try:
-            lin = self._cached(m)
+            lin = self._linearise(m)
             for _ in range(self.iterations - 1):   # further Gauss-Newton steps on the mean
                 _, y, _, pht, sinv = lin
                 lin = self._linearise(m, self._x + pht @ (sinv @ y))
             lower = chol3(lin[4]) if self.backend == "numpy" else None
         except np.linalg.LinAlgError:
             return False
-        finally:
-            self._lin = None
         jac, y, r, pht, sinv = lin
         if lower is None:
             self._update_filterpy(m, jac, y, r, pht, sinv)
@@ -298,8 +307,8 @@ class EKFTracker(BaseTracker):
     def _update_filterpy(self, m: Measurement, jac, y, r, pht, sinv) -> None:
         kf, n = self._kf, len(self._x)
         h = m.mean - y   # the effective prediction (h(x) itself when linearised at the prior)
-        (a, b, ha, hb), big = jac, np.zeros((3, n))
-        big[:, 3 * a:3 * a + 3], big[:, 3 * b:3 * b + 3] = ha, hb
+        (sa, sb, ha, hb), big = jac, np.zeros((3, n))
+        big[:, sa], big[:, sb] = ha, hb
 
         def residual(z, hx):
             d = (z - hx).ravel()
