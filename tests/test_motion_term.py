@@ -173,3 +173,51 @@ def test_the_chain_pipeline_refuses_a_dgml_flag_without_a_checkpoint(flag, tmp_p
     with pytest.raises(SystemExit, match="--checkpoint"):
         main([str(tmp_path), "--calibration", str(tmp_path / "in.json"), flag, "--out", str(out)])
     assert not out.exists()
+
+
+class _CountingSmoother:
+    """iSAM2 seen through a proxy that counts its joint marginal queries."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.joint_queries = inner, 0
+
+    def jointMarginalCovariance(self, keys):  # noqa: N802 (gtsam's name)
+        self.joint_queries += 1
+        return self.inner.jointMarginalCovariance(keys)
+
+
+def _window_step_queries(share: bool) -> tuple[int, np.ndarray, np.ndarray]:
+    """Steps 1-19 of odometry and of a keyframe source anchored at 5, then at step 19 a DGML
+    window 0 -> 19 beside them: joint queries that step, and the fused pose and covariance.
+    ``share=False``: the motion term's query on its own (the code before the shared query)."""
+    step, odo = np.array([0.2, 0.0, np.radians(1.0)]), np.diag([1e-4, 1e-4, 1e-8])
+    tr = FactorGraphTracker()
+    tr.start(prior=exact_start())
+    for t in range(1, 20):
+        tr.advance(index=t, stamp=float(t))
+        tr.add(measurement=Measurement(mean=step, covariance=odo, i0=t - 1, i1=t, t0=t - 1.0,
+                                       t1=float(t), source="odometry"))
+        if t > 5:
+            z = se2.cumulative_compose(np.tile(step, (t - 5, 1)))[-1]
+            tr.add(measurement=Measurement(mean=z, covariance=4 * odo, i0=5, i1=t, t0=5.0,
+                                           t1=float(t), source="keyframes"))
+        if t < 19:
+            tr.current()
+    counting = _CountingSmoother(tr._isam())
+    tr._isam = lambda: counting
+    if not share:
+        tr._motion_termed = lambda m: super(FactorGraphTracker, tr)._motion_termed(m)
+    true = se2.cumulative_compose(np.tile(step, (19, 1)))[-1]
+    tr.add(measurement=window(true * np.array([1.0, 1.0, 0.8])))
+    pose, cov = tr.current()
+    return counting.joint_queries, pose, cov
+
+
+def test_graph_window_step_takes_one_joint_query_for_the_motion_term_and_the_tests():
+    """The motion term's belief over the window and the step's projections onto the common
+    anchor share one Bayes-tree joint query; the fused result is the one of two queries."""
+    shared, pose, cov = _window_step_queries(share=True)
+    alone, pose0, cov0 = _window_step_queries(share=False)
+    assert (shared, alone) == (1, 2)
+    np.testing.assert_allclose(pose, pose0, atol=1e-9)
+    np.testing.assert_allclose(cov, cov0, rtol=1e-7, atol=1e-15)

@@ -41,6 +41,7 @@ from fusion.trackers.base import (
     is_exact,
     log1,
 )
+from fusion.consistency import has_motion_term
 from fusion.pose1 import relative_from_marginals
 from fusion.types import Measurement, PoseEstimate
 
@@ -188,14 +189,29 @@ class FactorGraphTracker(BaseTracker):
             anchors = {m.i0 for m in self._pending if m.i1 == i1 and not self._at_pinned(m.i0)}
             if len(anchors) > 1:
                 keys |= anchors
-        keys = sorted(k for k in keys if self._in_smoother(k))
-        if len(keys) < 2:
+        self._query_joint(keys)
+
+    def _query_joint(self, wanted: set[int]) -> None:
+        """Cache the joint marginal over ``wanted`` (those in the smoother), unless the cache
+        already holds them all (it holds until the next update)."""
+        keys = sorted(k for k in wanted if self._in_smoother(k))
+        if len(keys) < 2 or (self._joint is not None and all(k in self._joint[0] for k in keys)):
             return
         try:
             joint = self._isam().jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
         except (RuntimeError, ValueError, IndexError):
             return
         self._joint = ({k: n for n, k in enumerate(keys)}, np.asarray(joint))
+
+    def _motion_termed(self, m: Measurement) -> Measurement:
+        """The motion term's belief over the window (``i0 .. i1 - 1``, see
+        ``BaseTracker._motion_termed``) takes a joint query of its own, on the steps where the
+        step's tests query the sources' anchors as well: one query for both, over the window's
+        ends and every source's newest anchor (``_prefetch_joint`` then finds them cached)."""
+        if has_motion_term(m) and not self._at_pinned(m.i0):
+            self._query_joint({m.i0, m.i1 - 1} | {a for a, _, _ in self._anchors.values()
+                                                  if not self._at_pinned(a)})
+        return super()._motion_termed(m)
 
     def _isam(self):
         return self._sm if self.lag is None else self._sm.getISAM2()
@@ -239,7 +255,10 @@ class FactorGraphTracker(BaseTracker):
         rel = between1(self._belief[i][0], self._belief[j][0])
         jac = np.hstack([-adjoint_inv1(rel), np.eye(3)])
         cov = jac @ joint @ jac.T
-        w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+        sym = 0.5 * (cov + cov.T)
+        if _above_floor(sym * 1e12):   # every eigenvalue above the 1e-12 floor: nothing to clip
+            return rel, sym
+        w, v = np.linalg.eigh(sym)
         return rel, (v * np.maximum(w, 1e-12)) @ v.T
 
     def _joint_of(self, i: int, j: int) -> np.ndarray | None:
