@@ -12,9 +12,10 @@ tracker in lock-step (step k of all, in an order rotated every step, then k + 1)
     python bench/tracker_real.py --data LONG [--grasps a,b] [--trackers graph,graph_lag,ekf] \
         [--lag 30] [--baseline-src BASE [--rounds 2]] [--out results/speed/tracker_real_long.json]
 
-Trackers: ``graph`` (the factory default: iSAM2, no lag), ``graph_lag`` (fixed lag ``--lag``),
-``graph_pinned`` (``pin_start=True``: loop closures to the exact start as unary factors) and
-``ekf`` (the factory's EKF), each from ``estimators.factory.build_tracker``. Per tracker and
+Trackers: ``graph`` (the factory default: iSAM2, no lag, ``pin_start`` on since it became the
+default), ``graph_lag`` (fixed lag ``--lag``), ``graph_pinned`` (``pin_start=True``: loop
+closures to the exact start as unary factors; a baseline tree from before the default changed
+runs it as ``graph``'s counterpart), ``graph_unpinned`` (``pin_start=False``) and ``ekf`` (the factory's EKF), each from ``estimators.factory.build_tracker``. Per tracker and
 grasp: CPU median / p90 / p99 / max, windows of 200 steps around step 100, the middle and the
 end with the end-over-100 median ratio, stale drops, the in-hand ATE of the online estimates, the ANEES and
 95 % coverage of their motion since contact,
@@ -96,7 +97,8 @@ def tracker_configs(names: list[str], lag: int) -> dict:
     from estimators.factory import TrackerConfig
 
     every = {"graph": TrackerConfig(), "graph_lag": TrackerConfig(lag=lag),
-             "graph_pinned": TrackerConfig(pin_start=True), "ekf": TrackerConfig(backend="ekf")}
+             "graph_pinned": TrackerConfig(pin_start=True),
+             "graph_unpinned": TrackerConfig(pin_start=False), "ekf": TrackerConfig(backend="ekf")}
     return {k: every[k] for k in names}
 
 

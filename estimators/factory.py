@@ -51,8 +51,9 @@ class TrackerConfig(BaseModel):
     robust_k: float = Field(1.345, gt=0)
     lag: int | None = Field(None, ge=2)
     factorization: Literal["QR", "CHOLESKY"] = "QR"
-    # graph only: loop closures to an exact start as unary factors (FactorGraphTracker, docs/speed.md)
-    pin_start: bool = False
+    # graph only: loop closures to an exact start as unary factors (FactorGraphTracker, docs/speed.md):
+    # the same estimates, a bounded cost per closure; False keeps the start a variable
+    pin_start: bool = True
     # EKF clone slots must outnumber the longest measurement span, or measurements from an
     # evicted step are dropped as stale: DGML's windowed measurements span window - 1 = 19.
     slots: int = Field(24, ge=2)

@@ -44,7 +44,7 @@ def test_pinned_start_is_the_linear_optimum_with_the_start_known():
     T = 30
     ms = loop_chain(T, seed=0)
     pinned = run(FactorGraphTracker(process_sigma=Q_LIN, gate_chi2=None, pin_start=True), ms)
-    plain = run(FactorGraphTracker(process_sigma=Q_LIN, gate_chi2=None), ms)
+    plain = run(FactorGraphTracker(process_sigma=Q_LIN, gate_chi2=None, pin_start=False), ms)
     for t in (T - 2, T - 1, T):   # each filtered estimate against the optimum over its steps
         mean, cov = closed_form([m for m in ms if m.i1 <= t], t, np.eye(3) * 1e-10)
         e, d = pinned[t - 1], plain[t - 1]
@@ -55,13 +55,26 @@ def test_pinned_start_is_the_linear_optimum_with_the_start_known():
         assert gap > 1e-6 and np.trace(d.covariance) > np.trace(e.covariance)
 
 
+def test_pinned_smooth_is_the_batch_optimum_with_the_start_known():
+    """``smooth()`` re-solves the unary factors with everything else: every step after the
+    start is the closed form with the start known (the start keeps its own prior)."""
+    T = 24
+    ms = loop_chain(T, seed=2)
+    tracker = FactorGraphTracker(process_sigma=Q_LIN, gate_chi2=None)
+    run(tracker, ms)
+    poses, covs = tracker.smooth()
+    mean, cov = closed_form(ms, T, np.eye(3) * 1e-10)
+    np.testing.assert_allclose(poses[1:, :2], mean[1:], atol=1e-5)
+    np.testing.assert_allclose(covs[1:, :2, :2], cov[1:], rtol=1e-6, atol=1e-9)
+
+
 def test_pinned_start_follows_the_default_graph_on_a_nonlinear_stream():
     """With rotation, robust fusion on and keyframes: the same estimates to well below the
     estimators' floors, the same counters."""
     ms, _ = nonlinear_problem(60, seed=4, rot=0.2)
     loops = [meas(m.mean, m.covariance * 3, 0, m.i1, "loop") for m in ms if m.i0 == m.i1 - 4 and m.i1 % 12 == 0]
     ms = sorted(ms + loops, key=lambda m: (m.i1, m.i0))
-    a, b = FactorGraphTracker(pin_start=True), FactorGraphTracker()
+    a, b = FactorGraphTracker(pin_start=True), FactorGraphTracker(pin_start=False)
     ea, eb = run(a, ms), run(b, ms)
     for x, y in zip(ea, eb):
         np.testing.assert_allclose(x.pose, y.pose, atol=1e-3)
@@ -74,7 +87,7 @@ def test_a_start_that_is_not_exact_is_not_pinned():
     prior = PoseEstimate(pose=np.zeros(3), covariance=np.diag([0.5, 0.5, 1e-3]), stamp=0.0)
     assert not is_exact(prior.covariance) and is_exact(exact_start().covariance)
     a = run(FactorGraphTracker(process_sigma=Q_LIN, gate_chi2=None, pin_start=True), ms, prior)
-    b = run(FactorGraphTracker(process_sigma=Q_LIN, gate_chi2=None), ms, prior)
+    b = run(FactorGraphTracker(process_sigma=Q_LIN, gate_chi2=None, pin_start=False), ms, prior)
     for x, y in zip(a, b):
         assert np.array_equal(x.pose, y.pose) and np.array_equal(x.covariance, y.covariance)
 
@@ -82,7 +95,7 @@ def test_a_start_that_is_not_exact_is_not_pinned():
 def test_factory_passes_pin_start():
     from estimators.factory import TrackerConfig, build_tracker
 
-    assert build_tracker(TrackerConfig(pin_start=True)).pin_start
-    assert not build_tracker(TrackerConfig()).pin_start
+    assert build_tracker(TrackerConfig()).pin_start and FactorGraphTracker().pin_start   # the default
+    assert not build_tracker(TrackerConfig(pin_start=False)).pin_start
     with pytest.raises(ValueError):
         TrackerConfig(pin_start="maybe")

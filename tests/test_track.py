@@ -221,20 +221,25 @@ def test_cli_track_bag_reproduces_dataset_with_real_tracker(tmp_path, capsys, tr
 
 @needs_api
 def test_cli_track_pin_start(tmp_path, capsys):
-    """``--pin-start``: recorded in the resolved config, the track within rounding of the
-    default graph's on a short grasp; with ``--tracker ekf`` one line and exit code 1."""
+    """``--pin-start`` is the graph's default, ``--no-pin-start`` the start as a variable: each
+    recorded in the resolved config, the tracks within rounding of each other on a short grasp;
+    either flag with ``--tracker ekf`` is one line and exit code 1."""
     ds = _dataset(tmp_path, [grasp("orig", length=12)])
     args = ["--estimators", "tactile_slip", "--bag-format", "none"]
-    for out, extra in (("r0", []), ("r1", ["--pin-start"])):
+    for out, extra in (("r0", ["--no-pin-start"]), ("r1", []), ("r3", ["--pin-start"])):
         assert main(["track", str(ds.root), "--out", str(tmp_path / out), *args, *extra]) == 0, capsys.readouterr().err
     a, b = (np.load(tmp_path / r / "grasps" / "orig" / "track.npz") for r in ("r0", "r1"))
     np.testing.assert_allclose(b["in_hand"], a["in_hand"], atol=1e-4)
-    cfg = json.loads((tmp_path / "r1" / "config.json").read_text())
-    assert cfg["pin_start"] is True and cfg["resolved"]["backend"]["pin_start"] is True
-    capsys.readouterr()
-    assert main(["track", str(ds.root), "--out", str(tmp_path / "r2"), *args, "--tracker", "ekf", "--pin-start"]) == 1
-    assert "--pin-start: applies to --tracker graph" in capsys.readouterr().err
-    assert not (tmp_path / "r2").exists()
+    for r, want in (("r0", False), ("r1", True), ("r3", True)):
+        cfg = json.loads((tmp_path / r / "config.json").read_text())
+        assert cfg["pin_start"] is want and cfg["resolved"]["backend"]["pin_start"] is want
+    c = np.load(tmp_path / "r3" / "grasps" / "orig" / "track.npz")
+    assert np.array_equal(c["in_hand"], b["in_hand"])
+    for flag in ("--pin-start", "--no-pin-start"):
+        capsys.readouterr()
+        assert main(["track", str(ds.root), "--out", str(tmp_path / "r2"), *args, "--tracker", "ekf", flag]) == 1
+        assert f"{flag}: applies to --tracker graph" in capsys.readouterr().err
+        assert not (tmp_path / "r2").exists()
 
 
 @needs_api

@@ -91,7 +91,7 @@ def test_linear_gaussian_chain_matches_closed_form(make):
 def test_graph_smooth_matches_closed_form_everywhere():
     T = 25
     ms = translation_chain(T, seed=1)
-    tr = feed(FactorGraphTracker(process_sigma=Q_LIN, gate_chi2=None), ms)
+    tr = feed(FactorGraphTracker(process_sigma=Q_LIN, gate_chi2=None, pin_start=False), ms)
     poses, covs = tr.smooth()
     mean, cov = closed_form(ms, T, exact_start().covariance)
     np.testing.assert_allclose(poses[:, :2], mean, atol=1e-6)

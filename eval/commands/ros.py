@@ -66,13 +66,13 @@ def check_calibration(calibration: Path | None) -> None:
 
 
 def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, estimators: list[str],
-                    calibration: Path | None = None, pin_start: bool = False):
+                    calibration: Path | None = None, pin_start: bool | None = None):
     """``seq -> fusion.api.InHandTracker`` with fresh estimators per grasp, built by the one
     factory (:func:`estimators.factory.build`) from a typed :class:`InHandConfig`; names are
     checked here, before any grasp is read. ``calibration``: a calibration file
     (``inhand calibrate-estimators``) every sensor section uses instead of its shipped default;
     ``pin_start``: the graph's loop closures to the contact step as unary factors
-    (:class:`fusion.trackers.FactorGraphTracker`)."""
+    (:class:`fusion.trackers.FactorGraphTracker`; None: the graph's default, on)."""
     from estimators.calibration import sensor_with_default
     from estimators.factory import ESTIMATORS, EstimatorConfig, InHandConfig, TrackerConfig, build
     from eval.offline import TrackError
@@ -80,8 +80,9 @@ def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, esti
     if tracker not in list(opt.Tracker):  # the CLI's choice check; here for callers in Python
         raise TrackError(f"--tracker {tracker!r}: expected graph or ekf")
     tracker = opt.Tracker(tracker).value
-    if pin_start and tracker != "graph":
-        raise TrackError(f"--pin-start: applies to --tracker graph, not {tracker}")
+    if pin_start is not None and tracker != "graph":
+        flag = "--pin-start" if pin_start else "--no-pin-start"
+        raise TrackError(f"{flag}: applies to --tracker graph, not {tracker}")
     if not estimators:
         raise TrackError(f"--estimators: give at least one of {', '.join(ESTIMATORS)}")
     for name in estimators:
@@ -89,13 +90,23 @@ def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, esti
             raise TrackError(f"--estimators: unknown estimator {name!r} ({', '.join(ESTIMATORS)})")
     if "dgml" in estimators and checkpoint is None:
         raise TrackError("--estimators dgml needs --checkpoint (a .pt file or a training run directory)")
-    cfg = InHandConfig(tracker=TrackerConfig(backend=tracker, pin_start=pin_start), estimators=[
+    settings = {} if pin_start is None else {"pin_start": pin_start}
+    cfg = InHandConfig(tracker=TrackerConfig(backend=tracker, **settings), estimators=[
         EstimatorConfig(name=n, params={"checkpoint": str(checkpoint)} if n == "dgml" else {})
         for n in estimators])
     # each section's shipped calibration made explicit (sim.json on simulated grasps), as
     # `inhand eval` and the experiments build them: one way to build
     check_calibration(calibration)
     return lambda seq: build(cfg, sensor=sensor_with_default(seq.meta, calibration=calibration))
+
+
+def _resolved_pin_start(tracker: str, pin_start: bool | None) -> bool | None:
+    """What the graph runs with (its default when not given); None for other back-ends."""
+    from estimators.factory import TrackerConfig
+
+    if tracker != "graph":
+        return None
+    return TrackerConfig().pin_start if pin_start is None else pin_start
 
 
 def track(
@@ -111,8 +122,9 @@ def track(
     data_flag: Optional[Path] = opt.deprecated_input_flag(),
     calibration: Optional[Path] = typer.Option(None, help="calibration JSON (inhand calibrate-estimators) "
                                                "for every sensor section (default: the shipped ones)"),
-    pin_start: bool = typer.Option(False, "--pin-start", help="graph: loop closures to the contact step as "
-                                   "unary factors (cheaper on long grasps; docs/speed.md)"),
+    pin_start: Optional[bool] = typer.Option(None, "--pin-start/--no-pin-start", help="graph: loop closures "
+                                             "to the contact step as unary factors (default: on; cheaper on "
+                                             "long grasps, same estimates; docs/speed.md)"),
 ) -> None:
     """Track recorded grasps offline: TUM/CSV/bag exports, a plot per grasp, config and metrics.
 
@@ -132,7 +144,8 @@ def track(
     if bag_format != "none":
         opt.require_extra("rosbags", extra="ros", why=f"--bag-format {bag_format} (or give --bag-format none)")
     config = {"data": str(data), "checkpoint": None if ckpt is None else str(ckpt), "tracker": tracker,
-              "estimators": estimators, "split": split, "bag_format": bag_format, "pin_start": pin_start,
+              "estimators": estimators, "split": split, "bag_format": bag_format,
+              "pin_start": _resolved_pin_start(tracker, pin_start),
               "calibration": None if calibration is None else str(calibration.resolve())}
     recording = open_recording(data, mapping=mapping, progress=True)  # before anything is written
     for line in recording.notes:

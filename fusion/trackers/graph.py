@@ -15,14 +15,15 @@ added (:mod:`fusion.trackers.robust_step`). ``smooth()`` re-solves every factor 
 one batch (Levenberg-Marquardt, QR) and returns the smoothed poses with their marginal
 covariances; it never raises on stretches linked only by the motion model.
 
-``pin_start=True`` (off by default) treats an exact start (:func:`fusion.trackers.base.exact_start`,
+``pin_start=True`` (the default) treats an exact start (:func:`fusion.trackers.base.exact_start`,
 the contact step of an in-hand track, whose pose change is zero by definition) as known: a
 measurement anchored there (a loop closure to the contact frame) enters as a unary
 ``PriorFactorPose2`` on its end step instead of a ``BetweenFactorPose2``. Linked by loop
 closures, the start variable sits in every clique of the Bayes tree and is re-eliminated with
 each one, so every such step recomputes the whole tree's delta (``calculateEstimate``, cost
 growing with the grasp); pinned, it stays a leaf. The start's 1e-3 mm of numerical stand-in
-uncertainty is then not carried by those measurements (docs/speed.md).
+uncertainty is then not carried by those measurements (docs/speed.md). ``pin_start=False``
+keeps the start a variable like any other (the tracker before, for comparisons).
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ class FactorGraphTracker(BaseTracker):
     def __init__(self, *, process_sigma: tuple[float, float, float] = DEFAULT_PROCESS_SIGMA,
                  gate_chi2: float | None = CHI2_3_999, robust: str | None = None,
                  robust_k: float = 1.345, lag: int | None = None, relinearize_skip: int = 10,
-                 factorization: str = "QR", keep_history: bool = True, pin_start: bool = False) -> None:
+                 factorization: str = "QR", keep_history: bool = True, pin_start: bool = True) -> None:
         super().__init__(process_sigma=process_sigma, gate_chi2=gate_chi2)
         if robust is not None and robust not in ROBUST_KERNELS:
             raise FusionError(f"robust: expected None or one of {sorted(ROBUST_KERNELS)}, got {robust!r}")
