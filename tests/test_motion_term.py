@@ -27,6 +27,26 @@ def window(z, i0=0, i1=19, cov=COV, term=TERM):
     return with_chain(m, term)
 
 
+STEP = np.array([0.2, 0.0, np.radians(1.0)])   # odometry turning 1 deg a step
+
+
+def _turning(tr, odo: np.ndarray, keyframe: int | None = None):
+    """``tr`` fed steps 1-19 of :data:`STEP` odometry (covariance ``odo``), each step resolved
+    but the last; with ``keyframe``, a keyframe source anchored there as well (4 ``odo``)."""
+    tr.start(prior=exact_start())
+    for t in range(1, 20):
+        tr.advance(index=t, stamp=float(t))
+        tr.add(measurement=Measurement(mean=STEP, covariance=odo, i0=t - 1, i1=t, t0=t - 1.0,
+                                       t1=float(t), source="odometry"))
+        if keyframe is not None and t > keyframe:
+            z = se2.cumulative_compose(np.tile(STEP, (t - keyframe, 1)))[-1]
+            tr.add(measurement=Measurement(mean=z, covariance=4 * odo, i0=keyframe, i1=t,
+                                           t0=float(keyframe), t1=float(t), source="keyframes"))
+        if t < 19:
+            tr.current()
+    return tr
+
+
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.floats(-30.0, 30.0), min_size=3, max_size=3),
        st.lists(st.floats(0.0, 5.0), min_size=3, max_size=3))
@@ -97,17 +117,8 @@ def test_trackers_regress_on_their_belief_over_the_window(tracker):
     """Precise odometry turning 1 deg a step: the window 0 -> 19 under-reads the turn (DGML's
     trait), and its claimed rotation variance is s2 C + k^2 (true turn)^2, the regressor being the
     belief over steps 0 .. 18 extrapolated to 19 steps, not the window's own short reading."""
-    step = np.array([0.2, 0.0, np.radians(1.0)])
-    odo = np.diag([1e-6, 1e-6, 1e-10])
-    tr = tracker()
-    tr.start(prior=exact_start())
-    for t in range(1, 20):
-        tr.advance(index=t, stamp=float(t))
-        tr.add(measurement=Measurement(mean=step, covariance=odo, i0=t - 1, i1=t, t0=t - 1.0,
-                                       t1=float(t), source="odometry"))
-        if t < 19:
-            tr.current()
-    true = se2.cumulative_compose(np.tile(step, (19, 1)))[-1]
+    tr = _turning(tracker(), np.diag([1e-6, 1e-6, 1e-10]))
+    true = se2.cumulative_compose(np.tile(STEP, (19, 1)))[-1]
     short = dataclasses.replace(window(true), mean=true * np.array([1.0, 1.0, 0.5]))
     got = tr._motion_termed(short)
     want = TERM.motion_s2[2] * COV[2, 2] + (TERM.motion_k[2] * true[2]) ** 2
@@ -188,27 +199,15 @@ class _CountingSmoother:
 
 def _window_step_queries(share: bool) -> tuple[int, np.ndarray, np.ndarray]:
     """Steps 1-19 of odometry and of a keyframe source anchored at 5, then at step 19 a DGML
-    window 0 -> 19 beside them: joint queries that step, and the fused pose and covariance.
+    window 2 -> 19 beside them: joint queries that step, and the fused pose and covariance.
     ``share=False``: the motion term's query on its own (the code before the shared query)."""
-    step, odo = np.array([0.2, 0.0, np.radians(1.0)]), np.diag([1e-4, 1e-4, 1e-8])
-    tr = FactorGraphTracker()
-    tr.start(prior=exact_start())
-    for t in range(1, 20):
-        tr.advance(index=t, stamp=float(t))
-        tr.add(measurement=Measurement(mean=step, covariance=odo, i0=t - 1, i1=t, t0=t - 1.0,
-                                       t1=float(t), source="odometry"))
-        if t > 5:
-            z = se2.cumulative_compose(np.tile(step, (t - 5, 1)))[-1]
-            tr.add(measurement=Measurement(mean=z, covariance=4 * odo, i0=5, i1=t, t0=5.0,
-                                           t1=float(t), source="keyframes"))
-        if t < 19:
-            tr.current()
+    tr = _turning(FactorGraphTracker(), np.diag([1e-4, 1e-4, 1e-8]), keyframe=5)
     counting = _CountingSmoother(tr._isam())
     tr._isam = lambda: counting
     if not share:
         tr._motion_termed = lambda m: super(FactorGraphTracker, tr)._motion_termed(m)
-    true = se2.cumulative_compose(np.tile(step, (19, 1)))[-1]
-    tr.add(measurement=window(true * np.array([1.0, 1.0, 0.8])))
+    true = se2.cumulative_compose(np.tile(STEP, (17, 1)))[-1]   # from step 2: not the pinned start
+    tr.add(measurement=window(true * np.array([1.0, 1.0, 0.8]), i0=2, i1=19))
     pose, cov = tr.current()
     return counting.joint_queries, pose, cov
 
