@@ -19,6 +19,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from common.srctree import describe
+
 _CHILD = r"""
 import json, sys, timeit
 import numpy as np
@@ -51,11 +53,6 @@ def _child(src: Path, number: int) -> dict:
     return json.loads(out.stdout)
 
 
-def _commit(src: Path) -> str | None:
-    out = subprocess.run(["git", "-C", str(src), "rev-parse", "HEAD"], capture_output=True, text=True)
-    return out.stdout.strip() or None if out.returncode == 0 else None
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python bench/types_speed.py", description=__doc__.splitlines()[0])
     ap.add_argument("--baseline-src", type=Path, required=True)
@@ -71,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             runs[name].append(_child(args.baseline_src if name == "baseline" else here, args.number))
     res = {name: {k: sorted(x[k] for x in rs)[len(rs) // 2] for k in rs[0]} for name, rs in runs.items()}
     res["ratio"] = {k: res["baseline"][k] / res["current"][k] for k in res["current"]}
-    res["config"] = {"baseline_commit": _commit(args.baseline_src), "current_commit": _commit(here),
+    res["config"] = {"baseline_commit": describe(args.baseline_src), "current_commit": describe(here),
                      "rounds": args.rounds, "number": args.number, "load_average": os.getloadavg(),
                      "unit": "microseconds per call, median over rounds"}
     text = json.dumps(res, indent=1)
