@@ -108,3 +108,16 @@ def inv3(s: np.ndarray) -> np.ndarray:
     if not det > 0.0:  # SPD: anything else means a broken covariance
         raise np.linalg.LinAlgError("3x3 covariance is not positive definite")
     return np.array(co) / det
+
+
+def eigenvalues_above_one(a: np.ndarray) -> bool:
+    """Whether every eigenvalue of the symmetric 3x3 ``a`` exceeds 1 (Sylvester's criterion on
+    ``a - I``: all leading principal minors positive, each by a margin of 1e-6 of the product
+    of its diagonal so that rounding cannot flip a sign; a nearly singular ``a - I`` fails and
+    takes the exact path)."""
+    m00, m11, m22 = a[0, 0] - 1.0, a[1, 1] - 1.0, a[2, 2] - 1.0
+    m01, m02, m12 = a[0, 1], a[0, 2], a[1, 2]
+    minor2 = m00 * m11 - m01 * m01
+    det = m00 * (m11 * m22 - m12 * m12) - m01 * (m01 * m22 - m12 * m02) + m02 * (m01 * m12 - m11 * m02)
+    return bool(m00 > 0.0 and m11 > 0.0 and m22 > 0.0 and minor2 > 1e-6 * m00 * m11
+                and det > 1e-6 * m00 * m11 * m22)

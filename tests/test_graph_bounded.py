@@ -15,7 +15,8 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from fusion.trackers import FactorGraphTracker, exact_start
-from fusion.trackers.graph import _above_floor, _floored
+from fusion.pose1 import eigenvalues_above_one
+from fusion.trackers.graph import _floored
 
 BENCH = runpy.run_path(str(Path(__file__).resolve().parents[1] / "bench" / "tracker_speed.py"))
 LAG = 10
@@ -127,7 +128,7 @@ def test_floor_shortcut_agrees_with_the_eigendecomposition(entries, log_scale):
     a = np.array(entries).reshape(3, 3)
     cov = 10.0 ** log_scale * (a @ a.T) * np.outer([1e-3, 1e-3, 1e-5], [1e-3, 1e-3, 1e-5])
     scaled = cov / np.outer([1e-3, 1e-3, 1e-5], [1e-3, 1e-3, 1e-5])
-    if _above_floor(scaled):   # never claims it when an eigenvalue is at or below the floor
+    if eigenvalues_above_one(scaled):   # never claims it when an eigenvalue is at or below the floor
         assert np.linalg.eigvalsh(scaled).min() > 1.0
     out = _floored(cov)
     w = np.linalg.eigvalsh(out / np.outer([1e-3, 1e-3, 1e-5], [1e-3, 1e-3, 1e-5]))

@@ -43,7 +43,7 @@ from fusion.trackers.base import (
     log1,
 )
 from fusion.consistency import has_motion_term
-from fusion.pose1 import relative_from_marginals
+from fusion.pose1 import eigenvalues_above_one, relative_from_marginals
 from fusion.types import Measurement, PoseEstimate
 
 ROBUST_KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber,
@@ -66,25 +66,12 @@ def _floored(cov: np.ndarray) -> np.ndarray:
     """Raise tiny eigenvalues of ``cov`` (in units scaled per axis) to the floor."""
     s = np.sqrt(_MIN_VAR)
     scaled = cov / np.outer(s, s)
-    if _above_floor(scaled):
+    if eigenvalues_above_one(scaled):
         return cov   # nothing to raise (the usual case): skip the eigendecomposition
     w, v = np.linalg.eigh(scaled)
     if w.min() > 1.0:
         return cov   # nothing to raise after all (an ill-conditioned matrix the test above left to eigh)
     return np.outer(s, s) * ((v * np.maximum(w, 1.0)) @ v.T)
-
-
-def _above_floor(a: np.ndarray) -> bool:
-    """Whether every eigenvalue of the symmetric 3x3 ``a`` exceeds 1 (Sylvester's criterion on
-    ``a - I``: all leading principal minors positive, each by a margin of 1e-6 of the product
-    of its diagonal so that rounding cannot flip a sign; a nearly singular ``a - I`` fails and
-    takes the exact path)."""
-    m00, m11, m22 = a[0, 0] - 1.0, a[1, 1] - 1.0, a[2, 2] - 1.0
-    m01, m02, m12 = a[0, 1], a[0, 2], a[1, 2]
-    minor2 = m00 * m11 - m01 * m01
-    det = m00 * (m11 * m22 - m12 * m12) - m01 * (m01 * m22 - m12 * m02) + m02 * (m01 * m12 - m11 * m02)
-    return bool(m00 > 0.0 and m11 > 0.0 and m22 > 0.0 and minor2 > 1e-6 * m00 * m11
-                and det > 1e-6 * m00 * m11 * m22)
 
 
 class FactorGraphTracker(BaseTracker):
@@ -257,7 +244,7 @@ class FactorGraphTracker(BaseTracker):
         jac = np.hstack([-adjoint_inv1(rel), np.eye(3)])
         cov = jac @ joint @ jac.T
         sym = 0.5 * (cov + cov.T)
-        if _above_floor(sym * 1e12):   # every eigenvalue above the 1e-12 floor: nothing to clip
+        if eigenvalues_above_one(sym * 1e12):   # every eigenvalue above the 1e-12 floor: nothing to clip
             return rel, sym
         w, v = np.linalg.eigh(sym)
         return rel, (v * np.maximum(w, 1e-12)) @ v.T
