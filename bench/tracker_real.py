@@ -51,7 +51,7 @@ from common.atomic import atomic_write_text
 from common.srctree import child_env, describe
 
 EVERY = ("dgml", "optical_flow", "tactile_slip", "tactile_icp")
-TRACKERS = ("graph", "graph_lag", "graph_pinned", "ekf")
+TRACKERS = ("graph", "graph_lag", "graph_pinned", "graph_unpinned", "ekf")
 
 
 def sources(data, checkpoint: Path) -> dict:
