@@ -28,7 +28,12 @@ and round (BASE first on its import path for the baseline), the sides alternatin
 base, new, ...) so that load drift falls on both; a step's CPU time is its median over
 ``--rounds``. Per tracker, ``baseline`` holds BASE's figures, ``ratio_median`` / ``ratio_p99``
 (baseline over new) and ``max_pose_diff`` (largest |difference| of the online estimates, mm /
-mm / rad).
+mm / rad). Children of two trees swing by about 15 % between runs on a shared machine (the same
+EKF code read 1.13-1.32x in one run and 0.88-1.10x in the next), so ``--lockstep`` times both
+trees in this one process instead: BASE's ``fusion`` is imported beside this tree's
+(:func:`common.srctree.import_beside`), every tracker of both sides advanced step by step in
+rotated order, BASE's trackers built with the same settings less those their constructor lacks
+(``baseline_settings_dropped``); ``--rounds`` does not apply.
 """
 
 from __future__ import annotations
@@ -48,7 +53,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from common.atomic import atomic_write_text
-from common.srctree import child_env, describe
+from common.srctree import child_env, describe, import_beside
 
 EVERY = ("dgml", "optical_flow", "tactile_slip", "tactile_icp")
 TRACKERS = ("graph", "graph_lag", "graph_pinned", "graph_unpinned", "ekf")
@@ -70,25 +75,30 @@ def time_trackers(configs: dict, by_end: dict, stamps: np.ndarray) -> dict:
     from estimators.factory import build_tracker
     from fusion.trackers.base import exact_start
 
+    return time_built({k: (build_tracker(c), exact_start, by_end) for k, c in configs.items()}, stamps)
+
+
+def time_built(built: dict, stamps: np.ndarray) -> dict:
+    """:func:`time_trackers` on ``{name: (tracker, exact_start, by_end)}``: each tracker with
+    its own tree's start and measurement values, all advanced step by step in lock-step."""
     n = len(stamps)
-    trs = {k: build_tracker(c) for k, c in configs.items()}
-    out = {k: {"cpu": [], "dp": np.zeros((n, 3)), "cov": np.zeros((n, 3, 3))} for k in trs}
-    for k, tr in trs.items():
-        tr.start(prior=exact_start(float(stamps[0])), index=0)
+    out = {k: {"cpu": [], "dp": np.zeros((n, 3)), "cov": np.zeros((n, 3, 3))} for k in built}
+    for k, (tr, start, _) in built.items():
+        tr.start(prior=start(float(stamps[0])), index=0)
         e = tr.estimate(index=0)
         out[k]["dp"][0], out[k]["cov"][0] = e.pose, e.covariance
-    names = list(trs)
+    names = list(built)
     for t in range(1, n):
         for k in names[t % len(names):] + names[:t % len(names)]:   # rotated: no tracker always first
-            tr = trs[k]
+            tr, _, ms = built[k]
             c = time.thread_time_ns()
             tr.advance(index=t, stamp=float(stamps[t]))
-            for m in by_end.get(t, ()):
+            for m in ms.get(t, ()):
                 tr.add(measurement=m)
             e = tr.estimate(index=t)
             out[k]["cpu"].append((time.thread_time_ns() - c) / 1e6)
             out[k]["dp"][t], out[k]["cov"][t] = e.pose, e.covariance
-    for k, tr in trs.items():
+    for k, (tr, _, _) in built.items():
         out[k]["counters"] = tr.health.counters()
     return out
 
@@ -142,6 +152,36 @@ def against_baseline(by_end: dict, stamps: np.ndarray, args) -> tuple[dict, dict
                 runs[side].append(in_child(payload, src=args.baseline_src if side == "base" else None))
     return tuple({k: {**rs[0][k], "cpu": np.median([r[k]["cpu"] for r in rs], axis=0)} for k in rs[0]}
                  for rs in (runs["new"], runs["base"]))
+
+
+def lockstep(by_end: dict, stamps: np.ndarray, args) -> tuple[dict, dict, dict]:
+    """``(new, base, dropped)``: this tree's trackers and BASE's (its ``fusion`` imported beside
+    this one's, :func:`common.srctree.import_beside`) timed in one lock-step loop, step by step
+    in rotated order, so that the machine's drift falls on both alike; BASE's trackers get the
+    same settings, less those their constructor lacks (``dropped``, per tracker)."""
+    import dataclasses
+    import inspect
+
+    from estimators.factory import build_tracker, tracker_settings
+    from fusion.trackers.base import exact_start
+
+    mods = import_beside(args.baseline_src, "fusion",
+                         ("fusion.types", "fusion.trackers", "fusion.trackers.base"))
+    kinds = {"graph": mods["fusion.trackers"].FactorGraphTracker, "ekf": mods["fusion.trackers"].EKFTracker}
+    theirs = {t: [mods["fusion.types"].Measurement(**{f.name: getattr(m, f.name) for f in dataclasses.fields(m)})
+                  for m in ms] for t, ms in by_end.items()}
+    built, dropped = {}, {}
+    for k, cfg in tracker_configs(args.trackers.split(","), args.lag).items():
+        want = tracker_settings(cfg)
+        cls = kinds[cfg.backend]
+        params = inspect.signature(cls).parameters
+        dropped[k] = sorted(set(want) - set(params))
+        built[f"new/{k}"] = (build_tracker(cfg), exact_start, by_end)
+        built[f"base/{k}"] = (cls(**{a: v for a, v in want.items() if a in params}),
+                              mods["fusion.trackers.base"].exact_start, theirs)
+    res = time_built(built, stamps)
+    side = lambda s: {k.split("/", 1)[1]: r for k, r in res.items() if k.startswith(s + "/")}  # noqa: E731
+    return side("new"), side("base"), dropped
 
 
 def compared(new: dict, base: dict, summaries: dict, by_end: dict, seq, far: int) -> dict:
@@ -218,6 +258,8 @@ def parse(argv=None):
     ap.add_argument("--baseline-src", type=Path, default=None,
                     help="a source tree whose trackers are timed on the same stream (module docstring)")
     ap.add_argument("--rounds", type=int, default=2, help="rounds per side with --baseline-src")
+    ap.add_argument("--lockstep", action="store_true",
+                    help="with --baseline-src: both trees' trackers in this process, in lock-step")
     ap.add_argument("--worker", type=Path, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -227,6 +269,8 @@ def parse(argv=None):
         ap.error("--data: required (a folder of long grasps, inhand simulate --preset long)")
     if args.baseline_src is not None and not (args.baseline_src / "fusion" / "trackers").is_dir():
         ap.error(f"--baseline-src: {args.baseline_src} holds no fusion/trackers (expected a source tree)")
+    if args.lockstep and args.baseline_src is None:
+        ap.error("--lockstep: needs --baseline-src")
     if args.rounds < 1:
         ap.error(f"--rounds: expected >= 1, got {args.rounds}")
     unknown = sorted(set(args.trackers.split(",")) - set(TRACKERS))
@@ -267,8 +311,11 @@ def main(argv=None) -> None:
         for m in sorted((m for k in EVERY for m in per[k]), key=lambda m: (m.i1, m.i0, m.source)):
             by_end.setdefault(m.i1, []).append(m)
         stamps = np.asarray(seq.stamps)
+        dropped = None
         if args.baseline_src is None:
             res, base = time_trackers(configs, by_end, stamps), None
+        elif args.lockstep:
+            res, base, dropped = lockstep(by_end, stamps, args)
         else:
             res, base = against_baseline(by_end, stamps, args)
         trackers = {k: summary(r, by_end, seq, args.far) for k, r in res.items()}
@@ -276,6 +323,8 @@ def main(argv=None) -> None:
                         "trackers": trackers}
         if base is not None:
             grasps[name]["baseline"] = compared(res, base, trackers, by_end, seq, args.far)
+        if dropped and any(dropped.values()):
+            grasps[name]["baseline_settings_dropped"] = dropped
     out = {"grasps": grasps, "goals": goals(grasps),
            "config": {**{k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k != "worker"},
                       "baseline_commit": describe(args.baseline_src),

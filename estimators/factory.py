@@ -125,17 +125,22 @@ ESTIMATORS: dict[str, Callable[[Mapping[str, Any], Mapping[str, Any]], Estimator
 }
 
 
+def tracker_settings(cfg: TrackerConfig) -> dict[str, Any]:
+    """The constructor keywords of ``cfg.backend``'s tracker class."""
+    if cfg.backend == "graph":
+        return {"process_sigma": cfg.process_sigma, "gate_chi2": cfg.gate_chi2, "robust": cfg.robust,
+                "robust_k": cfg.robust_k, "lag": cfg.lag, "factorization": cfg.factorization,
+                "pin_start": cfg.pin_start}
+    if cfg.backend == "ekf":
+        return {"process_sigma": cfg.process_sigma, "gate_chi2": cfg.gate_chi2, "slots": cfg.slots,
+                "backend": cfg.ekf_backend, "iterations": cfg.iterations}
+    return {"process_sigma": cfg.process_sigma}
+
+
 def build_tracker(cfg: TrackerConfig) -> Tracker:
     """The back-end named by ``cfg.backend`` with its settings."""
-    sigma = cfg.process_sigma
-    if cfg.backend == "graph":
-        return FactorGraphTracker(process_sigma=sigma, gate_chi2=cfg.gate_chi2, robust=cfg.robust,
-                                  robust_k=cfg.robust_k, lag=cfg.lag, factorization=cfg.factorization,
-                                  pin_start=cfg.pin_start)
-    if cfg.backend == "ekf":
-        return EKFTracker(process_sigma=sigma, gate_chi2=cfg.gate_chi2, slots=cfg.slots,
-                          backend=cfg.ekf_backend, iterations=cfg.iterations)
-    return DeadReckoning(process_sigma=sigma)
+    cls = {"graph": FactorGraphTracker, "ekf": EKFTracker}.get(cfg.backend, DeadReckoning)
+    return cls(**tracker_settings(cfg))
 
 
 TRACKERS: dict[str, Callable[[TrackerConfig], Tracker]] = {

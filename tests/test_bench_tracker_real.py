@@ -75,3 +75,35 @@ def test_bad_input_is_one_line_and_writes_nothing(tiny, tmp_path, capsys):
             bench["main"]([*argv, "--out", str(out)])
         assert says in str(exc.value) + capsys.readouterr().err
         assert not out.exists()
+
+
+def test_lockstep_times_both_trees_in_one_process(tiny, tmp_path, capsys):
+    """``--lockstep`` with this very tree as BASE: BASE's trackers are other classes (its own
+    import), advanced beside this tree's; the same code gives the same estimates and counters."""
+    bench = runpy.run_path(str(BENCH))
+    out = tmp_path / "lock.json"
+    bench["main"](["--data", str(tiny), "--grasps", "tape_a_combined_00", "--far", "10",
+                   "--trackers", "graph,ekf", "--baseline-src", str(BENCH.parents[1]), "--lockstep",
+                   "--out", str(out)])
+    capsys.readouterr()
+    res = json.loads(out.read_text())
+    g = res["grasps"]["tape_a_combined_00"]
+    assert res["config"]["lockstep"] is True and "baseline_settings_dropped" not in g
+    for k, b in g["baseline"].items():
+        new = g["trackers"][k]
+        assert b["max_pose_diff"] == [0.0, 0.0, 0.0] and b["accepted"] == new["accepted"]
+        assert b["ratio_median"] == pytest.approx(b["cpu_ms"]["median"] / new["cpu_ms"]["median"])
+    with pytest.raises(SystemExit) as exc:
+        bench["main"](["--data", str(tiny), "--lockstep", "--out", str(out)])
+    assert "--lockstep: needs --baseline-src" in str(exc.value) + capsys.readouterr().err
+
+
+def test_import_beside_keeps_this_trees_modules():
+    import sys
+
+    from common.srctree import import_beside
+    from fusion import types
+
+    got = import_beside(BENCH.parents[1], "fusion", ("fusion.types",))["fusion.types"]
+    assert got is not types and got.Measurement is not types.Measurement
+    assert sys.modules["fusion.types"] is types
