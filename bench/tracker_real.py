@@ -10,17 +10,18 @@ tracker in lock-step (step k of all, in an order rotated every step, then k + 1)
 ``eval.experiments.tracker_adapters`` runs them.
 
     python bench/tracker_real.py --data LONG [--grasps a,b] [--trackers graph,graph_lag,ekf] \
-        [--lag 30] [--baseline-src BASE [--rounds 2]] [--out results/speed/tracker_real_long.json]
+        [--lag 30] [--baseline-src BASE [--rounds 2 | --lockstep]] \
+        [--out results/speed/tracker_real_long.json]
 
 Trackers: ``graph`` (the factory default: iSAM2, no lag, ``pin_start`` on since it became the
 default), ``graph_lag`` (fixed lag ``--lag``), ``graph_pinned`` (``pin_start=True``: loop
 closures to the exact start as unary factors; a baseline tree from before the default changed
-runs it as ``graph``'s counterpart), ``graph_unpinned`` (``pin_start=False``) and ``ekf`` (the factory's EKF), each from ``estimators.factory.build_tracker``. Per tracker and
-grasp: CPU median / p90 / p99 / max, windows of 200 steps around step 100, the middle and the
-end with the end-over-100 median ratio, stale drops, the in-hand ATE of the online estimates, the ANEES and
-95 % coverage of their motion since contact,
-and what the slowest 1 % of steps have in common (a measurement reaching back more than
-``--far`` steps; a DGML window).
+runs it as ``graph``'s counterpart), ``graph_unpinned`` (``pin_start=False``) and ``ekf`` (the
+factory's EKF), each from ``estimators.factory.build_tracker``. Per tracker and grasp: CPU
+median / p90 / p99 / max, windows of 200 steps around step 100, the middle and the end with the
+end-over-100 median ratio, stale drops, the in-hand ATE of the online estimates, the ANEES and
+95 % coverage of their motion since contact, and what the slowest 1 % of steps have in common
+(a measurement reaching back more than ``--far`` steps; a DGML window).
 
 With ``--baseline-src BASE`` (a source tree, e.g. ``git worktree add BASE <commit>``) the same
 stream is also timed on BASE's trackers: every timing then runs in a fresh interpreter per side
@@ -154,29 +155,30 @@ def against_baseline(by_end: dict, stamps: np.ndarray, args) -> tuple[dict, dict
                  for rs in (runs["new"], runs["base"]))
 
 
-def lockstep(by_end: dict, stamps: np.ndarray, args) -> tuple[dict, dict, dict]:
-    """``(new, base, dropped)``: this tree's trackers and BASE's (its ``fusion`` imported beside
-    this one's, :func:`common.srctree.import_beside`) timed in one lock-step loop, step by step
-    in rotated order, so that the machine's drift falls on both alike; BASE's trackers get the
-    same settings, less those their constructor lacks (``dropped``, per tracker)."""
+BASE_MODULES = ("fusion.types", "fusion.trackers", "fusion.trackers.base")
+
+
+def lockstep(by_end: dict, stamps: np.ndarray, args, mods: dict) -> tuple[dict, dict, dict]:
+    """``(new, base, dropped)``: this tree's trackers and BASE's (``mods``: its
+    :data:`BASE_MODULES` imported beside this tree's once, :func:`common.srctree.import_beside`)
+    timed in one lock-step loop, step by step in rotated order, so that the machine's drift
+    falls on both alike; BASE's trackers are the classes of the same name, with the same
+    settings less those their constructor lacks (``dropped``, per tracker)."""
     import dataclasses
     import inspect
 
     from estimators.factory import build_tracker, tracker_settings
     from fusion.trackers.base import exact_start
 
-    mods = import_beside(args.baseline_src, "fusion",
-                         ("fusion.types", "fusion.trackers", "fusion.trackers.base"))
-    kinds = {"graph": mods["fusion.trackers"].FactorGraphTracker, "ekf": mods["fusion.trackers"].EKFTracker}
     theirs = {t: [mods["fusion.types"].Measurement(**{f.name: getattr(m, f.name) for f in dataclasses.fields(m)})
                   for m in ms] for t, ms in by_end.items()}
     built, dropped = {}, {}
     for k, cfg in tracker_configs(args.trackers.split(","), args.lag).items():
-        want = tracker_settings(cfg)
-        cls = kinds[cfg.backend]
+        want, new = tracker_settings(cfg), build_tracker(cfg)
+        cls = getattr(mods["fusion.trackers"], type(new).__name__)
         params = inspect.signature(cls).parameters
         dropped[k] = sorted(set(want) - set(params))
-        built[f"new/{k}"] = (build_tracker(cfg), exact_start, by_end)
+        built[f"new/{k}"] = (new, exact_start, by_end)
         built[f"base/{k}"] = (cls(**{a: v for a, v in want.items() if a in params}),
                               mods["fusion.trackers.base"].exact_start, theirs)
     res = time_built(built, stamps)
@@ -303,6 +305,7 @@ def main(argv=None) -> None:
     ckpt = args.checkpoint or pretrained.path("dgml")
     configs = tracker_configs(args.trackers.split(","), args.lag)
     srcs, load = sources(ds, ckpt), os.getloadavg()
+    base_mods = import_beside(args.baseline_src, "fusion", BASE_MODULES) if args.lockstep else {}
     grasps = {}
     for name in tqdm(names, desc="grasps"):
         seq = ds.load(name)
@@ -315,7 +318,7 @@ def main(argv=None) -> None:
         if args.baseline_src is None:
             res, base = time_trackers(configs, by_end, stamps), None
         elif args.lockstep:
-            res, base, dropped = lockstep(by_end, stamps, args)
+            res, base, dropped = lockstep(by_end, stamps, args, base_mods)
         else:
             res, base = against_baseline(by_end, stamps, args)
         trackers = {k: summary(r, by_end, seq, args.far) for k, r in res.items()}

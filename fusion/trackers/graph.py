@@ -196,7 +196,7 @@ class FactorGraphTracker(BaseTracker):
         ``BaseTracker._motion_termed``) takes a joint query of its own, on the steps where the
         step's tests query the sources' anchors as well: one query for both, over the window's
         ends and every source's newest anchor (``_prefetch_joint`` then finds them cached)."""
-        if has_motion_term(m) and not self._at_pinned(m.i0):
+        if has_motion_term(m) and m.i1 - 1 > m.i0 and not self._at_pinned(m.i0):   # the base's regressor
             self._query_joint({m.i0, m.i1 - 1} | {a for a, _, _ in self._anchors.values()
                                                   if not self._at_pinned(a)})
         return super()._motion_termed(m)
