@@ -120,20 +120,28 @@ def block_stats(g: np.ndarray, blocks: int) -> tuple[np.ndarray, np.ndarray]:
 @dataclass(frozen=True)
 class FrameStats:
     """The reference-free statistics of one frame (a pure function of its pixels and the grid):
-    grey-level std, lag-1 correlation, spectral flatness, (blocks, blocks) block means."""
+    grey-level std, lag-1 correlation, (blocks, blocks) block means and, on first use, the
+    spectral flatness. ``centred``: the grey frame minus its mean (read-only), kept for that."""
 
     std: float
     correlation: float
-    flatness: float
     means: np.ndarray
+    centred: np.ndarray = field(repr=False)
+
+    @functools.cached_property
+    def flatness(self) -> float:
+        """Spectral flatness, computed when first asked (the noise test needs it only when the
+        correlation is low: a third of a gel frame's statistics on every other frame)."""
+        return spectral_flatness(self.centred, centred=self.centred)
 
 
 def _frame_stats(g: np.ndarray, blocks: int) -> FrameStats:
     means = block_means(g, blocks)
     means.flags.writeable = False  # shared between detectors
     a = g - g.mean()  # what np.std, the correlation and the spectrum each computed first
+    a.flags.writeable = False
     return FrameStats(std=float(np.sqrt(np.mean(a * a))), correlation=lag1_correlation(g, centred=a),
-                      flatness=spectral_flatness(g, centred=a), means=means)
+                      means=means, centred=a)
 
 
 #: several estimators check the same frame in one step (tactile slip and ICP read the same gel)
@@ -196,10 +204,11 @@ class FrameQuality:
         """Flags and signals of one frame (and, with ``update``, remember it)."""
         cfg, raw = self.config, np.asarray(img)
         st = frame_stats(raw, cfg.blocks)
-        std, corr, flat = st.std, st.correlation, st.flatness
-        signals = {"correlation": corr, "flatness": flat,
-                   "contrast_ratio": std / max(self._ref_std, 1e-6)}
-        flags = list(self._blind(std, lambda: corr, lambda: flat))
+        std, corr = st.std, st.correlation
+        signals = {"correlation": corr, "contrast_ratio": std / max(self._ref_std, 1e-6)}
+        flags = list(self._blind(std, lambda: corr, lambda: st.flatness))
+        if corr < cfg.noise_correlation:  # the noise test's second statistic, when it decides
+            signals["flatness"] = st.flatness
         if not flags and update and raw.shape == self._prev.shape and np.array_equal(raw, self._prev):
             flags.append(flag(self.modality, FROZEN))
         if not flags:

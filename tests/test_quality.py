@@ -97,6 +97,22 @@ def test_statistics_on_reference_patterns():
     assert q.imprint_strength(white * 3.0, 3.0) < 0.5  # pure noise: no imprint
 
 
+def test_spectrum_only_where_the_noise_test_needs_it():
+    """A clean frame's correlation decides the noise test alone: its spectrum is never
+    computed (nor reported); a noise frame's is, and equals spectral_flatness's."""
+    frames = scene((80, 120), seed=4)
+    det = q.FrameQuality(modality="camera")
+    det.reset(first=frames[0])
+    clean = det.check(frames[1])
+    assert "flatness" not in clean.signals
+    assert "flatness" not in vars(q.frame_stats(frames[1], det.config.blocks))
+    noise = np.random.default_rng(5).integers(0, 256, frames[2].shape, dtype=np.uint8)
+    bad = det.check(noise)
+    assert bad.flags == (q.CAMERA_NOISE,)
+    g = noise.astype(np.float64)
+    assert bad.signals["flatness"] == q.spectral_flatness(g, centred=g - g.mean())
+
+
 def test_nan_frames_do_not_crash():
     frames = scene((40, 60)).astype(np.float64)
     frames[3] = np.nan
