@@ -130,8 +130,8 @@ class FrameStats:
 
     @functools.cached_property
     def flatness(self) -> float:
-        """Spectral flatness, computed when first asked (the noise test needs it only when the
-        correlation is low: a third of a gel frame's statistics on every other frame)."""
+        """Spectral flatness, computed when first asked: the noise test needs it only when the
+        correlation is low, and its FFT was about half of a frame's statistics (docs/speed.md)."""
         return spectral_flatness(self.centred, centred=self.centred)
 
 
