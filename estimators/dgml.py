@@ -227,7 +227,7 @@ class DGMLEstimator:
         """One frame -> (1, H, W) uint8 tensor at the preset size, and whether it was bad."""
         p = self.model.config.preset
         hw = p.camera_hw if k == 0 else p.tactile_hw
-        fill = np.uint8(np.clip(round(self._means[k]), 0, 255))
+        fill = np.uint8(min(max(round(self._means[k]), 0), 255))  # np.clip on a scalar: ~10 us
         bad = False
         try:
             a = np.asarray(image)

@@ -257,12 +257,15 @@ class TactileSlipEstimator:
 
     def _reference_stats(self, ref: np.ndarray) -> tuple[float, np.ndarray]:
         """(std, half-size image) of the reference imprint, once per reference (a keyframe
-        serves many steps; keyed by the array itself, so a loop-closure try and its undo
-        keep their own)."""
-        cached = getattr(self, "_ref_stats", None)
-        if cached is None or cached[0] is not ref:
-            cached = self._ref_stats = (ref, float(ref.std()), cv2.pyrDown(ref))
-        return cached[1], cached[2]
+        serves many steps; keyed by the array itself). The last two are kept: a step that
+        tries the contact frame (``_try_anchor``) asks for it and then for the keyframe, and
+        with one entry both missed on every such step."""
+        kept = getattr(self, "_ref_stats", [])
+        hit = next((e for e in kept if e[0] is ref), None)
+        if hit is None:
+            hit = (ref, float(ref.std()), cv2.pyrDown(ref))
+        self._ref_stats = [hit] + [e for e in kept if e is not hit][:1]
+        return hit[1], hit[2]
 
     def _imprint_fit(self, ref, cur, warp) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config

@@ -146,3 +146,25 @@ def test_blind_flags_are_the_blind_part_of_check():
         assert cheap.blind_flags(f) == (report.flags if report.blind else ())
     assert cheap.blind_flags(frames[2]) == (ql.CAMERA_NOISE,)
     assert cheap.blind_flags(frames[3]) == cheap.blind_flags(frames[4]) == (ql.CAMERA_BLACKOUT,)
+
+
+def test_slip_reference_stats_keep_two_references():
+    """Tactile slip's reference statistics (std, half-size image) are the direct ones, and a
+    contact-frame try between keyframe steps (two references in turn) hits the cache."""
+    import cv2
+
+    import estimators_synth as S
+    from estimators.tactile_slip import TactileSlipEstimator
+
+    est = TactileSlipEstimator(tactile=S.TACTILE)
+    rng = np.random.default_rng(3)
+    key, anchor = (rng.random((60, 80)).astype(np.float32) for _ in range(2))
+    first = est._reference_stats(key)
+    assert first[0] == float(key.std()) and np.array_equal(first[1], cv2.pyrDown(key))
+    for _ in range(2):   # keyframe, contact frame, keyframe, ...: the same objects back
+        assert est._reference_stats(anchor)[1] is est._reference_stats(anchor)[1]
+        assert est._reference_stats(key)[1] is first[1]
+    third = rng.random((60, 80)).astype(np.float32)   # a third reference evicts the oldest
+    est._reference_stats(third)
+    assert est._reference_stats(key)[1] is first[1]
+    assert est._reference_stats(anchor)[0] == float(anchor.std())
