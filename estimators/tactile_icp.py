@@ -177,7 +177,8 @@ class TactileICPEstimator:
     def depth(self, frame: Frame) -> np.ndarray:
         """(H, W) float32 depth (mm) of a frame's gel."""
         img = frame.tactile
-        img = np.zeros(self.shape, np.uint8) if img is None else np.nan_to_num(np.asarray(img))
+        img = np.zeros(self.shape, np.uint8) if img is None else np.asarray(img)
+        img = img if img.dtype.kind in "biu" else np.nan_to_num(img)  # integers: all finite
         cfg = self.config
         if cfg.depth == "photometric":
             return dep.photometric_depth(img, self.background, self.photometric,

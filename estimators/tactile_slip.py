@@ -21,6 +21,7 @@ Pixels map to hand millimetres through ``meta["sensor"]["tactile"]["hand_from_im
 
 from __future__ import annotations
 
+import functools
 from typing import FrozenSet, Literal
 
 import cv2
@@ -194,7 +195,8 @@ class TactileSlipEstimator:
         coloured edges); markers are removed by a grey closing wider than a marker."""
         img = frame.tactile
         img = np.zeros(self.shape, np.uint8) if img is None else np.asarray(img)
-        img = np.nan_to_num(img.astype(np.float32))
+        f32 = img.astype(np.float32)
+        img = f32 if img.dtype.kind in "biu" else np.nan_to_num(f32)  # integers: all finite
         if img.ndim == 3 and img.shape[2] == 1:
             img = img[..., 0]
         gray = img if img.ndim == 2 else img.mean(axis=2)
@@ -382,9 +384,17 @@ def closing_size(hp: np.ndarray, cfg: TactileSlipConfig) -> int:
 def _overlap(warp: np.ndarray, shape) -> float:
     """Share of reference pixels that stay inside the image under ``warp``."""
     h, w = shape
-    v, u = np.mgrid[0:h:8, 0:w:8]
-    q = np.stack([u.ravel(), v.ravel()], 1) @ warp[:, :2].T + warp[:, 2]
+    q = _overlap_grid(h, w) @ warp[:, :2].T + warp[:, 2]
     return float(np.mean((q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < w) & (q[:, 1] < h)))
+
+
+@functools.lru_cache(maxsize=8)
+def _overlap_grid(h: int, w: int) -> np.ndarray:
+    """(N, 2) integer (u, v) pixels every 8 px of an (h, w) image (read-only; once per size)."""
+    v, u = np.mgrid[0:h:8, 0:w:8]
+    grid = np.stack([u.ravel(), v.ravel()], 1)
+    grid.setflags(write=False)
+    return grid
 
 
 def _blobs(hp: np.ndarray, cfg: TactileSlipConfig) -> np.ndarray:
