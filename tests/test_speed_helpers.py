@@ -168,3 +168,22 @@ def test_slip_reference_stats_keep_two_references():
     est._reference_stats(third)
     assert est._reference_stats(key)[1] is first[1]
     assert est._reference_stats(anchor)[0] == float(anchor.std())
+
+
+def test_integer_frames_prepare_as_their_float_copies():
+    """Tactile slip and ICP skip ``nan_to_num`` on integer frames: the same images as the
+    float frame of the same values, and a float frame's NaN still becomes 0."""
+    import estimators_synth as S
+    from estimators.tactile_icp import TactileICPEstimator
+    from estimators.tactile_slip import TactileSlipEstimator
+    from fusion.protocols import Frame
+
+    raw = np.random.default_rng(4).integers(0, 256, (S.TACTILE["height"], S.TACTILE["width"]), dtype=np.uint8)
+    as_float = raw.astype(np.float64)
+    frame = lambda img: Frame(index=1, stamp=0.1, camera=None, tactile=img)  # noqa: E731
+    slip, icp = TactileSlipEstimator(tactile=S.TACTILE), TactileICPEstimator(tactile=S.TACTILE)
+    for a, b in zip(slip.prepare(frame(raw)), slip.prepare(frame(as_float))):
+        assert np.array_equal(a, b)
+    assert np.array_equal(icp.depth(frame(raw)), icp.depth(frame(as_float)))
+    as_float[3, 4] = np.nan
+    assert np.isfinite(slip.prepare(frame(as_float))[0]).all()
