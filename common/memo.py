@@ -32,3 +32,21 @@ class ContentMemo(Generic[T]):
         with self._lock:
             self._items = [(array.copy(), key, out)] + self._items[:self.size - 1]
         return out
+
+
+class IdentityMemo(Generic[T]):
+    """The last ``size`` results of ``compute(obj)``, looked up by the object itself (``is``),
+    most recently used first: for one estimator's arrays that it keeps and never mutates (a
+    keyframe, a depth map), where a content check would cost as much as the result. The
+    objects are held here, so an id cannot be reused while it is cached. One estimator's
+    state: not thread-safe."""
+
+    def __init__(self, compute: Callable[[Any], T], *, size: int):
+        self._compute, self.size = compute, size
+        self._items: list[tuple[Any, T]] = []
+
+    def get(self, obj: Any) -> T:
+        hit = next((e for e in self._items if e[0] is obj), None)
+        out = self._compute(obj) if hit is None else hit[1]
+        self._items = [(obj, out)] + [e for e in self._items if e[0] is not obj][:self.size - 1]
+        return out

@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from common.memo import IdentityMemo
 from estimators import calibration as cal
 from estimators import depth as dep
 from estimators import geometry as geo
@@ -145,7 +146,7 @@ class TactileICPEstimator:
     def reset(self, *, first_frame: Frame) -> None:
         self.chain.reset(index=first_frame.index, stamp=first_frame.stamp)
         self.quality.reset(first=_raw(first_frame, self.shape))
-        self._stds: list[tuple[np.ndarray, float]] = []
+        self._stds: IdentityMemo[float] = IdentityMemo(_array_std, size=3)
         self._prev = self.depth(first_frame)
         self._contact = self._std(self._prev)
         self._set_reference(self._prev)
@@ -197,10 +198,7 @@ class TactileICPEstimator:
         """``float(z.std())`` of a depth map, once per map (the current frame's serves the fade
         and the relief test; the keyframe's every step it is the reference). Keyed by the
         array itself, kept alive here, for the three maps used last."""
-        hit = [v for a, v in self._stds if a is z]
-        v = hit[0] if hit else float(z.std())
-        self._stds = [(z, v)] + [e for e in self._stds if e[0] is not z][:2]  # last used first
-        return v
+        return self._stds.get(z)
 
     def cloud(self, z: np.ndarray, *, step: int | None = None) -> np.ndarray:
         """(N, 3) float64 points (x mm, y mm, depth_weight * z mm) of the relief on a grid of
@@ -307,6 +305,10 @@ class TactileICPEstimator:
         h, w = self.shape
         corners = geo.to_hand(self.affine, np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]]))
         return corners.min(axis=0), corners.max(axis=0)
+
+
+def _array_std(z: np.ndarray) -> float:
+    return float(z.std())
 
 
 def _grid_values(z: np.ndarray, affine: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:

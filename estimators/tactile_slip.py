@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from common.memo import IdentityMemo
 from estimators import calibration as cal
 from estimators import geometry as geo
 from estimators import quality as ql
@@ -87,6 +88,7 @@ class TactileSlipEstimator:
     def __init__(self, *, tactile: dict, config: TactileSlipConfig | None = None,
                  calibration="default"):
         self.config = cfg = config or TactileSlipConfig()
+        self._ref_stats: IdentityMemo[tuple[float, np.ndarray]] = IdentityMemo(_std_and_half, size=2)
         self.name = "tactile_slip" if cfg.method == "imprint" else "tactile_markers"
         # printed markers move with the gel, which carries the object only while the contact
         # sticks: the tracker follows a slip hypothesis without them (fusion.hypotheses)
@@ -262,12 +264,7 @@ class TactileSlipEstimator:
         serves many steps; keyed by the array itself). The last two are kept: a step that
         tries the contact frame (``_try_anchor``) asks for it and then for the keyframe, and
         with one entry both missed on every such step."""
-        kept = getattr(self, "_ref_stats", [])
-        hit = next((e for e in kept if e[0] is ref), None)
-        if hit is None:
-            hit = (ref, float(ref.std()), cv2.pyrDown(ref))
-        self._ref_stats = [hit] + [e for e in kept if e is not hit][:1]
-        return hit[1], hit[2]
+        return self._ref_stats.get(ref)
 
     def _imprint_fit(self, ref, cur, warp) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
@@ -379,6 +376,11 @@ def closing_size(hp: np.ndarray, cfg: TactileSlipConfig) -> int:
     area = area[(area >= cfg.marker_area_px[0]) & (area <= cfg.marker_area_px[1])]
     diameter = 2.0 * np.sqrt(np.median(area) / np.pi) if area.size else 5.0
     return int(2 * round(diameter) + 1)
+
+
+def _std_and_half(ref: np.ndarray) -> tuple[float, np.ndarray]:
+    """(std, half-size image) of a reference imprint."""
+    return float(ref.std()), cv2.pyrDown(ref)
 
 
 def _overlap(warp: np.ndarray, shape) -> float:

@@ -187,3 +187,18 @@ def test_integer_frames_prepare_as_their_float_copies():
     assert np.array_equal(icp.depth(frame(raw)), icp.depth(frame(as_float)))
     as_float[3, 4] = np.nan
     assert np.isfinite(slip.prepare(frame(as_float))[0]).all()
+
+
+def test_identity_memo_computes_once_per_object_and_keeps_the_last_used():
+    from common.memo import IdentityMemo
+
+    calls = []
+    memo = IdentityMemo(lambda a: calls.append(a) or float(a.sum()), size=2)
+    a, b, c, same_as_a = np.ones(3), np.zeros(3), np.full(3, 2.0), np.ones(3)
+    assert [memo.get(x) for x in (a, b, a, b)] == [3.0, 0.0, 3.0, 0.0] and len(calls) == 2
+    assert memo.get(same_as_a) == 3.0 and calls[-1] is same_as_a   # keyed by identity, not content
+    memo.get(c)   # the least recently used (b) goes
+    memo.get(same_as_a)
+    n = len(calls)
+    memo.get(b)
+    assert len(calls) == n + 1 and calls[-1] is b
