@@ -33,11 +33,12 @@ from common.memo import IdentityMemo
 from estimators import calibration as cal
 from estimators import depth as dep
 from estimators import geometry as geo
+from estimators import marker_field as mk
 from estimators import quality as ql
 from estimators.depth import gel_highpass, lowpass
 from estimators.keyframe import LOST_STD, Observation, Reference, ReferenceChain
 from estimators.tactile_direct import DirectRegistration
-from estimators.tactile_slip import TactileSlipConfig, closing_size
+from estimators.tactile_slip import TactileSlipConfig
 from estimators.errors import EstimatorError
 from fusion import se2
 from fusion.protocols import Frame
@@ -188,7 +189,9 @@ class TactileICPEstimator:
         if self.markers:  # printed markers are not relief: close them away (as tactile_slip)
             if self._close_px is None:
                 hp0 = gray - lowpass(gray, cfg.highpass_sigma_px)
-                self._close_px = closing_size(hp0, TactileSlipConfig())
+                slip = TactileSlipConfig()  # tactile slip's marker rule, so both close alike
+                self._close_px = mk.closing_size(hp0, threshold=slip.marker_threshold,
+                                                 area_px=slip.marker_area_px)
             gray = cv2.morphologyEx(gray, cv2.MORPH_CLOSE, cv2.getStructuringElement(
                 cv2.MORPH_ELLIPSE, (self._close_px, self._close_px)))
         # the same blurred high-pass as tactile slip's imprint: shared through its memo

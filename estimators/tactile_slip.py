@@ -34,7 +34,7 @@ from estimators import geometry as geo
 from estimators import quality as ql
 from estimators.depth import gel_highpass, lowpass
 from estimators.keyframe import LOST_STD, Observation, Reference, ReferenceChain
-from estimators.marker_field import nonrigid_chi2
+from estimators import marker_field as mk
 from fusion.protocols import Frame
 from fusion.types import Measurement
 
@@ -209,7 +209,8 @@ class TactileSlipEstimator:
         marker_hp = gray - lowpass(gray, sigma)
         if self.markers:
             if self._close_px is None:
-                self._close_px = self.config.marker_close_px or closing_size(marker_hp, self.config)
+                self._close_px = self.config.marker_close_px or mk.closing_size(
+                    marker_hp, threshold=self.config.marker_threshold, area_px=self.config.marker_area_px)
             kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (self._close_px, self._close_px))
             img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, kernel)
         hp = marker_hp if img is gray else img - lowpass(img, sigma)  # one-channel, no markers: the same
@@ -225,8 +226,9 @@ class TactileSlipEstimator:
 
     def _set_reference(self, img: tuple[np.ndarray, np.ndarray]) -> None:
         self.ref = img
-        self.ref_markers = _blobs(img[1], self.config) if self.config.method == "markers" else None
-        self._spacing = _spacing(self.ref_markers) if self.ref_markers is not None and len(self.ref_markers) > 1 else 0.0
+        self.ref_markers = self._blobs(img[1]) if self.config.method == "markers" else None
+        many = self.ref_markers is not None and len(self.ref_markers) > 1
+        self._spacing = mk.spacing(self.ref_markers) if many else 0.0
         self._ref_samples = None   # the imprint's grid samples, built on first use (_imprint_fit)
         self._last_motion = np.zeros(3)
 
@@ -280,9 +282,13 @@ class TactileSlipEstimator:
         return geo.pixel_warp(self.affine, motion)
 
     # -- markers ------------------------------------------------------------------------
+    def _blobs(self, hp: np.ndarray) -> np.ndarray:
+        """(N, 2) marker centroids (u, v) px of a high-pass image, by this config's rule."""
+        return mk.blobs(hp, threshold=self.config.marker_threshold, area_px=self.config.marker_area_px)
+
     def _observe_markers(self, img: tuple[np.ndarray, np.ndarray]) -> Observation:
         cfg = self.config
-        ref_pts, cur_pts = self.ref_markers, _blobs(img[1], cfg)
+        ref_pts, cur_pts = self.ref_markers, self._blobs(img[1])
         n_ref = len(ref_pts)
         if n_ref < cfg.min_inliers or len(cur_pts) < cfg.min_inliers:
             return _lost({"markers": float(n_ref)})
@@ -291,8 +297,8 @@ class TactileSlipEstimator:
         d = np.linalg.norm(guess[:, None, :] - cur_pts[None, :, :], axis=2)
         j = np.argmin(d, axis=1)
         near = d[np.arange(n_ref), j] < 0.5 * self._spacing  # markers move less than half a spacing
-        inner = (_interior(ref_pts, self.shape, 0.5 * self._spacing)
-                 & _interior(cur_pts[j], self.shape, 0.5 * self._spacing))[near]
+        inner = (mk.interior(ref_pts, self.shape, 0.5 * self._spacing)
+                 & mk.interior(cur_pts[j], self.shape, 0.5 * self._spacing))[near]
         p, q = geo.to_hand(self.affine, ref_pts[near]), geo.to_hand(self.affine, cur_pts[j[near]])
         # markers outside the contact stay put and say nothing about the object: when enough
         # markers moved, the object's motion is the rigid motion of those (the stick region)
@@ -306,7 +312,7 @@ class TactileSlipEstimator:
         res = q[inl] - geo.apply(motion, p[inl])
         cov = geo.rigid_fit_covariance(q[inl], res, floor_mm=cfg.floor_px * self.scale,
                                        max_std=cfg.max_std)
-        nonrigid, radius = marker_nonrigid(p[inner], q[inner], motion,
+        nonrigid, radius = mk.marker_nonrigid(p[inner], q[inner], motion,
                                            bound_mm=0.5 * self._spacing * self.scale)
         # the field's departure from one rigid motion (shear of the gel, a sliding annulus
         # around a sticking centre) is systematic, shared by all markers: it does not average
@@ -315,7 +321,7 @@ class TactileSlipEstimator:
         # a shifted centroid, which is the image's edge, not the gel's shear)
         cov = cov + np.diag([nonrigid ** 2, nonrigid ** 2, (nonrigid / max(radius, 1e-6)) ** 2])
         # the same residuals as slip evidence: a chi-square against the per-marker floor
-        chi2, dof = nonrigid_chi2(p[inner], q[inner], motion, sigma_mm=self.floor.std[0],
+        chi2, dof = mk.nonrigid_chi2(p[inner], q[inner], motion, sigma_mm=self.floor.std[0],
                                   bound_mm=0.5 * self._spacing * self.scale)
         return Observation(motion=motion, covariance=cov, ok=True,
                            overlap=float(inl.sum()) / n_ref,
@@ -324,24 +330,6 @@ class TactileSlipEstimator:
                                    "nonrigid_chi2": chi2, "nonrigid_dof": dof})
 
 
-def marker_nonrigid(p: np.ndarray, q: np.ndarray, motion: np.ndarray, *,
-                    bound_mm: float) -> tuple[float, float]:
-    """Non-rigid part of a marker field ``p -> q`` ((N, 2) hand mm) under the rigid ``motion``:
-    RMS residual of every matched marker (each clipped at ``bound_mm``, the matching radius, so
-    one mismatch counts no more than a marker can move unseen) and the field's RMS radius about
-    its centroid (mm), which turns the residual into a rotation uncertainty."""
-    if len(p) < 3:
-        return 0.0, 0.0
-    r = np.linalg.norm(q - geo.apply(motion, p), axis=1)
-    rms = float(np.sqrt(np.mean(np.minimum(r, bound_mm) ** 2)))
-    return rms, float(np.sqrt(np.mean(np.sum((p - p.mean(0)) ** 2, axis=1))))
-
-
-def _interior(pts: np.ndarray, shape: tuple[int, int], margin: float) -> np.ndarray:
-    """(N,) bool: (u, v) px points at least ``margin`` px inside an image of ``shape`` (H, W)."""
-    h, w = shape
-    return ((pts[:, 0] >= margin) & (pts[:, 1] >= margin)
-            & (pts[:, 0] <= w - 1 - margin) & (pts[:, 1] <= h - 1 - margin))
 
 
 def _try_ecc(ref, cur, warp, cfg, half=None) -> tuple[np.ndarray | None, float]:
@@ -368,15 +356,6 @@ def _ecc_pyramid(ref, cur, warp, cfg, half=None) -> tuple[np.ndarray, float]:
     return warp, float(rho)
 
 
-def closing_size(hp: np.ndarray, cfg: TactileSlipConfig) -> int:
-    """Odd closing kernel about twice the median marker diameter (markers: dark blobs)."""
-    sigma = 1.4826 * float(np.median(np.abs(hp - np.median(hp)))) + 1e-6
-    n, _, stats, _ = cv2.connectedComponentsWithStats((hp < -cfg.marker_threshold * sigma).astype(np.uint8))
-    area = stats[1:, cv2.CC_STAT_AREA]
-    area = area[(area >= cfg.marker_area_px[0]) & (area <= cfg.marker_area_px[1])]
-    diameter = 2.0 * np.sqrt(np.median(area) / np.pi) if area.size else 5.0
-    return int(2 * round(diameter) + 1)
-
 
 def _std_and_half(ref: np.ndarray) -> tuple[float, np.ndarray]:
     """(std, half-size image) of a reference imprint."""
@@ -399,21 +378,6 @@ def _overlap_grid(h: int, w: int) -> np.ndarray:
     return grid
 
 
-def _blobs(hp: np.ndarray, cfg: TactileSlipConfig) -> np.ndarray:
-    """(N, 2) centroids (u, v) px of dark markers in a high-pass image."""
-    sigma = 1.4826 * float(np.median(np.abs(hp - np.median(hp)))) + 1e-6
-    mask = (hp < -cfg.marker_threshold * sigma).astype(np.uint8)
-    n, _, stats, cent = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    area = stats[1:, cv2.CC_STAT_AREA]
-    keep = (area >= cfg.marker_area_px[0]) & (area <= cfg.marker_area_px[1])
-    return cent[1:][keep].astype(np.float64)
-
-
-def _spacing(pts: np.ndarray) -> float:
-    """Median nearest-neighbour distance of (N, 2) points."""
-    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
-    np.fill_diagonal(d, np.inf)
-    return float(np.median(d.min(axis=1)))
 
 
 def _raw(frame: Frame, shape: tuple[int, int]) -> np.ndarray:

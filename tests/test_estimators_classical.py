@@ -197,7 +197,7 @@ def test_foreshortened_object_inflates_the_flow_covariance(frames):
 def test_marker_nonrigid_is_zero_for_a_rigid_field_and_measures_shear():
     """The markers' rigid fit reports the field's non-rigid RMS residual (each marker's
     residual clipped at the matching radius) and its RMS radius; a rigid field gives 0."""
-    from estimators.tactile_slip import marker_nonrigid
+    from estimators.marker_field import marker_nonrigid
 
     rng = np.random.default_rng(0)
     p = rng.uniform(-6, 6, (80, 2))
