@@ -68,11 +68,6 @@ class TactileICPConfig(BaseModel):
     # solved). direct_basin_px 0: every restart solved, as before
     direct_basin_px: float = Field(1.5, ge=0, description="restart guess this close (px): same basin, solve skipped")
     direct_basin_ratio: float = Field(0.4, ge=0, description="... when the first result's residual ratio is below this")
-    # a residual ratio that grows slowly as the keyframe ages is the same minimum, tracked: the
-    # restart is tried only on a jump of more than this factor over the previous step's ratio
-    # against the same keyframe, on a keyframe's first step, or above direct_accept (see
-    # DirectRegistration._restart_needed); 0: tried on every step above direct_retry, as before
-    direct_retry_jump: float = Field(1.1, ge=0, description="restart only when the residual ratio jumps by this factor")
     min_overlap: float = Field(0.6, ge=0, le=1)
     max_rotation: float = Field(0.15, gt=0, description="renew the keyframe beyond this rotation, rad")
     depth: Literal["highpass", "photometric"] = "highpass"
@@ -142,7 +137,7 @@ class TactileICPEstimator:
         self.direct = None if cfg.registration == "icp" else DirectRegistration(
             affine=self.affine, iterations=cfg.direct_iterations, accept=cfg.direct_accept,
             retry=cfg.direct_retry, polish=cfg.direct_polish, basin_px=cfg.direct_basin_px,
-            basin_ratio=cfg.direct_basin_ratio, retry_jump=cfg.direct_retry_jump,
+            basin_ratio=cfg.direct_basin_ratio,
             restart=cfg.search_rotation > 0, floor_mm=cfg.floor_mm, max_std=cfg.max_std,
             max_independent=cfg.max_independent, min_std_px=cfg.min_std_px)
         self.chain = ReferenceChain(source=self.name, reference=cfg.reference,

@@ -190,43 +190,6 @@ def test_basin_test_needs_both_a_good_first_result_and_a_near_guess():
     assert not _registration()._same_basin(0.3, first, first, pts)  # off by default
 
 
-def test_restart_follows_a_jump_of_the_residual_not_its_slow_growth():
-    """With ``retry_jump`` a first result above ``retry`` is restarted on a reference's first
-    step, on a jump over the previous ratio and above ``accept``; not while it grows slowly."""
-    reg, a, b = _registration(retry_jump=1.1), object(), object()
-    assert not reg._restart_needed(a, 0.2)  # below retry: never
-    assert reg._restart_needed(a, 0.3)  # no previous result
-    reg._last = (a, 0.3)
-    assert not reg._restart_needed(a, 0.32)  # +7 %: the same minimum as the keyframe ages
-    assert reg._restart_needed(a, 0.34)  # +13 %: a jump
-    assert reg._restart_needed(b, 0.32)  # a new reference
-    reg._last = (a, 0.58)
-    assert reg._restart_needed(a, 0.61)  # above accept: always (else KISS-ICP would run)
-    off = _registration()
-    off._last = (a, 0.3)
-    assert off._restart_needed(a, 0.3)  # retry_jump 0: every step above retry, as before
-
-
-def test_a_tracked_keyframe_skips_the_restart_and_a_jump_gets_it():
-    """Two steps against one keyframe: the second, with the same residual level, is not
-    restarted; a far guess (the basin lost, ratio jumps) is, and ends where the restart of the
-    code before ends."""
-    z = _depth(5)
-    samples = geo.grid_samples(z, AFFINE, 3)
-    noisy = np.random.default_rng(6).normal(0, 0.4 * float(z.std()), z.shape).astype(np.float32)
-    reg = _registration(retry_jump=1.1)
-    cur = [cv2.warpAffine(z, geo.pixel_warp(AFFINE, np.array(t)), (120, 160)) + noisy
-           for t in ((0.3, -0.2, 0.02), (0.32, -0.21, 0.021))]
-    first = reg.register(samples, z, cur[0], guess=np.zeros(3))
-    second = reg.register(samples, z, cur[1], guess=first.motion)
-    assert first.restarted and not second.restarted and second.ok
-    assert _registration().register(samples, z, cur[1], guess=first.motion).restarted  # before
-    far = cv2.warpAffine(z, geo.pixel_warp(AFFINE, np.array((1.5, -1.0, 0.3))), (120, 160))
-    got = reg.register(samples, z, far, guess=second.motion)
-    want = _registration().register(samples, z, far, guess=second.motion)
-    assert got.restarted and np.abs(got.motion - want.motion).max() < 1e-9
-
-
 def test_icp_cloud_values_are_grid_samples_without_gradients():
     pytest.importorskip("kiss_icp")
     from estimators.tactile_icp import _grid_values
