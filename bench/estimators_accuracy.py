@@ -6,19 +6,27 @@ chained pose changes. Also reported: the share of healthy steps and the median n
 (NEES, chi-square with 3 dof when the covariances are right). Writes ``results.json``,
 ``config.json`` and ``errors.png`` into ``--out``; prints the JSON summary.
 
-    python bench/estimators_accuracy.py /work/data/small --out out/estimators_small
+    python bench/estimators_accuracy.py DATA --out out/estimators_small
+
+``--against FIELD=VALUE`` (e.g. ``direct_basin_px=0``) runs every estimator whose config has
+that field a second time with it set, on the same grasps in the same process, and adds
+``paired``: per estimator, the mean per-grasp difference (variant minus default) of the paper
+error with a 95 % bootstrap interval over grasps (2000 resamples, seed 0), the grasps whose
+error moved, and the ratio of thread time per step (variant / default).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 
 
-def evaluate(root: Path, kinds: list[str], names: list[str] | None) -> dict:
+def evaluate(root: Path, kinds: list[str], names: list[str] | None,
+             against: dict | None = None) -> dict:
     from tqdm import tqdm
 
     from estimators.runner import build_classical, normalised_errors, run
@@ -28,19 +36,59 @@ def evaluate(root: Path, kinds: list[str], names: list[str] | None) -> dict:
     rows = []
     for name in tqdm(names or ds.names, desc="sequences"):
         seq = ds.load(name)
-        for kind in kinds:
-            est = build_classical(kind, seq.meta["sensor"])
+        for kind, over in _variants(kinds, against):
+            est = build_classical(kind, seq.meta["sensor"], over)
+            start = time.thread_time()
             poses, ms = run(est, stamps=seq.stamps, camera=seq.camera, tactile=seq.tactile)
+            seconds = time.thread_time() - start
             err = np.abs(poses - seq.ground_truth)
             nees = normalised_errors(ms, seq.ground_truth)
             ok = np.array([m.extras.get("health_ok", 1.0) for m in ms])
             rows.append({"sequence": name, "object": seq.meta.get("object"), "motion": seq.meta.get("motion"),
-                         "estimator": kind, "steps": seq.length,
+                         "estimator": kind, "variant": bool(over), "steps": seq.length,
+                         "ms_per_step": 1e3 * seconds / max(seq.length - 1, 1),
                          "acc_trans_mm": float(np.mean(err[:, 0] + err[:, 1])),
                          "acc_rot_deg": float(np.rad2deg(np.mean(err[:, 2]))),
                          "healthy": float(ok.mean()),
                          "nees_median_healthy": float(np.median(nees[ok > 0])) if ok.any() else None})
-    return {"dataset": str(root), "rows": rows, "per_object": _per_object(rows)}
+    base = [r for r in rows if not r["variant"]]
+    out = {"dataset": str(root), "rows": rows, "per_object": _per_object(base)}
+    if against:
+        out["paired"] = {"against": against, **paired(rows)}
+    return out
+
+
+def _variants(kinds: list[str], against: dict | None) -> list[tuple[str, dict]]:
+    """(kind, overrides) to run: each kind as configured, then with ``against`` where its
+    config has those fields."""
+    from estimators.runner import config_fields
+
+    out = [(k, {}) for k in kinds]
+    if against:
+        out += [(k, dict(against)) for k in kinds if set(against) <= config_fields(k)]
+    return out
+
+
+def paired(rows: list[dict]) -> dict:
+    """Per estimator: variant minus default, per grasp, of the paper error (mean and 95 %
+    bootstrap interval over grasps), grasps moved, thread-time ratio variant / default."""
+    out = {}
+    for kind in sorted({r["estimator"] for r in rows if r["variant"]}):
+        a = {r["sequence"]: r for r in rows if r["estimator"] == kind and not r["variant"]}
+        b = {r["sequence"]: r for r in rows if r["estimator"] == kind and r["variant"]}
+        names = sorted(a)
+        res: dict = {"grasps": len(names), "ms_per_step_ratio": float(
+            sum(b[n]["ms_per_step"] for n in names) / sum(a[n]["ms_per_step"] for n in names))}
+        idx = np.random.default_rng(0).integers(0, len(names), (2000, len(names)))
+        for key in ("acc_trans_mm", "acc_rot_deg"):
+            d = np.array([b[n][key] - a[n][key] for n in names])
+            res[key] = {"default": float(np.mean([a[n][key] for n in names])),
+                        "variant": float(np.mean([b[n][key] for n in names])),
+                        "mean_diff": float(d.mean()),
+                        "ci95": np.percentile(d[idx].mean(axis=1), [2.5, 97.5]).tolist(),
+                        "moved": int(np.sum(np.abs(d) > 1e-9))}
+        out[kind] = res
+    return out
 
 
 def _per_object(rows: list[dict]) -> dict:
@@ -77,23 +125,37 @@ def plot(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset", type=Path)
     parser.add_argument("--out", type=Path, default=Path("out/estimators_accuracy"))
     parser.add_argument("--estimators", default="optical_flow,tactile_slip,tactile_markers,tactile_icp")
     parser.add_argument("--sequences", default="", help="comma-separated names (default: all)")
-    args = parser.parse_args()
+    parser.add_argument("--against", default="", help="FIELD=VALUE: also run with this config field set")
+    args = parser.parse_args(argv)
     from eval.store import atomic_write_text
 
     kinds = [k for k in args.estimators.split(",") if k]
     names = [n for n in args.sequences.split(",") if n] or None
-    summary = evaluate(args.dataset, kinds, names)
+    summary = evaluate(args.dataset, kinds, names, _against(args.against))
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "config.json", json.dumps(vars(args), default=str, indent=1))
     atomic_write_text(args.out / "results.json", json.dumps(summary, indent=1))
     plot(summary, args.out / "errors.png")
     print(json.dumps(summary["per_object"], indent=1))
+
+
+def _against(text: str) -> dict | None:
+    """``FIELD=VALUE`` as {FIELD: VALUE} (VALUE read as JSON where it parses, else a string)."""
+    if not text:
+        return None
+    field, sep, value = text.partition("=")
+    if not sep or not field:
+        raise SystemExit(f"--against: expected FIELD=VALUE, got {text!r}")
+    try:
+        return {field: json.loads(value)}
+    except json.JSONDecodeError:
+        return {field: value}
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any, Literal, Mapping
 
 import numpy as np
+from pydantic import BaseModel
 
 from estimators.errors import EstimatorError
 from estimators.flow import OpticalFlowConfig, OpticalFlowEstimator
@@ -44,6 +45,17 @@ def build_classical(kind: Classical, sensor: Mapping[str, Any],
     except ValueError as exc:  # pydantic's ValidationError is a ValueError
         raise EstimatorError(f"{kind} config: {exc}") from None
     raise EstimatorError(f"unknown classical estimator {kind!r}; expected one of {CLASSICAL}")
+
+
+def config_fields(kind: Classical) -> frozenset[str]:
+    """The config field names of the classical estimator ``kind``."""
+    configs: dict[str, type[BaseModel]] = {
+        "optical_flow": OpticalFlowConfig, "tactile_slip": TactileSlipConfig,
+        "tactile_markers": TactileSlipConfig, "tactile_icp": TactileICPConfig}
+    cls = configs.get(kind)
+    if cls is None:
+        raise EstimatorError(f"unknown classical estimator {kind!r}; expected one of {CLASSICAL}")
+    return frozenset(cls.model_fields)
 
 
 def _section(sensor: Mapping[str, Any], key: str) -> Mapping[str, Any]:
