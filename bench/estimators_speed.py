@@ -1,6 +1,6 @@
 """Per-step latency of the classical estimators at the default image sizes, with baselines.
 
-Frames: a simulated sequence (``--dataset``, default ``/work/data/small``; camera 80x120,
+Frames: a simulated sequence (``--dataset``, e.g. ``inhand simulate --preset small``; camera 80x120,
 tactile 160x120) or, without one, a seeded textured image shifted and rotated step by step.
 Each estimator is timed per ``update`` in process CPU time with OpenCV on one thread (the
 machine is shared, so wall time would measure the queue) (median and 90th percentile over ``--steps`` steps after
@@ -52,10 +52,10 @@ def synthetic(n: int, seed: int = 0):
     return np.arange(n) / 15.0, cam, tac, sensor
 
 
-def load(dataset: Path, name: str, n: int):
+def load(dataset: Path | None, name: str, n: int):
     from eval.store import Dataset
 
-    if not (dataset / "manifest.json").is_file():
+    if dataset is None or not (dataset / "manifest.json").is_file():
         return synthetic(n) + ("synthetic",)
     ds = Dataset.open(dataset)
     name = name if name in ds.names else ds.names[0]
@@ -115,7 +115,7 @@ def baseline_ecc(frames) -> np.ndarray:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path, default=Path("/work/data/small"))
+    parser.add_argument("--dataset", type=Path, default=None, help="a simulated dataset (none: a seeded image)")
     parser.add_argument("--sequence", default="tape_a_combined_00")
     parser.add_argument("--steps", type=int, default=60)
     args = parser.parse_args()

@@ -333,7 +333,7 @@ def markdown(res: dict) -> str:
 
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=Path("/work/data/paper"), help="short grasps")
+    ap.add_argument("--data", type=Path, default=None, help="short grasps (inhand simulate --preset paper)")
     ap.add_argument("--long-data", type=Path, default=None, help="long grasps (none: skipped)")
     ap.add_argument("--textured", default="tape_a")
     ap.add_argument("--flat", default="box_a")
@@ -373,6 +373,8 @@ def main(argv=None) -> None:
     if args.worker:
         print(json.dumps(run_grasp(json.loads(args.worker))))
         return
+    if args.data is None:
+        raise SystemExit("pipeline_speed: --data DATA is required (a dataset of short grasps)")
     load0, wall0, res = os.getloadavg(), time.perf_counter(), {}
     for key, spec in cases(args):
         raws = {p: [] for p in args.pipelines}

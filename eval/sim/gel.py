@@ -1,5 +1,5 @@
-"""Named gel profiles for the shader tactile renderer: ``default`` (what ``/work/data`` and the
-shipped models were made with) and ``real`` (fitted on the real GelSight frames in
+"""Named gel profiles for the shader tactile renderer: ``default`` (what the shipped datasets and
+models were made with) and ``real`` (fitted on the real GelSight frames in
 ``../shared/data/real`` by ``bench/sim_realism.py --fit``; ``docs/sim_realism.md``).
 
 The default renderer is untouched by this module: ``gel="default"`` never reaches it. A profile

@@ -7,7 +7,7 @@ shaded photometrically from three lights 120 deg apart through the surface norma
 sensor does (Johnson & Adelson 2009). Optional printed markers shift with the gel under shear;
 vignetting and sensor noise come last. A flat surface yields the same, featureless imprint in
 every frame. ``lights="gelsight"`` replaces the three lights by a linear model fitted on a real
-GelSight (``GELSIGHT_LIGHTS``); the default stays what ``/work/data`` was rendered with. The
+GelSight (``GELSIGHT_LIGHTS``); the default stays what the shipped datasets and models were rendered with. The
 ``taxim`` backend (``eval.sim.taxim_backend``, optional extra) implements the same
 ``TactileRenderer`` protocol.
 """
@@ -61,7 +61,7 @@ class ShaderTactileRenderer:
             raise SimError(f"shader lights {lights!r}: expected 'default' or 'gelsight'")
         self.g, self.tex, self.rng = geometry, texture, rng
         self.saturation = saturation  # 3 channels only; see _shade
-        self.lights = lights  # 'default' made /work/data; 'gelsight': fitted on a real sensor
+        self.lights = lights  # 'default' made the shipped data; 'gelsight': fitted on a real sensor
         self.indent, self.elastic, self.noise_std = indent_mm, elastic_px, noise_std
         self.gain = gain  # gel and camera contrast: real GelSight shading is strong
         self._tex_from_obj = texture.image_from_object()
