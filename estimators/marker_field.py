@@ -57,24 +57,27 @@ def marker_nonrigid(p: np.ndarray, q: np.ndarray, motion: np.ndarray, *,
     return rms, float(np.sqrt(np.mean(np.sum((p - p.mean(0)) ** 2, axis=1))))
 
 
-def blobs(hp: np.ndarray, *, threshold: float, area_px: tuple[int, int]) -> np.ndarray:
-    """(N, 2) centroids (u, v) px of dark markers in a high-pass image: connected components darker than
-    ``threshold`` robust sigmas, of ``area_px`` (min, max) pixels."""
+def _dark_components(hp: np.ndarray, threshold: float,
+                     area_px: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Areas (N,) px and centroids (N, 2) (u, v) px of the 8-connected components of a
+    high-pass image darker than ``threshold`` robust sigmas, of ``area_px`` (min, max) pixels."""
     sigma = 1.4826 * float(np.median(np.abs(hp - np.median(hp)))) + 1e-6
     mask = (hp < -threshold * sigma).astype(np.uint8)
-    n, _, stats, cent = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    _, _, stats, cent = cv2.connectedComponentsWithStats(mask, connectivity=8)
     area = stats[1:, cv2.CC_STAT_AREA]
     keep = (area >= area_px[0]) & (area <= area_px[1])
-    return cent[1:][keep].astype(np.float64)
+    return area[keep], cent[1:][keep]
+
+
+def blobs(hp: np.ndarray, *, threshold: float, area_px: tuple[int, int]) -> np.ndarray:
+    """(N, 2) centroids (u, v) px of the dark markers of a high-pass image
+    (:func:`_dark_components`)."""
+    return _dark_components(hp, threshold, area_px)[1].astype(np.float64)
 
 
 def closing_size(hp: np.ndarray, *, threshold: float, area_px: tuple[int, int]) -> int:
-    """Odd closing kernel about twice the median marker diameter (markers: dark blobs, as
-    :func:`blobs`)."""
-    sigma = 1.4826 * float(np.median(np.abs(hp - np.median(hp)))) + 1e-6
-    n, _, stats, _ = cv2.connectedComponentsWithStats((hp < -threshold * sigma).astype(np.uint8))
-    area = stats[1:, cv2.CC_STAT_AREA]
-    area = area[(area >= area_px[0]) & (area <= area_px[1])]
+    """Odd closing kernel about twice the median marker diameter (the markers of :func:`blobs`)."""
+    area = _dark_components(hp, threshold, area_px)[0]
     diameter = 2.0 * np.sqrt(np.median(area) / np.pi) if area.size else 5.0
     return int(2 * round(diameter) + 1)
 

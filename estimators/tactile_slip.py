@@ -31,10 +31,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.memo import IdentityMemo
 from estimators import calibration as cal
 from estimators import geometry as geo
+from estimators import marker_field as mk
 from estimators import quality as ql
 from estimators.depth import gel_highpass, lowpass
 from estimators.keyframe import LOST_STD, Observation, Reference, ReferenceChain
-from estimators import marker_field as mk
 from fusion.protocols import Frame
 from fusion.types import Measurement
 
@@ -210,7 +210,8 @@ class TactileSlipEstimator:
         if self.markers:
             if self._close_px is None:
                 self._close_px = self.config.marker_close_px or mk.closing_size(
-                    marker_hp, threshold=self.config.marker_threshold, area_px=self.config.marker_area_px)
+                    marker_hp, threshold=self.config.marker_threshold,
+                    area_px=self.config.marker_area_px)
             kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (self._close_px, self._close_px))
             img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, kernel)
         hp = marker_hp if img is gray else img - lowpass(img, sigma)  # one-channel, no markers: the same
@@ -313,7 +314,7 @@ class TactileSlipEstimator:
         cov = geo.rigid_fit_covariance(q[inl], res, floor_mm=cfg.floor_px * self.scale,
                                        max_std=cfg.max_std)
         nonrigid, radius = mk.marker_nonrigid(p[inner], q[inner], motion,
-                                           bound_mm=0.5 * self._spacing * self.scale)
+                                              bound_mm=0.5 * self._spacing * self.scale)
         # the field's departure from one rigid motion (shear of the gel, a sliding annulus
         # around a sticking centre) is systematic, shared by all markers: it does not average
         # down over N markers, so it bounds the rigid motion's precision by itself (markers
@@ -322,14 +323,12 @@ class TactileSlipEstimator:
         cov = cov + np.diag([nonrigid ** 2, nonrigid ** 2, (nonrigid / max(radius, 1e-6)) ** 2])
         # the same residuals as slip evidence: a chi-square against the per-marker floor
         chi2, dof = mk.nonrigid_chi2(p[inner], q[inner], motion, sigma_mm=self.floor.std[0],
-                                  bound_mm=0.5 * self._spacing * self.scale)
+                                     bound_mm=0.5 * self._spacing * self.scale)
         return Observation(motion=motion, covariance=cov, ok=True,
                            overlap=float(inl.sum()) / n_ref,
                            extras={"markers": float(n_ref), "inliers": float(inl.sum()),
                                    "moved": float(len(p)), "nonrigid_mm": nonrigid,
                                    "nonrigid_chi2": chi2, "nonrigid_dof": dof})
-
-
 
 
 def _try_ecc(ref, cur, warp, cfg, half=None) -> tuple[np.ndarray | None, float]:
@@ -356,7 +355,6 @@ def _ecc_pyramid(ref, cur, warp, cfg, half=None) -> tuple[np.ndarray, float]:
     return warp, float(rho)
 
 
-
 def _std_and_half(ref: np.ndarray) -> tuple[float, np.ndarray]:
     """(std, half-size image) of a reference imprint."""
     return float(ref.std()), cv2.pyrDown(ref)
@@ -376,8 +374,6 @@ def _overlap_grid(h: int, w: int) -> np.ndarray:
     grid = np.stack([u.ravel(), v.ravel()], 1)
     grid.setflags(write=False)
     return grid
-
-
 
 
 def _raw(frame: Frame, shape: tuple[int, int]) -> np.ndarray:
