@@ -71,7 +71,10 @@ def _variants(kinds: list[str], against: dict | None) -> list[tuple[str, dict]]:
 
 def paired(rows: list[dict]) -> dict:
     """Per estimator: variant minus default, per grasp, of the paper error (mean and 95 %
-    bootstrap interval over grasps), grasps moved, thread-time ratio variant / default."""
+    bootstrap interval over grasps, as the fault matrix's), grasps moved, thread-time ratio
+    variant / default."""
+    from eval.experiments.robustness_stats import mean_interval
+
     out = {}
     for kind in sorted({r["estimator"] for r in rows if r["variant"]}):
         a = {r["sequence"]: r for r in rows if r["estimator"] == kind and not r["variant"]}
@@ -79,13 +82,12 @@ def paired(rows: list[dict]) -> dict:
         names = sorted(a)
         res: dict = {"grasps": len(names), "ms_per_step_ratio": float(
             sum(b[n]["ms_per_step"] for n in names) / sum(a[n]["ms_per_step"] for n in names))}
-        idx = np.random.default_rng(0).integers(0, len(names), (2000, len(names)))
         for key in ("acc_trans_mm", "acc_rot_deg"):
             d = np.array([b[n][key] - a[n][key] for n in names])
             res[key] = {"default": float(np.mean([a[n][key] for n in names])),
                         "variant": float(np.mean([b[n][key] for n in names])),
                         "mean_diff": float(d.mean()),
-                        "ci95": np.percentile(d[idx].mean(axis=1), [2.5, 97.5]).tolist(),
+                        "ci95": list(mean_interval(d)),
                         "moved": int(np.sum(np.abs(d) > 1e-9))}
         out[kind] = res
     return out

@@ -122,6 +122,15 @@ def _rms(parts: list[np.ndarray]) -> float:
     return float(np.sqrt(np.mean(np.square(np.concatenate(parts)))))
 
 
+def mean_interval(d: np.ndarray, *, resamples: int = BOOTSTRAP_RESAMPLES,
+                  seed: int = BOOTSTRAP_SEED) -> tuple[float, float]:
+    """95 % percentile interval of the mean of the (N,) per-grasp values ``d``: grasps
+    resampled with replacement ``resamples`` times (seeded)."""
+    idx = np.random.default_rng(seed).integers(0, len(d), (int(resamples), len(d)))
+    lo, hi = np.percentile(np.asarray(d)[idx].mean(axis=1), [2.5, 97.5])
+    return float(lo), float(hi)
+
+
 def paired_bootstrap(a: Mapping[str, float], b: Mapping[str, float], *,
                      resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> dict | None:
     """Paired bootstrap of the mean per-grasp difference ``a - b`` (mm) over the grasps both
@@ -132,10 +141,8 @@ def paired_bootstrap(a: Mapping[str, float], b: Mapping[str, float], *,
     if len(keys) < 2:
         return None
     d = np.array([a[k] - b[k] for k in keys])
-    idx = np.random.default_rng(seed).integers(0, len(d), (int(resamples), len(d)))
-    means = d[idx].mean(axis=1)
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    return {"mean_diff_mm": float(d.mean()), "ci95_mm": [float(lo), float(hi)], "grasps": len(d),
+    lo, hi = mean_interval(d, resamples=resamples, seed=seed)
+    return {"mean_diff_mm": float(d.mean()), "ci95_mm": [lo, hi], "grasps": len(d),
             "fused_better_grasps": int(np.sum(d > 0)), "resamples": int(resamples), "seed": int(seed),
             "excludes_zero": bool(lo > 0 or hi < 0)}
 
