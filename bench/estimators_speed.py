@@ -115,7 +115,8 @@ def baseline_ecc(frames) -> np.ndarray:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path, default=None, help="a simulated dataset (none: a seeded image)")
+    parser.add_argument("--dataset", type=Path, default=None,
+                        help="a simulated dataset (none: a seeded image)")
     parser.add_argument("--sequence", default="tape_a_combined_00")
     parser.add_argument("--steps", type=int, default=60)
     args = parser.parse_args()

@@ -7,9 +7,9 @@ shaded photometrically from three lights 120 deg apart through the surface norma
 sensor does (Johnson & Adelson 2009). Optional printed markers shift with the gel under shear;
 vignetting and sensor noise come last. A flat surface yields the same, featureless imprint in
 every frame. ``lights="gelsight"`` replaces the three lights by a linear model fitted on a real
-GelSight (``GELSIGHT_LIGHTS``); the default stays what the shipped datasets and models were rendered with. The
-``taxim`` backend (``eval.sim.taxim_backend``, optional extra) implements the same
-``TactileRenderer`` protocol.
+GelSight (``GELSIGHT_LIGHTS``); the default stays what the shipped datasets and models were
+rendered with. The ``taxim`` backend (``eval.sim.taxim_backend``, optional extra) implements
+the same ``TactileRenderer`` protocol.
 """
 
 from __future__ import annotations
