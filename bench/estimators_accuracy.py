@@ -66,6 +66,9 @@ def _variants(kinds: list[str], against: dict | None) -> list[tuple[str, dict]]:
     out = [(k, {}) for k in kinds]
     if against:
         out += [(k, dict(against)) for k in kinds if set(against) <= config_fields(k)]
+        if len(out) == len(kinds):
+            raise SystemExit(f"--against: no estimator of {','.join(kinds)} has the config "
+                             f"field {', '.join(against)}")
     return out
 
 

@@ -47,6 +47,14 @@ def test_against_must_be_field_equals_value():
         bench["_against"]("direct_basin_px")
 
 
+def test_against_a_field_no_estimator_has_stops_before_running(tiny, tmp_path):
+    bench = runpy.run_path(str(BENCH))
+    with pytest.raises(SystemExit, match="no estimator of optical_flow has the config field direct_basin_px"):
+        bench["main"]([str(tiny), "--out", str(tmp_path / "acc"), "--estimators", "optical_flow",
+                       "--against", "direct_basin_px=0"])
+    assert not (tmp_path / "acc").exists()
+
+
 def test_config_fields_names_each_estimators_fields():
     from estimators.errors import EstimatorError
     from estimators.runner import config_fields

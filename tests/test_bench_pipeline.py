@@ -97,6 +97,12 @@ def test_rounds_pool_alternating_runs(tiny, capsys):
             assert case[p]["total"]["cpu_ms"]["max"] > 0
 
 
+def test_a_run_without_data_is_one_line_and_an_exit(capsys):
+    bench = runpy.run_path(str(BENCH))
+    with pytest.raises(SystemExit, match="--data DATA is required"):
+        bench["main"](["--presets", "shipped"])
+
+
 def test_baseline_src_goes_first_on_the_child_import_path(monkeypatch, tmp_path):
     """``--baseline-src``: the baseline's child imports the packages of that tree."""
     import subprocess
