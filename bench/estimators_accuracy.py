@@ -8,9 +8,9 @@ chained pose changes. Also reported: the share of healthy steps and the median n
 
     python bench/estimators_accuracy.py DATA --out out/estimators_small
 
-``--against FIELD=VALUE`` (e.g. ``direct_basin_px=0``) runs every estimator whose config has
-that field a second time with it set, on the same grasps in the same process, and adds
-``paired``: per estimator, the mean per-grasp difference (variant minus default) of the paper
+``--against FIELD=VALUE`` (e.g. ``direct_basin_px=0``; repeated: one variant with all of them)
+runs every estimator whose config has those fields a second time with them set, on the same
+grasps in the same process, and adds ``paired``: per estimator, the mean per-grasp difference (variant minus default) of the paper
 error with a 95 % bootstrap interval over grasps (2000 resamples, seed 0), the grasps whose
 error moved, and the ratio of thread time per step (variant / default).
 """
@@ -136,7 +136,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/estimators_accuracy"))
     parser.add_argument("--estimators", default="optical_flow,tactile_slip,tactile_markers,tactile_icp")
     parser.add_argument("--sequences", default="", help="comma-separated names (default: all)")
-    parser.add_argument("--against", default="", help="FIELD=VALUE: also run with this config field set")
+    parser.add_argument("--against", action="append", default=[],
+                        help="FIELD=VALUE: also run with this config field set (repeat: all of them in one variant)")
     args = parser.parse_args(argv)
     from eval.store import atomic_write_text
 
@@ -150,17 +151,19 @@ def main(argv: list[str] | None = None) -> None:
     print(json.dumps(summary["per_object"], indent=1))
 
 
-def _against(text: str) -> dict | None:
-    """``FIELD=VALUE`` as {FIELD: VALUE} (VALUE read as JSON where it parses, else a string)."""
-    if not text:
-        return None
-    field, sep, value = text.partition("=")
-    if not sep or not field:
-        raise SystemExit(f"--against: expected FIELD=VALUE, got {text!r}")
-    try:
-        return {field: json.loads(value)}
-    except json.JSONDecodeError:
-        return {field: value}
+def _against(texts: list[str]) -> dict | None:
+    """``FIELD=VALUE`` items as one {FIELD: VALUE} (VALUE read as JSON where it parses, else a
+    string); None without any."""
+    out: dict = {}
+    for text in texts:
+        field, sep, value = text.partition("=")
+        if not sep or not field:
+            raise SystemExit(f"--against: expected FIELD=VALUE, got {text!r}")
+        try:
+            out[field] = json.loads(value)
+        except json.JSONDecodeError:
+            out[field] = value
+    return out or None
 
 
 if __name__ == "__main__":

@@ -64,19 +64,27 @@ class DirectRegistration:
     kept: a result between ``retry`` and ``accept`` may be a neighbouring minimum); ``basin_px``
     and ``basin_ratio``: a restart whose global guess moves no sample more than ``basin_px``
     from a first result of residual ratio below ``basin_ratio`` starts inside that result's
-    basin, so its Gauss-Newton would end there again and is skipped (0: always run); the
+    basin, so its Gauss-Newton would end there again and is skipped (0: always run);
+    ``retry_jump`` and ``retry_period``: a first result between ``retry`` and ``accept`` is
+    restarted only on a reference's first step, when its residual ratio rose by more than the
+    factor ``retry_jump`` over the previous result against the same reference (a lost basin),
+    or when ``retry_period`` results against it have passed since its last restart (a ratio
+    that grows smoothly as the keyframe ages is the same minimum tracked, yet now and then a
+    restart finds a lower one); ``retry_jump`` 0: restarted on every such step, as before; the
     remaining fields are
     :func:`estimators.geometry.direct_fit`'s."""
 
     def __init__(self, *, affine: np.ndarray, iterations: int, accept: float, restart: bool,
                  retry: float | None = None, polish: int = 2, basin_px: float = 0.0,
-                 basin_ratio: float = 0.0, floor_mm: float,
+                 basin_ratio: float = 0.0, retry_jump: float = 0.0, retry_period: int = 0,
+                 floor_mm: float,
                  max_std: Sequence[float], max_independent: float, min_std_px: float):
         self.affine = np.asarray(affine, np.float64)
         self.iterations, self.accept, self.restart = int(iterations), float(accept), bool(restart)
         self.retry = self.accept if retry is None else min(float(retry), self.accept)
         self.polish, self.basin_mm = int(polish), float(basin_px) * geo.mm_per_px(self.affine)
-        self.basin_ratio = float(basin_ratio)
+        self.basin_ratio, self.retry_jump, self.retry_period = float(basin_ratio), float(retry_jump), int(retry_period)
+        self._last: tuple[Any, float, int] | None = None  # (reference samples, last ratio, results since a restart)
         self.fit_args: dict[str, Any] = dict(floor=floor_mm, max_std=tuple(max_std),
                                              max_independent=max_independent,
                                              min_std_px=min_std_px, fit_gain=False)
@@ -87,7 +95,7 @@ class DirectRegistration:
         jac = self.steepest(samples)
         motion, cov, rel = self._refine(samples, jac, cur, np.asarray(guess, np.float64))
         peak, restarted = float("nan"), False
-        if rel >= self.retry and self.restart:
+        if self.restart and self._restart_needed(samples, rel):
             if getattr(self, "_spectrum_of", None) is not ref:  # once per keyframe
                 self._spectrum, self._spectrum_of = _polar_spectrum(ref, BINS), ref
             warp, peak = global_warp(ref, cur, predicted=float(guess[2]), ref_spectrum=self._spectrum)
@@ -98,8 +106,24 @@ class DirectRegistration:
                 second = self._refine(samples, jac, cur, start)
                 if second[2] < rel:
                     motion, cov, rel = second
+        since = 0 if restarted or self._last is None or self._last[0] is not samples else self._last[2] + 1
+        self._last = (samples, rel, since)
         return DirectResult(motion=motion, covariance=cov, residual_ratio=rel, peak=peak,
                             ok=bool(rel < self.accept), restarted=restarted)
+
+    def _restart_needed(self, samples, rel: float) -> bool:
+        """Whether a first result of residual ratio ``rel`` against the reference ``samples``
+        gets the global restart (the rule in the class docstring). On 39 simulated grasps 1147
+        of 1203 restarts of first results above ``retry`` ended within 1e-3 mm / rad of the
+        first result, most of them on keyframes whose ratio grew a few per cent a step as they
+        aged (0.23 -> 0.44 over 20 steps); those that found a better minimum followed a jump
+        of the ratio (e.g. 0.43 -> 0.94) or a reference's first step (docs/speed.md)."""
+        if rel < self.retry:
+            return False
+        last = self._last
+        if rel >= self.accept or self.retry_jump <= 0 or last is None or last[0] is not samples:
+            return True
+        return rel > self.retry_jump * last[1] or (self.retry_period > 0 and last[2] + 1 >= self.retry_period)
 
     def _same_basin(self, rel: float, start: np.ndarray, motion: np.ndarray, p_hand) -> bool:
         """Whether the restart's ``start`` lies in the basin of the first result ``motion``

@@ -68,6 +68,13 @@ class TactileICPConfig(BaseModel):
     # solved). direct_basin_px 0: every restart solved, as before
     direct_basin_px: float = Field(1.5, ge=0, description="restart guess this close (px): same basin, solve skipped")
     direct_basin_ratio: float = Field(0.4, ge=0, description="... when the first result's residual ratio is below this")
+    # a residual ratio that grows slowly as a keyframe ages is the same minimum, tracked: the
+    # restart is tried on a keyframe's first step, on a jump of more than direct_retry_jump over
+    # the previous step's ratio against it, every direct_retry_period steps since its last
+    # restart, and above direct_accept (DirectRegistration._restart_needed); direct_retry_jump
+    # 0: tried on every step above direct_retry, as before
+    direct_retry_jump: float = Field(0.0, ge=0, description="restart only when the residual ratio jumps by this factor (0: every step)")
+    direct_retry_period: int = Field(0, ge=0, description="... or this many steps after the last restart (0: never)")
     min_overlap: float = Field(0.6, ge=0, le=1)
     max_rotation: float = Field(0.15, gt=0, description="renew the keyframe beyond this rotation, rad")
     depth: Literal["highpass", "photometric"] = "highpass"
@@ -137,7 +144,8 @@ class TactileICPEstimator:
         self.direct = None if cfg.registration == "icp" else DirectRegistration(
             affine=self.affine, iterations=cfg.direct_iterations, accept=cfg.direct_accept,
             retry=cfg.direct_retry, polish=cfg.direct_polish, basin_px=cfg.direct_basin_px,
-            basin_ratio=cfg.direct_basin_ratio,
+            basin_ratio=cfg.direct_basin_ratio, retry_jump=cfg.direct_retry_jump,
+            retry_period=cfg.direct_retry_period,
             restart=cfg.search_rotation > 0, floor_mm=cfg.floor_mm, max_std=cfg.max_std,
             max_independent=cfg.max_independent, min_std_px=cfg.min_std_px)
         self.chain = ReferenceChain(source=self.name, reference=cfg.reference,
