@@ -89,13 +89,15 @@ class DirectRegistration:
                                              max_independent=max_independent,
                                              min_std_px=min_std_px, fit_gain=False)
 
-    def register(self, samples, ref: np.ndarray, cur: np.ndarray, *, guess: np.ndarray) -> DirectResult:
+    def register(self, samples, ref: np.ndarray, cur: np.ndarray, *, guess: np.ndarray,
+                 force_restart: bool = False) -> DirectResult:
         """Align (H, W) float32 depth ``cur`` to ``ref`` (``samples``: ``geo.grid_samples(ref)``)
-        from the (3,) motion ``guess``."""
+        from the (3,) motion ``guess``; ``force_restart``: restart a first result above
+        ``retry`` whatever ``retry_jump`` says (see :meth:`skipped_restart`)."""
         jac = self.steepest(samples)
         motion, cov, rel = self._refine(samples, jac, cur, np.asarray(guess, np.float64))
         peak, restarted = float("nan"), False
-        if self.restart and self._restart_needed(samples, rel):
+        if self.restart and (self._restart_needed(samples, rel) or (force_restart and rel >= self.retry)):
             if getattr(self, "_spectrum_of", None) is not ref:  # once per keyframe
                 self._spectrum, self._spectrum_of = _polar_spectrum(ref, BINS), ref
             warp, peak = global_warp(ref, cur, predicted=float(guess[2]), ref_spectrum=self._spectrum)
@@ -124,6 +126,13 @@ class DirectRegistration:
         if rel >= self.accept or self.retry_jump <= 0 or last is None or last[0] is not samples:
             return True
         return rel > self.retry_jump * last[1] or (self.retry_period > 0 and last[2] + 1 >= self.retry_period)
+
+    def skipped_restart(self, result: DirectResult) -> bool:
+        """Whether ``result`` went without the restart that ``retry_jump`` 0 would have tried.
+        The caller registers again with ``force_restart`` where the result becomes permanent:
+        on a keyframe's last step it anchors every later one, and on a long grasp the rule's
+        whole loss came from two such steps (docs/speed.md)."""
+        return self.restart and not result.restarted and result.residual_ratio >= self.retry
 
     def _same_basin(self, rel: float, start: np.ndarray, motion: np.ndarray, p_hand) -> bool:
         """Whether the restart's ``start`` lies in the basin of the first result ``motion``

@@ -37,7 +37,7 @@ from estimators import marker_field as mk
 from estimators import quality as ql
 from estimators.depth import gel_highpass, lowpass
 from estimators.keyframe import LOST_STD, Observation, Reference, ReferenceChain
-from estimators.tactile_direct import DirectRegistration
+from estimators.tactile_direct import DirectRegistration, DirectResult
 from estimators.tactile_slip import TactileSlipConfig
 from estimators.errors import EstimatorError
 from fusion import se2
@@ -71,8 +71,9 @@ class TactileICPConfig(BaseModel):
     # a residual ratio that grows slowly as a keyframe ages is the same minimum, tracked: the
     # restart is tried on a keyframe's first step, on a jump of more than direct_retry_jump over
     # the previous step's ratio against it, every direct_retry_period steps since its last
-    # restart, and above direct_accept (DirectRegistration._restart_needed); direct_retry_jump
-    # 0: tried on every step above direct_retry, as before
+    # restart, above direct_accept (DirectRegistration._restart_needed) and on a step whose
+    # result renews the keyframe (it anchors every later step; TactileICPEstimator._direct);
+    # direct_retry_jump 0: tried on every step above direct_retry, as before
     direct_retry_jump: float = Field(0.0, ge=0, description="restart only when the residual ratio jumps by this factor (0: every step)")
     direct_retry_period: int = Field(0, ge=0, description="... or this many steps after the last restart (0: never)")
     min_overlap: float = Field(0.6, ge=0, le=1)
@@ -258,10 +259,9 @@ class TactileICPEstimator:
         if relief < cfg.min_relief_mm:
             return _lost(relief, 0)
         if self.direct is not None:
-            d = self.direct.register(self.ref_samples, self.ref_z, z, guess=self._last_motion)
-            if d.ok:
-                return self._observation(d.motion, d.covariance, d.residual_ratio, relief,
-                                         points=len(self.ref_samples[0]), fallback=0.0)
+            obs = self._direct(z, relief)
+            if obs is not None:
+                return obs
         if self.map is None:  # the direct path failed on this keyframe: KISS-ICP needs its map
             self._build_map()
         src = self.cloud(z)
@@ -277,6 +277,20 @@ class TactileICPEstimator:
             motion, cov, rel = self._register(src, z, guess)
         return self._observation(motion, cov, rel, relief, points=len(src),
                                  fallback=float(self.direct is not None))
+
+    def _direct(self, z: np.ndarray, relief: float) -> Observation | None:
+        """The direct path's observation (None: it failed, KISS-ICP is next). A result that
+        would renew the keyframe and went without the restart (``direct_retry_jump``) is
+        registered again with it: its error would carry into every later step."""
+        def observe(force: bool) -> tuple[DirectResult, Observation | None]:
+            d = self.direct.register(self.ref_samples, self.ref_z, z, guess=self._last_motion,
+                                     force_restart=force)
+            return d, (self._observation(d.motion, d.covariance, d.residual_ratio, relief,
+                                         points=len(self.ref_samples[0]), fallback=0.0) if d.ok else None)
+        d, obs = observe(False)
+        if obs is not None and self.direct.skipped_restart(d) and self.chain.renewal_due(obs):
+            d, obs = observe(True)
+        return obs
 
     def _observation(self, motion, cov, rel: float, relief: float, *, points: int,
                      fallback: float) -> Observation:

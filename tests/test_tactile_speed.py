@@ -294,3 +294,49 @@ def test_a_tracked_keyframe_skips_the_restart_until_a_jump_or_the_period():
     got = reg.register(samples, z, far, guess=res[-1].motion)
     want = _registration().register(samples, z, far, guess=res[-1].motion)
     assert got.restarted and np.abs(got.motion - want.motion).max() < 1e-9
+
+
+def test_a_forced_restart_ends_where_the_rule_before_ends():
+    """A first result the jump rule left alone is reported as a skipped restart; registered
+    again with ``force_restart`` it is restarted and ends where ``retry_jump`` 0 ends."""
+    z = _depth(5)
+    samples = geo.grid_samples(z, AFFINE, 3)
+    noisy = np.random.default_rng(6).normal(0, 0.4 * float(z.std()), z.shape).astype(np.float32)
+    cur = [cv2.warpAffine(z, geo.pixel_warp(AFFINE, np.array(t)), (120, 160)) + noisy
+           for t in ((0.3, -0.2, 0.02), (0.31, -0.205, 0.0205))]
+    reg = _registration(retry_jump=1.1)
+    first = reg.register(samples, z, cur[0], guess=np.zeros(3))
+    second = reg.register(samples, z, cur[1], guess=first.motion)
+    assert not reg.skipped_restart(first) and reg.skipped_restart(second)
+    forced = reg.register(samples, z, cur[1], guess=first.motion, force_restart=True)
+    want = _registration().register(samples, z, cur[1], guess=first.motion)
+    assert forced.restarted and not reg.skipped_restart(forced)
+    assert np.array_equal(forced.motion, want.motion) and forced.residual_ratio == want.residual_ratio
+    assert not _registration().skipped_restart(want)  # retry_jump 0 never skips
+
+
+def test_icp_restarts_every_step_that_renews_the_reference():
+    """Tactile ICP with ``direct_retry_jump``: a step whose result becomes the next keyframe
+    (its error would carry into every later step) is restarted as with ``direct_retry_jump``
+    0, registered a second time where the rule had skipped it; other steps may skip."""
+    pytest.importorskip("kiss_icp")
+    from estimators.tactile_icp import TactileICPConfig, TactileICPEstimator
+
+    rng = np.random.default_rng(11)
+    frames = [np.clip(_gel(3, 0.6 * i).astype(np.float32) + rng.normal(0, 60, (160, 120)), 0, 255)
+              .astype(np.uint8) for i in range(16)]
+    est = TactileICPEstimator(tactile=SENSOR, config=TactileICPConfig(direct_retry_jump=1.1,
+                                                                      min_overlap=0.97))
+    calls: list = []
+    register = est.direct.register
+    est.direct.register = lambda *a, **k: calls.append(register(*a, **k)) or calls[-1]
+    est.reset(first_frame=Frame(index=0, stamp=0.0, tactile=frames[0]))
+    renewing, skipping = [], []
+    for i, f in enumerate(frames[1:], 1):
+        calls.clear()
+        est.update(frame=Frame(index=i, stamp=0.1 * i, tactile=f))
+        last = calls[-1]
+        (renewing if est.chain.renewed else skipping).append((len(calls), last))
+    assert renewing and all(c.restarted or c.residual_ratio < 0.25 for _, c in renewing)
+    assert any(n == 2 for n, _ in renewing)  # skipped by the rule, then forced
+    assert any(not c.restarted and c.residual_ratio >= 0.25 for _, c in skipping)
