@@ -89,29 +89,40 @@ class DirectRegistration:
                                              max_independent=max_independent,
                                              min_std_px=min_std_px, fit_gain=False)
 
-    def register(self, samples, ref: np.ndarray, cur: np.ndarray, *, guess: np.ndarray,
-                 force_restart: bool = False) -> DirectResult:
+    def register(self, samples, ref: np.ndarray, cur: np.ndarray, *, guess: np.ndarray) -> DirectResult:
         """Align (H, W) float32 depth ``cur`` to ``ref`` (``samples``: ``geo.grid_samples(ref)``)
-        from the (3,) motion ``guess``; ``force_restart``: restart a first result above
-        ``retry`` whatever ``retry_jump`` says (see :meth:`skipped_restart`)."""
-        jac = self.steepest(samples)
-        motion, cov, rel = self._refine(samples, jac, cur, np.asarray(guess, np.float64))
-        peak, restarted = float("nan"), False
-        if self.restart and (self._restart_needed(samples, rel) or (force_restart and rel >= self.retry)):
+        from the (3,) motion ``guess``."""
+        first = self._refine(samples, self.steepest(samples), cur, np.asarray(guess, np.float64))
+        return self._finish(samples, ref, cur, guess, first,
+                            restart=self.restart and self._restart_needed(samples, first[2]))
+
+    def restart_skipped(self, samples, ref: np.ndarray, cur: np.ndarray, *, guess: np.ndarray,
+                        result: DirectResult) -> DirectResult:
+        """``result`` of :meth:`register` (same arguments), which went without the restart
+        (:meth:`skipped_restart`), given it: what ``retry_jump`` 0 would have returned, the
+        first Gauss-Newton not run again."""
+        first = (result.motion, result.covariance, result.residual_ratio)
+        return self._finish(samples, ref, cur, guess, first, restart=True)
+
+    def _finish(self, samples, ref, cur, guess, first: tuple, *, restart: bool) -> DirectResult:
+        """The restart of a first result (motion, covariance, ratio) where ``restart``; the
+        better one kept."""
+        motion, cov, rel = first
+        peak = float("nan")
+        if restart:
             if getattr(self, "_spectrum_of", None) is not ref:  # once per keyframe
                 self._spectrum, self._spectrum_of = _polar_spectrum(ref, BINS), ref
             warp, peak = global_warp(ref, cur, predicted=float(guess[2]), ref_spectrum=self._spectrum)
             p_px, p_hand = samples[0], samples[1]
             start = geo.fit_rigid(p_hand, geo.to_hand(self.affine, p_px @ warp[:, :2].T + warp[:, 2]))
-            restarted = True
             if not self._same_basin(rel, start, motion, p_hand):
-                second = self._refine(samples, jac, cur, start)
+                second = self._refine(samples, self.steepest(samples), cur, start)
                 if second[2] < rel:
                     motion, cov, rel = second
-        since = 0 if restarted or self._last is None or self._last[0] is not samples else self._last[2] + 1
+        since = 0 if restart or self._last is None or self._last[0] is not samples else self._last[2] + 1
         self._last = (samples, rel, since)
         return DirectResult(motion=motion, covariance=cov, residual_ratio=rel, peak=peak,
-                            ok=bool(rel < self.accept), restarted=restarted)
+                            ok=bool(rel < self.accept), restarted=restart)
 
     def _restart_needed(self, samples, rel: float) -> bool:
         """Whether a first result of residual ratio ``rel`` against the reference ``samples``
@@ -129,7 +140,7 @@ class DirectRegistration:
 
     def skipped_restart(self, result: DirectResult) -> bool:
         """Whether ``result`` went without the restart that ``retry_jump`` 0 would have tried.
-        The caller registers again with ``force_restart`` where the result becomes permanent:
+        The caller gives it one (:meth:`restart_skipped`) where the result becomes permanent:
         on a keyframe's last step it anchors every later one, and on a long grasp the rule's
         whole loss came from two such steps (docs/speed.md)."""
         return self.restart and not result.restarted and result.residual_ratio >= self.retry

@@ -72,9 +72,11 @@ class TactileICPConfig(BaseModel):
     # restart is tried on a keyframe's first step, on a jump of more than direct_retry_jump over
     # the previous step's ratio against it, every direct_retry_period steps since its last
     # restart, above direct_accept (DirectRegistration._restart_needed) and on a step whose
-    # result renews the keyframe (it anchors every later step; TactileICPEstimator._direct);
-    # direct_retry_jump 0: tried on every step above direct_retry, as before
-    direct_retry_jump: float = Field(0.0, ge=0, description="restart only when the residual ratio jumps by this factor (0: every step)")
+    # result renews the keyframe (it anchors every later step; TactileICPEstimator._direct).
+    # Against restarting every step above direct_retry (direct_retry_jump 0): ICP 1.16-1.19x
+    # cheaper, paper error within +-0.02 % on 236 grasps and 2e-5 deg on 14 long ones (paired
+    # intervals include 0; docs/speed.md); without the renewal restart it lost 4.5 % rotation
+    direct_retry_jump: float = Field(1.1, ge=0, description="restart only when the residual ratio jumps by this factor (0: every step)")
     direct_retry_period: int = Field(0, ge=0, description="... or this many steps after the last restart (0: never)")
     min_overlap: float = Field(0.6, ge=0, le=1)
     max_rotation: float = Field(0.15, gt=0, description="renew the keyframe beyond this rotation, rad")
@@ -280,17 +282,21 @@ class TactileICPEstimator:
 
     def _direct(self, z: np.ndarray, relief: float) -> Observation | None:
         """The direct path's observation (None: it failed, KISS-ICP is next). A result that
-        would renew the keyframe and went without the restart (``direct_retry_jump``) is
-        registered again with it: its error would carry into every later step."""
-        def observe(force: bool) -> tuple[DirectResult, Observation | None]:
-            d = self.direct.register(self.ref_samples, self.ref_z, z, guess=self._last_motion,
-                                     force_restart=force)
-            return d, (self._observation(d.motion, d.covariance, d.residual_ratio, relief,
-                                         points=len(self.ref_samples[0]), fallback=0.0) if d.ok else None)
-        d, obs = observe(False)
-        if obs is not None and self.direct.skipped_restart(d) and self.chain.renewal_due(obs):
-            d, obs = observe(True)
-        return obs
+        would renew the keyframe and went without the restart (``direct_retry_jump``) gets
+        it: its error would carry into every later step."""
+        args = (self.ref_samples, self.ref_z, z)
+        d = self.direct.register(*args, guess=self._last_motion)
+        if not d.ok:
+            return None
+        obs = self._direct_observation(d, relief)
+        if self.direct.skipped_restart(d) and self.chain.renewal_due(obs):
+            d = self.direct.restart_skipped(*args, guess=self._last_motion, result=d)
+            obs = self._direct_observation(d, relief)
+        return obs if d.ok else None
+
+    def _direct_observation(self, d: DirectResult, relief: float) -> Observation:
+        return self._observation(d.motion, d.covariance, d.residual_ratio, relief,
+                                 points=len(self.ref_samples[0]), fallback=0.0)
 
     def _observation(self, motion, cov, rel: float, relief: float, *, points: int,
                      fallback: float) -> Observation:

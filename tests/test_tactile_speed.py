@@ -297,8 +297,8 @@ def test_a_tracked_keyframe_skips_the_restart_until_a_jump_or_the_period():
 
 
 def test_a_forced_restart_ends_where_the_rule_before_ends():
-    """A first result the jump rule left alone is reported as a skipped restart; registered
-    again with ``force_restart`` it is restarted and ends where ``retry_jump`` 0 ends."""
+    """A first result the jump rule left alone is reported as a skipped restart; given the
+    restart (``restart_skipped``) it ends where ``retry_jump`` 0 ends, bit for bit."""
     z = _depth(5)
     samples = geo.grid_samples(z, AFFINE, 3)
     noisy = np.random.default_rng(6).normal(0, 0.4 * float(z.std()), z.shape).astype(np.float32)
@@ -308,7 +308,7 @@ def test_a_forced_restart_ends_where_the_rule_before_ends():
     first = reg.register(samples, z, cur[0], guess=np.zeros(3))
     second = reg.register(samples, z, cur[1], guess=first.motion)
     assert not reg.skipped_restart(first) and reg.skipped_restart(second)
-    forced = reg.register(samples, z, cur[1], guess=first.motion, force_restart=True)
+    forced = reg.restart_skipped(samples, z, cur[1], guess=first.motion, result=second)
     want = _registration().register(samples, z, cur[1], guess=first.motion)
     assert forced.restarted and not reg.skipped_restart(forced)
     assert np.array_equal(forced.motion, want.motion) and forced.residual_ratio == want.residual_ratio
@@ -328,8 +328,15 @@ def test_icp_restarts_every_step_that_renews_the_reference():
     est = TactileICPEstimator(tactile=SENSOR, config=TactileICPConfig(direct_retry_jump=1.1,
                                                                       min_overlap=0.97))
     calls: list = []
-    register = est.direct.register
-    est.direct.register = lambda *a, **k: calls.append(register(*a, **k)) or calls[-1]
+
+    def spy(method):
+        def call(*a, **k):
+            calls.append(method(*a, **k))
+            return calls[-1]
+        return call
+
+    est.direct.register = spy(est.direct.register)
+    est.direct.restart_skipped = spy(est.direct.restart_skipped)
     est.reset(first_frame=Frame(index=0, stamp=0.0, tactile=frames[0]))
     renewing, skipping = [], []
     for i, f in enumerate(frames[1:], 1):
@@ -338,5 +345,5 @@ def test_icp_restarts_every_step_that_renews_the_reference():
         last = calls[-1]
         (renewing if est.chain.renewed else skipping).append((len(calls), last))
     assert renewing and all(c.restarted or c.residual_ratio < 0.25 for _, c in renewing)
-    assert any(n == 2 for n, _ in renewing)  # skipped by the rule, then forced
+    assert any(n == 2 for n, _ in renewing)  # skipped by the rule, then given the restart
     assert any(not c.restarted and c.residual_ratio >= 0.25 for _, c in skipping)
