@@ -29,12 +29,13 @@ Accuracy: where the grasp has ground truth, each run reports the paper's error o
 pose changes (``accuracy``: mean |dx| + |dy| mm, mean |dtheta| deg, ``eval.metrics``).
 
 One core per stream (OpenCV and torch on one thread). ``cpu_ms`` of the whole step is
-``time.process_time`` (all threads, workers included), of a component ``time.thread_time`` in the
-thread that ran it; ``wall_ms`` beside them (it includes the queue on a shared machine: the load
-average is recorded); ``minflt_per_step``: minor page faults per step. ``ratio``: baseline / new of
-median and p99 (``ratio_seq`` against new_seq, ``ratio_tactile`` new_icp / new). ``--rounds N``
-alternates the pipelines N times per grasp (B N, N B, ...) and pools the steps, so load drift falls
-on both. ``flat``: median step CPU over the last 150 steps / the first 150.
+``time.process_time`` (all threads), of a component ``time.thread_time`` in its thread;
+``wall_ms`` beside them (it includes the queue: the load average is recorded);
+``minflt_per_step``: minor page faults per step. ``ratio``: baseline / new of median and p99
+(``ratio_seq``: against new_seq, ``ratio_tactile``: new_icp / new, ``ratio_base_seq``: base_seq /
+new_seq). ``--rounds N`` alternates the pipelines N times per grasp (B N, N B, ...), each run a
+process, and pools the steps, so load drift falls on both; ``round_cpu_median_ms`` per run.
+``flat``: median step CPU over the last 150 steps / the first 150.
 Prints JSON; ``--out FILE`` also writes it (atomically).
 """
 
@@ -204,7 +205,8 @@ def pooled(raws: list[dict]) -> dict:
               "accuracy": raws[-1].get("accuracy")}
     out = summarise(merged)
     out.update(steps=first["steps"], rounds=len(raws), minflt_per_step=first["minflt_per_step"],
-               flat_last_vs_first_150=first["flat_last_vs_first_150"])
+               flat_last_vs_first_150=first["flat_last_vs_first_150"],
+               round_cpu_median_ms=[1e3 * float(np.median(r["cpu"])) for r in raws])  # per process
     return out
 
 
@@ -249,13 +251,18 @@ def ratios(base: dict, new: dict) -> dict:
 
 def compare(runs: dict) -> dict:
     """Ratios baseline / new (``ratio``) and new_icp / new (``ratio_tactile``: the direct tactile
-    path alone); ``same_final_pose``: baseline and new_icp agree (threads and onnxruntime change
-    no result); ``final_pose_diff``: new vs baseline (the direct tactile path's effect, mm / rad)."""
+    path alone), base_seq / new_seq (``ratio_base_seq``, and per round of the alternation
+    ``round_ratio_base_seq``); ``same_final_pose``: baseline and new_icp agree (threads and
+    onnxruntime change no result); ``final_pose_diff``: new vs baseline (mm / rad)."""
     out = {}
     if "baseline" in runs and DEFAULT in runs:
         out["ratio_seq"] = ratios(runs["baseline"], runs[DEFAULT])
         out["final_pose_diff_seq"] = (np.asarray(runs[DEFAULT]["final_pose"])
                                       - np.asarray(runs["baseline"]["final_pose"])).tolist()
+    if "base_seq" in runs and DEFAULT in runs:  # the code change alone; per round: its spread
+        out["ratio_base_seq"] = ratios(runs["base_seq"], runs[DEFAULT])
+        out["round_ratio_base_seq"] = [b / n for b, n in zip(runs["base_seq"].get("round_cpu_median_ms", []),
+                                                             runs[DEFAULT].get("round_cpu_median_ms", []))]
     if "new" in runs and DEFAULT in runs:  # threads change no result
         out["same_final_pose_seq"] = bool(np.allclose(runs["new"]["final_pose"],
                                                       runs[DEFAULT]["final_pose"], atol=1e-6))

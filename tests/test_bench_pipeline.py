@@ -7,6 +7,7 @@ import json
 import runpy
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("torch")
@@ -53,6 +54,28 @@ def test_one_grasp_in_process_the_pipelines_agree(tiny):
         parts = sum(c["cpu_ms"]["median"] for c in comp.values())
         assert 0 < parts and run["total"]["cpu_ms"]["max"] > 0
     assert bench["ratios"](runs["baseline"], runs["new"])["total_cpu_median"] > 0
+
+
+def test_rounds_are_pooled_with_each_runs_median_and_the_code_change_ratio(tiny):
+    """``pooled`` keeps each run's median step; ``compare`` gives base_seq / new_seq in total and
+    per round of the alternation (here the same run twice each: every ratio 1)."""
+    import cv2
+    import torch
+
+    bench = runpy.run_path(str(BENCH))
+    threads = torch.get_num_threads(), cv2.getNumThreads()
+    try:
+        raw = bench["run_grasp"]({"data": str(tiny), "name": "box_a_combined_00", "steps": 3,
+                                  "preset": "shipped", "pipeline": "new_seq"})
+    finally:
+        torch.set_num_threads(threads[0])
+        cv2.setNumThreads(threads[1])
+    runs = {p: bench["pooled"]([raw, raw]) for p in ("new_seq", "base_seq")}
+    want = 1e3 * float(np.median(raw["cpu"]))
+    assert runs["new_seq"]["round_cpu_median_ms"] == pytest.approx([want, want])
+    cmp = bench["compare"](runs)
+    assert cmp["round_ratio_base_seq"] == pytest.approx([1.0, 1.0])
+    assert cmp["ratio_base_seq"]["total_cpu_median"] == pytest.approx(1.0)
 
 
 @pytest.mark.slow
