@@ -65,26 +65,25 @@ class DirectRegistration:
     and ``basin_ratio``: a restart whose global guess moves no sample more than ``basin_px``
     from a first result of residual ratio below ``basin_ratio`` starts inside that result's
     basin, so its Gauss-Newton would end there again and is skipped (0: always run);
-    ``retry_jump`` and ``retry_period``: a first result between ``retry`` and ``accept`` is
-    restarted only on a reference's first step, when its residual ratio rose by more than the
-    factor ``retry_jump`` over the previous result against the same reference (a lost basin),
-    or when ``retry_period`` results against it have passed since its last restart (a ratio
-    that grows smoothly as the keyframe ages is the same minimum tracked, yet now and then a
-    restart finds a lower one); ``retry_jump`` 0: restarted on every such step, as before; the
-    remaining fields are
+    ``retry_jump``: a first result between ``retry`` and ``accept`` is restarted only on a
+    reference's first step or when its residual ratio rose by more than this factor over the
+    previous result against the same reference (a lost basin; a ratio that grows smoothly as
+    the keyframe ages is the same minimum, tracked), and where the caller asks
+    (:meth:`restart_skipped`); ``retry_jump`` 0: restarted on every such step; the remaining
+    fields are
     :func:`estimators.geometry.direct_fit`'s."""
 
     def __init__(self, *, affine: np.ndarray, iterations: int, accept: float, restart: bool,
                  retry: float | None = None, polish: int = 2, basin_px: float = 0.0,
-                 basin_ratio: float = 0.0, retry_jump: float = 0.0, retry_period: int = 0,
+                 basin_ratio: float = 0.0, retry_jump: float = 0.0,
                  floor_mm: float,
                  max_std: Sequence[float], max_independent: float, min_std_px: float):
         self.affine = np.asarray(affine, np.float64)
         self.iterations, self.accept, self.restart = int(iterations), float(accept), bool(restart)
         self.retry = self.accept if retry is None else min(float(retry), self.accept)
         self.polish, self.basin_mm = int(polish), float(basin_px) * geo.mm_per_px(self.affine)
-        self.basin_ratio, self.retry_jump, self.retry_period = float(basin_ratio), float(retry_jump), int(retry_period)
-        self._last: tuple[Any, float, int] | None = None  # (reference samples, last ratio, results since a restart)
+        self.basin_ratio, self.retry_jump = float(basin_ratio), float(retry_jump)
+        self._last: tuple[Any, float] | None = None  # (reference samples, last residual ratio)
         self.fit_args: dict[str, Any] = dict(floor=floor_mm, max_std=tuple(max_std),
                                              max_independent=max_independent,
                                              min_std_px=min_std_px, fit_gain=False)
@@ -119,8 +118,7 @@ class DirectRegistration:
                 second = self._refine(samples, self.steepest(samples), cur, start)
                 if second[2] < rel:
                     motion, cov, rel = second
-        since = 0 if restart or self._last is None or self._last[0] is not samples else self._last[2] + 1
-        self._last = (samples, rel, since)
+        self._last = (samples, rel)
         return DirectResult(motion=motion, covariance=cov, residual_ratio=rel, peak=peak,
                             ok=bool(rel < self.accept), restarted=restart)
 
@@ -136,7 +134,7 @@ class DirectRegistration:
         last = self._last
         if rel >= self.accept or self.retry_jump <= 0 or last is None or last[0] is not samples:
             return True
-        return rel > self.retry_jump * last[1] or (self.retry_period > 0 and last[2] + 1 >= self.retry_period)
+        return rel > self.retry_jump * last[1]
 
     def skipped_restart(self, result: DirectResult) -> bool:
         """Whether ``result`` went without the restart that ``retry_jump`` 0 would have tried.

@@ -70,14 +70,13 @@ class TactileICPConfig(BaseModel):
     direct_basin_ratio: float = Field(0.4, ge=0, description="... when the first result's residual ratio is below this")
     # a residual ratio that grows slowly as a keyframe ages is the same minimum, tracked: the
     # restart is tried on a keyframe's first step, on a jump of more than direct_retry_jump over
-    # the previous step's ratio against it, every direct_retry_period steps since its last
-    # restart, above direct_accept (DirectRegistration._restart_needed) and on a step whose
-    # result renews the keyframe (it anchors every later step; TactileICPEstimator._direct).
-    # Against restarting every step above direct_retry (direct_retry_jump 0): ICP 1.16-1.19x
-    # cheaper, paper error within +-0.02 % on 236 grasps and 2e-5 deg on 14 long ones (paired
-    # intervals include 0; docs/speed.md); without the renewal restart it lost 4.5 % rotation
+    # the previous step's ratio against it, above direct_accept (DirectRegistration.
+    # _restart_needed) and on a step whose result renews the keyframe (it anchors every later
+    # step; TactileICPEstimator._direct). Against a restart on every step above direct_retry
+    # (direct_retry_jump 0): ICP alone 1.18x cheaper, paper error within its paired intervals
+    # on 236 grasps and 14 long ones; without the renewal restart (with or without one every
+    # 5th step) it lost 4.5 % rotation on the long grasps (docs/speed.md)
     direct_retry_jump: float = Field(1.1, ge=0, description="restart only when the residual ratio jumps by this factor (0: every step)")
-    direct_retry_period: int = Field(0, ge=0, description="... or this many steps after the last restart (0: never)")
     min_overlap: float = Field(0.6, ge=0, le=1)
     max_rotation: float = Field(0.15, gt=0, description="renew the keyframe beyond this rotation, rad")
     depth: Literal["highpass", "photometric"] = "highpass"
@@ -148,7 +147,6 @@ class TactileICPEstimator:
             affine=self.affine, iterations=cfg.direct_iterations, accept=cfg.direct_accept,
             retry=cfg.direct_retry, polish=cfg.direct_polish, basin_px=cfg.direct_basin_px,
             basin_ratio=cfg.direct_basin_ratio, retry_jump=cfg.direct_retry_jump,
-            retry_period=cfg.direct_retry_period,
             restart=cfg.search_rotation > 0, floor_mm=cfg.floor_mm, max_std=cfg.max_std,
             max_independent=cfg.max_independent, min_std_px=cfg.min_std_px)
         self.chain = ReferenceChain(source=self.name, reference=cfg.reference,

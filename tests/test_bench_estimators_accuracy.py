@@ -50,8 +50,8 @@ def test_against_must_be_field_equals_value():
 def test_repeated_against_is_one_variant_with_every_field():
     bench = runpy.run_path(str(BENCH))
     assert bench["_against"]([]) is None
-    assert bench["_against"](["direct_retry_jump=1.1", "direct_retry_period=5", "depth=photometric"]) == {
-        "direct_retry_jump": 1.1, "direct_retry_period": 5, "depth": "photometric"}
+    assert bench["_against"](["direct_retry_jump=1.1", "direct_basin_px=0", "depth=photometric"]) == {
+        "direct_retry_jump": 1.1, "direct_basin_px": 0, "depth": "photometric"}
 
 
 def test_against_a_field_no_estimator_has_stops_before_running(tiny, tmp_path):

@@ -255,41 +255,38 @@ def test_direct_fit_is_the_masked_computation_bit_for_bit(m, gain):
     assert np.array_equal(got[0], old[0]) and np.array_equal(got[1], old[1]) and got[2] == old[2]
 
 
-def test_restart_follows_a_jump_or_the_period_not_slow_growth():
+def test_restart_follows_a_jump_not_slow_growth():
     """With ``retry_jump`` a first result above ``retry`` is restarted on a reference's first
-    step, on a jump over the previous ratio, every ``retry_period`` results and above ``accept``;
-    not while the ratio grows slowly in between."""
-    reg, a, b = _registration(retry_jump=1.1, retry_period=3), object(), object()
+    step, on a jump over the previous ratio and above ``accept``; not while the ratio grows
+    slowly in between."""
+    reg, a, b = _registration(retry_jump=1.1), object(), object()
     assert not reg._restart_needed(a, 0.2)  # below retry: never
     assert reg._restart_needed(a, 0.3)  # no previous result
-    reg._last = (a, 0.3, 0)  # restarted on the last step
+    reg._last = (a, 0.3)
     assert not reg._restart_needed(a, 0.32)  # +7 %: the same minimum as the keyframe ages
     assert reg._restart_needed(a, 0.34)  # +13 %: a jump
     assert reg._restart_needed(b, 0.32)  # a new reference
-    reg._last = (a, 0.3, 2)  # the third result since the last restart is due
-    assert reg._restart_needed(a, 0.31)
-    reg._last = (a, 0.58, 0)
+    reg._last = (a, 0.58)
     assert reg._restart_needed(a, 0.61)  # above accept: always (else KISS-ICP would run)
     off = _registration()
-    off._last = (a, 0.3, 0)
-    assert off._restart_needed(a, 0.3)  # retry_jump 0: every step above retry, as before
+    off._last = (a, 0.3)
+    assert off._restart_needed(a, 0.3)  # retry_jump 0: every step above retry
 
 
-def test_a_tracked_keyframe_skips_the_restart_until_a_jump_or_the_period():
-    """Steps against one keyframe at the same residual level: the second is not restarted, the
-    period's next one is; a far guess (the basin lost, the ratio jumps) is, and ends where the
-    restart of the rule before ends."""
+def test_a_tracked_keyframe_skips_the_restart_until_a_jump():
+    """Steps against one keyframe at the same residual level: only the first is restarted; a
+    far guess (the basin lost, the ratio jumps) is, and ends where ``retry_jump`` 0 ends."""
     z = _depth(5)
     samples = geo.grid_samples(z, AFFINE, 3)
     noisy = np.random.default_rng(6).normal(0, 0.4 * float(z.std()), z.shape).astype(np.float32)
-    reg = _registration(retry_jump=1.1, retry_period=2)
+    reg = _registration(retry_jump=1.1)
     cur = [cv2.warpAffine(z, geo.pixel_warp(AFFINE, np.array(t)), (120, 160)) + noisy
            for t in ((0.3, -0.2, 0.02), (0.31, -0.205, 0.0205), (0.32, -0.21, 0.021))]
     res = [reg.register(samples, z, cur[0], guess=np.zeros(3))]
     for c in cur[1:]:
         res.append(reg.register(samples, z, c, guess=res[-1].motion))
-    assert [r.restarted for r in res] == [True, False, True] and all(r.ok for r in res)
-    assert _registration().register(samples, z, cur[1], guess=res[0].motion).restarted  # before
+    assert [r.restarted for r in res] == [True, False, False] and all(r.ok for r in res)
+    assert _registration().register(samples, z, cur[1], guess=res[0].motion).restarted  # rule 0
     far = cv2.warpAffine(z, geo.pixel_warp(AFFINE, np.array((1.5, -1.0, 0.3))), (120, 160))
     got = reg.register(samples, z, far, guess=res[-1].motion)
     want = _registration().register(samples, z, far, guess=res[-1].motion)
