@@ -288,9 +288,10 @@ class TactileICPEstimator:
             return None
         obs = self._direct_observation(d, relief)
         if self.direct.skipped_restart(d) and self.chain.renewal_due(obs):
-            d = self.direct.restart_skipped(*args, guess=self._last_motion, result=d)
-            obs = self._direct_observation(d, relief)
-        return obs if d.ok else None
+            # the restart keeps the better result: still below direct_accept
+            obs = self._direct_observation(
+                self.direct.restart_skipped(*args, guess=self._last_motion, result=d), relief)
+        return obs
 
     def _direct_observation(self, d: DirectResult, relief: float) -> Observation:
         return self._observation(d.motion, d.covariance, d.residual_ratio, relief,
