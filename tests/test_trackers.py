@@ -10,65 +10,8 @@ from fusion import se2
 from fusion.errors import FusionError
 from fusion.health import MISSING_FRAMES, OUTLIERS
 from fusion.trackers import DeadReckoning, EKFTracker, FactorGraphTracker, exact_start
-from fusion.types import Measurement, PoseEstimate
-
-Q_LIN = (2.0, 1.5, 1e-6)   # process sigma with a (numerically) frozen angle: composition is linear
-
-
-def meas(z, cov, i0, i1, source="odo"):
-    return Measurement(mean=z, covariance=cov, i0=i0, i1=i1, t0=float(i0), t1=float(i1), source=source)
-
-
-def translation_chain(T: int, seed: int):
-    """Pure translations (theta = 0 exactly): odometry every step, span-3 keyframes every 2."""
-    rng = np.random.default_rng(seed)
-    ms = []
-    for t in range(1, T + 1):
-        a = rng.normal(size=(2, 2))
-        cov = np.eye(3) * 1e-12
-        cov[:2, :2] = 0.05 * (a @ a.T + 0.2 * np.eye(2))
-        ms.append(meas([*rng.normal(0.3, 0.2, 2), 0.0], cov, t - 1, t))
-        if t >= 3 and t % 2 == 1:
-            ms.append(meas([*rng.normal(0.9, 0.3, 2), 0.0], cov * 2, t - 3, t, "kf"))
-    return ms
-
-
-def closed_form(ms, T: int, prior_cov: np.ndarray):
-    """Information-form least squares over x_0..x_T (2-D each): the linear-Gaussian optimum."""
-    n = 2 * (T + 1)
-    lam, eta = np.zeros((n, n)), np.zeros(n)
-
-    def add(i0, i1, z, cov):
-        a = np.zeros((2, n))
-        a[:, 2 * i1:2 * i1 + 2] = np.eye(2)
-        if i0 is not None:
-            a[:, 2 * i0:2 * i0 + 2] = -np.eye(2)
-        w = np.linalg.inv(cov)
-        lam[:] += a.T @ w @ a
-        eta[:] += a.T @ w @ z
-
-    add(None, 0, np.zeros(2), prior_cov[:2, :2])
-    for t in range(1, T + 1):
-        add(t - 1, t, np.zeros(2), np.diag(Q_LIN[:2]) ** 2)
-    for m in ms:
-        add(m.i0, m.i1, m.mean[:2], m.covariance[:2, :2])
-    cov = np.linalg.inv(lam)
-    return (cov @ eta).reshape(T + 1, 2), np.stack([cov[2 * i:2 * i + 2, 2 * i:2 * i + 2] for i in range(T + 1)])
-
-
-def put(tracker, m):
-    """Declare the step a measurement ends at, then offer it (trackers refuse future ones)."""
-    tracker.advance(index=m.i1, stamp=m.t1)
-    return tracker.add(measurement=m)
-
-
-def feed(tracker, ms, prior=None):
-    tracker.start(prior=prior or exact_start())
-    for m in ms:
-        tracker.advance(index=m.i1, stamp=m.t1)
-        assert tracker.add(measurement=m)
-    return tracker
-
+from fusion.types import PoseEstimate
+from tracker_helpers import Q_LIN, closed_form, feed, meas, nonlinear_problem, put, translation_chain
 
 @pytest.mark.parametrize("make", [
     lambda: FactorGraphTracker(process_sigma=Q_LIN, gate_chi2=None),
@@ -96,20 +39,6 @@ def test_graph_smooth_matches_closed_form_everywhere():
     mean, cov = closed_form(ms, T, exact_start().covariance)
     np.testing.assert_allclose(poses[:, :2], mean, atol=1e-6)
     np.testing.assert_allclose(covs[:, :2, :2], cov, rtol=1e-5, atol=1e-8)
-
-
-def nonlinear_problem(T: int, seed: int, rot: float = 0.2):
-    rng = np.random.default_rng(seed)
-    steps = np.column_stack([rng.normal(1.0, 0.5, T), rng.normal(0, 0.5, T), rng.normal(0, rot, T)])
-    truth = se2.cumulative_compose(steps)
-    cov = np.diag([0.02, 0.03, 1e-3])
-    ms = []
-    for t in range(1, T + 1):
-        ms.append(meas(se2.compose(steps[t - 1], rng.multivariate_normal(np.zeros(3), cov)), cov, t - 1, t))
-        if t >= 4:
-            z = se2.compose(se2.between(truth[t - 4], truth[t]), rng.multivariate_normal(np.zeros(3), cov))
-            ms.append(meas(z, cov * 3, t - 4, t, "kf"))
-    return ms, truth
 
 
 def _between_error(z: gtsam.Pose2):
@@ -307,65 +236,6 @@ def test_scalar_hot_path_matches_fusion_se2():
         np.testing.assert_allclose(adjoint_inv1(a), se2.adjoint(se2.inverse(a)), atol=1e-9)
 
 
-@pytest.mark.parametrize("backend", ["numpy", "filterpy"])
-def test_ekf_keeps_the_lever_arm_on_odometry_chains(backend):
-    """With a vague motion model, odometry-only filtering must equal dead reckoning's exact
-    first-order propagation, translation-rotation correlation included (a plain EKF linearised
-    at the fresh clone loses it)."""
-    ms, _ = nonlinear_problem(12, seed=6)
-    odo = [m for m in ms if m.source == "odo"]
-    vague = (1e3, 1e3, 10.0)
-    e = feed(EKFTracker(gate_chi2=None, process_sigma=vague, backend=backend), odo).estimate()
-    d = feed(DeadReckoning(process_sigma=vague), odo).estimate()
-    np.testing.assert_allclose(e.pose, d.pose, atol=1e-4)
-    np.testing.assert_allclose(e.covariance, d.covariance, rtol=1e-2, atol=1e-6)
-    assert abs(e.covariance[0, 2]) > 1e-3
-
-
-@pytest.mark.parametrize("iterations", [1, 2])
-def test_ekf_lean_update_equals_filterpys_joseph_form(iterations):
-    """The numpy back-end's ``P - U U^T`` update (the Joseph form's value at the optimal gain)
-    against filterpy's Joseph-form update, step by step over a nonlinear chain with keyframes,
-    clone slots recycled and grown; the lean P stays exactly symmetric."""
-    ms, _ = nonlinear_problem(40, seed=3, rot=0.3)
-    lean, ref = (EKFTracker(slots=6, backend=b, iterations=iterations) for b in ("numpy", "filterpy"))
-    for tr in (lean, ref):
-        tr.start(prior=exact_start())
-    for m in ms:
-        for tr in (lean, ref):
-            tr.advance(index=m.i1, stamp=m.t1)
-            tr.add(measurement=m)
-        a, b = lean.estimate(), ref.estimate()
-        np.testing.assert_allclose(a.pose, b.pose, rtol=1e-9, atol=1e-10)
-        np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-8, atol=1e-14)
-        assert np.array_equal(lean._p, lean._p.T)
-    assert lean.slots > 6 and lean.health.counters() == ref.health.counters()
-
-
-def test_ekf_refuses_a_measurement_it_cannot_factor_and_goes_on(monkeypatch):
-    """An innovation covariance that is not positive definite at the update: the measurement
-    is refused as a solver failure, the state is left untouched, the next one is fused."""
-    import fusion.trackers.ekf as ekf
-
-    cov = np.diag([0.01, 0.01, 1e-4])
-    tr = feed(EKFTracker(gate_chi2=None), [meas([0.2, 0, 0], cov, t - 1, t) for t in range(1, 4)])
-    before = tr.estimate()
-    real = ekf.chol3
-
-    def broken(s):
-        raise np.linalg.LinAlgError("matrix is not positive definite")
-
-    monkeypatch.setattr(ekf, "chol3", broken)
-    tr.add(measurement=meas([0.2, 0, 0], cov, 2, 3))
-    after = tr.estimate()
-    assert np.array_equal(after.pose, before.pose) and np.array_equal(after.covariance, before.covariance)
-    assert tr.health.counters().rejected_solver == 1
-    monkeypatch.setattr(ekf, "chol3", real)
-    tr.advance(index=4, stamp=4.0)
-    tr.add(measurement=meas([0.2, 0, 0], cov, 3, 4))
-    assert tr.estimate().pose[0] > after.pose[0] + 0.1 and tr.health.counters().accepted == 4
-
-
 def test_solver_failure_is_survived_counted_and_flagged(monkeypatch):
     from fusion.health import SOLVER_FAILURE
 
@@ -391,19 +261,3 @@ def test_solver_failure_is_survived_counted_and_flagged(monkeypatch):
     assert put(tr, meas([0.2, 0, 0], cov, 6, 7))
     assert tr.estimate().pose[0] == pytest.approx(1.4, abs=1e-2)
     assert tr.estimate(index=3).pose[0] == pytest.approx(0.6, abs=1e-2)   # before the restart
-
-
-def test_ekf_default_slots_cover_a_dgml_window_span():
-    # regression: with 8 clone slots the EKF dropped DGML's 19-step window measurements as stale
-    from fusion.trackers.base import exact_start
-    from fusion.trackers.ekf import EKFTracker
-    from fusion.types import Measurement
-
-    ekf = EKFTracker()
-    ekf.start(prior=exact_start(0.0), index=0)
-    for t in range(1, 20):
-        ekf.advance(index=t, stamp=t / 15.0)
-    m = Measurement(mean=[3.0, -1.0, 0.05], covariance=np.diag([0.01, 0.01, 1e-5]), i0=0, i1=19,
-                    t0=0.0, t1=19 / 15.0, source="dgml")
-    assert put(ekf, m)
-    assert np.allclose(ekf.estimate(index=19).pose, [3.0, -1.0, 0.05], atol=0.05)
