@@ -21,6 +21,8 @@ from dgml.checkpoint import atomic_write_bytes, load_model
 from dgml.model import DGMLNet
 
 OPSET = 17
+#: metadata key of an exported graph: the digest of the model it was built from
+DIGEST_KEY = "inhand_model_digest"
 
 
 class StepGraph(nn.Module):
@@ -64,9 +66,37 @@ def example_inputs(model: DGMLNet, batch: int = 1, seed: int = 0) -> tuple[torch
 
 
 def export_step(checkpoint: Path | str, out: Path | str) -> Path:
-    """Write the ONNX step graph of ``checkpoint`` to ``out`` (temp file + rename)."""
-    atomic_write_bytes(out, _graph_bytes(load_model(checkpoint)))
+    """Write the ONNX step graph of ``checkpoint`` to ``out`` (temp file + rename), with the
+    model's digest in its metadata (:data:`DIGEST_KEY`)."""
+    model = load_model(checkpoint)
+    atomic_write_bytes(out, with_digest(_graph_bytes(model), model_digest(model)))
     return Path(out)
+
+
+def model_digest(model: DGMLNet) -> str:
+    """sha256 of ``model``'s preset, variant and every state tensor (name, shape, bytes): the
+    identity a stored step graph is checked against."""
+    import hashlib
+
+    h = hashlib.sha256(f"{model.config.preset.name}|{model.config.variant}".encode())
+    for name, t in sorted(model.state_dict().items()):
+        a = t.detach().cpu().contiguous().numpy()
+        h.update(f"{name}|{a.dtype}|{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def with_digest(graph: bytes, digest: str) -> bytes:
+    """The serialised ONNX ``graph`` with ``digest`` stored under :data:`DIGEST_KEY`."""
+    import onnx
+
+    proto = onnx.load_from_string(graph)
+    kept = [p for p in proto.metadata_props if p.key != DIGEST_KEY]
+    del proto.metadata_props[:]
+    proto.metadata_props.extend(kept)
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = DIGEST_KEY, digest
+    return proto.SerializeToString()
 
 
 def _graph_bytes(model: DGMLNet) -> bytes:
@@ -109,10 +139,38 @@ def onnx_step(model: DGMLNet, *, threads: int | None = None):
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     sess = ort.InferenceSession(_graph_bytes(model.eval()), opts,
                                 providers=["CPUExecutionProvider"])
+    return session_step(sess, model)
+
+
+def graph_step(model: DGMLNet, graph: Path | str, *, threads: int = 1):
+    """:func:`session_step` of the stored step graph ``graph`` (e.g. the int8 one of
+    :mod:`dgml.quantize`) in onnxruntime on ``threads`` intra-op threads. Raises ValueError
+    naming the file when it is not an ONNX graph or was built for another model (its
+    :data:`DIGEST_KEY` differs from :func:`model_digest`), ImportError without onnxruntime."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads, opts.inter_op_num_threads = int(threads), 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    try:
+        sess = ort.InferenceSession(str(graph), opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types
+        raise ValueError(f"{graph}: not a readable ONNX step graph ({type(e).__name__})") from None
+    stored = sess.get_modelmeta().custom_metadata_map.get(DIGEST_KEY)
+    if stored != model_digest(model):
+        raise ValueError(f"{graph}: metadata {DIGEST_KEY} is {stored!r}, expected this model's "
+                         f"digest {model_digest(model)[:12]}...: the graph was built for another "
+                         "model (rebuild it with inhand export-onnx)")
+    return session_step(sess, model)
+
+
+def step_feeds(model: DGMLNet):
+    """``(camera, tactile, (h, c), prev_camera=None, prev_tactile=None) -> {input name: float32
+    array}``: the step graph's inputs for ``DGMLNet.step``'s arguments (see :func:`onnx_step`)."""
     names, motion = _names(model), model.config.preset.motion_input
     used = (model.uses_camera, model.uses_tactile)
 
-    def step(camera, tactile, state, prev_camera=None, prev_tactile=None):
+    def feeds(camera, tactile, state, prev_camera=None, prev_tactile=None) -> dict[str, np.ndarray]:
         frames = [f for f, u in zip((camera, tactile), used) if u]
         prev = [f if p is None else p for f, p, u in
                 zip((camera, tactile), (prev_camera, prev_tactile), used) if u]
@@ -121,7 +179,19 @@ def onnx_step(model: DGMLNet, *, threads: int | None = None):
                    state[1].detach().cpu().numpy().astype(np.float32, copy=False)]
         if motion:
             arrays += [np.asarray(f, dtype=np.float32) for f in prev]
-        pose, alpha, beta, h, c = sess.run(None, dict(zip(names, arrays)))
+        return dict(zip(names, arrays))
+
+    return feeds
+
+
+def session_step(sess, model: DGMLNet):
+    """The ``DGMLNet.step``-compatible callable of an onnxruntime session ``sess`` holding a
+    step graph of ``model`` (the float one of :func:`onnx_step`, or another with the same
+    inputs and outputs)."""
+    feeds = step_feeds(model)
+
+    def step(camera, tactile, state, prev_camera=None, prev_tactile=None):
+        pose, alpha, beta, h, c = sess.run(None, feeds(camera, tactile, state, prev_camera, prev_tactile))
         t = torch.from_numpy
         return t(pose), t(alpha), t(beta), (t(h), t(c))
 

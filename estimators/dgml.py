@@ -96,14 +96,18 @@ def default_gate_model(history: list[dict[str, Any]] | None = None, window: int 
                                                    max(var[2], 1e-6)))
 
 
-def _inference_step(model: Any, fast: bool | str | None, device: str):
-    """The streaming step callable for ``fast`` (see :class:`DGMLEstimator`)."""
+def _inference_step(model: Any, fast: bool | str | None, device: str, onnx_graph: Any = None):
+    """The streaming step callable for ``fast`` or a stored ``onnx_graph`` (see
+    :class:`DGMLEstimator`)."""
     cpu = torch.device(device).type == "cpu"
     if cpu:
         from dgml.fast import tune_allocator
 
         tune_allocator()
-    if fast is None and cpu:  # default: onnxruntime where installed, else the fused TorchScript
+    if onnx_graph is not None and (fast not in (None, "onnx") or not cpu):
+        raise EstimatorError(f"onnx_graph {onnx_graph}: runs in onnxruntime on the CPU (fast None "
+                             f"or 'onnx', device 'cpu'), got fast={fast!r}, device {device!r}")
+    if fast is None and cpu and onnx_graph is None:  # default: onnxruntime where installed, else TorchScript
         try:
             import onnx  # noqa: F401  (the exporter)
             import onnxruntime  # noqa: F401
@@ -111,14 +115,17 @@ def _inference_step(model: Any, fast: bool | str | None, device: str):
             fast = True
         else:
             fast = "onnx"
-    if fast == "onnx":  # onnxruntime (the ``onnx`` extra)
-        from dgml.onnx_export import onnx_step
+    if fast == "onnx" or onnx_graph is not None:  # onnxruntime (the ``onnx`` extra)
+        from dgml.onnx_export import graph_step, onnx_step
 
         try:
-            return onnx_step(model, threads=1)
+            return onnx_step(model, threads=1) if onnx_graph is None else \
+                graph_step(model, onnx_graph, threads=1)
         except ImportError:
-            raise EstimatorError("fast='onnx' needs onnxruntime: pip install "
-                                 "'inhand[onnx]'") from None
+            what = "fast='onnx'" if onnx_graph is None else "onnx_graph"
+            raise EstimatorError(f"{what} needs onnxruntime: pip install 'inhand[onnx]'") from None
+        except ValueError as e:  # not a graph, or one built for another model: names the file
+            raise EstimatorError(str(e)) from None
     if fast:
         from dgml.fast import fast_step
 
@@ -145,7 +152,9 @@ class DGMLEstimator:
     chained-error term (:class:`estimators.chain_calibration.ChainTerm`, fitted on chained
     residuals of known objects), carried in every measurement's extras so that the trackers
     widen a chain of windows as its errors grow; None: per-window calibration only.
-    ``occluded_is_blind``: a camera frame with an occluder counts as a blind step (:meth:`_blind`)."""
+    ``occluded_is_blind``: a camera frame with an occluder counts as a blind step (:meth:`_blind`).
+    ``onnx_graph``: a stored step graph of this model for onnxruntime (the int8 one of
+    ``inhand export-onnx --int8-data``, :mod:`dgml.quantize`); refused if built for another model."""
 
     def __init__(self, *, model: Any, gate_model: GateCovarianceModel | None = None,
                  emit: str = "window", name: str = "dgml", device: str = "cpu",
@@ -153,7 +162,7 @@ class DGMLEstimator:
                  fast: bool | str | None = None,
                  blind_inflation: float | Mapping[str, float] = BLIND_INFLATION,
                  chain: ChainTerm | None = None, contact_inflation: float = CONTACT_INFLATION,
-                 occluded_is_blind: bool = True):
+                 occluded_is_blind: bool = True, onnx_graph: str | Path | None = None):
         if emit not in EMITS:
             raise EstimatorError(f"emit: expected one of {EMITS}, got {emit!r}")
         self.model = model.eval().to(device)
@@ -172,7 +181,7 @@ class DGMLEstimator:
         self.emit, self.name, self.device = emit, name, torch.device(device)
         self.inputs: FrozenSet[str] = frozenset(
             m for m, used in (("camera", model.uses_camera), ("tactile", model.uses_tactile)) if used)
-        self._step = step_fn or _inference_step(model, fast, device)
+        self._step = step_fn or _inference_step(model, fast, device, onnx_graph)
         self._means = (float(model.input_mean[0]), float(model.input_mean[1]))
         self.health: dict[str, int] = {"bad_frames": 0, "bad_outputs": 0, "contact_lost_frames": 0}
         self._state = None

@@ -158,10 +158,19 @@ def _echo_gate_report(rep: dict, split: str) -> None:
 def export_onnx(
     run: Path = typer.Argument(..., help="Run directory (calibrated.pt, else best.pt, else "
                                "last.pt) or a .pt file."),
-    out: Optional[Path] = typer.Option(None, help="ONNX file (default: beside the checkpoint, step.onnx)."),
+    out: Optional[Path] = typer.Option(None, help="ONNX file (default: beside the checkpoint, "
+                                       "STEM-step.onnx; with --int8-data STEM-step-int8.onnx)."),
     check: bool = typer.Option(True, help="Check parity with torch when onnxruntime is installed."),
+    int8_data: Optional[Path] = typer.Option(None, help="Dataset whose grasps calibrate an int8 "
+                                             "graph (an extension; DGMLEstimator(onnx_graph=FILE))."),
+    int8_split: str = typer.Option("train", help="Split of --int8-data to calibrate on."),
+    int8_sequences: int = typer.Option(15, min=1, help="Grasps (spread over the split) to calibrate on."),
 ) -> None:
     """Export the streaming step (CNNs + gate + one LSTM step, explicit state) to ONNX.
+
+    With --int8-data the graph is quantised to int8 (every convolution but each CNN's first,
+    and the LSTM), its ranges calibrated on the estimator's own inputs over grasps of that
+    dataset; use it with {"name": "dgml", "params": {"onnx_graph": FILE}} in a configuration.
 
     Example: inhand export-onnx RUN --out RUN/step.onnx
     """
@@ -169,6 +178,14 @@ def export_onnx(
     from dgml.onnx_export import export_step, parity
 
     src = resolve_checkpoint(run)
+    if int8_data is not None:
+        from eval.pipelines.quantize_dgml import export_int8
+
+        dest, steps = export_int8(src, int8_data, out or src.with_name(src.stem + "-step-int8.onnx"),
+                                  split=int8_split, sequences=int8_sequences)
+        typer.echo(f"{dest}: int8 ONNX streaming step of {src}, calibrated on {steps} steps of "
+                   f"{int8_data} ({int8_split})")
+        return
     dest = out or src.with_name(src.stem + "-step.onnx")
     export_step(src, dest)
     typer.echo(f"{dest}: ONNX streaming step of {src}")
