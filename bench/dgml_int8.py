@@ -14,7 +14,8 @@ estimator itself feeds the float graph over the calibration grasps
 ``network``: the graph alone on one intra-op thread on recorded inputs, the graphs alternating
 in ``--rounds`` rounds; per round the median ms per step and the ratio to the float graph of
 the same round. ``estimator``: :meth:`DGMLEstimator.update` (``onnx_graph=``) per step over the
-eval grasps, the graphs alternating over ``--estimator-rounds`` passes. Two models: the shipped
+eval grasps, one estimator per graph reset for each grasp (as a stream's), the graphs
+alternating over ``--estimator-rounds`` passes. Two models: the shipped
 one and the paper preset with random weights (seed 0: the cost of a step does not depend on the
 weights; no paper-preset model is trained, so its accuracy in int8 is not known).
 ``accuracy_shipped``: the shipped model alone (its chained windows), the paper error per grasp
@@ -88,25 +89,28 @@ def _ratios(ms: list[float], base: list[float]) -> dict:
 
 
 def in_estimator(make, paths: dict, sequences: list, rounds: int) -> tuple[dict, dict]:
-    """``DGMLEstimator.update`` per graph (``make(onnx_graph=path)``), the graphs alternating
-    over ``rounds`` passes of ``sequences``: (median ms per step per round and graph, the paper
-    error (mm, deg) per graph and grasp of the first pass, where the grasps have ground truth)."""
+    """``DGMLEstimator.update`` per graph: one estimator per graph (``make(onnx_graph=path)``),
+    reset for each grasp as a stream's is, the graphs alternating over ``rounds`` passes of
+    ``sequences``: (median ms per step per round and graph, the paper error (mm, deg) per graph
+    and grasp of the first pass, where the grasps have ground truth)."""
     from estimators.runner import run
     from eval.metrics import paper_accuracy
 
     med: dict[str, list[float]] = {k: [] for k in paths}
     errors: dict[str, list[tuple[float, float]]] = {k: [] for k in paths}
+    logs: dict[str, list[float]] = {k: [] for k in paths}
+    ests = {k: make(onnx_graph=path) for k, path in paths.items()}
+    for k, est in ests.items():
+        est.update = _timed(est.update, logs[k])
     for r in range(rounds):
-        for k, path in paths.items():
-            ts: list[float] = []
+        for k, est in ests.items():
+            logs[k].clear()
             for seq in sequences:
-                est = make(onnx_graph=path)
-                est.update = _timed(est.update, ts)
                 poses, _ = run(est, stamps=seq.stamps, camera=seq.camera, tactile=seq.tactile)
                 if r == 0 and seq.ground_truth is not None:
                     acc = paper_accuracy([(poses, np.asarray(seq.ground_truth)[:len(poses)])])
                     errors[k].append((acc.trans_mm, acc.rot_deg))
-            med[k].append(1e3 * float(np.median(ts)))
+            med[k].append(1e3 * float(np.median(logs[k])))
     return {k: _ratios(v, med["float"]) for k, v in med.items()}, errors
 
 

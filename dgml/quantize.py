@@ -5,15 +5,15 @@ The float step graph (:mod:`dgml.onnx_export`) is quantised with onnxruntime's t
 QDQ quantisation (uint8 activations, per-channel int8 weights, MinMax ranges) of every
 convolution except each CNN's first, and a dynamically quantised LSTM. The first convolutions
 stay float because they see the raw frames and, in motion-input presets, the frame difference:
-quantised, the shipped model's rotation error on 32 unknown grasps rose by 0.43 deg [0.15,
-0.72] (11 %); kept float, it moved by -0.004 deg [-0.021, 0.014] (``bench/dgml_int8.py``,
+quantised, the shipped model's rotation error on 32 unknown grasps rose by 0.42 deg [0.14,
+0.71] (11 %); kept float, it moved by -0.004 deg [-0.021, 0.014] (``bench/dgml_int8.py``,
 docs/speed.md). On a one-channel input an int8 convolution was also slower than the float one.
 
 Calibration inputs are the graph inputs the estimator itself feeds (frames, LSTM state,
 previous frames), recorded by streaming grasps of a dataset through the estimator on the float
-graph (:mod:`eval.pipelines.quantize_dgml`, ``inhand export-onnx --int8-data``). The written graph records the
-model's digest (:func:`dgml.onnx_export.model_digest`), so the estimator refuses it for another
-model. Needs the ``onnx`` extra (onnx, onnxruntime).
+graph (:mod:`eval.pipelines.quantize_dgml`, ``inhand export-onnx --int8-data``). The written
+graph records the model's digest (:func:`dgml.onnx_export.model_digest`), so the estimator
+refuses it for another model. Needs the ``onnx`` extra (onnx, onnxruntime).
 """
 
 from __future__ import annotations
