@@ -108,3 +108,25 @@ def test_a_stored_graph_without_onnxruntime_is_one_clear_error(int8_graph, monke
     monkeypatch.setitem(__import__("sys").modules, "onnxruntime", None)  # import fails
     with pytest.raises(EstimatorError, match=r"onnx_graph needs onnxruntime: pip install 'inhand\[onnx\]'"):
         DGMLEstimator.from_checkpoint(pretrained.path("dgml"), onnx_graph=int8_graph)
+
+
+@pytest.mark.filterwarnings("ignore::estimators.learned_chain.CalibrationWarning")  # image.pt: no chain term
+def test_track_streams_dgml_through_a_stored_graph(grasp, int8_graph, tmp_path, capsys):
+    import json
+
+    root, ckpt = grasp[0], str(pretrained.path("dgml"))
+    args = ["track", str(root), "--estimators", "dgml", "--checkpoint", ckpt, "--bag-format", "none"]
+    assert main([*args, "--out", str(tmp_path / "f")]) == 0, capsys.readouterr().err
+    assert main([*args, "--out", str(tmp_path / "q"), "--dgml-graph", str(int8_graph)]) == 0, \
+        capsys.readouterr().err
+    assert json.loads((tmp_path / "q" / "config.json").read_text())["dgml_graph"] == str(int8_graph.resolve())
+    f, q = (np.load(tmp_path / r / "grasps" / "tape_a_combined_00" / "track.npz")["in_hand"] for r in "fq")
+    assert not np.array_equal(f, q) and np.abs(f - q).max() < 0.5   # int8 rounding, not another track
+    capsys.readouterr()
+    other = str(pretrained.path("image"))
+    for extra, msg in ((["--dgml-graph", str(tmp_path / "none.onnx")], "no such file"),
+                       (["--dgml-graph", str(int8_graph), "--estimators", "tactile_slip"], "needs --estimators with dgml"),
+                       (["--dgml-graph", str(int8_graph), "--checkpoint", other], "built for another model")):
+        assert main([*args, "--out", str(tmp_path / "e"), *extra]) == 1
+        assert msg in capsys.readouterr().err
+        assert not (tmp_path / "e").exists()

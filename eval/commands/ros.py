@@ -66,13 +66,16 @@ def check_calibration(calibration: Path | None) -> None:
 
 
 def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, estimators: list[str],
-                    calibration: Path | None = None, pin_start: bool | None = None):
+                    calibration: Path | None = None, pin_start: bool | None = None,
+                    dgml_graph: Path | None = None):
     """``seq -> fusion.api.InHandTracker`` with fresh estimators per grasp, built by the one
     factory (:func:`estimators.factory.build`) from a typed :class:`InHandConfig`; names are
     checked here, before any grasp is read. ``calibration``: a calibration file
     (``inhand calibrate-estimators``) every sensor section uses instead of its shipped default;
     ``pin_start``: the graph's loop closures to the contact step as unary factors
-    (:class:`fusion.trackers.FactorGraphTracker`; None: the graph's default, on)."""
+    (:class:`fusion.trackers.FactorGraphTracker`; None: the graph's default, on);
+    ``dgml_graph``: a stored step graph of the checkpoint for DGML (the int8 one of
+    ``inhand export-onnx --int8-data``)."""
     from estimators.calibration import sensor_with_default
     from estimators.factory import ESTIMATORS, EstimatorConfig, InHandConfig, TrackerConfig, build
     from eval.offline import TrackError
@@ -90,10 +93,14 @@ def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, esti
             raise TrackError(f"--estimators: unknown estimator {name!r} ({', '.join(ESTIMATORS)})")
     if "dgml" in estimators and checkpoint is None:
         raise TrackError("--estimators dgml needs --checkpoint (a .pt file or a training run directory)")
+    if dgml_graph is not None and ("dgml" not in estimators or not Path(dgml_graph).is_file()):
+        raise TrackError(f"--dgml-graph {dgml_graph}: " + ("needs --estimators with dgml" if
+                         "dgml" not in estimators else "no such file (inhand export-onnx writes one)"))
+    dgml = {"checkpoint": str(checkpoint)} if dgml_graph is None else \
+        {"checkpoint": str(checkpoint), "onnx_graph": str(dgml_graph)}
     settings = {} if pin_start is None else {"pin_start": pin_start}
     cfg = InHandConfig(tracker=TrackerConfig(backend=tracker, **settings), estimators=[
-        EstimatorConfig(name=n, params={"checkpoint": str(checkpoint)} if n == "dgml" else {})
-        for n in estimators])
+        EstimatorConfig(name=n, params=dgml if n == "dgml" else {}) for n in estimators])
     # each section's shipped calibration made explicit (sim.json on simulated grasps), as
     # `inhand eval` and the experiments build them: one way to build
     check_calibration(calibration)
@@ -125,6 +132,8 @@ def track(
     pin_start: Optional[bool] = typer.Option(None, "--pin-start/--no-pin-start", help="graph: loop closures "
                                              "to the contact step as unary factors (default: on; cheaper on "
                                              "long grasps, same estimates; docs/speed.md)"),
+    dgml_graph: Optional[Path] = typer.Option(None, help="DGML step graph of the checkpoint for onnxruntime "
+                                              "(the int8 one of inhand export-onnx --int8-data; docs/speed.md)"),
 ) -> None:
     """Track recorded grasps offline: TUM/CSV/bag exports, a plot per grasp, config and metrics.
 
@@ -139,14 +148,15 @@ def track(
     ckpt = _checkpoint_file(checkpoint)
     make = tracker_factory(tracker=tracker, checkpoint=ckpt,
                            estimators=[e.strip() for e in estimators.split(",") if e.strip()],
-                           calibration=calibration, pin_start=pin_start)
+                           calibration=calibration, pin_start=pin_start, dgml_graph=dgml_graph)
     tracker, bag_format = tracker.value, bag_format.value
     if bag_format != "none":
         opt.require_extra("rosbags", extra="ros", why=f"--bag-format {bag_format} (or give --bag-format none)")
     config = {"data": str(data), "checkpoint": None if ckpt is None else str(ckpt), "tracker": tracker,
               "estimators": estimators, "split": split, "bag_format": bag_format,
               "pin_start": _resolved_pin_start(tracker, pin_start),
-              "calibration": None if calibration is None else str(calibration.resolve())}
+              "calibration": None if calibration is None else str(calibration.resolve()),
+              "dgml_graph": None if dgml_graph is None else str(dgml_graph.resolve())}
     recording = open_recording(data, mapping=mapping, progress=True)  # before anything is written
     for line in recording.notes:
         typer.echo(f"inhand: warning: {line}", err=True)

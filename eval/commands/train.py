@@ -162,7 +162,7 @@ def export_onnx(
                                        "STEM-step.onnx; with --int8-data STEM-step-int8.onnx)."),
     check: bool = typer.Option(True, help="Check parity with torch when onnxruntime is installed."),
     int8_data: Optional[Path] = typer.Option(None, help="Dataset whose grasps calibrate an int8 "
-                                             "graph (an extension; DGMLEstimator(onnx_graph=FILE))."),
+                                             "graph (an extension; inhand track --dgml-graph FILE)."),
     int8_split: str = typer.Option("train", help="Split of --int8-data to calibrate on."),
     int8_sequences: int = typer.Option(15, min=1, help="Grasps (spread over the split) to calibrate on."),
 ) -> None:
@@ -170,7 +170,7 @@ def export_onnx(
 
     With --int8-data the graph is quantised to int8 (every convolution but each CNN's first,
     and the LSTM), its ranges calibrated on the estimator's own inputs over grasps of that
-    dataset; use it with {"name": "dgml", "params": {"onnx_graph": FILE}} in a configuration.
+    dataset; stream it with inhand track --dgml-graph FILE (or DGMLEstimator(onnx_graph=FILE)).
 
     Example: inhand export-onnx RUN --out RUN/step.onnx
     """
