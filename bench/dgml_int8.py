@@ -43,30 +43,23 @@ VARIANTS = {"int8": {}, "int8_float_lstm": {"lstm": False}, "int8_first_conv_too
 
 def graphs(model, feeds: list[dict], folder: str) -> dict[str, str]:
     """Paths of the float graph and of each of :data:`VARIANTS` (:func:`dgml.quantize.quantize_step`)."""
-    from dgml.onnx_export import _graph_bytes, model_digest, with_digest
+    from dgml.onnx_export import stored_graph
     from dgml.quantize import quantize_step
 
     paths = {"float": os.path.join(folder, "float.onnx")}
-    Path(paths["float"]).write_bytes(with_digest(_graph_bytes(model), model_digest(model)))
+    Path(paths["float"]).write_bytes(stored_graph(model))
     for name, kw in VARIANTS.items():
         paths[name] = os.path.join(folder, f"{name}.onnx")
         Path(paths[name]).write_bytes(quantize_step(model, feeds, **kw))
     return paths
 
 
-def session(path: str):
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
-
-
 def speed(paths: dict, feeds: list[dict], rounds: int, steps: int = 200) -> dict:
     """The network alone: median ms per step per graph and round (alternating), and ratios to
     the float graph of the same round."""
-    sessions = {k: session(p) for k, p in paths.items()}
+    from dgml.onnx_export import session
+
+    sessions = {k: session(p, threads=1) for k, p in paths.items()}
     feeds = feeds[:steps]
     med: dict[str, list[float]] = {k: [] for k in sessions}
     for _ in range(rounds):

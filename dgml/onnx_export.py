@@ -68,9 +68,14 @@ def example_inputs(model: DGMLNet, batch: int = 1, seed: int = 0) -> tuple[torch
 def export_step(checkpoint: Path | str, out: Path | str) -> Path:
     """Write the ONNX step graph of ``checkpoint`` to ``out`` (temp file + rename), with the
     model's digest in its metadata (:data:`DIGEST_KEY`)."""
-    model = load_model(checkpoint)
-    atomic_write_bytes(out, with_digest(_graph_bytes(model), model_digest(model)))
+    atomic_write_bytes(out, stored_graph(load_model(checkpoint)))
     return Path(out)
+
+
+def stored_graph(model: DGMLNet) -> bytes:
+    """The serialised float step graph of ``model`` with its digest (:data:`DIGEST_KEY`), as
+    :func:`export_step` writes it and :func:`graph_step` reads it."""
+    return with_digest(_graph_bytes(model), model_digest(model))
 
 
 def model_digest(model: DGMLNet) -> str:
@@ -131,15 +136,22 @@ def onnx_step(model: DGMLNet, *, threads: int | None = None):
     :class:`estimators.dgml.DGMLEstimator` asks for 1, one core per stream). Raises
     ImportError without onnx or onnxruntime (the ``onnx`` extra)."""
     import onnx  # noqa: F401  (the exporter needs it; fail here with an ImportError)
+
+    sess = session(_graph_bytes(model.eval()), threads=int(threads or torch.get_num_threads()))
+    return session_step(sess, model)
+
+
+def session(graph: bytes | Path | str, *, threads: int):
+    """An onnxruntime CPU session over a step graph (serialised bytes or a file) on ``threads``
+    intra-op threads, one inter-op thread, every graph optimisation. Raises ImportError
+    without onnxruntime."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
-    opts.intra_op_num_threads = int(threads or torch.get_num_threads())
-    opts.inter_op_num_threads = 1
+    opts.intra_op_num_threads, opts.inter_op_num_threads = int(threads), 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    sess = ort.InferenceSession(_graph_bytes(model.eval()), opts,
+    return ort.InferenceSession(graph if isinstance(graph, bytes) else str(graph), opts,
                                 providers=["CPUExecutionProvider"])
-    return session_step(sess, model)
 
 
 def graph_step(model: DGMLNet, graph: Path | str, *, threads: int = 1):
@@ -147,20 +159,17 @@ def graph_step(model: DGMLNet, graph: Path | str, *, threads: int = 1):
     :mod:`dgml.quantize`) in onnxruntime on ``threads`` intra-op threads. Raises ValueError
     naming the file when it is not an ONNX graph or was built for another model (its
     :data:`DIGEST_KEY` differs from :func:`model_digest`), ImportError without onnxruntime."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads, opts.inter_op_num_threads = int(threads), 1
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     try:
-        sess = ort.InferenceSession(str(graph), opts, providers=["CPUExecutionProvider"])
+        sess = session(Path(graph), threads=threads)
+    except ImportError:
+        raise
     except Exception as e:  # onnxruntime raises its own exception types
         raise ValueError(f"{graph}: not a readable ONNX step graph ({type(e).__name__})") from None
-    stored = sess.get_modelmeta().custom_metadata_map.get(DIGEST_KEY)
-    if stored != model_digest(model):
+    stored, want = sess.get_modelmeta().custom_metadata_map.get(DIGEST_KEY), model_digest(model)
+    if stored != want:
         raise ValueError(f"{graph}: metadata {DIGEST_KEY} is {stored!r}, expected this model's "
-                         f"digest {model_digest(model)[:12]}...: the graph was built for another "
-                         "model (rebuild it with inhand export-onnx)")
+                         f"digest {want[:12]}...: the graph was built for another model "
+                         "(rebuild it with inhand export-onnx)")
     return session_step(sess, model)
 
 

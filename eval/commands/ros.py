@@ -93,11 +93,13 @@ def tracker_factory(*, tracker: str | opt.Tracker, checkpoint: Path | None, esti
             raise TrackError(f"--estimators: unknown estimator {name!r} ({', '.join(ESTIMATORS)})")
     if "dgml" in estimators and checkpoint is None:
         raise TrackError("--estimators dgml needs --checkpoint (a .pt file or a training run directory)")
-    if dgml_graph is not None and ("dgml" not in estimators or not Path(dgml_graph).is_file()):
-        raise TrackError(f"--dgml-graph {dgml_graph}: " + ("needs --estimators with dgml" if
-                         "dgml" not in estimators else "no such file (inhand export-onnx writes one)"))
-    dgml = {"checkpoint": str(checkpoint)} if dgml_graph is None else \
-        {"checkpoint": str(checkpoint), "onnx_graph": str(dgml_graph)}
+    dgml = {"checkpoint": str(checkpoint)}
+    if dgml_graph is not None:
+        if "dgml" not in estimators:
+            raise TrackError(f"--dgml-graph {dgml_graph}: needs --estimators with dgml")
+        if not Path(dgml_graph).is_file():
+            raise TrackError(f"--dgml-graph {dgml_graph}: no such file (inhand export-onnx writes one)")
+        dgml["onnx_graph"] = str(dgml_graph)
     settings = {} if pin_start is None else {"pin_start": pin_start}
     cfg = InHandConfig(tracker=TrackerConfig(backend=tracker, **settings), estimators=[
         EstimatorConfig(name=n, params=dgml if n == "dgml" else {}) for n in estimators])
