@@ -19,7 +19,8 @@ alternating over ``--estimator-rounds`` passes. Two models: the shipped
 one and the paper preset with random weights (seed 0: the cost of a step does not depend on the
 weights; no paper-preset model is trained, so its accuracy in int8 is not known).
 ``accuracy_shipped``: the shipped model alone (its chained windows), the paper error per grasp
-(mm, deg), each int8 graph minus float with a 95 % bootstrap interval over grasps. Prints JSON;
+(mm, deg), each int8 graph minus float with a 95 % bootstrap interval over grasps, and the NEES
+and 95 % coverage of its window measurements (the checkpoint's gate covariance). Prints JSON;
 ``--out`` also writes it (atomically).
 """
 
@@ -81,16 +82,18 @@ def _ratios(ms: list[float], base: list[float]) -> dict:
             "round_speedup_vs_float": r.tolist(), "speedup_vs_float": float(np.median(r))}
 
 
-def in_estimator(make, paths: dict, sequences: list, rounds: int) -> tuple[dict, dict]:
+def in_estimator(make, paths: dict, sequences: list, rounds: int) -> tuple[dict, dict, dict]:
     """``DGMLEstimator.update`` per graph: one estimator per graph (``make(onnx_graph=path)``),
     reset for each grasp as a stream's is, the graphs alternating over ``rounds`` passes of
-    ``sequences``: (median ms per step per round and graph, the paper error (mm, deg) per graph
-    and grasp of the first pass, where the grasps have ground truth)."""
-    from estimators.runner import run
+    ``sequences``: (median ms per step per round and graph; of the first pass, where the grasps
+    have ground truth, the paper error (mm, deg) per graph and grasp and the normalised errors
+    of every window measurement per graph)."""
+    from estimators.runner import normalised_errors, run
     from eval.metrics import paper_accuracy
 
     med: dict[str, list[float]] = {k: [] for k in paths}
     errors: dict[str, list[tuple[float, float]]] = {k: [] for k in paths}
+    nees: dict[str, list[float]] = {k: [] for k in paths}
     logs: dict[str, list[float]] = {k: [] for k in paths}
     ests = {k: make(onnx_graph=path) for k, path in paths.items()}
     for k, est in ests.items():
@@ -99,12 +102,13 @@ def in_estimator(make, paths: dict, sequences: list, rounds: int) -> tuple[dict,
         for k, est in ests.items():
             logs[k].clear()
             for seq in sequences:
-                poses, _ = run(est, stamps=seq.stamps, camera=seq.camera, tactile=seq.tactile)
+                poses, ms = run(est, stamps=seq.stamps, camera=seq.camera, tactile=seq.tactile)
                 if r == 0 and seq.ground_truth is not None:
                     acc = paper_accuracy([(poses, np.asarray(seq.ground_truth)[:len(poses)])])
                     errors[k].append((acc.trans_mm, acc.rot_deg))
+                    nees[k] += normalised_errors(ms, seq.ground_truth).tolist()
             med[k].append(1e3 * float(np.median(logs[k])))
-    return {k: _ratios(v, med["float"]) for k, v in med.items()}, errors
+    return {k: _ratios(v, med["float"]) for k, v in med.items()}, errors, nees
 
 
 def _timed(fn, log: list[float]):
@@ -117,16 +121,21 @@ def _timed(fn, log: list[float]):
     return timed
 
 
-def paired(errors: dict[str, list[tuple[float, float]]]) -> dict:
-    """Mean paper error per graph, and each int8 graph minus float per grasp (95 % bootstrap
-    interval over grasps, as ``bench/estimators_accuracy.py``'s)."""
+def paired(errors: dict[str, list[tuple[float, float]]], nees: dict[str, list[float]]) -> dict:
+    """Per graph the mean paper error, each int8 graph minus float per grasp (95 % bootstrap
+    interval over grasps, as ``bench/estimators_accuracy.py``'s), and the consistency of its
+    window measurements with the checkpoint's gate covariance (mean NEES, 3 = consistent, and
+    the share inside the 95 % ellipse)."""
     from eval.experiments.robustness_stats import mean_interval
+    from eval.metrics import CHI2_95_3DOF
 
     base = np.array(errors["float"])
     out: dict = {"grasps": len(base)}
     for k, e in errors.items():
-        e = np.array(e)
-        out[k] = {"trans_mm": float(e[:, 0].mean()), "rot_deg": float(e[:, 1].mean())}
+        e, q = np.array(e), np.array(nees[k])
+        out[k] = {"trans_mm": float(e[:, 0].mean()), "rot_deg": float(e[:, 1].mean()),
+                  "windows": len(q), "window_nees": float(q.mean()),
+                  "window_coverage95": float(np.mean(q <= CHI2_95_3DOF))}
         if k != "float":
             for j, m in enumerate(("trans_mm", "rot_deg")):
                 d = e[:, j] - base[:, j]
@@ -165,9 +174,9 @@ def main(argv: list[str] | None = None) -> None:
             os.makedirs(os.path.join(tmp, key))
             paths = graphs(model, feeds, os.path.join(tmp, key))
             result["network"][key] = speed(paths, feeds, args.rounds)
-            result["estimator"][key], errors = in_estimator(make, paths, seqs, args.estimator_rounds)
+            result["estimator"][key], errors, nees = in_estimator(make, paths, seqs, args.estimator_rounds)
             if key == "shipped":   # random weights: their errors mean nothing
-                result["accuracy_shipped"] = paired(errors)
+                result["accuracy_shipped"] = paired(errors, nees)
     raw = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
     result["config"] = {"argv": " ".join("DATA" if a == str(args.data) else a for a in raw),
                         "data": "DATA", "calibration_split": args.calibration_split, "calibration_grasps": cal,

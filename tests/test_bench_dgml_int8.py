@@ -31,6 +31,8 @@ def test_int8_bench_times_and_evaluates_against_the_float_graph(tmp_path, capsys
         assert all(v["cpu_median_ms"] > 0 for v in speed.values())
     acc = res["accuracy_shipped"]
     assert acc["grasps"] == 1 and acc["float"]["trans_mm"] > 0
+    for k in graphs:
+        assert acc[k]["windows"] >= 1 and acc[k]["window_nees"] > 0 and 0 <= acc[k]["window_coverage95"] <= 1
     for k in graphs - {"float"}:
         lo, hi = acc[k]["trans_mm_diff"]["ci95"]
         assert lo <= acc[k]["trans_mm_diff"]["mean"] <= hi
