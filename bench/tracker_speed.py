@@ -15,6 +15,8 @@ Fixed-lag graphs also report ``smoother_at_step``: iSAM2's variables, factor slo
 factors at steps 100, 1000, 3000 and the last. ``--stream keyframes`` also reports ``windows``: CPU median / p99 around steps 100, 3000 and the
 last step (200 steps each where the grasp has them) and their ratios, and ``same_trajectory``:
 the largest difference of the newest pose between ``graph_lag`` and ``graph_lag_before``.
+``graph_lag_split`` / ``graph_lag_cholesky_split`` (``GraphLagSplit``) report ``backend``: the
+CPU of the step's GTSAM calls apart from the rest (Python), the back-end's floor.
 
 Compared in the same run (``*_plain``: the same tracker with ``gate_chi2=None``, i.e. without
 the robust fusion step, so ``speedup[graph_lag_vs_graph_lag_plain_*]`` < 1 is its cost):
@@ -110,6 +112,40 @@ class GraphLagBefore(FactorGraphTracker):
         return None
 
 
+class _Clocked:
+    """A GTSAM object whose every method call adds its thread CPU time to ``clock[0]`` (ns);
+    the ISAM2 that ``getISAM2`` returns is clocked too."""
+
+    def __init__(self, obj, clock: list[int]) -> None:
+        self._obj, self._clock = obj, clock
+
+    def __getattr__(self, name: str):
+        f = getattr(self._obj, name)
+        if not callable(f):
+            return f
+
+        def timed(*args, **kwargs):
+            c0 = time.thread_time_ns()
+            out = f(*args, **kwargs)
+            self._clock[0] += time.thread_time_ns() - c0
+            return _Clocked(out, self._clock) if name == "getISAM2" else out
+        return timed
+
+
+class GraphLagSplit(FactorGraphTracker):
+    """``FactorGraphTracker(lag=L)`` with its GTSAM calls clocked (update, joint and single
+    marginals, estimates): the back-end's own share of a step, the floor under the tracker's
+    cost that no Python-side work can lower. Its total is slightly above ``graph_lag``'s (one
+    clock read per call), so it is reported apart."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.backend_ns = [0]
+
+    def _new_smoother(self):
+        return _Clocked(super()._new_smoother(), self.backend_ns)
+
+
 def _stats(ns: np.ndarray) -> dict:
     return {"median": float(np.median(ns) / 1e6), "p99": float(np.percentile(ns, 99) / 1e6)}
 
@@ -122,11 +158,13 @@ def run(trackers: dict, steps: list[list[Measurement]], limits: dict[str, int]) 
     wall = {k: [] for k in trackers}
     cpu = {k: [] for k in trackers}
     poses = {k: [] for k in trackers}
+    backend = {k: [] for k, tr in trackers.items() if hasattr(tr, "backend_ns")}
     sizes: dict[str, dict] = {}
     for k, ms in enumerate(steps):
         for name, tr in trackers.items():
             if k >= limits[name]:
                 continue
+            b0 = tr.backend_ns[0] if name in backend else 0
             w0, c0 = time.perf_counter_ns(), time.thread_time_ns()
             tr.advance(index=k + 1, stamp=float(k + 1))
             for m in ms:
@@ -135,11 +173,15 @@ def run(trackers: dict, steps: list[list[Measurement]], limits: dict[str, int]) 
             wall[name].append(time.perf_counter_ns() - w0)
             cpu[name].append(time.thread_time_ns() - c0)
             poses[name].append(pose)
+            if name in backend:
+                backend[name].append(tr.backend_ns[0] - b0)
             if k + 1 in (100, 1000, 3000, len(steps)) and getattr(tr, "lag", None):
                 sizes.setdefault(name, {})[str(k + 1)] = _smoother_size(tr)
     out = {name: _summary(tr, np.array(cpu[name]), np.array(wall[name])) for name, tr in trackers.items()}
     for name, by_step in sizes.items():
         out[name]["smoother_at_step"] = by_step
+    for name, ns in backend.items():
+        out[name]["backend"] = _backend_share(np.array(ns), np.array(cpu[name]))
     if "ekf" in out and "windows" in out["ekf"]:
         _against_ekf(out)
     if "graph_lag" in poses and "graph_lag_before" in poses:
@@ -147,6 +189,16 @@ def run(trackers: dict, steps: list[list[Measurement]], limits: dict[str, int]) 
         n = min(len(a), len(b))
         out["same_trajectory"] = {"graph_lag_vs_graph_lag_before_max_abs": np.abs(a[:n] - b[:n]).max(axis=0).tolist(),
                                   "units": "mm, mm, rad (newest pose after every step)"}
+    return out
+
+
+def _backend_share(ns: np.ndarray, total: np.ndarray) -> dict:
+    """The GTSAM calls' CPU ms per step (median / p99) over the whole run and the last 200
+    steps, beside the rest of the step (Python: robust step, bookkeeping)."""
+    out = {}
+    for label, sl in (("all", slice(None)), ("last_200", slice(-200, None))):
+        out[f"gtsam_cpu_ms_{label}"] = _stats(ns[sl])
+        out[f"python_cpu_ms_{label}"] = _stats(total[sl] - ns[sl])
     return out
 
 
@@ -238,6 +290,8 @@ def main() -> None:
         "graph_lag": FactorGraphTracker(lag=args.lag, keep_history=False),
         "graph_lag_before": GraphLagBefore(lag=args.lag, keep_history=False),
         "graph_lag_cholesky": FactorGraphTracker(lag=args.lag, keep_history=False, factorization="CHOLESKY"),
+        "graph_lag_split": GraphLagSplit(lag=args.lag, keep_history=False),
+        "graph_lag_cholesky_split": GraphLagSplit(lag=args.lag, keep_history=False, factorization="CHOLESKY"),
         "graph_full": FactorGraphTracker(keep_history=False),
         "ekf": EKFTracker(backend="numpy", slots=slots),
         "ekf_filterpy": EKFTracker(backend="filterpy", slots=slots),

@@ -152,3 +152,19 @@ def test_the_bench_reports_flat_windows_and_the_same_trajectory(steps, capsys, m
         assert {"cpu_ms_around_100", f"cpu_ms_around_{steps}"} <= set(res[name]["windows"])
     assert max(res["same_trajectory"]["graph_lag_vs_graph_lag_before_max_abs"]) < 1e-4
     assert "graph_lag_vs_graph_lag_before_cpu_median" in res["speedup"]
+
+
+def test_the_clocked_graph_is_the_same_tracker_and_splits_its_cost():
+    """GraphLagSplit only clocks GTSAM's calls: the same estimates as the plain graph, and a
+    back-end share that is positive and below the step's total."""
+    stream = _stream(120)
+    plain, _ = _run(FactorGraphTracker(lag=LAG, keep_history=False), stream)
+    split_tr = BENCH["GraphLagSplit"](lag=LAG, keep_history=False)
+    split, _ = _run(split_tr, stream)
+    np.testing.assert_array_equal(plain, split)
+    assert split_tr.backend_ns[0] > 0
+    res = BENCH["run"]({"graph_lag_split": BENCH["GraphLagSplit"](lag=LAG, keep_history=False)}, stream,
+                       {"graph_lag_split": len(stream)})
+    share = res["graph_lag_split"]["backend"]
+    assert 0 < share["gtsam_cpu_ms_all"]["median"] < res["graph_lag_split"]["cpu_ms"]["median"]
+    assert share["python_cpu_ms_all"]["median"] > 0
