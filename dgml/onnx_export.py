@@ -11,6 +11,8 @@ TorchScript exporter is used (``dynamo=False``): it needs no onnxscript.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -128,16 +130,47 @@ def _graph_bytes(model: DGMLNet) -> bytes:
     return buf.getvalue()
 
 
+class _Exports:
+    """The step graphs of the last ``size`` models exported in this process, by
+    :func:`model_digest`: a model loaded again from the same checkpoint (``inhand track`` and the
+    factory build one per grasp) reuses its graph instead of tracing it again (~0.12 s of the
+    ~0.17 s a DGML estimator took to build); another weight, buffer or preset is another digest,
+    so a graph is only ever reused for a model it was exported from. Thread-safe."""
+
+    def __init__(self, size: int = 4) -> None:
+        self.size, self._graphs = size, OrderedDict()
+        self._lock = threading.Lock()
+        self.exports = 0   # graphs traced (not reused) so far
+
+    def get(self, model: DGMLNet) -> bytes:
+        key = model_digest(model)
+        with self._lock:
+            if key in self._graphs:
+                self._graphs.move_to_end(key)
+                return self._graphs[key]
+        graph = _graph_bytes(model)
+        with self._lock:
+            self.exports += 1
+            self._graphs[key] = graph
+            while len(self._graphs) > self.size:
+                self._graphs.popitem(last=False)
+        return graph
+
+
+EXPORTS = _Exports()
+
+
 def onnx_step(model: DGMLNet, *, threads: int | None = None):
     """A ``DGMLNet.step``-compatible callable running the step graph in onnxruntime (CPU):
     ``(camera (B, H, W) u8 | None, tactile | None, (h, c), prev_camera=None, prev_tactile=None)
     -> (pose (B, 3), alpha (B,), beta (B,), (h, c))`` as torch tensors; a missing previous
     frame means zero difference. ``threads``: intra-op threads (default torch's;
-    :class:`estimators.dgml.DGMLEstimator` asks for 1, one core per stream). Raises
-    ImportError without onnx or onnxruntime (the ``onnx`` extra)."""
+    :class:`estimators.dgml.DGMLEstimator` asks for 1, one core per stream). The graph is
+    traced once per model digest in a process (:data:`EXPORTS`). Raises ImportError without
+    onnx or onnxruntime (the ``onnx`` extra)."""
     import onnx  # noqa: F401  (the exporter needs it; fail here with an ImportError)
 
-    sess = session(_graph_bytes(model.eval()), threads=int(threads or torch.get_num_threads()))
+    sess = session(EXPORTS.get(model.eval()), threads=int(threads or torch.get_num_threads()))
     return session_step(sess, model)
 
 

@@ -253,6 +253,33 @@ def test_fast_step_equals_model_step(variant, preset, impl):
         s1, s2, prev = ref[3], got[3], (c, t)
 
 
+def test_a_model_loaded_again_reuses_its_step_graph_and_a_changed_one_does_not():
+    """onnx_step traces a model's graph once per digest (a tracker built per grasp loads the
+    same checkpoint again); a model whose weights differ gets a graph of its own."""
+    import copy
+
+    pytest.importorskip("onnxruntime")
+    from dgml.model import ModelConfig, build_model
+    from dgml.onnx_export import EXPORTS, onnx_step
+    from dgml.presets import get_preset
+
+    torch.manual_seed(0)
+    a = build_model(ModelConfig(get_preset("tiny"))).eval()
+    b = copy.deepcopy(a)
+    before = EXPORTS.exports
+    onnx_step(a, threads=1), onnx_step(b, threads=1)
+    assert EXPORTS.exports == before + 1
+    with torch.no_grad():
+        next(b.parameters()).add_(0.5)
+    step = onnx_step(b, threads=1)
+    assert EXPORTS.exports == before + 2
+    cam = torch.randint(0, 256, (1, 20, 30), dtype=torch.uint8)
+    tac = torch.randint(0, 256, (1, 40, 30), dtype=torch.uint8)
+    with torch.no_grad():
+        ref = b.step(cam, tac, b.initial_state(1))
+    torch.testing.assert_close(step(cam, tac, b.initial_state(1))[0], ref[0], rtol=1e-4, atol=1e-5)
+
+
 def _first_window(run, frames, **kw):
     """The measurement of the first step after ``frames[0]`` (``emit="partial"``), ``kw`` to the
     estimator."""
