@@ -13,14 +13,13 @@ mode, and ``ratio`` traced / reused of the medians.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
-from common.atomic import atomic_write_text
+from common.atomic import emit_json
 
 ESTIMATORS = ["dgml", "optical_flow", "tactile_slip", "tactile_icp"]
 
@@ -64,10 +63,7 @@ def main(argv: list[str] | None = None) -> None:
     res = measure(args.data, args.builds)
     res["config"] = {"data": "DATA", "builds": args.builds, "python": platform.python_version(),
                      "machine": platform.machine()}
-    text = json.dumps(res, indent=2)
-    print(text)
-    if args.out:
-        atomic_write_text(args.out, text + "\n")
+    emit_json(res, args.out, indent=2)
 
 
 if __name__ == "__main__":

@@ -27,7 +27,6 @@ and 95 % coverage of its window measurements (the checkpoint's gate covariance).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -37,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from common.atomic import emit_json
 
 
 VARIANTS = {"int8": {}, "int8_float_lstm": {"lstm": False}, "int8_first_conv_too": {"keep_first": False}}
@@ -184,12 +185,7 @@ def main(argv: list[str] | None = None) -> None:
                         "estimator_rounds": args.estimator_rounds, "threads": "onnxruntime 1 intra-op",
                         "cpus": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(),
                         "load_average_before": list(load0), "load_average_after": list(os.getloadavg())}
-    text = json.dumps(result, indent=1)
-    print(text)
-    if args.out:
-        from common.atomic import atomic_write_text
-
-        atomic_write_text(args.out, text + "\n")
+    emit_json(result, args.out)
 
 
 def _spread(names: list[str], n: int) -> list[str]:

@@ -400,12 +400,9 @@ def main(argv=None) -> None:
                       "load_average_before": list(load0), "load_average_after": list(os.getloadavg()),
                       "cpus": os.cpu_count(), "python": platform.python_version(),
                       "wall_s": time.perf_counter() - wall0}}
-    text = json.dumps(out, indent=1)
-    if args.out:
-        from common.atomic import atomic_write_text
+    from common.atomic import emit_json   # here: a worker may run on a --baseline-src tree without it
 
-        atomic_write_text(args.out, text + "\n")
-    print(text)
+    emit_json(out, args.out)
 
 
 if __name__ == "__main__":

@@ -26,13 +26,14 @@ each mode (``--dgml shipped`` adds DGML): the paper's error and ATE of the fused
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from common.atomic import emit_json
 
 MODES = ("direct", "icp")
 
@@ -186,12 +187,7 @@ def main(argv=None) -> None:
     res["config"] = {"argv": sys.argv[1:] if argv is None else list(argv), "grasps": names,
                      "threads": "OpenCV 1", "load_average_before": list(load0),
                      "load_average_after": list(os.getloadavg()), "wall_s": time.perf_counter() - wall0}
-    text = json.dumps(res, indent=1)
-    if args.out:
-        from common.atomic import atomic_write_text
-
-        atomic_write_text(args.out, text + "\n")
-    print(text)
+    emit_json(res, args.out)
 
 
 if __name__ == "__main__":

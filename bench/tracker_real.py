@@ -53,7 +53,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from common.atomic import atomic_write_text
+from common.atomic import emit_json
 from common.srctree import child_env, describe, import_beside
 
 EVERY = ("dgml", "optical_flow", "tactile_slip", "tactile_icp")
@@ -333,10 +333,7 @@ def main(argv=None) -> None:
                       "baseline_commit": describe(args.baseline_src),
                       "checkpoint": str(ckpt), "python": platform.python_version(),
                       "load_average_1_5_15_before": load, "load_average_1_5_15_after": os.getloadavg()}}
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.out:
-        atomic_write_text(args.out, text + "\n")
+    emit_json(out, args.out, indent=2)
 
 
 if __name__ == "__main__":

@@ -36,7 +36,6 @@ Usage: python bench/tracker_speed.py [--steps 10000] [--lag 30] [--baseline-step
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
@@ -44,7 +43,7 @@ import time
 import gtsam
 import numpy as np
 
-from common.atomic import atomic_write_text
+from common.atomic import emit_json
 from fusion import se2
 from fusion.trackers import EKFTracker, FactorGraphTracker, exact_start
 from fusion.types import Measurement
@@ -314,10 +313,7 @@ def main() -> None:
     res["goals"] = _goals(res)
     res["config"] = {**vars(args), "python": platform.python_version(), "machine": platform.machine(),
                      "load_average_1_5_15_before": load_before, "load_average_1_5_15_after": os.getloadavg()}
-    text = json.dumps(res, indent=2)
-    print(text)
-    if args.out:
-        atomic_write_text(args.out, text + "\n")
+    emit_json(res, args.out, indent=2)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from common.atomic import emit_json
 from common.srctree import describe
 
 _CHILD = r"""
@@ -71,12 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     res["config"] = {"baseline_commit": describe(args.baseline_src), "current_commit": describe(here),
                      "rounds": args.rounds, "number": args.number, "load_average": os.getloadavg(),
                      "unit": "microseconds per call, median over rounds"}
-    text = json.dumps(res, indent=1)
-    if args.out:
-        from common.atomic import atomic_write_text
-
-        atomic_write_text(args.out, text)
-    print(text)
+    emit_json(res, args.out)
     return 0
 
 

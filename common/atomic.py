@@ -43,6 +43,18 @@ def atomic_write_text(path: Path | str, text: str, *, mode: int = FILE_MODE) -> 
     atomic_write_bytes(path, text.encode("utf-8"), mode=mode)
 
 
+def emit_json(result: object, out: Path | str | None = None, *, indent: int = 1) -> str:
+    """Print ``result`` as JSON (what every bench does) and, with ``out``, write the same text
+    there atomically; returns the text."""
+    import json
+
+    text = json.dumps(result, indent=indent)
+    if out:
+        atomic_write_text(out, text + "\n")
+    print(text)
+    return text
+
+
 # -- whole directories -------------------------------------------------------------------------
 #: prefix of every temporary sibling this module creates; ``clean_stale`` removes leftovers
 TMP_PREFIX = ".tmp-"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import stat
 
 import pytest
@@ -64,3 +65,15 @@ def test_staged_dir_refuses_foreign_directories_and_inputs_inside(tmp_path):
         with staged_dir(tmp_path, inputs=(home / "thesis.tex",)):
             pass
     assert (home / "thesis.tex").read_text() == "precious"
+
+
+def test_emit_json_prints_and_writes_the_same_text(tmp_path, capsys):
+    from common.atomic import emit_json
+
+    res = {"a": [1, 2.5], "b": {"c": None}}
+    text = emit_json(res, tmp_path / "out.json")
+    assert capsys.readouterr().out == text + "\n"
+    assert (tmp_path / "out.json").read_text() == text + "\n"
+    assert json.loads(text) == res
+    emit_json(res)   # no file without a path
+    assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
