@@ -92,3 +92,23 @@ def test_with_term_widens_the_claim_by_the_true_rotation():
     np.testing.assert_allclose(out[:, 2], [2.0, np.hypot(2.0, 4.0)])
     np.testing.assert_array_equal(out[:, [0, 1, 3]], rows[:, [0, 1, 3]])
     assert rows[1, 2] == 2.0                      # a copy
+
+
+def test_gains_tell_a_biased_reading_from_a_noisy_one():
+    """A reading that is a fixed share of the motion is corrected by the gain; an unbiased but
+    noisy one is attenuated (slope of measured on true below 1) while its gain stays ~1."""
+    from eval.experiments.motion_error import gains
+
+    rng = np.random.default_rng(1)
+    true = rng.normal(0.0, 2.0, (6000, 3))
+    short = gains(0.7 * true, true)
+    assert all(r["attenuation"] == pytest.approx(0.7) and r["gain"] == pytest.approx(1 / 0.7) for r in short)
+    assert all(r["rms_error_with_gain"] < 1e-9 < r["rms_error"] for r in short)
+    # measured = a noisy reading of a quantity that is itself a shrunk estimate of the truth:
+    # the truth regressed on it has slope ~1, it on the truth ~0.5
+    reading = rng.normal(0.0, 2.0, (6000, 3))
+    truth = reading + rng.normal(0.0, 2.0, (6000, 3))
+    noisy = gains(reading, truth)
+    assert all(r["attenuation"] == pytest.approx(0.5, abs=0.05) for r in noisy)
+    assert all(r["gain"] == pytest.approx(1.0, abs=0.05) for r in noisy)
+    assert all(r["rms_error_with_gain"] >= r["rms_error"] - 0.01 for r in noisy)

@@ -6,7 +6,7 @@ is honest on average is honest for still and for fast windows alike (DGML's is n
 grows with the motion, its gate-based claim stays flat).
 
     python -m eval.experiments.motion_error --data DATA --checkpoint dgml/pretrained/dgml.pt \
-        [--max-sequences 32] [--splits eval_known,eval_unknown] [--fit eval_known]
+        [--max-sequences 32] [--splits eval_known,eval_unknown] [--fit eval_known] [--gains]
 """
 
 from __future__ import annotations
@@ -81,6 +81,39 @@ def axis_rows(ds: Dataset, names: Iterable[str], source: Source, *, regressor: s
     return err, var, mot
 
 
+def gain_rows(ds: Dataset, names: Iterable[str], source: Source) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) measured and (N, 3) true motion (mm/mm/rad, :func:`fusion.consistency.true_motion`)
+    of every informative measurement of ``source`` over ``names``, for :func:`gains`."""
+    from fusion.consistency import informative
+
+    meas, true = [], []
+    for name in names:
+        seq = ds.load(name)
+        dp = motion_since_contact(reference_poses(seq))
+        for m in source(seq):
+            if informative(m):
+                meas.append(np.asarray(m.mean, np.float64))
+                true.append(true_motion(m, dp))
+    return np.asarray(meas, np.float64).reshape(-1, 3), np.asarray(true, np.float64).reshape(-1, 3)
+
+
+def gains(meas: np.ndarray, true: np.ndarray) -> list[dict]:
+    """Per axis, whether a mean correction ``gain x measured`` would help: ``attenuation`` (the
+    slope of measured on true, through 0; < 1 when readings fall short of the motion), ``gain``
+    (the slope of true on measured: the least-squares correction, 1 when none helps), their
+    correlation and the RMS error before and after the gain. A noisy reading is attenuated by
+    regression to the mean without being biased: then ``attenuation`` < 1 but ``gain`` ~ 1."""
+    out = []
+    for a, axis in enumerate(("x", "y", "theta")):
+        m, t = meas[:, a], true[:, a]
+        g = float(m @ t / (m @ m)) if m @ m > 0 else 1.0
+        out.append({"axis": axis, "n": int(len(m)), "attenuation": float(m @ t / (t @ t)) if t @ t > 0 else None,
+                    "gain": g, "correlation": float(np.corrcoef(m, t)[0, 1]) if len(m) > 2 else None,
+                    "rms_error": float(np.sqrt(np.mean((m - t) ** 2))),
+                    "rms_error_with_gain": float(np.sqrt(np.mean((g * m - t) ** 2)))})
+    return out
+
+
 def fit_motion_term(err: np.ndarray, var: np.ndarray, pred: np.ndarray, *, widen_only: bool = False
                     ) -> list[dict]:
     """Per axis, the maximum-likelihood ``s^2`` and ``k`` of ``var' = s^2 var + (k |pred|)^2``
@@ -130,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--regressor", choices=("true", "measured"), default="true",
                     help="--fit's regressor: the window's true motion or its own reading")
     ap.add_argument("--widen-only", action="store_true", help="--fit with s^2 = 1 (the shipped rule)")
+    ap.add_argument("--gains", action="store_true", help="also each split's attenuation and "
+                    "least-squares gain per axis (gains): would a mean correction help?")
     ap.add_argument("--out", type=Path, help="JSON file of the bins per split")
     args = ap.parse_args(argv)
     set_threads(1)
@@ -141,25 +176,43 @@ def main(argv: list[str] | None = None) -> int:
     res: dict[str, object] = {}
     rows = {}
     for split in (s for s in args.splits.split(",") if s):
-        rows[split] = window_rows(ds, evenly_spaced(ds.split(split), args.max_sequences), src["dgml"])
+        names = evenly_spaced(ds.split(split), args.max_sequences)
+        rows[split] = window_rows(ds, names, src["dgml"])
         res[split] = by_motion(rows[split])
         print(_table(split, res[split]))
+        if args.gains:
+            res[f"{split}_gains"] = _print_gains(split, gains(*gain_rows(ds, names, src["dgml"])))
     if args.fit:
-        names = evenly_spaced(ds.split(args.fit), args.max_sequences)
-        fit = fit_motion_term(*axis_rows(ds, names, src["dgml"], regressor=args.regressor),
-                              widen_only=args.widen_only)
-        res["motion_term_fit"] = {"split": args.fit, "sequences": len(names), "regressor": args.regressor,
-                                  "widen_only": args.widen_only, "axes": fit}
-        for r in fit:
-            print(f"motion term on {args.fit}, {r['axis']}: s^2 {r['s2']:.3f}, k {r['k']:.3f}; NEES of "
-                  f"the most-moving tenth {r['nees_top10_before']:.2f} -> {r['nees_top10_after']:.2f}")
-        if args.regressor == "true":   # each split's windows under the fitted rotation term
-            for split, r in rows.items():
-                res[f"{split}_with_term"] = by_motion(with_term(r, fit[2]["s2"], fit[2]["k"]))
-                print(_table(f"{split}, with the term", res[f"{split}_with_term"]))
+        res.update(_fitted(args, ds, src["dgml"], rows))
     if args.out is not None:
         atomic_write_text(args.out, json.dumps(res, indent=1))
     return 0
+
+
+def _print_gains(split: str, rows: list[dict]) -> list[dict]:
+    for r in rows:
+        print(f"{split} {r['axis']}: attenuation {r['attenuation']:.3f}, gain {r['gain']:.3f}, "
+              f"RMS error {r['rms_error']:.4g} -> {r['rms_error_with_gain']:.4g}")
+    return rows
+
+
+def _fitted(args, ds: Dataset, source: Source, rows: dict[str, np.ndarray]) -> dict:
+    """``--fit``: the motion term on ``args.fit`` and each split's bins under it (printed)."""
+    from dgml.data import evenly_spaced
+
+    names = evenly_spaced(ds.split(args.fit), args.max_sequences)
+    fit = fit_motion_term(*axis_rows(ds, names, source, regressor=args.regressor), widen_only=args.widen_only)
+    res: dict[str, object] = {"motion_term_fit": {"split": args.fit, "sequences": len(names),
+                                                  "regressor": args.regressor,
+                                                  "widen_only": args.widen_only, "axes": fit}}
+    for r in fit:
+        print(f"motion term on {args.fit}, {r['axis']}: s^2 {r['s2']:.3f}, k {r['k']:.3f}; NEES of "
+              f"the most-moving tenth {r['nees_top10_before']:.2f} -> {r['nees_top10_after']:.2f}")
+    if args.regressor == "true":   # each split's windows under the fitted rotation term
+        for split, r in rows.items():
+            res[f"{split}_with_term"] = by_motion(with_term(r, fit[2]["s2"], fit[2]["k"]))
+            print(_table(f"{split}, with the term", res[f"{split}_with_term"]))
+    return res
 
 
 if __name__ == "__main__":
