@@ -7,6 +7,7 @@ written before the persistence loads as a lasting bias."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -385,3 +386,34 @@ def test_tracker_restarts_a_sources_chain_after_a_gap_as_the_fit_does():
                             np.zeros((6, 3)))
     assert seen == pytest.approx([1.0, 3.0, 1.0, 3.0])      # 1 + 2 j, j = 0, 1 | 0, 1
     assert list(rows.hop) == [0, 1, 0, 1]
+
+
+def test_only_refits_the_named_source_and_keeps_every_other_model_and_record(tmp_path):
+    """calibrate_chain --only optical_flow: flow's term is refitted (recorded under ``refits``),
+    every other model entry and the classical record of the other sources are as they were; a
+    tactile source without its image mate, or an unknown name, is one line."""
+    import json
+
+    from conftest import simulate_combined
+    from eval.pipelines.calibrate_chain import main
+    from eval.store import Dataset
+
+    data = simulate_combined(tmp_path / "d", ["tape_a", "box_a"], 30)
+    ds = Dataset.open(data)
+    ds.set_splits({"train": list(ds.names)})
+    shipped = Path(__file__).resolve().parents[1] / "estimators" / "calibration" / "sim.json"
+    out = tmp_path / "cal.json"
+    args = [str(data), "--calibration", str(shipped), "--fit-splits", "train", "--sequences", "2", "--out", str(out)]
+    assert main([*args, "--only", "optical_flow"]) == 0
+    before, after = json.loads(shipped.read_text()), json.loads(out.read_text())
+    assert set(after["models"]) == set(before["models"])
+    for name in set(before["models"]) - {"optical_flow"}:
+        assert after["models"][name] == before["models"][name]
+        if name in before["chain_fit"]["estimators"]:
+            assert after["chain_fit"]["estimators"][name] == before["chain_fit"]["estimators"][name]
+    refit = after["chain_fit"]["refits"]["optical_flow"]
+    assert refit["sequences"] == 2 and set(refit["estimators"]) == {"optical_flow"}
+    assert after["chain_fit"]["estimators"]["optical_flow"] == refit["estimators"]["optical_flow"]
+    for bad, says in (("tactile_slip", "refit them together"), ("optical_flo", "unknown source")):
+        with pytest.raises(SystemExit, match=says):
+            main([*args, "--only", bad])

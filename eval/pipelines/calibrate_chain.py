@@ -24,6 +24,10 @@ it shows: a bias that is constant within a 150-step grasp need not stay so over 
     python -m eval.pipelines.calibrate_chain DATA --calibration estimators/calibration/sim.json \
         --fit-splits train,eval_known --sequences 32 --checkpoint dgml/pretrained/dgml.pt \
         --long-data LONG_KNOWN --long-data LONG_KNOWN2 --out estimators/calibration/sim.json
+
+``--only optical_flow`` refits the named sources alone (their terms, scale error and
+withholding) and keeps every other model and the record of its fit as it is; the refit is
+recorded under ``chain_fit.refits`` (docs/robustness.md section 19).
 """
 
 from __future__ import annotations
@@ -211,8 +215,8 @@ def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[s
                 checkpoint: Path | None, learned_splits: list[str],
                 target: float = chain.COVERAGE_TARGET, long_ds: Iterable = (),
                 scale_only: bool = False, scale_sources: Iterable[str] | None = None,
-                learned_only: bool = False, motion: bool = False, motion_only: bool = False
-                ) -> tuple[dict, dict]:
+                learned_only: bool = False, motion: bool = False, motion_only: bool = False,
+                only: Iterable[str] | None = None) -> tuple[dict, dict]:
     """The chain pass on ``ds`` (a :class:`eval.store.Dataset`): the classical ``models`` run
     without their chain terms over ``sequences`` evenly spaced grasps of each of ``splits``, DGML
     (``checkpoint``) over those of ``learned_splits``, both over every grasp of each of ``long_ds``
@@ -222,14 +226,17 @@ def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[s
     every source) fitted (:func:`fit_scales`); ``learned_only``: the classical models kept as they
     are, only DGML's term fitted; ``motion``: DGML's term with a motion term
     (:mod:`estimators.motion_term`); ``motion_only``: only DGML's motion term fitted
-    (:func:`fit_motion_only`), every term kept."""
+    (:func:`fit_motion_only`), every term kept; ``only``: the sources to run and fit (None:
+    all), every other model kept as it is (:func:`check_only`)."""
     learned_only = learned_only or motion_only
     from dgml.data import evenly_spaced
 
     names = [] if learned_only else [n for s in splits for n in evenly_spaced(ds.split(s), sequences)]
     bare = {k: dataclasses.replace(m, chain=None, withhold_below=()) for k, m in models.items()}
-    classical = {} if learned_only else sources_for(bare, [k for k in KINDS if k in models], None)
+    classical = {} if learned_only else sources_for(bare, [k for k in KINDS if k in models
+                                                           and _wanted(k, only)], None)
     grasps = grasp_measurements((ds.load(n) for n in names), classical)
+    checkpoint = checkpoint if _wanted(LEARNED, only) else None
     learned = [n for s in learned_splits for n in evenly_spaced(ds.split(s), sequences)] if checkpoint else []
     dgml = {LEARNED: sources_for(bare, (), checkpoint)[LEARNED]} if checkpoint else {}
     if learned:
@@ -254,6 +261,19 @@ def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[s
                     "learned_splits": learned_splits if learned else [], "learned_sequences": len(learned),
                     "long_sequences": long_names,
                     "checkpoint": None if checkpoint is None else str(checkpoint), "estimators": record}
+
+
+def check_only(only: list[str], models: Mapping[str, cal.CovarianceModel]) -> None:
+    """``--only``: known sources of the file, and every member of a shared-image group together
+    (their ``rho`` is fitted between them, :data:`fusion.consistency.INPUT_GROUP`)."""
+    odd = sorted(set(only) - {*KINDS, LEARNED})
+    if odd:
+        raise SystemExit(f"--only: unknown source(s) {odd}; expected a comma list of {[*KINDS, LEARNED]}")
+    for k in only:
+        mates = sorted(m for m, g in INPUT_GROUP.items() if g == INPUT_GROUP.get(k) and m in models)
+        if set(mates) - set(only):
+            raise SystemExit(f"--only: {k} shares its image with {mates}: their correlation is "
+                             f"fitted between them, so refit them together (--only {','.join(mates)})")
 
 
 def known_long(ds, splits: list[str], long_ds) -> list[str]:
@@ -303,6 +323,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="fit DGML's motion term first and its chain term on top of it")
     ap.add_argument("--motion-only", action="store_true",
                     help="fit only DGML's motion term (widening its moving windows), keep every term")
+    ap.add_argument("--only", help="comma list of the sources to refit (their terms, scale error "
+                    "and withholding); every other model and its record kept as it is")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     if (args.learned_only or args.motion_term or args.motion_only) and args.checkpoint is None:
@@ -318,18 +340,25 @@ def main(argv: list[str] | None = None) -> int:
                          f"{[*KINDS, LEARNED]}")
     text = args.calibration.read_text()
     models = cal.models_from_json(text, where=str(args.calibration))
+    only = None if args.only is None else [s for s in args.only.split(",") if s]
+    if only is not None:
+        check_only(only, models)
     models, fit = fit_dataset(Dataset.open(args.dataset), models, splits=splits,
                               sequences=args.sequences, checkpoint=args.checkpoint,
                               learned_splits=learned, target=args.target,
                               long_ds=[Dataset.open(p) for p in args.long_data],
                               scale_only=args.scale_only, scale_sources=scale_sources,
                               learned_only=args.learned_only, motion=args.motion_term,
-                              motion_only=args.motion_only)
+                              motion_only=args.motion_only, only=only)
     data = json.loads(text)
     if args.motion_only:
         data.setdefault("chain_fit", {})["motion_fit"] = fit
     elif args.learned_only:   # the classical terms' record stays; DGML's fit is recorded beside it
         data.setdefault("chain_fit", {})["learned_fit"] = fit
+    elif only is not None:   # the other sources' record stays; this refit is recorded beside it
+        record = data.setdefault("chain_fit", {})
+        record.setdefault("estimators", {}).update(fit["estimators"])
+        record.setdefault("refits", {})[",".join(only)] = fit
     elif args.scale_only:   # the terms' own record stays; the scale fit is recorded beside it
         data.setdefault("chain_fit", {})["scale_fit"] = {**fit, "scale_sources": args.scale_sources}
     else:
