@@ -182,7 +182,10 @@ thresholds, chain error per source, DGML's with `--checkpoint`) on the known-obj
 coverage on `--test-split` before and after). Needs pose ground truth (a simulated store, or a
 recording with a pose topic). Use it with `--calibration FILE` on `track`, `slip`, `eval`
 and `demo`, or `covariance_calibration: FILE` in a sensor section;
-without it the shipped `sim.json` / `gelsight.json` apply (docs/estimators.md).""",
+without it the shipped `sim.json` / `gelsight.json` apply (docs/estimators.md).
+To refit only some sources' chained terms in an existing file, keeping the rest, run the
+pipeline itself: `python -m eval.pipelines.calibrate_chain DATA --calibration FILE --only
+optical_flow --out FILE2` (how the shipped flow term was made: docs/robustness.md, section 19).""",
     "export-onnx": """\
 Exports the streaming step: inputs camera / tactile (0..255), `h`, `c` (1, B, 170) (+
 `prev_camera` / `prev_tactile` for motion presets); outputs `pose`, `alpha`, `beta`, `h_out`,
