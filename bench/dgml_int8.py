@@ -152,14 +152,14 @@ def main(argv: list[str] | None = None) -> None:
     from dgml.model import ModelConfig, build_model
     from dgml.presets import get_preset
     from estimators.dgml import DGMLEstimator
-    from eval.pipelines.quantize_dgml import record_feeds
+    from eval.pipelines.quantize_dgml import record_feeds, spread_grasps
     from eval.store import Dataset
 
     args = _parse(argv)
     torch.set_num_threads(1)
     ds = Dataset.open(args.data)
-    cal, evaluated = (_spread(ds.split(s), n) for s, n in ((args.calibration_split, args.calibration),
-                                                            (args.eval_split, args.eval)))
+    cal, evaluated = (spread_grasps(ds.split(s), n) for s, n in ((args.calibration_split, args.calibration),
+                                                                 (args.eval_split, args.eval)))
     load0 = os.getloadavg()
     ckpt = pretrained.path("dgml")
     torch.manual_seed(0)
@@ -186,10 +186,6 @@ def main(argv: list[str] | None = None) -> None:
                         "cpus": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(),
                         "load_average_before": list(load0), "load_average_after": list(os.getloadavg())}
     emit_json(result, args.out)
-
-
-def _spread(names: list[str], n: int) -> list[str]:
-    return names[::max(1, len(names) // max(1, n))][:n]
 
 
 def _parse(argv):

@@ -77,7 +77,7 @@ def export_step(checkpoint: Path | str, out: Path | str) -> Path:
 def stored_graph(model: DGMLNet) -> bytes:
     """The serialised float step graph of ``model`` with its digest (:data:`DIGEST_KEY`), as
     :func:`export_step` writes it and :func:`graph_step` reads it."""
-    return with_digest(_graph_bytes(model), model_digest(model))
+    return with_digest(EXPORTS.get(model), model_digest(model))
 
 
 def model_digest(model: DGMLNet) -> str:

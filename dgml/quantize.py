@@ -27,7 +27,7 @@ import numpy as np
 
 from dgml.errors import DGMLError
 from dgml.model import DGMLNet
-from dgml.onnx_export import _graph_bytes, model_digest, with_digest
+from dgml.onnx_export import EXPORTS, model_digest, with_digest
 
 #: at most this many recorded steps calibrate the activation ranges (a seeded choice)
 MAX_CALIBRATION_STEPS = 600
@@ -67,7 +67,7 @@ def quantize_step(model: DGMLNet, feeds: Sequence[dict[str, np.ndarray]], *, lst
 
     with tempfile.TemporaryDirectory() as tmp:
         f, pre, conv, out = (str(Path(tmp) / n) for n in ("f.onnx", "pre.onnx", "conv.onnx", "q.onnx"))
-        Path(f).write_bytes(_graph_bytes(model))
+        Path(f).write_bytes(EXPORTS.get(model))   # traced once: record_feeds streamed the same graph
         quant_pre_process(f, pre)
         graph = onnx.load(pre).graph
         keep = first_convolutions(graph) if keep_first else set()

@@ -173,20 +173,33 @@ def main(argv: list[str] | None = None) -> int:
     src, notes = components.dgml_source(preds.get("dgml"), args.checkpoint, ds)
     if "dgml" not in src:
         raise SystemExit(f"error: {'; '.join(notes)}")
+    source = _once_per_grasp(src["dgml"])
     res: dict[str, object] = {}
     rows = {}
     for split in (s for s in args.splits.split(",") if s):
         names = evenly_spaced(ds.split(split), args.max_sequences)
-        rows[split] = window_rows(ds, names, src["dgml"])
+        rows[split] = window_rows(ds, names, source)
         res[split] = by_motion(rows[split])
         print(_table(split, res[split]))
         if args.gains:
-            res[f"{split}_gains"] = _print_gains(split, gains(*gain_rows(ds, names, src["dgml"])))
+            res[f"{split}_gains"] = _print_gains(split, gains(*gain_rows(ds, names, source)))
     if args.fit:
-        res.update(_fitted(args, ds, src["dgml"], rows))
+        res.update(_fitted(args, ds, source, rows))
     if args.out is not None:
         atomic_write_text(args.out, json.dumps(res, indent=1))
     return 0
+
+
+def _once_per_grasp(source: Source) -> Source:
+    """``source`` run once per grasp (by name): the bins, the gains and the fit read the same
+    grasps' measurements, and DGML need not stream a grasp again for each of them."""
+    seen: dict[str, list] = {}
+
+    def once(seq):
+        if seq.name not in seen:
+            seen[seq.name] = list(source(seq))
+        return seen[seq.name]
+    return once
 
 
 def _print_gains(split: str, rows: list[dict]) -> list[dict]:

@@ -25,6 +25,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from dgml.data import evenly_spaced
 from estimators import calibration as cal
 
 KINDS = ("optical_flow", "tactile_slip", "tactile_markers", "tactile_icp")
@@ -92,7 +93,7 @@ def calibrate_dataset(root: Path, *, kinds: Iterable[str] = KINDS, fit_split: st
     from eval.store import Dataset
 
     ds = Dataset.open(root)
-    pick = {s: _spread(ds.split(s), sequences) for s in (fit_split, test_split)}
+    pick = {s: evenly_spaced(ds.split(s), sequences) for s in (fit_split, test_split)}
     models, record = {}, {}
     for kind in kinds:
         train, test = (_collected(ds, pick[split], kind, cache, split) for split in (fit_split, test_split))
@@ -187,10 +188,6 @@ def _at_rest(seq):
     return dataclasses.replace(seq, ground_truth=np.zeros((seq.length, 3)))
 
 
-def _spread(names: list[str], n: int) -> list[str]:
-    if len(names) <= n:
-        return list(names)
-    return [names[i] for i in np.linspace(0, len(names) - 1, n).round().astype(int)]
 
 
 def load_grasps(root: Path, names: Iterable[str], *, size: tuple[int, int] = (120, 160),

@@ -36,6 +36,13 @@ def record_feeds(model: DGMLNet, sequences: Sequence[Any], *, checkpoint: Path |
     return feeds
 
 
+def spread_grasps(names: Sequence[str], n: int) -> list[str]:
+    """At most ``n`` of ``names``: every ``len // n``-th from the first. The grasps an int8 graph
+    is calibrated on (``inhand export-onnx --int8-data``; ``bench/dgml_int8.py`` picks its
+    calibration and evaluation grasps the same way)."""
+    return list(names[::max(1, len(names) // max(1, n))][:n])
+
+
 def export_int8(checkpoint: Path | str, data: Path | str, out: Path | str, *,
                 split: str = "train", sequences: int = 15) -> tuple[Path, int]:
     """Write the int8 step graph of ``checkpoint`` to ``out`` (temp file + rename), calibrated
@@ -47,7 +54,6 @@ def export_int8(checkpoint: Path | str, data: Path | str, out: Path | str, *,
     names = ds.split(split)
     if not names:
         raise DGMLError(f"{data}: split {split!r} is empty (int8 calibration needs grasps)")
-    chosen = names[::max(1, len(names) // max(1, sequences))][:sequences]
-    feeds = record_feeds(model, [ds.load(n) for n in chosen], checkpoint=file)
+    feeds = record_feeds(model, [ds.load(n) for n in spread_grasps(names, sequences)], checkpoint=file)
     atomic_write_bytes(out, quantize_step(model, feeds))
     return Path(out), len(feeds)
