@@ -263,12 +263,21 @@ def fit_dataset(ds, models: Mapping[str, cal.CovarianceModel], *, splits: list[s
                     "checkpoint": None if checkpoint is None else str(checkpoint), "estimators": record}
 
 
-def check_only(only: list[str], models: Mapping[str, cal.CovarianceModel]) -> None:
-    """``--only``: known sources of the file, and every member of a shared-image group together
-    (their ``rho`` is fitted between them, :data:`fusion.consistency.INPUT_GROUP`)."""
-    odd = sorted(set(only) - {*KINDS, LEARNED})
+def source_list(flag: str, text: str | None) -> list[str] | None:
+    """The comma list of sources ``text`` given to ``flag`` (None when not given); an unknown
+    name is one line (a misspelt source would silently fit nothing)."""
+    if text is None:
+        return None
+    names = [s for s in text.split(",") if s]
+    odd = sorted(set(names) - {*KINDS, LEARNED})
     if odd:
-        raise SystemExit(f"--only: unknown source(s) {odd}; expected a comma list of {[*KINDS, LEARNED]}")
+        raise SystemExit(f"{flag}: unknown source(s) {odd}; expected a comma list of {[*KINDS, LEARNED]}")
+    return names
+
+
+def check_only(only: list[str], models: Mapping[str, cal.CovarianceModel]) -> None:
+    """``--only``: every member of a shared-image group together (their ``rho`` is fitted
+    between them, :data:`fusion.consistency.INPUT_GROUP`); names checked by :func:`source_list`."""
     for k in only:
         mates = sorted(m for m, g in INPUT_GROUP.items() if g == INPUT_GROUP.get(k) and m in models)
         if set(mates) - set(only):
@@ -333,14 +342,10 @@ def main(argv: list[str] | None = None) -> int:
     learned = [s for s in args.learned_splits.split(",") if s]
     if any("unknown" in s for s in splits + learned):
         raise SystemExit("--fit-splits: fit on known objects; the unknown objects are the test set")
-    scale_sources = None if args.scale_sources is None else [s for s in args.scale_sources.split(",") if s]
-    odd = sorted(set(scale_sources or ()) - {*KINDS, LEARNED})
-    if odd:   # a misspelt source would silently fit no scale error at all
-        raise SystemExit(f"--scale-sources: unknown source(s) {odd}; expected a comma list of "
-                         f"{[*KINDS, LEARNED]}")
+    scale_sources = source_list("--scale-sources", args.scale_sources)
     text = args.calibration.read_text()
     models = cal.models_from_json(text, where=str(args.calibration))
-    only = None if args.only is None else [s for s in args.only.split(",") if s]
+    only = source_list("--only", args.only)
     if only is not None:
         check_only(only, models)
     models, fit = fit_dataset(Dataset.open(args.dataset), models, splits=splits,
