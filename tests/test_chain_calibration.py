@@ -414,6 +414,9 @@ def test_only_refits_the_named_source_and_keeps_every_other_model_and_record(tmp
     refit = after["chain_fit"]["refits"]["optical_flow"]
     assert refit["sequences"] == 2 and set(refit["estimators"]) == {"optical_flow"}
     assert after["chain_fit"]["estimators"]["optical_flow"] == refit["estimators"]["optical_flow"]
+    refused = tmp_path / "refused.json"
+    bad_args = [a if a != str(out) else str(refused) for a in args]
     for bad, says in (("tactile_slip", "refit them together"), ("optical_flo", "unknown source")):
         with pytest.raises(SystemExit, match=says):
-            main([*args, "--only", bad])
+            main([*bad_args, "--only", bad])
+        assert not refused.exists()   # refused before anything is written
